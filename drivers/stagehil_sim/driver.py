@@ -1,0 +1,257 @@
+"""The simulated stage as a DAQ driver: converters, amplifier and sensor around ``StagePhysics``.
+
+Signal chain, one loop period per ``read``::
+
+    ao_v -> DAC (dac_bits over 0..10 V, clipped) -> amplifier (x amplifier_gain, clipped to
+    0..u_max_v) = u_piezo_v -> StagePhysics -> y_um -> transport delay (delay_samples)
+    -> sensor (travel_um per 10 V, + noise_nm_rms white noise) -> ADC (adc_bits over 0..10 V)
+
+Channels (physical numbers; ``open`` maps the loop's channel lists onto them):
+
+- AO 0 drives the amplifier; AO 1 exists and holds its value but drives nothing.
+- AI 0 is the position sensor; AI 1 the amplifier monitor ``u_piezo_v / amplifier_gain``
+  (ADC-quantised, no noise, no delay).
+- 16 digital outputs, looped back to the 16 digital inputs (a loopback plug).
+
+A converter of ``b`` bits over 0..10 V has an LSB of ``10 / 2**b`` V and codes
+``0 .. 2**b - 1`` (like the PCI-1710: full scale reads 10 V minus one LSB); values are
+rounded to the nearest code and clipped. Before the first ``write`` the outputs are at 0 V.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import numpy as np
+
+from stagehil.daq import Capabilities
+from stagehil.errors import ConfigError, DriverStateError, ParameterError
+
+from stagehil_sim.options import SimOptions
+from stagehil_sim.physics import StagePhysics
+
+AI_CHANNELS = 2
+AO_CHANNELS = 2
+DIO_BITS = 16
+RANGE_V = (0.0, 10.0)
+#: Sensor noise is drawn this many samples at a time, so the hot path never calls the RNG.
+NOISE_BLOCK = 4096
+
+
+class _Converter:
+    """Uniform quantiser over 0..10 V: LSB ``10 / 2**bits``, codes ``0 .. 2**bits - 1``."""
+
+    __slots__ = ("lsb_v", "per_lsb", "top_code")
+
+    def __init__(self, bits: int) -> None:
+        self.lsb_v = (RANGE_V[1] - RANGE_V[0]) / 2**bits
+        self.per_lsb = 1.0 / self.lsb_v
+        self.top_code = 2**bits - 1
+
+    def __call__(self, v: float) -> float:
+        code = v * self.per_lsb + 0.5  # round half up, after clipping below
+        if code < 1.0:
+            return 0.0
+        if code >= self.top_code:
+            return self.top_code * self.lsb_v
+        return int(code) * self.lsb_v
+
+
+class SimDriver:
+    """Simulated piezo stage implementing ``stagehil.daq.DaqDriver``.
+
+    Constructing it only stores the options; ``open`` builds the physics for the loop's
+    period (and draws the noise from a fresh generator seeded with ``options.seed``, so
+    every open replays the same readings). ``read`` advances the physics by one period with
+    the held output, then samples the inputs; ``write`` sets the held output.
+
+    For tests and offline analysis the truth is exposed: ``true_position_um`` (the
+    undelayed, noise-free position after the last ``read``) and ``piezo_v`` (the amplifier
+    output now held).
+    """
+
+    Options: ClassVar[type[SimOptions]] = SimOptions
+
+    def __init__(self, options: SimOptions) -> None:
+        self.options = options
+        self._physics: StagePhysics | None = None
+        self._ai_map: tuple[int, ...] = ()
+        self._ao_map: tuple[int, ...] = ()
+        self._ao_v = [0.0] * AO_CHANNELS
+        self._u_piezo_v = 0.0
+        self._monitor_v = 0.0
+        self._true_position_um = 0.0
+        self._do_bits = 0
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def capabilities(self) -> Capabilities:
+        return Capabilities(
+            name="sim",
+            ai_channels=AI_CHANNELS,
+            ao_channels=AO_CHANNELS,
+            ai_range_v=RANGE_V,
+            ao_range_v=RANGE_V,
+            ai_bits=self.options.adc_bits,
+            ao_bits=self.options.dac_bits,
+            di_bits=DIO_BITS,
+            do_bits=DIO_BITS,
+            simulated=True,
+        )
+
+    def open(self, period_s: float, ai_channels: tuple[int, ...], ao_channels: tuple[int, ...]) -> None:
+        """Build the stage for a loop of period ``period_s`` (s); outputs start at 0 V.
+
+        Raises ``DriverStateError`` if already open and ``ConfigError`` for a bad period, a
+        channel the stage does not have, or a resonance at or above the Nyquist frequency.
+        """
+        if self._physics is not None:
+            raise DriverStateError("the simulated stage is already open; close() it before opening it again")
+        opts = self.options
+        try:
+            period = float(period_s)
+        except (TypeError, ValueError):
+            period = math.nan
+        if not (math.isfinite(period) and period > 0.0):
+            raise ConfigError(f"the loop period must be a finite number of seconds > 0, got {period_s!r} (check loop.rate_hz)")
+        nyquist_hz = 0.5 / period
+        if opts.resonance_hz >= nyquist_hz:
+            raise ConfigError(
+                f"driver.options.resonance_hz = {opts.resonance_hz} Hz is at or above the Nyquist frequency "
+                f"{nyquist_hz:g} Hz of a {1.0 / period:g} Hz loop; raise loop.rate_hz or lower resonance_hz"
+            )
+        ai_map = _check_channels("AI", ai_channels, AI_CHANNELS, "0: position sensor, 1: amplifier monitor")
+        ao_map = _check_channels("AO", ao_channels, AO_CHANNELS, "0: amplifier input, 1: unconnected")
+
+        physics = StagePhysics(opts, period)
+        self._rng = np.random.default_rng(opts.seed)
+        self._noise_v_rms = opts.noise_nm_rms * 1e-3 * 10.0 / opts.travel_um
+        self._noise = self._draw_noise()
+        self._noise_i = 0
+        self._delay_line = [0.0] * (opts.delay_samples + 1)
+        self._delay_i = 0
+        self._v_per_um = 10.0 / opts.travel_um
+        self._adc = _Converter(opts.adc_bits)
+        self._dac = _Converter(opts.dac_bits)
+        self._amplifier_gain = opts.amplifier_gain
+        self._u_max_v = opts.u_max_v
+        self._ai_map = ai_map
+        self._ao_map = ao_map
+        self._n_ai = len(ai_map)
+        self._n_ao = len(ao_map)
+        self._do_bits = 0
+        self._true_position_um = 0.0
+        self.safe_state()
+        self._physics = physics
+
+    def safe_state(self) -> None:
+        """All analog outputs to 0 V (amplifier off). Works in any state."""
+        self._ao_v = [0.0] * AO_CHANNELS
+        self._u_piezo_v = 0.0
+        self._monitor_v = 0.0
+
+    def close(self) -> None:
+        """Go to the safe state and release the stage. Idempotent; works even if never opened."""
+        self.safe_state()
+        self._physics = None
+        self._ai_map = ()
+        self._ao_map = ()
+
+    # -- hot path ----------------------------------------------------------------------------
+
+    def read(self, ai_v: np.ndarray) -> None:
+        """Advance the stage one period with the held output, then sample the opened inputs."""
+        physics = self._physics
+        if physics is None:
+            raise DriverStateError("read() on a simulated stage that is not open; call open() first")
+        if len(ai_v) != self._n_ai:
+            raise ParameterError(f"ai_v must have {self._n_ai} entries (one per opened AI channel), got {len(ai_v)}")
+        self._true_position_um = y_um = physics.step(self._u_piezo_v)
+
+        line = self._delay_line
+        i = self._delay_i
+        line[i] = y_um
+        i += 1
+        if i == len(line):
+            i = 0
+        self._delay_i = i  # the oldest entry, delay_samples periods old, is the one read now
+
+        k = self._noise_i
+        if k == NOISE_BLOCK:
+            self._noise = self._draw_noise()
+            k = 0
+        self._noise_i = k + 1
+        sensor_v = self._adc(line[i] * self._v_per_um + self._noise[k])
+
+        for slot, channel in enumerate(self._ai_map):
+            ai_v[slot] = sensor_v if channel == 0 else self._monitor_v
+
+    def write(self, ao_v: np.ndarray) -> None:
+        """Hold ``ao_v`` (DAQ volts, one per opened AO channel) until the next write.
+
+        A non-finite value raises ``ParameterError`` and leaves every output unchanged.
+        """
+        if self._physics is None:
+            raise DriverStateError("write() on a simulated stage that is not open; call open() first")
+        if len(ao_v) != self._n_ao:
+            raise ParameterError(f"ao_v must have {self._n_ao} entries (one per opened AO channel), got {len(ao_v)}")
+        values = [float(v) for v in ao_v]
+        for slot, v in enumerate(values):
+            if not math.isfinite(v):
+                raise ParameterError(
+                    f"ao_v[{slot}] (AO {self._ao_map[slot]}) must be finite, got {v!r}; outputs left unchanged"
+                )
+        for channel, v in zip(self._ao_map, values):
+            self._ao_v[channel] = self._dac(v)
+        u = self._ao_v[0] * self._amplifier_gain
+        self._u_piezo_v = u if u < self._u_max_v else self._u_max_v
+        self._monitor_v = self._adc(self._u_piezo_v / self._amplifier_gain)
+
+    # -- digital I/O -------------------------------------------------------------------------
+
+    def read_di(self) -> int:
+        """The 16 digital inputs, looped back from the digital outputs."""
+        if self._physics is None:
+            raise DriverStateError("read_di() on a simulated stage that is not open; call open() first")
+        return self._do_bits
+
+    def write_do(self, bits: int) -> None:
+        """Set the 16 digital outputs (bit i = line i)."""
+        if self._physics is None:
+            raise DriverStateError("write_do() on a simulated stage that is not open; call open() first")
+        if isinstance(bits, bool) or not isinstance(bits, int) or not 0 <= bits < 1 << DIO_BITS:
+            raise ParameterError(f"digital output bits must be an int in 0..{(1 << DIO_BITS) - 1}, got {bits!r}")
+        self._do_bits = bits
+
+    # -- truth, for tests and analysis -------------------------------------------------------
+
+    @property
+    def true_position_um(self) -> float:
+        """Position (um) after the last ``read``: before delay, noise and ADC."""
+        return self._true_position_um
+
+    @property
+    def piezo_v(self) -> float:
+        """Amplifier output (piezo volts) now held."""
+        return self._u_piezo_v
+
+    def _draw_noise(self) -> list[float]:
+        return (self._rng.standard_normal(NOISE_BLOCK) * self._noise_v_rms).tolist()
+
+
+def _check_channels(kind: str, channels, available: int, legend: str) -> tuple[int, ...]:
+    """The requested physical channels as a tuple, or ``ConfigError`` saying what exists."""
+    try:
+        mapped = tuple(channels)
+    except TypeError:
+        raise ConfigError(f"{kind} channels must be a sequence of channel numbers, got {channels!r}") from None
+    for channel in mapped:
+        if isinstance(channel, bool) or not isinstance(channel, (int, np.integer)) or not 0 <= channel < available:
+            raise ConfigError(
+                f"{kind} channel {channel!r} does not exist: the simulated stage has {kind} channels "
+                f"0..{available - 1} ({legend}); check the [io] section"
+            )
+    if len(set(mapped)) != len(mapped):
+        raise ConfigError(f"{kind} channels {mapped} name a channel twice; each may be opened once")
+    return tuple(int(c) for c in mapped)

@@ -1,0 +1,96 @@
+"""The `stagehil` command line. `--json` prints exactly one JSON object on stdout; logs go to stderr.
+
+Exit codes: 0 success, 2 bad input (config, arguments, model file), 1 a runtime failure
+(driver or hardware).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from stagehil import log
+from stagehil.config import DEFAULT_CONFIG, load_config
+from stagehil.errors import DriverError, StagehilError
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+
+
+def _cmd_identify(args) -> dict:
+    from stagehil.identify import run_identification
+
+    cfg = load_config(args.config)
+    logger = log.get_logger("identify")
+    logger.info("identify.start", config=str(args.config), driver=cfg.driver.name, method=args.method or cfg.identify.method)
+    result = run_identification(cfg, method=args.method, out_path=args.out)
+    logger.info(
+        "identify.done",
+        model=result["model_path"],
+        validation_max_error_pct=round(result["validation"]["max_error_pct"], 3),
+    )
+    return result
+
+
+def _print_identify(result: dict) -> None:
+    print(f"KP model ({result['method']}, L={result['levels']}, {result['kernels']} kernels) "
+          f"fitted on {result['samples']} samples in {result['fit_seconds']:.2f} s, lag {result['lag_samples']} samples")
+    for part in ("training", "validation"):
+        r = result[part]
+        print(f"  {part:<10} {r['signal']:<26} max {r['max_error_pct']:6.3f} %  rms {r['rms_error_pct']:6.3f} %"
+              f"  ({r['max_error_um']:.3f} um max of {r['output_range_um']:.1f} um)")
+    print(f"  written to {result['model_path']}")
+
+
+def _cmd_config_check(args) -> dict:
+    cfg = load_config(args.file)
+    from stagehil.daq import create_driver
+
+    create_driver(cfg.driver.name, cfg.driver.options)  # validates [driver.options]; no I/O
+    return {"ok": True, "file": str(args.file), "driver": cfg.driver.name, "rate_hz": cfg.loop.rate_hz}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="stagehil", description=__doc__.splitlines()[0])
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    ident = sub.add_parser("identify", help="identify the stage's KP hysteresis model")
+    ident.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    ident.add_argument("--out", type=Path, help="model file (default: [model] path of the config)")
+    ident.add_argument("--method", choices=["nnls", "lms"], help="fit method (default: [identify] method)")
+    ident.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    ident.set_defaults(func=_cmd_identify, show=_print_identify)
+
+    cfg = sub.add_parser("config", help="configuration files")
+    cfg_sub = cfg.add_subparsers(dest="config_command", required=True)
+    check = cfg_sub.add_parser("check", help="validate a config file (no I/O)")
+    check.add_argument("file", type=Path)
+    check.add_argument("--json", action="store_true")
+    check.set_defaults(func=_cmd_config_check, show=lambda r: print(f"{r['file']}: ok (driver {r['driver']}, {r['rate_hz']:g} Hz)"))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    log.configure(args.log_level)
+    try:
+        result = args.func(args)
+    except DriverError as exc:
+        print(f"stagehil: driver error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    except StagehilError as exc:
+        print(f"stagehil: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if getattr(args, "json", False):
+        json.dump(result, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        args.show(result)
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""The TOML configuration, validated by pydantic: unknown or mistyped keys are errors.
+
+Every section is a frozen model with ``extra="forbid"``, so a typo is reported with its key
+path (``safety.u_max_v: ...``) before anything touches the hardware. Relative paths in a
+file are relative to that file. The driver's own options (``[driver.options]``) are
+validated by the driver's model when the driver is created (``stagehil.daq``).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from stagehil.daq import format_validation_error
+from stagehil.errors import ConfigError
+
+DEFAULT_CONFIG = Path("config/sim.toml")
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LoopConfig(_Section):
+    rate_hz: float = Field(10_000.0, gt=0, le=100_000, description="control loop rate, Hz")
+    realtime: Literal["auto", "off", "require"] = "auto"
+    cpu: int | None = Field(None, ge=0, description="CPU to pin the loop to")
+    priority: int = Field(80, ge=1, le=99, description="SCHED_FIFO priority")
+
+
+class DriverConfig(_Section):
+    name: str = Field("sim", description="an entry point in the stagehil.drivers group")
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class IoConfig(_Section):
+    ao_channel: int = Field(0, ge=0)
+    ai_channel: int = Field(0, ge=0)
+    sensor_um_per_v: float = Field(10.0, gt=0, description="position sensor scale, um per AI volt")
+    sensor_offset_um: float = Field(0.0, description="position at 0 V on the sensor input, um")
+    # Not in the first contract list: the loop needs it to turn piezo volts into DAQ volts.
+    amplifier_gain: float = Field(10.0, gt=0, description="piezo volts per DAQ volt (the amplifier)")
+
+
+class ModelConfig(_Section):
+    path: Path = Field(Path("../models/sim-kp.json"), description="KP model file")
+
+
+class IdentifyConfig(_Section):
+    """How `stagehil identify` excites the stage and fits the model."""
+
+    method: Literal["nnls", "lms"] = "nnls"
+    levels: int = Field(17, ge=1, le=200, description="L; N = (L+1)(L+2)/2 kernels")
+    u_min_v: float = Field(0.0, description="model input range, piezo volts")
+    u_max_v: float = Field(100.0, description="model input range, piezo volts")
+    seed: int = Field(1, ge=0, description="seed of the random reversals in the excitation")
+    slew_v_per_s: float = Field(200.0, gt=0, le=10_000, description="excitation slew rate, V/s")
+    reversals: int = Field(120, ge=0, le=10_000, description="random reversals in the excitation")
+    validation_s: float = Field(3.0, gt=0, le=600, description="length of the held-out complex wave, s")
+    eta_g: float = Field(0.01, gt=0, le=1, description="LMS learning factor (paper eq 11)")
+    epochs: int = Field(400, ge=1, le=10_000, description="LMS passes over the (thinned) training signal")
+
+    @model_validator(mode="after")
+    def _range(self):
+        if not self.u_min_v < self.u_max_v:
+            raise ValueError(f"u_min_v ({self.u_min_v}) must be below u_max_v ({self.u_max_v})")
+        return self
+
+
+class ControllerConfig(_Section):
+    name: str = "adaptive-kp-inverse"
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class SafetyConfig(_Section):
+    u_min_v: float = Field(0.0, description="lowest piezo voltage the loop may command")
+    u_max_v: float = Field(100.0, description="highest piezo voltage the loop may command")
+    slew_v_per_s: float = Field(1.0e6, gt=0, description="largest piezo voltage rate")
+    y_min_um: float = Field(-5.0, description="position below which the loop faults")
+    y_max_um: float = Field(105.0, description="position above which the loop faults")
+
+    @model_validator(mode="after")
+    def _ranges(self):
+        if not self.u_min_v < self.u_max_v:
+            raise ValueError(f"u_min_v ({self.u_min_v}) must be below u_max_v ({self.u_max_v})")
+        if not self.y_min_um < self.y_max_um:
+            raise ValueError(f"y_min_um ({self.y_min_um}) must be below y_max_um ({self.y_max_um})")
+        return self
+
+
+class TelemetryConfig(_Section):
+    pub: str = "tcp://127.0.0.1:5555"
+    batch_hz: float = Field(100.0, gt=0, le=10_000)
+    json_hz: float = Field(50.0, gt=0, le=1_000)
+
+
+class CommandConfig(_Section):
+    bind: str = "tcp://127.0.0.1:5556"
+
+
+class Config(_Section):
+    loop: LoopConfig = LoopConfig()
+    driver: DriverConfig = DriverConfig()
+    io: IoConfig = IoConfig()
+    model: ModelConfig = ModelConfig()
+    identify: IdentifyConfig = IdentifyConfig()
+    controller: ControllerConfig = ControllerConfig()
+    safety: SafetyConfig = SafetyConfig()
+    telemetry: TelemetryConfig = TelemetryConfig()
+    command: CommandConfig = CommandConfig()
+    source: Path | None = Field(None, exclude=True, description="the file this was read from")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.loop.rate_hz
+
+    @property
+    def model_path(self) -> Path:
+        return self._resolve(self.model.path)
+
+    def _resolve(self, path: Path) -> Path:
+        if path.is_absolute() or self.source is None:
+            return path
+        return (self.source.parent / path).resolve()
+
+
+def parse_config(doc: dict[str, Any], *, source: Path | None = None) -> Config:
+    """Validate a parsed TOML document; errors name every offending key path."""
+    if "source" in doc:
+        raise ConfigError("source: unknown key (check its spelling against the documentation)")
+    try:
+        return Config.model_validate({**doc, "source": source})
+    except ValidationError as exc:
+        where = f"{source}: " if source else ""
+        raise ConfigError(where + format_validation_error(exc)) from None
+
+
+def load_config(path: str | Path = DEFAULT_CONFIG) -> Config:
+    """Read and validate a TOML config file."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file (the default is {DEFAULT_CONFIG})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return parse_config(doc, source=path.resolve())

@@ -1,0 +1,142 @@
+"""`stagehil identify`: drive the excitation through the configured driver, fit, validate, save.
+
+This is the one place that joins the numeric core (``hysteresis``, ``excitation``) to a
+driver; the fitting itself is pure. The samples are paced by the driver (a simulated stage
+advances one period per read, as fast as the CPU allows; a real card is paced by the loop
+engine in the daemon).
+
+Each cycle reads first and then writes, as the control loop does, so ``u[k]`` shows in the
+measurement ``y[k + 1 + d]`` at the earliest, ``d`` being the stage's own transport delay.
+The fit does not assume ``d``: it estimates the lag that fits best.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from stagehil import excitation
+from stagehil.config import Config, IoConfig
+from stagehil.daq import DaqDriver, create_driver
+from stagehil.hysteresis import KPModel, KPOperator, fit_stats, identify_lms, identify_nnls
+
+FIT_ROWS = 60_000  # rows the NNLS fit keeps after thinning (KP is rate independent)
+LMS_ROWS = 2_000  # rows per LMS epoch: many short epochs converge faster than a few long ones
+MAX_LAG = 10  # samples of measurement lag searched (loop, transport delay, model mismatch)
+CREEP_TIME_CONSTANTS_S = (0.1, 1.0, 10.0)  # one creep term per decade the excitation spans
+
+
+def drive_open_loop(driver: DaqDriver, io: IoConfig, u_v: np.ndarray) -> np.ndarray:
+    """Apply piezo voltages ``u_v`` one per period; return the measured positions (um).
+
+    ``y[k]`` is read at the start of cycle k, before ``u_v[k]`` is written.
+    """
+    ao = np.zeros(1)
+    ai = np.zeros(1)
+    y = np.empty(u_v.size)
+    scale, offset, gain = io.sensor_um_per_v, io.sensor_offset_um, io.amplifier_gain
+    for k, u in enumerate(u_v.tolist()):
+        driver.read(ai)
+        y[k] = ai[0] * scale + offset
+        ao[0] = u / gain
+        driver.write(ao)
+    return y
+
+
+def best_lag(u: np.ndarray, y: np.ndarray, *, make_operator, fit_from: int, dt_s: float) -> int:
+    """The measurement lag (samples) whose quick fit leaves the smallest training residual.
+
+    Identifiable because the excitation varies its slew rate (see ``excitation``).
+    """
+    stride = max(1, (u.size - fit_from) // 10_000)
+    residuals = []
+    for lag in range(MAX_LAG + 1):
+        uu, yy = u[: u.size - lag], y[lag:]
+        model = identify_nnls(
+            make_operator(), uu, yy, fit_from=fit_from, stride=stride, creep_time_constants_s=CREEP_TIME_CONSTANTS_S, dt_s=dt_s
+        )
+        err = model.predict(uu)[fit_from::stride] - yy[fit_from::stride]
+        residuals.append(float(np.mean(err * err)))
+    return int(np.argmin(residuals))
+
+
+def run_identification(cfg: Config, *, method: str | None = None, out_path=None) -> dict[str, Any]:
+    """Identify the configured stage; returns the `identify --json` result (design page)."""
+    idc = cfg.identify
+    method = method or idc.method
+    rate, dt = cfg.loop.rate_hz, cfg.period_s
+    exc = excitation.identification_excitation(
+        idc.u_min_v, idc.u_max_v, rate_hz=rate, slew_per_s=idc.slew_v_per_s, reversals=idc.reversals, seed=idc.seed
+    )
+    t_val = np.arange(int(round(idc.validation_s * rate))) / rate
+    u_val = np.clip(excitation.paper_complex_voltage(t_val), idc.u_min_v, idc.u_max_v)
+    u = np.concatenate((exc.u, u_val))
+
+    driver = create_driver(cfg.driver.name, cfg.driver.options)
+    try:
+        driver.open(dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
+        y = drive_open_loop(driver, cfg.io, u)
+        driver.safe_state()
+    finally:
+        driver.close()
+
+    def make_operator():
+        return KPOperator(idc.u_min_v, idc.u_max_v, idc.levels)
+
+    n_train, pre = exc.u.size, exc.precondition_samples
+    lag = best_lag(u[:n_train], y[:n_train], make_operator=make_operator, fit_from=pre, dt_s=dt)
+    u_fit, y_fit = u[: u.size - lag], y[lag:]  # u_fit[k] produced y_fit[k]
+    stride = max(1, (n_train - lag - pre) // FIT_ROWS)
+    creep = {"creep_time_constants_s": CREEP_TIME_CONSTANTS_S, "dt_s": dt}
+    t0 = time.perf_counter()
+    if method == "nnls":
+        model = identify_nnls(make_operator(), u_fit[:n_train], y_fit[:n_train], fit_from=pre, stride=stride, **creep)
+    else:  # the paper's online gradient descent, over the same thinned samples
+        lms_stride = max(1, (n_train - lag) // LMS_ROWS)
+        model = identify_lms(
+            make_operator(), u_fit[:n_train], y_fit[:n_train], eta_g=idc.eta_g, epochs=idc.epochs, stride=lms_stride, **creep
+        )
+    fit_seconds = time.perf_counter() - t0
+
+    prediction = model.predict(u_fit)
+    model.reset()
+    val = slice(n_train, u_fit.size)
+    training = fit_stats("identification excitation", y_fit[pre:n_train], prediction[pre:n_train])
+    validation = fit_stats("paper complex wave", y_fit[val], prediction[val])
+    path = out_path or cfg.model_path
+    model.info.update(
+        fit={"method": method, "fit_seconds": fit_seconds, "training": training.as_dict(), "validation": validation.as_dict()},
+        fitted_on={
+            "driver": cfg.driver.name,
+            "driver_options": dict(cfg.driver.options),
+            "rate_hz": rate,
+            "samples": int(u.size),
+            "lag_samples": lag,
+            "excitation": {"seed": idc.seed, "reversals": idc.reversals, "slew_v_per_s": idc.slew_v_per_s},
+            "units": {"input": "piezo V", "output": "um"},
+        },
+    )
+    saved = model.save(path)
+    return {
+        "method": method,
+        "levels": idc.levels,
+        "kernels": model.operator.size,
+        "samples": int(u.size),
+        "fit_seconds": fit_seconds,
+        "model_path": str(saved),
+        "lag_samples": lag,
+        "creep_weights_um": model.creep.weights.tolist(),
+        "training": _summary(training),
+        "validation": _summary(validation),
+    }
+
+
+def _summary(stats) -> dict[str, Any]:
+    d = stats.as_dict()
+    return {k: d[k] for k in ("signal", "max_error_pct", "rms_error_pct", "samples")} | {
+        "max_error_um": d["max_error"],
+        "rms_error_um": d["rms_error"],
+        "output_range_um": d["output_range"],
+    }

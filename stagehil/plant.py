@@ -1,0 +1,91 @@
+r"""The discrete second-order stage model (paper eqs 1-3) and its exact ZOH discretisation.
+
+The mechanical stage is a mass-spring-damper driven by the piezo displacement ``h`` (um),
+normalised to unit static gain:
+
+.. math::  \ddot y + 2\zeta\omega_n \dot y + \omega_n^2 y = \omega_n^2 h
+
+Sampled through a zero-order hold at period ``dt`` it becomes exactly
+
+.. math::  y(k) + a_1 y(k-1) + a_2 y(k-2) = b_0 h(k-1) + b_1 h(k-2)
+
+with :math:`a_1 = -2 e^{-\zeta\omega_n dt}\cos\omega_d dt`, :math:`a_2 = e^{-2\zeta\omega_n dt}`
+and :math:`b_0 + b_1 = 1 + a_1 + a_2` (unit DC gain). The paper's eq (2) keeps a single
+``b`` tap and one more sample of delay, ``y(k) + a1 y(k-1) + a2 y(k-2) = b0 H(k-2)``;
+``DiscreteSecondOrder.paper_form`` gives that approximation (same poles, same DC gain).
+A ZOH of a fast-sampled resonance puts a zero near z = -1 (b1 close to b0); see
+reference/paper-notes.md for why a controller should not cancel it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import cont2discrete
+
+from stagehil.errors import ParameterError
+from stagehil.validate import finite_scalar
+
+
+@dataclass(frozen=True, slots=True)
+class DiscreteSecondOrder:
+    """``y(k) = -a1 y(k-1) - a2 y(k-2) + b0 h(k-1) + b1 h(k-2)``; unit-less gains."""
+
+    a1: float
+    a2: float
+    b0: float
+    b1: float
+
+    @property
+    def dc_gain(self) -> float:
+        return (self.b0 + self.b1) / (1.0 + self.a1 + self.a2)
+
+    def paper_form(self) -> "DiscreteSecondOrder":
+        """The paper's single-tap approximation (eq 2): all of b moved to the second delay."""
+        return DiscreteSecondOrder(self.a1, self.a2, 0.0, self.b0 + self.b1)
+
+    def simulate(self, h: np.ndarray) -> np.ndarray:
+        """Response to the input sequence ``h`` from rest (reference implementation, not hot)."""
+        h = np.asarray(h, dtype=np.float64)
+        y = np.zeros_like(h)
+        for k in range(h.size):
+            y1 = y[k - 1] if k >= 1 else 0.0
+            y2 = y[k - 2] if k >= 2 else 0.0
+            h1 = h[k - 1] if k >= 1 else 0.0
+            h2 = h[k - 2] if k >= 2 else 0.0
+            y[k] = -self.a1 * y1 - self.a2 * y2 + self.b0 * h1 + self.b1 * h2
+        return y
+
+
+def resonance_state_space(resonance_hz: float, damping_ratio: float, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation ``x(k+1) = Ad x(k) + Bd h(k)``, ``y = C x`` of the unit-gain resonance.
+
+    State ``x = [y, dy/dt]`` (um, um/s). Returns ``(Ad (2x2), Bd (2,), C (2,))``.
+    """
+    fn = finite_scalar("resonance_hz", resonance_hz)
+    zeta = finite_scalar("damping_ratio", damping_ratio)
+    dt = finite_scalar("dt_s", dt_s)
+    if fn <= 0 or dt <= 0 or zeta < 0:
+        raise ParameterError(
+            f"need resonance_hz > 0, dt_s > 0 and damping_ratio >= 0; got {fn}, {dt}, {zeta}"
+        )
+    if fn >= 0.5 / dt:
+        raise ParameterError(f"resonance_hz={fn} is at or above the Nyquist frequency {0.5 / dt} Hz of the loop")
+    wn = 2.0 * np.pi * fn
+    a = np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
+    b = np.array([[0.0], [wn * wn]])
+    c = np.array([[1.0, 0.0]])
+    ad, bd, _, _, _ = cont2discrete((a, b, c, np.zeros((1, 1))), dt, method="zoh")
+    return ad, bd[:, 0].copy(), c[0].copy()
+
+
+def discretize_resonance(resonance_hz: float, damping_ratio: float, dt_s: float) -> DiscreteSecondOrder:
+    """Difference-equation coefficients of the ZOH-sampled unit-gain resonance (exact)."""
+    ad, bd, c = resonance_state_space(resonance_hz, damping_ratio, dt_s)
+    # Transfer function C (zI - Ad)^-1 Bd = (b0 z + b1) / (z^2 + a1 z + a2).
+    a1 = -float(np.trace(ad))
+    a2 = float(np.linalg.det(ad))
+    b0 = float(c @ bd)
+    b1 = float(c @ (ad @ bd) + a1 * (c @ bd))
+    return DiscreteSecondOrder(a1, a2, b0, b1)

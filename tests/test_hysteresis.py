@@ -1,0 +1,316 @@
+"""The KP operator, its exact inverse, identification and model files (stagehil.hysteresis)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.testing import assert_allclose, assert_array_equal
+
+from stagehil.errors import ModelFileError, ParameterError
+from stagehil.excitation import identification_turning_points, through_points, triangle
+from stagehil.hysteresis import KPModel, KPOperator, identify_lms, identify_nnls, kernel_count
+
+U_MIN, U_MAX, LEVELS = 0.0, 100.0, 17
+
+inputs = st.lists(st.floats(U_MIN - 5.0, U_MAX + 5.0, allow_nan=False), min_size=1, max_size=60)
+
+
+def random_model(seed: int, *, sparsity: float = 0.5, offset: float = -1.5) -> KPModel:
+    rng = np.random.default_rng(seed)
+    w = rng.uniform(0.0, 1.0, kernel_count(LEVELS))
+    w[rng.uniform(size=w.size) < sparsity] = 0.0
+    return KPModel(KPOperator(U_MIN, U_MAX, LEVELS), w, offset=offset)
+
+
+# -- construction and bad input ----------------------------------------------------------
+
+
+def test_mesh_matches_the_paper_kernel_count():
+    op = KPOperator(U_MIN, U_MAX, LEVELS)
+    assert op.size == 171 == kernel_count(17)
+    assert op.spacing == pytest.approx((U_MAX - U_MIN) / LEVELS)
+    assert (op.alpha <= op.beta).all()
+    # Thresholds tile [u_min - a, u_max - a]; every ramp cell lies inside [u_min - a, u_max].
+    assert op.beta.min() == pytest.approx(U_MIN - op.spacing)
+    assert op.beta.max() + op.spacing == pytest.approx(U_MAX)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ((0.0, 100.0, 0), "levels must be an integer >= 1"),
+        ((0.0, 100.0, 2.5), "levels must be an integer >= 1"),
+        ((100.0, 100.0, 17), "u_min < u_max"),
+        ((100.0, 0.0, 17), "u_min < u_max"),
+        ((float("nan"), 100.0, 17), "u_min must be finite"),
+        ((0.0, float("inf"), 17), "u_max must be finite"),
+    ],
+)
+def test_bad_construction_is_a_clear_error(args, match):
+    with pytest.raises(ParameterError, match=match):
+        KPOperator(*args)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_input_is_refused_and_changes_no_state(bad):
+    model = random_model(1)
+    model.run([10.0, 60.0, 30.0])
+    before, out_before = model.state, model.current
+    for call in (model.step, model.output, model.inverse, model.operator.step):
+        with pytest.raises(ParameterError, match="finite"):
+            call(bad)
+    with pytest.raises(ParameterError, match="entry 1"):
+        model.run([40.0, bad, 50.0])
+    assert_array_equal(model.state, before)
+    assert model.current == out_before
+
+
+def test_wrong_weight_count_is_refused():
+    with pytest.raises(ParameterError, match="171 entries"):
+        KPModel(KPOperator(U_MIN, U_MAX, LEVELS), np.ones(170))
+
+
+# -- properties of the operator ----------------------------------------------------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(inputs)
+def test_kernel_outputs_stay_in_the_ridge_range(us):
+    k = KPOperator(U_MIN, U_MAX, LEVELS).run(us)
+    assert k.min() >= 0.0 and k.max() <= 1.0
+
+
+@settings(max_examples=60, deadline=None)
+@given(inputs)
+def test_run_equals_stepping_sample_by_sample(us):
+    a, b = KPOperator(U_MIN, U_MAX, LEVELS), KPOperator(U_MIN, U_MAX, LEVELS)
+    assert_array_equal(a.run(us), np.array([b.step(u) for u in us]))
+    assert_array_equal(a.state, b.state)
+
+
+@settings(max_examples=60, deadline=None)
+@given(inputs)
+def test_no_jump_at_a_reversal(us):
+    """Each kernel moves by at most |du| / a: the output is Lipschitz in the input, reversals included."""
+    op = KPOperator(U_MIN, U_MAX, LEVELS)
+    k = op.run(us)
+    du = np.abs(np.diff(us))
+    assert (np.abs(np.diff(k, axis=0)).max(axis=1, initial=0.0) <= du / op.spacing + 1e-12).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(5.0, 95.0), st.floats(5.0, 95.0))
+def test_loops_are_counter_clockwise(lo, hi):
+    lo, hi = min(lo, hi), max(lo, hi)
+    model = random_model(3)
+    up = np.linspace(lo, hi, 200)
+    model.run(np.concatenate((np.linspace(U_MIN, lo, 50), up)))
+    descending = model.run(up[::-1])[::-1]
+    model.run(up)  # ascend again over the same stretch (the loop closes: wiping-out)
+    ascending = model.run(np.concatenate((up[::-1], up)))[200:]
+    assert (descending >= ascending - 1e-12).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(inputs, st.floats(20.0, 80.0), st.floats(0.0, 1.0))
+def test_wiping_out_restores_the_state_exactly(history, peak, depth):
+    """Rise to a peak, make any excursion below it, rise back: the memory is as at the peak."""
+    op = KPOperator(U_MIN, U_MAX, LEVELS)
+    op.run(history + [U_MIN])
+    at_peak = op.step(peak)
+    op.run([peak - depth * 20.0, peak - depth * 5.0, peak - depth * 12.0])
+    assert_allclose(op.step(peak), at_peak, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(inputs, st.integers(1, 7))
+def test_rate_independence(us, extra):
+    """Extra samples inside each monotone stretch change nothing at the original samples."""
+    us = np.asarray(us)
+    fine = np.concatenate([np.linspace(a, b, extra + 1, endpoint=False) for a, b in zip(us[:-1], us[1:])] + [us[-1:]])
+    coarse = KPOperator(U_MIN, U_MAX, LEVELS).run(us)
+    dense = KPOperator(U_MIN, U_MAX, LEVELS).run(fine)
+    assert_allclose(dense[:: extra + 1], coarse, atol=1e-12)
+
+
+def test_state_save_and_restore():
+    model = random_model(4)
+    model.run([0.0, 80.0, 35.0])
+    saved = model.state
+    expected = model.run([50.0, 20.0, 65.0])
+    model.run([100.0, 0.0])
+    model.state = saved
+    assert_allclose(model.run([50.0, 20.0, 65.0]), expected, atol=1e-12)
+    with pytest.raises(ParameterError, match=r"shape \(171,\)"):
+        model.state = np.zeros(3)
+    with pytest.raises(ParameterError, match=r"\[0, 1\]"):
+        model.state = np.full(171, 2.0)
+
+
+# -- exact inverse -----------------------------------------------------------------------
+
+
+@settings(max_examples=80, deadline=None)
+@given(inputs, st.floats(U_MIN, U_MAX), st.integers(0, 50))
+def test_inverse_of_output_is_the_input_where_output_is_strictly_increasing(history, u, seed):
+    model = random_model(seed)
+    model.run(history)
+    h = model.output(u)
+    u_back = model.inverse(h)
+    assert model.output(u_back) == pytest.approx(h, abs=1e-9)
+    eps = 1e-6
+    if model.output(u + eps) > h and model.output(u - eps) < h:  # strictly increasing at u
+        assert u_back == pytest.approx(u, abs=1e-7)
+
+
+def test_inverse_does_not_change_the_memory_and_saturates_out_of_reach():
+    model = random_model(7)
+    model.run([0.0, 70.0, 40.0])
+    before = model.state
+    lo, hi = model.output_range
+    assert model.inverse(hi + 10.0) == U_MAX
+    assert model.inverse(lo - 10.0) == U_MIN
+    assert model.inverse(model.current) == 40.0
+    assert_array_equal(model.state, before)
+
+
+def test_inverse_refuses_a_non_monotone_model():
+    w = np.ones(171)
+    w[5] = -0.1
+    model = KPModel(KPOperator(U_MIN, U_MAX, LEVELS), w)
+    with pytest.raises(ParameterError, match="non-negative weights"):
+        model.inverse(3.0)
+
+
+# -- identification ----------------------------------------------------------------------
+
+THREE_KERNELS = [0.2, 0.6, 0.3]  # the paper's Section 4.1 system: L = 1 gives 3 kernels
+
+
+@pytest.mark.parametrize(
+    "signal",
+    [
+        lambda t: triangle(t, low=0.0, high=1.0, freq_hz=0.5),
+        lambda t: 0.5 - 0.5 * np.cos(np.pi * t),
+    ],
+    ids=["triangle", "sine"],
+)
+def test_paper_section_4_1_three_kernels_identified_by_gradient_descent(signal):
+    t = np.arange(0.0, 200.0, 0.01)
+    u = signal(t)
+    y = KPModel(KPOperator(0.0, 1.0, 1), THREE_KERNELS).run(u)
+    model = identify_lms(KPOperator(0.0, 1.0, 1), u, y, eta_g=0.01)
+    # The error of the online estimate, sample by sample, as the paper plots it.
+    err = np.abs(KPModel(KPOperator(0.0, 1.0, 1), THREE_KERNELS).run(u) - model.run(u))
+    period = 200  # samples per period
+    assert err[-period:].max() < 1e-3 * np.ptp(y)
+    # Kernels 1 (always 1 once u >= u_min) and 2 (stays at 1 after the first rise) share a
+    # regressor after the first rise, so only their sum plus the offset is identifiable.
+    assert model.weights[2] == pytest.approx(0.3, abs=1e-3)
+    assert model.weights[0] + model.weights[1] + model.offset == pytest.approx(0.8, abs=1e-3)
+
+
+def test_nnls_recovers_the_three_kernel_weights_exactly():
+    u = triangle(np.arange(0.0, 4.0, 0.01), low=0.0, high=1.0, freq_hz=0.5)
+    y = KPModel(KPOperator(0.0, 1.0, 1), THREE_KERNELS).run(u)
+    model = identify_nnls(KPOperator(0.0, 1.0, 1), u, y, ridge=0.0)
+    assert_allclose(model.run(u), y, atol=1e-9)
+
+
+def test_nnls_recovers_a_random_171_kernel_model_from_the_excitation():
+    u = through_points(identification_turning_points(U_MIN, U_MAX, reversals=150, seed=2), slew_per_s=400.0, rate_hz=2000.0)
+    truth = random_model(11, offset=2.0)
+    y = truth.run(u)
+    model = identify_nnls(KPOperator(U_MIN, U_MAX, LEVELS), u, y, ridge=0.0)
+    assert (model.weights >= 0).all()
+    assert np.abs(model.run(u) - y).max() < 1e-6 * np.ptp(y)
+
+
+def test_nnls_keeps_weights_non_negative_on_noisy_data():
+    u = through_points(identification_turning_points(U_MIN, U_MAX, reversals=40, seed=3), slew_per_s=400.0, rate_hz=2000.0)
+    truth = random_model(12).run(u)
+    y = truth + np.random.default_rng(0).normal(0.0, 0.5, u.size)
+    model = identify_nnls(KPOperator(U_MIN, U_MAX, LEVELS), u, y, fit_from=100, stride=3)
+    assert (model.weights >= 0).all()
+    h = model.run(u)
+    assert np.sqrt(np.mean((h - y) ** 2)) == pytest.approx(0.5, rel=0.05)  # fits the model, not the noise
+    assert np.sqrt(np.mean((h - truth)[100:] ** 2)) < 0.1
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"fit_from": -1}, "fit_from"), ({"stride": 0}, "stride")],
+)
+def test_nnls_bad_arguments(kwargs, match):
+    with pytest.raises(ParameterError, match=match):
+        identify_nnls(KPOperator(0, 1, 2), [0.0, 1.0, 0.5], [0.0, 1.0, 0.7], **kwargs)
+
+
+def test_identification_refuses_nan_and_mismatched_lengths():
+    op = KPOperator(0, 1, 2)
+    with pytest.raises(ParameterError, match="y must be finite"):
+        identify_nnls(op, [0.0, 0.5, 1.0], [0.0, math.nan, 1.0])
+    with pytest.raises(ParameterError, match="same length"):
+        identify_lms(op, [0.0, 0.5, 1.0], [0.0, 1.0])
+
+
+# -- model files -------------------------------------------------------------------------
+
+
+def test_model_file_round_trip(tmp_path):
+    model = random_model(5)
+    model.info["fit"] = {"method": "nnls"}
+    path = model.save(tmp_path / "m.json")
+    back = KPModel.load(path)
+    assert_array_equal(back.weights, model.weights)
+    assert back.offset == model.offset
+    assert back.info["fit"] == {"method": "nnls"}
+    u = [0.0, 90.0, 10.0, 55.0]
+    assert_allclose(back.run(u), model.run(u))
+
+
+def test_model_file_that_is_not_json(tmp_path):
+    path = tmp_path / "m.json"
+    path.write_text("weights = [1, 2]\n")
+    with pytest.raises(ModelFileError, match="not a JSON model file"):
+        KPModel.load(path)
+
+
+def test_model_file_with_the_wrong_kernel_count(tmp_path):
+    doc = random_model(6).to_dict()
+    doc["weights"] = doc["weights"][:-1]
+    path = tmp_path / "m.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match="needs 171 kernels"):
+        KPModel.load(path)
+
+
+def test_model_file_missing_or_foreign(tmp_path):
+    with pytest.raises(ModelFileError, match="stagehil identify"):
+        KPModel.load(tmp_path / "absent.json")
+    path = tmp_path / "other.json"
+    path.write_text(json.dumps({"weights": [1.0]}))
+    with pytest.raises(ModelFileError, match="not a stagehil KP model"):
+        KPModel.load(path)
+
+
+def test_inverse_does_not_walk_along_a_flat_stretch():
+    """Regression: round-off left plateau slopes of 1e-17 and the inverse jumped across them."""
+    rng = np.random.default_rng(1)
+    rng.uniform(0, 100, 350)
+    w = rng.uniform(0, 1, 171)
+    w[rng.uniform(size=171) < 0.5] = 0.0
+    model = KPModel(KPOperator(U_MIN, U_MAX, LEVELS), w, offset=-1.0)
+    model.run(np.linspace(0.0, 100.0, 500)[:256])
+    h = model.output(41.698781101675245)
+    assert model.output(model.inverse(h)) == pytest.approx(h, abs=1e-9)
+    worst = 0.0
+    for u in np.linspace(U_MIN, U_MAX, 2001):
+        h = model.output(u)
+        worst = max(worst, abs(model.output(model.inverse(h)) - h))
+    assert worst < 1e-9

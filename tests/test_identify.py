@@ -1,0 +1,70 @@
+"""`stagehil identify` end to end on the simulated stage, through the real command line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SIM_CONFIG, run_cli, run_cli_json
+from stagehil.hysteresis import KPModel
+
+
+@pytest.fixture(scope="module")
+def nnls_result(tmp_path_factory):
+    out = tmp_path_factory.mktemp("identify") / "kp.json"
+    return run_cli_json("identify", "--config", str(SIM_CONFIG), "--out", str(out)), out
+
+
+def test_nnls_identification_meets_the_validation_bound(nnls_result):
+    result, out = nnls_result
+    assert result["method"] == "nnls"
+    assert result["levels"] == 17 and result["kernels"] == 171
+    assert result["samples"] > 100_000
+    assert result["validation"]["signal"] == "paper complex wave"
+    # The paper: 1.21 % on the complex wave on a real stage; the issue asks 0.8 % here.
+    assert result["validation"]["max_error_pct"] <= 0.8
+    assert result["training"]["max_error_pct"] <= 0.8
+    assert result["model_path"] == str(out)
+
+
+def test_the_model_file_reproduces_the_stage(nnls_result):
+    result, out = nnls_result
+    model = KPModel.load(out)
+    doc = json.loads(out.read_text())
+    assert doc["mesh"] == {"u_min": 0.0, "u_max": 100.0, "levels": 17, "kernels": 171}
+    assert doc["fitted_on"]["driver"] == "sim"
+    assert doc["fit"]["validation"]["max_error_pct"] == pytest.approx(result["validation"]["max_error_pct"])
+    assert (model.weights >= 0).all()
+    # A full stroke of the settled model spans about gain x 100 V = 75 um.
+    model.run(np.linspace(0.0, 100.0, 200))
+    lo, hi = model.output(0.0), model.output(100.0)
+    assert 70.0 < hi - lo < 80.0
+
+
+def test_lms_identification_is_within_two_percent(tmp_path):
+    result = run_cli_json("identify", "--config", str(SIM_CONFIG), "--method", "lms", "--out", str(tmp_path / "lms.json"))
+    assert result["method"] == "lms"
+    assert result["validation"]["max_error_pct"] <= 2.0
+
+
+def test_bouc_wen_mismatch_degrades_honestly(tmp_path):
+    result = run_cli_json("identify", "--config", str(ROOT / "config" / "sim-bouc-wen.toml"), "--out", str(tmp_path / "bw.json"))
+    # A different hysteresis family than the KP kernels: worse than the Preisach stage, but a usable model.
+    assert 0.8 < result["validation"]["max_error_pct"] < 10.0
+
+
+def test_bad_config_exits_2_and_writes_nothing(config_file, tmp_path):
+    out = tmp_path / "never.json"
+    proc = run_cli("identify", "--config", str(config_file("[identify]\nlevles = 17\n")), "--out", str(out), "--json")
+    assert proc.returncode == 2
+    assert "identify.levles: unknown key" in proc.stderr
+    assert proc.stdout == ""
+    assert not out.exists()
+
+
+def test_missing_config_is_a_clear_error(tmp_path):
+    proc = run_cli("identify", "--config", str(tmp_path / "nope.toml"))
+    assert proc.returncode == 2
+    assert "no such config file" in proc.stderr

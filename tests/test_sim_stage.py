@@ -1,0 +1,401 @@
+"""The simulated stage (``stagehil_sim``): the driver contract and the physics it claims.
+
+Everything goes through the public interface: ``stagehil.daq.create_driver("sim", ...)`` and
+the driver's read/write, or the physics classes directly where a property is exact only for
+the hysteresis alone (wiping-out). Fixed periods, fixed seeds, no wall-clock assertions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pydantic
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from stagehil.daq import DaqDriver, create_driver
+from stagehil.errors import ConfigError, DriverStateError, ParameterError
+from stagehil_sim import SimDriver, SimOptions
+from stagehil_sim.physics import MAX_MEMORY, BoucWenHysteresis, PreisachHysteresis, major_loop
+
+PERIOD_S = 1e-4  # a 10 kHz loop
+QUIET = {"noise_nm_rms": 0.0, "creep_pct_per_decade": 0.0}  # the deterministic core of the stage
+FINE_ADC = {"adc_bits": 24}
+
+
+def opened(period_s: float = PERIOD_S, ai=(0,), ao=(0,), **options) -> SimDriver:
+    driver = create_driver("sim", options)
+    driver.open(period_s, ai, ao)
+    return driver
+
+
+def drive(driver: SimDriver, ao_v) -> np.ndarray:
+    """Write each DAQ voltage, then read one period: sensor readings in um (AI 0 first opened)."""
+    ao = np.zeros(1)
+    ai = np.zeros(1)
+    um_per_v = driver.options.travel_um / 10.0
+    out = np.empty(len(ao_v))
+    for k, v in enumerate(ao_v):
+        ao[0] = v
+        driver.write(ao)
+        driver.read(ai)
+        out[k] = ai[0] * um_per_v
+    return out
+
+
+def hold(driver: SimDriver, samples: int) -> np.ndarray:
+    """Read ``samples`` periods without writing: sensor readings in um."""
+    ai = np.zeros(1)
+    um_per_v = driver.options.travel_um / 10.0
+    out = np.empty(samples)
+    for k in range(samples):
+        driver.read(ai)
+        out[k] = ai[0] * um_per_v
+    return out
+
+
+def full_stroke_loop(driver: SimDriver, samples_per_stroke: int = 5000, cycles: int = 2):
+    """Slow 0 -> 10 -> 0 V triangles; the last cycle as (u ascending, y, u descending, y)."""
+    stroke = np.linspace(0.0, 10.0, samples_per_stroke)
+    wave = np.tile(np.concatenate((stroke, stroke[::-1])), cycles)
+    y = drive(driver, wave)
+    latency = driver.options.delay_samples + 1  # the held sample, plus the transport delay
+    y = y[latency:]
+    u = wave[: y.size] * driver.options.amplifier_gain
+    last = slice(y.size - 2 * samples_per_stroke + latency, y.size)
+    u, y = u[last], y[last]
+    top = int(np.argmax(u))
+    return u[:top], y[:top], u[top:][::-1], y[top:][::-1]
+
+
+def loop_width_pct(driver: SimDriver) -> tuple[float, float]:
+    """Measured major-loop width (% of the output range) and mean slope (um/V)."""
+    u_up, y_up, u_down, y_down = full_stroke_loop(driver)
+    y_down_on_up = np.interp(u_up, u_down, y_down)
+    output_range = max(y_up.max(), y_down.max()) - min(y_up.min(), y_down.min())
+    slope = output_range / (u_up.max() - u_up.min())
+    return 100.0 * float(np.max(y_down_on_up - y_up)) / output_range, slope
+
+
+# -- discovery and options -----------------------------------------------------------------
+
+
+def test_entry_point_creates_the_sim_driver():
+    driver = create_driver("sim", {"seed": 3, "resonance_hz": 900.0})
+    assert isinstance(driver, SimDriver)
+    assert isinstance(driver, DaqDriver)
+    assert driver.options == SimOptions(seed=3, resonance_hz=900.0)
+    caps = driver.capabilities()
+    assert caps.simulated and caps.ao_channels == 2 and caps.ai_channels >= 2
+    assert caps.ai_range_v == (0.0, 10.0) and caps.ao_range_v == (0.0, 10.0)
+    assert (caps.ai_bits, caps.ao_bits) == (12, 12)
+
+
+@pytest.mark.parametrize(
+    ("options", "key"),
+    [
+        ({"resonanse_hz": 800.0}, "driver.options.resonanse_hz"),
+        ({"hysteresis": "kp"}, "driver.options.hysteresis"),
+        ({"damping_ratio": -0.1}, "driver.options.damping_ratio"),
+        ({"adc_bits": 32}, "driver.options.adc_bits"),
+        ({"asymmetry": 1.0}, "driver.options.asymmetry"),
+    ],
+)
+def test_bad_options_are_config_errors_naming_the_key(options, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        create_driver("sim", options)
+
+
+def test_options_are_frozen():
+    with pytest.raises(pydantic.ValidationError, match="frozen"):
+        SimOptions().seed = 1
+
+
+def test_resonance_at_or_above_nyquist_is_rejected_at_open():
+    driver = create_driver("sim", {"resonance_hz": 800.0})
+    with pytest.raises(ConfigError, match=r"driver\.options\.resonance_hz"):
+        driver.open(1e-3, (0,), (0,))  # Nyquist 500 Hz
+    driver.open(5e-4, (0,), (0,))  # Nyquist 1 kHz: fine
+    driver.close()
+
+
+@pytest.mark.parametrize(("ai", "ao"), [((2,), (0,)), ((0,), (2,)), ((0, 0), (0,)), ((-1,), (0,))])
+def test_channels_are_checked_against_the_capabilities(ai, ao):
+    driver = create_driver("sim")
+    with pytest.raises(ConfigError, match="channel"):
+        driver.open(PERIOD_S, ai, ao)
+    with pytest.raises(DriverStateError):  # a failed open leaves it closed ...
+        driver.read(np.zeros(1))
+    driver.open(PERIOD_S, (0,), (0,))  # ... and openable
+    driver.close()
+
+
+def test_bad_period_is_a_config_error():
+    with pytest.raises(ConfigError, match="period"):
+        create_driver("sim").open(0.0, (0,), (0,))
+
+
+# -- lifecycle -------------------------------------------------------------------------------
+
+
+def test_io_before_open_is_a_state_error():
+    driver = create_driver("sim")
+    for call in (
+        lambda: driver.read(np.zeros(1)),
+        lambda: driver.write(np.zeros(1)),
+        driver.read_di,
+        lambda: driver.write_do(1),
+    ):
+        with pytest.raises(DriverStateError, match="open"):
+            call()
+
+
+def test_open_twice_is_a_state_error():
+    driver = opened()
+    with pytest.raises(DriverStateError, match="already open"):
+        driver.open(PERIOD_S, (0,), (0,))
+
+
+def test_close_is_idempotent_and_safe_even_if_never_opened():
+    create_driver("sim").close()
+    driver = opened()
+    drive(driver, [5.0] * 10)
+    driver.safe_state()
+    assert driver.piezo_v == 0.0
+    driver.close()
+    driver.close()
+    with pytest.raises(DriverStateError):
+        driver.read(np.zeros(1))
+
+
+def test_safe_state_puts_the_outputs_to_zero_volts():
+    driver = opened(**QUIET, **FINE_ADC)
+    drive(driver, [6.0] * 100)
+    assert driver.piezo_v > 0.0
+    driver.safe_state()
+    assert driver.piezo_v == 0.0
+    assert hold(driver, 2000)[-1] == pytest.approx(0.0, abs=1e-6)  # the stage returns to 0
+
+
+def test_nan_write_raises_and_changes_nothing():
+    twin, driver = opened(), opened()
+    drive(twin, [3.0] * 5)
+    drive(driver, [3.0] * 5)
+    held = driver.piezo_v
+    for bad in (math.nan, math.inf):
+        with pytest.raises(ParameterError, match="finite"):
+            driver.write(np.array([bad]))
+        assert driver.piezo_v == held
+    assert_array_equal(hold(driver, 50), hold(twin, 50))
+
+
+def test_wrong_array_length_is_a_parameter_error():
+    driver = opened()
+    with pytest.raises(ParameterError, match="entries"):
+        driver.write(np.zeros(2))
+    with pytest.raises(ParameterError, match="entries"):
+        driver.read(np.zeros(3))
+
+
+def test_digital_outputs_loop_back_to_the_inputs():
+    driver = opened()
+    assert driver.read_di() == 0
+    driver.write_do(0xA5F0)
+    assert driver.read_di() == 0xA5F0
+    with pytest.raises(ParameterError):
+        driver.write_do(1 << 16)
+
+
+def test_channel_lists_map_to_physical_channels():
+    driver = opened(ai=(1, 0), ao=(1, 0), **QUIET)
+    driver.write(np.array([7.0, 2.5]))  # AO 1 (unconnected) = 7 V, AO 0 (amplifier) = 2.5 V
+    assert driver.piezo_v == pytest.approx(25.0)
+    ai = np.zeros(2)
+    for _ in range(2000):
+        driver.read(ai)
+    assert ai[0] == pytest.approx(2.5, abs=10.0 / 4096)  # amplifier monitor, u / gain
+    assert ai[1] * 10.0 == pytest.approx(driver.true_position_um, abs=2 * 100.0 / 4096)
+
+
+# -- determinism, delay, converters ------------------------------------------------------------
+
+
+def test_same_seed_same_readings_and_reopen_replays():
+    wave = 5.0 + 4.0 * np.sin(np.linspace(0.0, 20.0, 2000))
+    a = drive(opened(seed=7, **FINE_ADC), wave)
+    b = drive(opened(seed=7, **FINE_ADC), wave)
+    c = drive(opened(seed=8, **FINE_ADC), wave)
+    assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert np.std(a - c) == pytest.approx(3e-3 * math.sqrt(2), rel=0.1)  # 3 nm RMS each
+    driver = opened(seed=7, **FINE_ADC)
+    drive(driver, wave[:100])
+    driver.close()
+    driver.open(PERIOD_S, (0,), (0,))
+    assert_array_equal(drive(driver, wave), a)
+
+
+@pytest.mark.parametrize("delay", [0, 1, 7])
+def test_delay_samples_shifts_the_response_exactly(delay):
+    wave = 5.0 + 4.0 * np.sin(np.linspace(0.0, 30.0, 1500))
+    reference = drive(opened(delay_samples=0, **QUIET), wave)
+    delayed = drive(opened(delay_samples=delay, **QUIET), wave)
+    assert_array_equal(delayed[:delay], 0.0)
+    assert_array_equal(delayed[delay:], reference[: reference.size - delay])
+
+
+def test_dac_quantisation_holds_sub_lsb_changes():
+    driver = opened(dac_bits=8, **QUIET)
+    lsb_v = 10.0 / 2**8
+    driver.write(np.array([100 * lsb_v]))
+    u0 = driver.piezo_v
+    assert u0 == pytest.approx(100 * lsb_v * 10.0)
+    driver.write(np.array([100.4 * lsb_v]))
+    assert driver.piezo_v == u0
+    driver.write(np.array([101.0 * lsb_v]))
+    assert driver.piezo_v == pytest.approx(u0 + lsb_v * 10.0)
+    driver.write(np.array([12.0]))  # above the range: the top code
+    assert driver.piezo_v == pytest.approx(255 * lsb_v * 10.0)
+    driver.write(np.array([-3.0]))
+    assert driver.piezo_v == 0.0
+
+
+def test_amplifier_clips_at_u_max():
+    driver = opened(amplifier_gain=20.0, u_max_v=100.0, **QUIET)
+    driver.write(np.array([8.0]))
+    assert driver.piezo_v == 100.0
+
+
+def test_adc_readback_moves_in_lsb_steps():
+    driver = opened(adc_bits=8, **QUIET)
+    lsb_v = 10.0 / 2**8
+    volts = drive(driver, np.linspace(0.0, 10.0, 3000)) / 10.0  # travel 100 um: 10 um per V
+    codes = volts / lsb_v
+    assert_allclose(codes, np.round(codes), atol=1e-9)
+    steps = np.diff(np.round(codes))
+    assert set(np.unique(steps)) <= {0.0, 1.0}  # a slow ramp: never skips a code
+    assert volts.max() <= 255 * lsb_v + 1e-12
+
+
+# -- physics: hysteresis -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("pct", "asymmetry"), [(12.0, 0.0), (5.0, 0.5), (25.0, -0.5)])
+def test_preisach_loop_width_and_mean_slope_at_full_stroke(pct, asymmetry):
+    driver = opened(hysteresis_pct=pct, asymmetry=asymmetry, **QUIET)
+    width, slope = loop_width_pct(driver)
+    assert width == pytest.approx(pct, abs=1.0)
+    assert slope == pytest.approx(0.75, rel=0.01)
+
+
+def test_bouc_wen_defaults_give_about_twelve_percent():
+    width, slope = loop_width_pct(opened(hysteresis="bouc-wen", **QUIET))
+    assert width == pytest.approx(12.0, abs=1.5)
+    assert slope == pytest.approx(0.75, rel=0.02)
+    assert major_loop(BoucWenHysteresis(0.29, 2.0, 1.0, 1.0))[0] == pytest.approx(0.12, abs=0.005)
+
+
+def test_no_hysteresis_is_linear():
+    driver = opened(hysteresis="none", **QUIET, **FINE_ADC)
+    width, slope = loop_width_pct(driver)
+    assert width < 0.1
+    assert slope == pytest.approx(0.75, rel=1e-3)
+
+
+def test_loops_are_counter_clockwise():
+    u_up, y_up, u_down, y_down = full_stroke_loop(opened(**QUIET))
+    assert np.all(np.interp(u_up, u_down, y_down) >= y_up - 0.05)  # descending above ascending
+
+
+def ramp(start: float, end: float, samples: int = 50) -> list[float]:
+    return np.linspace(start, end, samples)[1:].tolist()
+
+
+def test_preisach_wiping_out_restores_reversal_points_exactly():
+    h = PreisachHysteresis(0.12, 0.3)
+    for x in ramp(0.0, 0.9) + ramp(0.9, 0.2):
+        h.step(x)
+    at_min = h.step(0.2)
+    memory_at_min = h.memory
+    for x in ramp(0.2, 0.7):
+        at_max = h.step(x)
+    # Nested minor loops inside (0.2, 0.7), then back to the reversal points.
+    for x in ramp(0.7, 0.4) + ramp(0.4, 0.6) + ramp(0.6, 0.45) + ramp(0.45, 0.7):
+        y = h.step(x)
+    assert y == at_max
+    for x in ramp(0.7, 0.3) + ramp(0.3, 0.5) + ramp(0.5, 0.2):
+        y = h.step(x)
+    assert y == at_min
+    assert h.memory == memory_at_min
+    # Above the first maximum the whole history is wiped: back on the virgin branch.
+    for x in ramp(0.2, 1.0):
+        y = h.step(x)
+    assert y == pytest.approx(1.0, abs=1e-12)
+    assert h.memory == (0.0,)
+
+
+def test_preisach_is_continuous_at_reversals_and_rate_independent():
+    h = PreisachHysteresis(0.12)
+    for x in ramp(0.0, 0.8):
+        h.step(x)
+    y_top = h.step(0.8)
+    assert h.step(0.8 - 1e-9) == pytest.approx(y_top, abs=1e-8)
+    coarse = PreisachHysteresis(0.12)
+    fine = PreisachHysteresis(0.12)
+    path = [0.0, 0.8, 0.3, 0.6]
+    for start, end in zip(path, path[1:]):
+        y_coarse = coarse.step(end)
+        for x in ramp(start, end, 500):
+            y_fine = fine.step(x)
+        assert y_fine == pytest.approx(y_coarse, abs=1e-12)
+
+
+def test_preisach_memory_stays_bounded():
+    h = PreisachHysteresis(0.12)
+    for k in range(400):  # ever-narrower nested reversals around 0.5
+        h.step(0.5 + 0.45 * (-0.98) ** k)
+        assert len(h.memory) <= MAX_MEMORY
+    assert 0.0 <= h.step(0.5) <= 1.0
+
+
+def test_preisach_output_is_monotone_on_each_branch():
+    h = PreisachHysteresis(0.12, 0.7)
+    ys = [h.step(x) for x in ramp(0.0, 1.0, 801) + ramp(1.0, 0.35, 401) + ramp(0.35, 0.9, 401)]
+    d = np.diff(ys)
+    assert np.all(d[:799] >= 0) and np.all(d[799:1199] <= 0) and np.all(d[1199:] >= 0)
+
+
+# -- physics: resonance and creep --------------------------------------------------------------
+
+
+def test_step_response_overshoot_and_ringing_match_the_resonance():
+    driver = opened(hysteresis="none", delay_samples=0, **QUIET, **FINE_ADC)
+    y = np.concatenate((drive(driver, [5.0]), hold(driver, 600)))
+    final = 0.75 * 50.0
+    zeta, fn = 0.1, 800.0
+    overshoot = (y.max() - final) / final
+    assert overshoot == pytest.approx(math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2)), abs=0.015)
+    # The ZOH discretisation is exact: samples lie on the continuous step response.
+    t = np.arange(1, y.size + 1) * PERIOD_S
+    wn, wd = 2 * math.pi * fn, 2 * math.pi * fn * math.sqrt(1 - zeta**2)
+    exact = final * (1 - np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta / math.sqrt(1 - zeta**2) * np.sin(wd * t)))
+    assert_allclose(y, exact, atol=1e-4)
+    # Ringing frequency from the zero crossings of y - final.
+    e = y - final
+    k = np.flatnonzero(np.sign(e[1:]) != np.sign(e[:-1]))[:12]
+    crossings = t[k] - e[k] * PERIOD_S / (e[k + 1] - e[k])
+    ringing_hz = 0.5 / np.mean(np.diff(crossings))
+    assert ringing_hz == pytest.approx(fn, rel=0.02)
+
+
+def test_creep_rises_about_its_percentage_per_decade():
+    period = 5e-4  # 2 kHz keeps 10 s short; the resonance is still below Nyquist
+    driver = opened(period, hysteresis="none", noise_nm_rms=0.0, delay_samples=0, creep_pct_per_decade=1.0, **FINE_ADC)
+    y = drive(driver, [5.0]).tolist() + hold(driver, 20_000).tolist()
+    static = 0.75 * 50.0
+    at = lambda t_s: y[round(t_s / period) - 1]  # noqa: E731
+    per_decade_pct = 100.0 * (at(10.0) - at(0.1)) / static / 2.0
+    assert per_decade_pct == pytest.approx(1.0, abs=0.15)
+    assert at(1.0) - at(0.1) == pytest.approx(at(10.0) - at(1.0), rel=0.2)  # logarithmic, not exponential
+    assert at(10.0) < static  # still creeping towards the static gain
