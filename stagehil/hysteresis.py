@@ -462,6 +462,60 @@ def _first_crossing(pos: np.ndarray, dslope: np.ndarray, delta: float) -> float 
     return float(x[i - 1] + min(max(step, 0.0), length))
 
 
+class CreepModel:
+    r"""Linear creep operator beside the KP hysteresis (Kuhnen's creep operator, on the input).
+
+    .. math::  y_c(t) = \sum_k c_k\, \frac{z_k(t) - u(t)}{u_{max} - u_{min}}, \qquad
+               z_k(t) = a_k z_k(t-1) + (1 - a_k)\,u(t),\quad a_k = e^{-dt/\tau_k}
+
+    Each :math:`z_k` is a first-order lag of the input with time constant
+    :math:`\tau_k`, one per decade, so a step in ``u`` is followed by a slow approach whose
+    sum over decades is the logarithmic creep of a piezo. The term vanishes once the input
+    has been still for long (the KP part alone is the settled map) and the weights
+    :math:`c_k \ge 0` are in output units, like the kernel weights. The paper has no creep
+    term; without one a rate-independent model cannot follow the slow drift that a piezo
+    shows after every large move (see docs/identification.md).
+
+    Parameters
+    ----------
+    time_constants_s : sequence of float
+    weights : sequence of float, same length (output units)
+    dt_s : float, the sample period the model runs at
+    span : float, ``u_max - u_min`` of the KP mesh (normalises the regressors to about [-1, 1])
+    """
+
+    def __init__(self, time_constants_s, weights, *, dt_s: float, span: float):
+        self.time_constants_s = finite_array("time_constants_s", time_constants_s)
+        self.weights = finite_array("creep weights", weights)
+        if self.weights.shape != self.time_constants_s.shape or (self.time_constants_s <= 0).any():
+            raise ParameterError("creep needs one weight per time constant, and time constants > 0")
+        self.dt_s = finite_scalar("dt_s", dt_s)
+        self.span = finite_scalar("span", span)
+        if self.dt_s <= 0 or self.span <= 0:
+            raise ParameterError(f"need dt_s > 0 and span > 0, got {self.dt_s}, {self.span}")
+
+    @staticmethod
+    def regressors(u: np.ndarray, time_constants_s, *, dt_s: float, span: float) -> np.ndarray:
+        """``(z_k - u) / span`` for every sample, shape (T, K); the lags start settled at ``u[0]``."""
+        taus = np.asarray(time_constants_s, dtype=np.float64)
+        out = np.empty((u.size, taus.size))
+        if u.size == 0:
+            return out
+        for k, tau in enumerate(taus):
+            a = np.exp(-dt_s / tau)
+            z, _ = lfilter([1.0 - a], [1.0, -a], u, zi=[a * u[0]])
+            np.subtract(z, u, out=out[:, k])
+        return out / span
+
+    def run(self, u) -> np.ndarray:
+        """Creep contribution for a whole signal that starts from rest at ``u[0]``."""
+        u = finite_array("u", u)
+        return self.regressors(u, self.time_constants_s, dt_s=self.dt_s, span=self.span) @ self.weights
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"time_constants_s": self.time_constants_s.tolist(), "weights": self.weights.tolist(), "dt_s": self.dt_s}
+
+
 # -- identification ---------------------------------------------------------------------
 
 

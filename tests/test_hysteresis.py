@@ -13,7 +13,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 from stagehil.errors import ModelFileError, ParameterError
 from stagehil.excitation import identification_turning_points, through_points, triangle
-from stagehil.hysteresis import KPModel, KPOperator, identify_lms, identify_nnls, kernel_count
+from stagehil.hysteresis import CreepModel, KPModel, KPOperator, identify_lms, identify_nnls, kernel_count
 
 U_MIN, U_MAX, LEVELS = 0.0, 100.0, 17
 
@@ -314,3 +314,31 @@ def test_inverse_does_not_walk_along_a_flat_stretch():
         h = model.output(u)
         worst = max(worst, abs(model.output(model.inverse(h)) - h))
     assert worst < 1e-9
+
+
+def test_creep_terms_are_identified_beside_the_kernels():
+    """A stage that keeps creeping after each move: KP plus creep terms fit it, KP alone cannot."""
+    dt = 1e-3
+    pts = identification_turning_points(U_MIN, U_MAX, reversals=60, seed=4)
+    slews = np.where(np.arange(pts.size - 1) % 2, 100.0, 300.0)
+    u = through_points(pts, slew_per_s=slews, rate_hz=1 / dt)
+    truth = random_model(13)
+    creep = CreepModel([0.1, 1.0], [0.8, 0.5], dt_s=dt, span=U_MAX - U_MIN)
+    y = truth.run(u) + creep.run(u)
+    with_creep = identify_nnls(KPOperator(U_MIN, U_MAX, LEVELS), u, y, creep_time_constants_s=(0.1, 1.0), dt_s=dt)
+    assert_allclose(with_creep.creep.weights, [0.8, 0.5], rtol=0.02)
+    err_with = np.abs(with_creep.predict(u) - y).max()
+    assert err_with < 2e-3 * np.ptp(y)
+    without = identify_nnls(KPOperator(U_MIN, U_MAX, LEVELS), u, y)
+    assert np.abs(without.predict(u) - y).max() > 10 * err_with
+
+
+def test_model_file_keeps_the_creep_terms(tmp_path):
+    model = KPModel(
+        KPOperator(U_MIN, U_MAX, LEVELS),
+        random_model(14).weights,
+        creep=CreepModel([0.1, 1.0, 10.0], [0.2, 0.1, 0.05], dt_s=1e-4, span=U_MAX - U_MIN),
+    )
+    back = KPModel.load(model.save(tmp_path / "m.json"))
+    u = np.linspace(0.0, 80.0, 400)
+    assert_allclose(back.predict(u), model.predict(u))
