@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/sim.toml
 
-.PHONY: run test bench identify clean
+.PHONY: run test bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/core.py --out bench/results/core.json
+	$(BIN)/python bench/controllers.py --out bench/results/controllers.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build *.egg-info

@@ -22,7 +22,6 @@ absolute numbers drift from minute to minute:
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import sys
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import nnls
 
+from _out import emit
 from stagehil.daq import create_driver
 from stagehil.excitation import identification_turning_points, through_points
 from stagehil.hysteresis import KPModel, KPOperator, identify_nnls
@@ -171,11 +171,7 @@ def main() -> int:
         "machine": platform.machine(),
         "results": bench(args.repeat),
     }
-    text = json.dumps(result, indent=1)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
-    print(text)
+    emit(result, args.out)
     return 0
 
 

@@ -13,7 +13,8 @@ from pathlib import Path
 
 from stagehil import log
 from stagehil.config import DEFAULT_CONFIG, load_config
-from stagehil.errors import DriverError, StagehilError
+from stagehil.errors import DriverError, ParameterError, StagehilError
+from stagehil.safety import SafetyFault
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 
@@ -43,6 +44,55 @@ def _print_identify(result: dict) -> None:
     print(f"  written to {result['model_path']}")
 
 
+def _cmd_simulate(args) -> dict:
+    from stagehil.simulate import run_simulation
+
+    cfg = load_config(args.config)
+    if args.record is not None and args.record.exists() and not args.record.is_file():
+        raise ParameterError(f"--record {args.record}: not a file")
+    result, _, _ = run_simulation(
+        cfg,
+        controller=args.controller,
+        reference=args.reference,
+        duration_s=args.duration,
+        settle_s=args.settle,
+        record=args.record,
+        base_dir=Path.cwd(),
+    )
+    return result
+
+
+def _print_simulate(r: dict) -> None:
+    print(
+        f"{r['controller']} on {r['reference']}: rms {r['rms_error_um'] * 1e3:.1f} nm, mean |e| "
+        f"{r['mean_abs_error_um'] * 1e3:.1f} nm, max {r['max_abs_error_um'] * 1e3:.1f} nm "
+        f"({r['rms_error_pct']:.3f} % of {r['reference_range_um']:.1f} um); floor {r['floor_rms_um'] * 1e3:.1f} nm; "
+        f"{r['realtime_factor']:.1f}x real time"
+    )
+
+
+def _cmd_report(args) -> dict:
+    from stagehil.report import make_report
+
+    paths = make_report(args.file, args.out)
+    return {"figures": [str(p) for p in paths]}
+
+
+def _cmd_tune(args) -> dict:
+    from stagehil.tune import tune
+
+    cfg = load_config(args.config)
+    return tune(cfg, args.controller, log=lambda line: print(line, file=sys.stderr, flush=True))
+
+
+def _cmd_reproduce(args) -> dict:
+    from stagehil.reproduce import reproduce
+
+    cfg = load_config(args.config)
+    summary = reproduce(cfg, args.out, log=lambda line: print(line, file=sys.stderr, flush=True))
+    return {"out": str(args.out), "results": str(args.out / "results.md"), **summary["complex_reduction_vs_smc_pct"]}
+
+
 def _cmd_config_check(args) -> dict:
     cfg = load_config(args.file)
     from stagehil.daq import create_driver
@@ -63,6 +113,34 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     ident.set_defaults(func=_cmd_identify, show=_print_identify)
 
+    sim = sub.add_parser("simulate", help="closed loop against the simulated stage, offline")
+    sim.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    sim.add_argument("--controller", required=True, help="controller name (see docs/control.md)")
+    sim.add_argument("--reference", required=True, help="built-in name[:key=value,...] or a CSV file (t, yd)")
+    sim.add_argument("--duration", type=float, required=True, help="seconds")
+    sim.add_argument("--settle", type=float, default=0.0, help="seconds excluded from the error figures")
+    sim.add_argument("--record", type=Path, help="write the run's signals to this HDF5 file")
+    sim.add_argument("--json", action="store_true")
+    sim.set_defaults(func=_cmd_simulate, show=_print_simulate)
+
+    rep = sub.add_parser("report", help="PNG figures from a recording")
+    rep.add_argument("file", type=Path)
+    rep.add_argument("--out", type=Path, required=True)
+    rep.add_argument("--json", action="store_true")
+    rep.set_defaults(func=_cmd_report, show=lambda r: print("\n".join(r["figures"])))
+
+    tun = sub.add_parser("tune", help="tune a controller's parameters (the documented procedure)")
+    tun.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    tun.add_argument("--controller", required=True)
+    tun.add_argument("--json", action="store_true")
+    tun.set_defaults(func=_cmd_tune, show=lambda r: print(json.dumps(r, indent=1)))
+
+    rp = sub.add_parser("reproduce", help="the paper's experiments in simulation: tables and figures")
+    rp.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    rp.add_argument("--out", type=Path, required=True)
+    rp.add_argument("--json", action="store_true")
+    rp.set_defaults(func=_cmd_reproduce, show=lambda r: print(f"written {r['results']}"))
+
     cfg = sub.add_parser("config", help="configuration files")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True)
     check = cfg_sub.add_parser("check", help="validate a config file (no I/O)")
@@ -78,8 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     log.configure(args.log_level)
     try:
         result = args.func(args)
-    except DriverError as exc:
-        print(f"stagehil: driver error: {exc}", file=sys.stderr)
+    except (DriverError, SafetyFault) as exc:
+        print(f"stagehil: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_FAILURE
     except StagehilError as exc:
         print(f"stagehil: {exc}", file=sys.stderr)

@@ -70,6 +70,14 @@ class IdentifyConfig(_Section):
         return self
 
 
+class PlantConfig(_Section):
+    """The nominal stage the controllers are initialised and tuned on (not the simulated truth)."""
+
+    resonance_hz: float = Field(800.0, gt=0, description="first resonance, Hz")
+    damping_ratio: float = Field(0.1, ge=0, description="its damping ratio")
+    delay_samples: int = Field(1, ge=0, le=100, description="transport delay of the sensor path, loop periods")
+
+
 class ControllerConfig(_Section):
     name: str = "adaptive-kp-inverse"
     params: dict[str, Any] = Field(default_factory=dict)
@@ -107,6 +115,7 @@ class Config(_Section):
     io: IoConfig = IoConfig()
     model: ModelConfig = ModelConfig()
     identify: IdentifyConfig = IdentifyConfig()
+    plant: PlantConfig = PlantConfig()
     controller: ControllerConfig = ControllerConfig()
     safety: SafetyConfig = SafetyConfig()
     telemetry: TelemetryConfig = TelemetryConfig()

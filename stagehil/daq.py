@@ -46,6 +46,7 @@ class Capabilities:
     di_bits: int = 0
     do_bits: int = 0
     min_period_s: float = 0.0  # fastest loop period the driver can serve (0: no limit known)
+    ai_noise_v_rms: float = 0.0  # input-referred noise of the analog inputs (datasheet or simulation)
     simulated: bool = False
 
 

@@ -56,6 +56,7 @@ import numpy as np
 from scipy.optimize import nnls
 from scipy.signal import lfilter
 
+from stagehil import _kpjit
 from stagehil.errors import ModelFileError, ParameterError
 from stagehil.validate import finite_array, finite_scalar
 
@@ -108,9 +109,10 @@ class KPOperator:
         self._alpha_s = self.alpha * self._inv_a
         self._beta_s = self.beta * self._inv_a
         self._k = np.zeros(self.size)
-        self._lo = np.empty(self.size)
-        self._hi = np.empty(self.size)
         self.last_input: float | None = None
+        # Mesh cell of each kernel's rising ramp (its beta level) and falling ramp (alpha level).
+        self._beta_cell = j.astype(np.int64)
+        self._alpha_cell = i.astype(np.int64)
 
     def __repr__(self) -> str:
         return f"KPOperator(u_min={self.u_min}, u_max={self.u_max}, levels={self.levels})"
@@ -137,15 +139,7 @@ class KPOperator:
 
     def _advance(self, u: float) -> None:
         """One recursion step in place (eq 5 as a clip); ``u`` already checked finite."""
-        t = u * self._inv_a
-        k, lo, hi = self._k, self._lo, self._hi
-        # max/min ufuncs: np.clip with array bounds costs about twice as much here.
-        np.subtract(t, self._beta_s, out=lo)
-        np.subtract(t, self._alpha_s, out=hi)
-        np.maximum(k, lo, out=k)
-        np.minimum(k, hi, out=k)
-        np.maximum(k, 0.0, out=k)
-        np.minimum(k, 1.0, out=k)
+        _kpjit.advance(self._k, self._alpha_s, self._beta_s, u * self._inv_a)
         self.last_input = u
 
     def step(self, u: float) -> np.ndarray:
@@ -157,14 +151,9 @@ class KPOperator:
     def peek(self, u: float, out: np.ndarray | None = None) -> np.ndarray:
         """Kernel outputs that ``u`` would give from the current memory; the memory is unchanged."""
         u = finite_scalar("u", u)
-        t = u * self._inv_a
         out = np.empty(self.size) if out is None else out
-        np.subtract(t, self._beta_s, out=out)
-        np.maximum(out, self._k, out=out)
-        np.subtract(t, self._alpha_s, out=self._hi)
-        np.minimum(out, self._hi, out=out)
-        np.maximum(out, 0.0, out=out)
-        return np.minimum(out, 1.0, out=out)
+        _kpjit.peek(self._k, self._alpha_s, self._beta_s, u * self._inv_a, out)
+        return out
 
     def run(self, u, *, out: np.ndarray | None = None) -> np.ndarray:
         """Apply a whole input signal; returns the kernel outputs after each sample, shape (T, N).
@@ -272,23 +261,21 @@ class KPModel:
         self.creep = creep
         self.info = dict(info or {})
         self._monotone = bool((w >= 0.0).all())
-        self._scratch = np.empty(operator.size)
-        # The inverse only needs kernels that carry weight (NNLS leaves many at exactly 0).
-        # Its breakpoints are each active kernel's kink (which moves with the memory) and
-        # the edge of its cell (fixed), so the fixed half and the slope steps are set once.
-        active = np.flatnonzero(w > 0.0)
-        m = active.size
-        self._active = active
-        a = operator.spacing
-        self._rise_pos = np.concatenate((np.empty(m), operator.beta[active] + a))
-        self._fall_pos = np.concatenate((np.empty(m), -operator.alpha[active]))
-        self._rise_base = operator.beta[active]
-        self._fall_base = -operator.alpha[active]
-        self._dslope = np.concatenate((w[active] / a, -w[active] / a))
+        # Scratch space for the compiled inverse (no allocation per call).
+        self._cell_sum = np.empty(operator.levels + 1)
+        self._kinks = np.empty(operator.size)
+        self._slopes = np.empty(operator.size)
 
     def __repr__(self) -> str:
         op = self.operator
         return f"KPModel(levels={op.levels}, range=[{op.u_min}, {op.u_max}], offset={self.offset:.4g})"
+
+    def copy(self) -> "KPModel":
+        """An independent model with the same mesh, weights, creep and memory."""
+        twin = KPModel.from_dict(self.to_dict())
+        twin.operator.state = self.operator._k
+        twin.operator.last_input = self.operator.last_input
+        return twin
 
     @property
     def output_range(self) -> tuple[float, float]:
@@ -298,7 +285,7 @@ class KPModel:
     @property
     def current(self) -> float:
         """Output for the present memory."""
-        return self.offset + float(self.weights @ self.operator._k)
+        return self.offset + _kpjit.dot(self.weights, self.operator._k)
 
     def reset(self) -> None:
         self.operator.reset()
@@ -313,12 +300,16 @@ class KPModel:
 
     def output(self, u: float) -> float:
         """Output that input ``u`` would give from the current memory (memory unchanged)."""
-        return self.offset + float(self.weights @ self.operator.peek(u, out=self._scratch))
+        op = self.operator
+        t = finite_scalar("u", u) * op._inv_a
+        return self.offset + _kpjit.peek_dot(op._k, op._alpha_s, op._beta_s, t, self.weights)
 
     def step(self, u: float) -> float:
         """Apply ``u`` (memory advances) and return the output."""
-        self.operator._advance(finite_scalar("u", u))
-        return self.offset + float(self.weights @ self.operator._k)
+        op = self.operator
+        u = finite_scalar("u", u)
+        op.last_input = u
+        return self.offset + _kpjit.advance_dot(op._k, op._alpha_s, op._beta_s, u * op._inv_a, self.weights)
 
     def run(self, u) -> np.ndarray:
         """Apply a whole signal (memory advances); returns the output for every sample."""
@@ -347,23 +338,27 @@ class KPModel:
                 "identify_nnls or identify_lms(..., nonnegative=True)"
             )
         op = self.operator
-        now = self.current
-        if h == now:
+        delta = h - self.current
+        if abs(delta) <= 1e-12 * (1.0 + abs(h)):
             return op.last_input if op.last_input is not None else op.u_min
-        k = op._k[self._active]
-        m = k.size
-        if h > now:
-            # Kernel i adds w_i/a per volt between its kink beta + a k and its cell top beta + a.
-            pos = self._rise_pos
-            np.add(self._rise_base, op.spacing * k, out=pos[:m])
-            u = _first_crossing(pos, self._dslope, h - now)
-            return op.u_max if u is None else min(u, op.u_max)
-        # Falling: mirrored (x = -u) so that the same search walks downwards from the kink
-        # alpha + a k to the cell bottom alpha.
-        pos = self._fall_pos
-        np.subtract(self._fall_base, op.spacing * k, out=pos[:m])
-        v = _first_crossing(pos, self._dslope, now - h)
-        return op.u_min if v is None else max(-v, op.u_min)
+        rising = delta > 0.0
+        u = _kpjit.inverse(
+            op._k,
+            self.weights,
+            op.beta if rising else op.alpha,
+            op._beta_cell if rising else op._alpha_cell,
+            op.u_min,
+            op.spacing,
+            op.levels,
+            abs(delta),
+            rising,
+            self._cell_sum,
+            self._kinks,
+            self._slopes,
+        )
+        if u != u:  # out of reach: the actuator saturates
+            return op.u_max if rising else op.u_min
+        return min(max(u, op.u_min), op.u_max)
 
     # -- model files -------------------------------------------------------------------
 
@@ -430,36 +425,6 @@ class KPModel:
             return cls(op, weights, offset=offset, creep=creep, info=info)
         except ParameterError as exc:
             raise ModelFileError(f"{source}: {exc}") from None
-
-
-def _first_crossing(pos: np.ndarray, dslope: np.ndarray, delta: float) -> float | None:
-    """Smallest x where a sum of ramps has risen by ``delta`` > 0; None if it never does.
-
-    Ramp i has slope ``dslope[i]`` from ``pos[i]`` to ``pos[m + i]`` (``dslope[m + i]`` is
-    its negative), with m = len(pos) / 2. A ramp of zero length adds and removes its slope
-    at one point and so contributes nothing. One sort, two cumulative sums, one search.
-    """
-    if pos.size == 0:
-        return None
-    order = np.argsort(pos)
-    x = pos[order]
-    slope_after = np.cumsum(dslope[order])
-    rise = np.empty_like(x)
-    rise[0] = 0.0
-    np.cumsum(slope_after[:-1] * np.diff(x), out=rise[1:])
-    # Round-off leaves plateaus with slopes of 1e-17 instead of 0; searching for the target
-    # less a tolerance, and clamping to the segment, keeps such a plateau from being walked.
-    tol = 1e-12 * max(1.0, abs(float(rise[-1])))
-    i = int(np.searchsorted(rise, delta - tol, side="left"))
-    if i >= x.size:
-        return None
-    if i == 0:
-        return float(x[0])
-    # rise[i-1] < delta - tol <= rise[i]: the crossing lies in segment i-1.
-    length = x[i] - x[i - 1]
-    slope = slope_after[i - 1]
-    step = (delta - rise[i - 1]) / slope if slope > 0.0 else length
-    return float(x[i - 1] + min(max(step, 0.0), length))
 
 
 class CreepModel:

@@ -40,3 +40,21 @@ def config_file(tmp_path):
         return path
 
     return write
+
+
+@pytest.fixture(scope="session")
+def kp_config(tmp_path_factory):
+    """One KP model (the real `stagehil identify`) and a copy of sim.toml pointing at it, per session.
+
+    Returns ``(model_path, config_path)``.
+    """
+    base = tmp_path_factory.getbasetemp() / "stagehil-kp-model"
+    model_path, config_path = base / "kp.json", base / "sim.toml"
+    if not config_path.exists():
+        base.mkdir(exist_ok=True)
+        run_cli_json("identify", "--config", str(SIM_CONFIG), "--out", str(model_path))
+        text = SIM_CONFIG.read_text()
+        line = 'path = "../models/sim-kp.json"'
+        assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update this fixture"
+        config_path.write_text(text.replace(line, f'path = "{model_path}"'))
+    return model_path, config_path

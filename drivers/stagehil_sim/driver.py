@@ -97,6 +97,7 @@ class SimDriver:
             ao_bits=self.options.dac_bits,
             di_bits=DIO_BITS,
             do_bits=DIO_BITS,
+            ai_noise_v_rms=self.options.noise_nm_rms * 1e-3 / (self.options.travel_um / RANGE_V[1]),
             simulated=True,
         )
 

@@ -1,0 +1,52 @@
+"""What each option of `adaptive-kp-inverse` buys: one change at a time from the tuned defaults.
+
+    .venv/bin/python bench/ablation.py [--out bench/results/ablation.json]
+
+RMS tracking error (nm) on paper-triangle and paper-complex (5 s, errors after 1 s) and on
+the tuning reference multisine (3 s), on `config/sim.toml`. Deterministic (seeded stage),
+so one run each. The table in docs/control.md is this output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from _out import emit
+from stagehil.config import load_config
+from stagehil.simulate import run_simulation
+
+ROOT = Path(__file__).resolve().parents[1]
+VARIANTS = {
+    "tuned defaults": {},
+    "paper's estimator at a 300 Hz surface, no observer": {"surface_hz": 300.0, "bias_gain": 0.0, "decorrelate": False},
+    "no disturbance observer (bias_gain = 0)": {"bias_gain": 0.0},
+    "estimates frozen at nominal (adapt = false)": {"adapt": False},
+    "paper's regressors (decorrelate = false)": {"decorrelate": False},
+    "ZOH second tap modelled (zoh_tap = true)": {"zoh_tap": True},
+    "surface at 700 Hz": {"surface_hz": 700.0},
+    "dead zone 0.05 um": {"dead_zone_um": 0.05},
+}
+CASES = (("paper-triangle", 5.0), ("paper-complex", 5.0), ("multisine", 3.0))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", type=Path, default=ROOT / "config" / "sim.toml")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    cfg = load_config(args.config)
+    rows = {}
+    for label, params in VARIANTS.items():
+        rows[label] = {
+            ref: 1e3 * run_simulation(cfg, controller="adaptive-kp-inverse", reference=ref, duration_s=dur, settle_s=1.0, params=params)[0]["rms_error_um"]
+            for ref, dur in CASES
+        }
+        print(f"| {label} | " + " | ".join(f"{v:.1f}" for v in rows[label].values()) + " |", file=sys.stderr)
+    emit({"benchmark": "ablation", "controller": "adaptive-kp-inverse", "rms_error_nm": rows}, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""Controllers: one interface, one module per controller, selected by name.
+
+Every controller implements::
+
+    reset()                       # forget history, estimates back to their initial values
+    step(y_um, ref) -> u_v        # ref = (yd(k), yd(k+1), yd(k+2)), um; returns piezo volts
+    telemetry() -> dict           # a few internal values by name (estimates, sigma, ...)
+
+and keeps the same values in ``tel`` (a float64 array, order ``fields``) so the loop can
+copy them into its telemetry row without building a dict every cycle. ``step`` never
+returns NaN or a value outside ``[u_min_v, u_max_v]``, whatever it is fed: the base class
+turns the inputs into plain floats, treats a non-finite or absurd position (beyond
+``INPUT_LIMIT_UM``) as a failed read (``y`` is NaN for the controller: hold, learn nothing)
+and an absurd setpoint window as no new setpoint (the last good one is kept).
+
+A controller is added by adding one module to this package that defines a subclass of
+``ControllerBase`` with a ``name``; ``create_controller`` finds it by that name.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import pkgutil
+from dataclasses import dataclass
+from functools import cache
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+import pydantic
+
+from stagehil.daq import format_validation_error
+from stagehil.errors import ParameterError
+from stagehil.hysteresis import KPModel
+from stagehil.plant import DiscreteSecondOrder
+
+
+@dataclass(frozen=True)
+class ControllerContext:
+    """What every controller is told about the loop it runs in.
+
+    ``plant`` is the nominal discrete plant (unit DC gain, from ``[plant]``) that gains
+    are initialised and tuned on; ``delay_samples`` the samples from a written output to
+    the first sample of the measurement it moves (read-then-write cycle plus the stage's
+    transport delay); ``model`` the identified KP model, piezo V -> um, or None.
+    """
+
+    dt_s: float
+    u_min_v: float
+    u_max_v: float
+    plant: DiscreteSecondOrder
+    delay_samples: int = 2
+    model: KPModel | None = None
+    u_step_v: float = 0.0  # the output's resolution in piezo volts (DAC step x amplifier gain), 0: none
+
+    def require_model(self, controller: str) -> KPModel:
+        """A private copy of the KP model (a controller's memory is its own)."""
+        if self.model is None:
+            raise ParameterError(
+                f"controller {controller!r} needs a KP model: run `stagehil identify` to write the "
+                "[model] path of the config, or pick a controller without hysteresis inversion"
+            )
+        return self.model.copy()
+
+    def surface(self, bandwidth_hz: float) -> tuple[float, float]:
+        """``(c1, c2)`` of the error surface, or an error naming the parameter."""
+        from stagehil.control._surface import surface_polynomial
+
+        try:
+            return surface_polynomial(bandwidth_hz, self.dt_s)
+        except ParameterError as exc:
+            raise ParameterError(f"controller.params.surface_hz: {exc}") from None
+
+
+class Controller(Protocol):
+    name: ClassVar[str]
+    fields: ClassVar[tuple[str, ...]]
+    tel: np.ndarray
+
+    def reset(self) -> None: ...
+
+    def step(self, y_um: float, ref) -> float: ...
+
+    def telemetry(self) -> dict[str, float]: ...
+
+
+INPUT_LIMIT_UM = 1.0e6  # a metre: no stage reads or targets that; beyond it an input is garbage
+
+
+class ControllerBase:
+    """Shared plumbing: input sanitising, parameter model, output guard, telemetry array.
+
+    Subclasses implement ``_step(y, yd0, yd1, yd2) -> u`` on plain floats, where ``y`` is
+    NaN when the read failed.
+    """
+
+    name: ClassVar[str] = ""
+    Params: ClassVar[type[pydantic.BaseModel]]
+    fields: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, params: pydantic.BaseModel, ctx: ControllerContext):
+        self.params = params
+        self.ctx = ctx
+        self.tel = np.zeros(len(self.fields))
+        self._u_last = ctx.u_min_v
+        self.reset()
+
+    def reset(self) -> None:
+        self._u_last = self.ctx.u_min_v
+        self._ref_last: tuple[float, float, float] | None = None
+        self.tel[:] = 0.0
+
+    def step(self, y_um: float, ref) -> float:
+        """One sample: position y(k) (um) and setpoints ref = (yd(k), yd(k+1), yd(k+2)) -> piezo volts."""
+        lim = INPUT_LIMIT_UM
+        y = float(y_um)
+        if not -lim < y < lim:
+            y = math.nan
+        r0, r1, r2 = float(ref[0]), float(ref[1]), float(ref[2])
+        if -lim < r0 < lim and -lim < r1 < lim and -lim < r2 < lim:
+            self._ref_last = (r0, r1, r2)
+        elif self._ref_last is not None:
+            r0, r1, r2 = self._ref_last
+        else:  # no good setpoint yet: hold the output
+            return self._guard(self._u_last)
+        return self._guard(self._step(y, r0, r1, r2))
+
+    def _step(self, y: float, yd0: float, yd1: float, yd2: float) -> float:
+        raise NotImplementedError
+
+    def telemetry(self) -> dict[str, float]:
+        return dict(zip(self.fields, self.tel.tolist()))
+
+    def _guard(self, u: float) -> float:
+        """The output contract: finite and inside the actuator range (else hold the last output).
+
+        The output is also rounded to the DAC's grid, so that what a controller remembers
+        having applied (its KP memory, its estimator histories) is what the stage got.
+        """
+        ctx = self.ctx
+        if not math.isfinite(u):
+            u = self._u_last
+        if ctx.u_step_v > 0.0:
+            u = round(u / ctx.u_step_v) * ctx.u_step_v
+        if u < ctx.u_min_v:
+            u = ctx.u_min_v
+        elif u > ctx.u_max_v:
+            u = ctx.u_max_v
+        self._u_last = u
+        return u
+
+
+@cache
+def _registry() -> dict[str, type[ControllerBase]]:
+    found: dict[str, type[ControllerBase]] = {}
+    for info in pkgutil.iter_modules(__path__):
+        module = importlib.import_module(f"{__name__}.{info.name}")
+        for obj in vars(module).values():
+            if isinstance(obj, type) and issubclass(obj, ControllerBase) and obj.name and obj.__module__ == module.__name__:
+                found[obj.name] = obj
+    return found
+
+
+def controller_names() -> list[str]:
+    return sorted(_registry())
+
+
+def controller_class(name: str) -> type[ControllerBase]:
+    reg = _registry()
+    if name not in reg:
+        raise ParameterError(f"unknown controller {name!r}; choose one of: {', '.join(sorted(reg))}")
+    return reg[name]
+
+
+def validate_params(name: str, params: dict[str, Any] | None, *, where: str = "controller.params") -> pydantic.BaseModel:
+    cls = controller_class(name)
+    try:
+        return cls.Params.model_validate(params or {})
+    except pydantic.ValidationError as exc:
+        raise ParameterError(format_validation_error(exc, where=where)) from None
+
+
+def create_controller(name: str, params: dict[str, Any] | None, ctx: ControllerContext) -> ControllerBase:
+    """Build the controller ``name`` with validated ``params`` for the loop ``ctx``."""
+    return controller_class(name)(validate_params(name, params), ctx)
+
+
+class Params(pydantic.BaseModel):
+    """Base of every controller's parameter model: frozen, unknown keys are errors."""
+
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)

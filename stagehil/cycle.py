@@ -1,0 +1,64 @@
+"""One control cycle, the same in the daemon, in `stagehil simulate` and in tests.
+
+    driver.read -> scale to um -> controller.step(y, lookahead) -> safety -> scale to DAQ
+    volts -> driver.write -> one telemetry row
+
+The cycle is a method over explicit state; it does not know the time. Whoever calls it
+owns the clock (the loop engine paces it to deadlines, the simulator runs it flat out).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stagehil.config import IoConfig
+from stagehil.control import ControllerBase
+from stagehil.daq import DaqDriver
+from stagehil.safety import SafetyFault, SafetyLimits
+
+BASE_FIELDS = ("t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v")
+
+
+class Cycle:
+    """Read, control, limit, write, record: allocation-free per call."""
+
+    def __init__(self, *, driver: DaqDriver, controller: ControllerBase, io: IoConfig, safety: SafetyLimits, dt_s: float):
+        self.driver = driver
+        self.controller = controller
+        self.safety = safety
+        self.dt_s = dt_s
+        self.fields = BASE_FIELDS + tuple(controller.fields)
+        self._ai = np.zeros(1)
+        self._ao = np.zeros(1)
+        self._scale, self._offset = io.sensor_um_per_v, io.sensor_offset_um
+        self._inv_gain = 1.0 / io.amplifier_gain
+        self._n_base = len(BASE_FIELDS)
+
+    def read_position(self) -> float:
+        """One read outside the loop (e.g. where the stage is before a ramp-in)."""
+        self.driver.read(self._ai)
+        return self._ai[0] * self._scale + self._offset
+
+    def step(self, k: int, window: np.ndarray, row: np.ndarray) -> None:
+        """Cycle k with setpoints ``window = (yd(k), yd(k+1), yd(k+2))``; fills ``row``."""
+        ai, ao = self._ai, self._ao
+        self.driver.read(ai)
+        y = ai[0] * self._scale + self._offset
+        if not self.safety.position_ok(y):
+            self.driver.safe_state()
+            raise SafetyFault(
+                f"position {y:.3f} um left the safety range [{self.safety.y_min}, {self.safety.y_max}] um "
+                f"at cycle {k}; outputs set to the safe state"
+            )
+        u = self.safety.limit(self.controller.step(y, window))
+        ao[0] = u * self._inv_gain
+        self.driver.write(ao)
+        yd = window[0]
+        row[0] = k * self.dt_s
+        row[1] = k
+        row[2] = yd
+        row[3] = y
+        row[4] = y - yd
+        row[5] = u
+        row[6] = ao[0]
+        row[self._n_base :] = self.controller.tel

@@ -1,0 +1,319 @@
+"""PNG figures of a recorded closed-loop run (``stagehil.record`` files).
+
+``make_report(recording, out_dir)`` writes
+
+- ``tracking.png``: desired ``yd_um`` and measured ``y_um`` against time, and below them
+  the tracking error ``e_um`` (in nm when its peak after the settle interval is under
+  1 um), with the run's error figures from ``meta`` when it has them;
+- ``control.png``: the piezo voltage ``u_v`` against time (with the safety limits when the
+  recorded config has them);
+- ``estimates.png``: one panel per adaptive estimate (fields ending in ``_hat``, as in the
+  paper's Figures 8 and 10); only when the recording has such fields;
+- ``hysteresis.png``: the loop ``y_um`` against ``u_v``.
+
+The settle interval (``t < settle_s``, excluded from the error figures) is shaded grey on
+the time plots and drawn grey in the loop.
+
+Rendering uses matplotlib's Agg canvas on ``matplotlib.figure.Figure`` objects directly:
+no pyplot, no ``matplotlib.use()``, so nothing changes in the caller's matplotlib state.
+The recording is read in blocks and each line is decimated to at most ``max_points``
+points (min/max per bucket for time plots, so peaks and spikes survive; plain striding for
+the loop), so memory stays bounded however long the run.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from stagehil.record import RecordingError, open_recording, recording_meta
+
+REQUIRED_FIELDS = ("t", "yd_um", "y_um", "e_um", "u_v")
+RESULT_KEYS = (("rms_error_um", "RMS"), ("mean_abs_error_um", "mean |e|"), ("max_abs_error_um", "max |e|"))
+FIGSIZE_IN = (8.0, 5.0)
+DPI = 120
+BLOCK_ROWS = 1 << 18  # rows read from the file at a time
+SETTLE_COLOR = "0.6"
+
+
+def _minmax_indices(y: np.ndarray, bucket: int) -> np.ndarray:
+    """Indices into ``y`` of the minimum and maximum of each ``bucket`` samples, in order.
+
+    NaN counts as neither (an all-NaN bucket keeps its first sample, a gap in the plot).
+    """
+    n = y.size
+    if bucket <= 1 or n <= 2:
+        return np.arange(n)
+    nb = -(-n // bucket)
+    pad = np.full(nb * bucket, np.nan)
+    pad[:n] = y
+    grid = pad.reshape(nb, bucket)
+    nan = np.isnan(grid)
+    lo = np.where(nan, np.inf, grid).argmin(axis=1)
+    hi = np.where(nan, -np.inf, grid).argmax(axis=1)
+    base = np.arange(nb) * bucket
+    idx = np.sort(np.stack([lo, hi], axis=1), axis=1) + base[:, None]
+    idx = idx.ravel()
+    idx = idx[idx < n]
+    return idx[np.concatenate(([True], np.diff(idx) != 0))]
+
+
+class _Series:
+    """Accumulates a min/max-decimated (t, y) line block by block."""
+
+    def __init__(self, bucket: int):
+        self.bucket = bucket
+        self.t: list[np.ndarray] = []
+        self.y: list[np.ndarray] = []
+
+    def add(self, t: np.ndarray, y: np.ndarray) -> None:
+        idx = _minmax_indices(y, self.bucket)
+        self.t.append(t[idx])
+        self.y.append(y[idx])
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.concatenate(self.t), np.concatenate(self.y)
+
+
+def _read_decimated(ds, time_fields: list[str], max_points: int, settle_s: float):
+    """One pass over the dataset: decimated time series, a strided (u, y) loop, error peak."""
+    n = int(ds.shape[0])
+    bucket = max(1, math.ceil(2 * n / max_points))  # two points (min, max) per bucket
+    stride = max(1, math.ceil(n / max_points))
+    block = max(bucket, (BLOCK_ROWS // bucket) * bucket)  # whole buckets per block
+    series = {name: _Series(bucket) for name in time_fields}
+    loop_t, loop_u, loop_y = [], [], []
+    peak_e = 0.0
+    for s0 in range(0, n, block):
+        rows = ds[s0 : min(n, s0 + block)]
+        t = np.asarray(rows["t"], dtype=float)
+        for name, s in series.items():
+            s.add(t, np.asarray(rows[name], dtype=float))
+        pick = slice((-s0) % stride, None, stride)
+        loop_t.append(t[pick])
+        loop_u.append(np.asarray(rows["u_v"], dtype=float)[pick])
+        loop_y.append(np.asarray(rows["y_um"], dtype=float)[pick])
+        e = np.abs(np.asarray(rows["e_um"], dtype=float)[t >= settle_s])
+        e = e[np.isfinite(e)]
+        if e.size:
+            peak_e = max(peak_e, float(e.max()))
+    lines = {name: s.arrays() for name, s in series.items()}
+    loop = (np.concatenate(loop_t), np.concatenate(loop_u), np.concatenate(loop_y))
+    return lines, loop, peak_e
+
+
+def _number(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    x = float(value)
+    return x if math.isfinite(x) else None
+
+
+def _results(meta: dict) -> dict[str, float]:
+    """Error figures from ``meta["results"]``, or from the top level (simulate's JSON)."""
+    found: dict[str, float] = {}
+    for source in (meta, meta.get("results") if isinstance(meta.get("results"), dict) else {}):
+        for key, _ in RESULT_KEYS:
+            x = _number(source.get(key))
+            if x is not None:
+                found[key] = x
+    return found
+
+
+def _safety_limits(meta: dict) -> tuple[float | None, float | None]:
+    cfg = meta.get("config")
+    safety = cfg.get("safety") if isinstance(cfg, dict) else None
+    if not isinstance(safety, dict):
+        return None, None
+    return _number(safety.get("u_min_v")), _number(safety.get("u_max_v"))
+
+
+def _title(meta: dict, recording: Path) -> str:
+    controller, reference = meta.get("controller"), meta.get("reference")
+    parts = [f"controller {controller}" if controller else None, f"reference {reference}" if reference else None]
+    parts = [p for p in parts if p]
+    return ", ".join(parts) if parts else recording.name
+
+
+def _new_figure(height_in: float = FIGSIZE_IN[1]) -> Figure:
+    fig = Figure(figsize=(FIGSIZE_IN[0], height_in), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)  # explicit non-interactive canvas; no pyplot involved
+    return fig
+
+
+def _shade_settle(ax, t0: float, settle_s: float, *, label: bool) -> None:
+    if settle_s > t0:
+        ax.axvspan(t0, settle_s, color=SETTLE_COLOR, alpha=0.2, lw=0, label="settle (excluded)" if label else None)
+
+
+def _legend_above(ax) -> None:
+    """One row of legend entries just above the axes, where it never hides data."""
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        ax.legend(handles, labels, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=len(handles),
+                  frameon=False, fontsize="small", borderaxespad=0.2)
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    tmp = path.with_name(path.name + ".tmp")
+    fig.savefig(tmp, format="png", dpi=DPI)
+    os.replace(tmp, path)
+    return path
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.3g}"
+
+
+def make_report(
+    recording_path: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    settle_s: float | None = None,
+    max_points: int = 20_000,
+) -> list[Path]:
+    """Write the PNG figures of a recording into ``out_dir`` and return their paths.
+
+    Parameters
+    ----------
+    recording_path : str or os.PathLike
+        A file written by ``stagehil.record.Recorder`` with at least the fields
+        ``t, yd_um, y_um, e_um, u_v`` (it may still be being written: the rows so far).
+    out_dir : str or os.PathLike
+        Directory for the figures; created if missing. Existing figures are replaced.
+    settle_s : float, optional
+        The start-up interval excluded from the error figures, shaded in the plots.
+        Default: ``meta["settle_s"]`` of the recording, else none.
+    max_points : int
+        Most points drawn per line (>= 100); longer signals are decimated.
+
+    Returns
+    -------
+    list of Path
+        ``tracking.png``, ``control.png``, ``estimates.png`` (only if the recording has
+        ``*_hat`` fields) and ``hysteresis.png``, in that order.
+
+    Raises
+    ------
+    RecordingError
+        Not a recording, no rows, or a required field is missing.
+    """
+    recording_path = Path(recording_path)
+    if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 100:
+        raise RecordingError(f"max_points must be an integer >= 100, got {max_points!r}")
+    with open_recording(recording_path) as f:
+        meta = recording_meta(f)
+        fields = meta["fields"]
+        missing = [name for name in REQUIRED_FIELDS if name not in fields]
+        if missing:
+            raise RecordingError(
+                f"{recording_path}: a report needs the fields {list(REQUIRED_FIELDS)}; "
+                f"missing {missing} (the recording has {fields})"
+            )
+        ds = f["signals"]
+        if ds.shape[0] == 0:
+            raise RecordingError(f"{recording_path}: the recording has no rows yet; nothing to plot")
+        if settle_s is None:
+            settle_s = _number(meta.get("settle_s"))
+        else:
+            settle_s = _number(settle_s)
+            if settle_s is None:
+                raise RecordingError("settle_s must be a finite number of seconds")
+        settle = settle_s if settle_s is not None else -math.inf
+        hats = [name for name in fields if name.endswith("_hat")]
+        lines, loop, peak_e = _read_decimated(ds, ["yd_um", "y_um", "e_um", "u_v", *hats], max_points, settle)
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    title = _title(meta, recording_path)
+    t_all = lines["y_um"][0]
+    t0 = float(np.nanmin(t_all)) if np.isfinite(t_all).any() else 0.0
+    settle_txt = f" after {_fmt(settle_s)} s settle" if settle_s is not None and settle_s > t0 else ""
+    written: list[Path] = []
+
+    # -- tracking ------------------------------------------------------------------
+    nm = peak_e < 1.0
+    e_scale, e_unit = (1e3, "nm") if nm else (1.0, "um")
+    fig = _new_figure()
+    ax1, ax2 = fig.subplots(2, 1, sharex=True, height_ratios=[3, 2])
+    ax1.plot(*lines["yd_um"], color="C1", lw=2.0, alpha=0.6, label="desired yd")
+    ax1.plot(*lines["y_um"], color="C0", lw=0.8, label="measured y")
+    _shade_settle(ax1, t0, settle, label=True)
+    ax1.set_ylabel("position (um)")
+    _legend_above(ax1)
+    fig.suptitle(f"Tracking: {title}")
+    te, e = lines["e_um"]
+    ax2.plot(te, e * e_scale, color="C3", lw=0.6, label="tracking error e")
+    ax2.axhline(0.0, color="0.3", lw=0.5)
+    _shade_settle(ax2, t0, settle, label=False)
+    if settle_s is not None and settle_s > t0 and np.isfinite(e).any():
+        # Zoom on the error after settling; the transient may be far larger.
+        after = e[(te >= settle_s) & np.isfinite(e)] * e_scale
+        if after.size:
+            lo, hi = float(after.min()), float(after.max())
+            pad = 0.1 * (hi - lo) or max(abs(hi), 1e-3)
+            ax2.set_ylim(lo - pad, hi + pad)
+    results = _results(meta)
+    if results:
+        text = ", ".join(f"{label} {_fmt(results[key] * e_scale)} {e_unit}" for key, label in RESULT_KEYS if key in results)
+        ax2.set_title(f"{text}{settle_txt}", fontsize="medium", loc="left")
+    ax2.set_ylabel(f"error ({e_unit})")
+    ax2.set_xlabel("time (s)")
+    for ax in (ax1, ax2):
+        ax.grid(True, alpha=0.4)
+    written.append(_save(fig, out / "tracking.png"))
+
+    # -- control -------------------------------------------------------------------
+    fig = _new_figure()
+    ax = fig.subplots()
+    ax.plot(*lines["u_v"], color="C2", lw=0.8, label="piezo voltage u")
+    _shade_settle(ax, t0, settle, label=True)
+    limits = [x for x in _safety_limits(meta) if x is not None]
+    for i, limit in enumerate(limits):
+        label = f"safety limits ({', '.join(_fmt(x) for x in limits)} V)" if i == 0 else None
+        ax.axhline(limit, color="C3", ls="--", lw=0.8, label=label)
+    fig.suptitle(f"Control: {title}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("piezo voltage u (V)")
+    ax.grid(True, alpha=0.4)
+    _legend_above(ax)
+    written.append(_save(fig, out / "control.png"))
+
+    # -- adaptive estimates ----------------------------------------------------------
+    if hats:
+        fig = _new_figure(max(FIGSIZE_IN[1], 1.4 * len(hats) + 1.0))
+        axes = np.atleast_1d(fig.subplots(len(hats), 1, sharex=True))
+        for i, (ax, name) in enumerate(zip(axes, hats)):
+            ax.plot(*lines[name], color=f"C{i % 10}", lw=0.8)
+            _shade_settle(ax, t0, settle, label=i == 0)
+            ax.set_ylabel(name)
+            ax.grid(True, alpha=0.4)
+        _legend_above(axes[0])
+        fig.suptitle(f"Adaptive estimates: {title}")
+        axes[-1].set_xlabel("time (s)")
+        written.append(_save(fig, out / "estimates.png"))
+
+    # -- hysteresis loop -------------------------------------------------------------
+    lt, lu, ly = loop
+    fig = _new_figure()
+    ax = fig.subplots()
+    early = lt < settle
+    if early.any():
+        # NaN where the other part is drawn keeps each part one unbroken path.
+        ax.plot(np.where(early, lu, np.nan), np.where(early, ly, np.nan), color=SETTLE_COLOR, lw=0.5, label="settle (excluded)")
+        ax.plot(np.where(early, np.nan, lu), np.where(early, np.nan, ly), color="C0", lw=0.5, label="after settle")
+        _legend_above(ax)
+    else:
+        ax.plot(lu, ly, color="C0", lw=0.5)
+    fig.suptitle(f"Hysteresis loop: {title}")
+    ax.set_xlabel("piezo voltage u (V)")
+    ax.set_ylabel("measured position y (um)")
+    ax.grid(True, alpha=0.4)
+    written.append(_save(fig, out / "hysteresis.png"))
+    return written
