@@ -40,8 +40,10 @@ From a memory state :math:`k` the output reachable by raising the input is
 (each kernel rises from its kink :math:`\beta_i + a k_i` to the top of its cell), and by
 lowering it :math:`H(u) = H_{now} - \sum_i \frac{w_i}{a}[(\alpha_i + a k_i) - \max(u, \alpha_i)]^+`.
 Both are piecewise linear with breakpoints at the kinks and cell edges (on the mesh when
-every past reversal was on it). With :math:`w \ge 0` they are monotone, so one sort of the
-breakpoints, a cumulative sum and one ``searchsorted`` solve :math:`H(u) = h` exactly.
+every past reversal was on it). With :math:`w \ge 0` they are monotone. Each kernel ramps
+inside one mesh cell, so a cumulative sum over cells locates the cell of the answer, and
+inside it the kinks of that cell's kernels (at most L + 1) are walked in order: exact, no
+bisection (``_kpjit.inverse``).
 """
 
 from __future__ import annotations
