@@ -20,10 +20,14 @@ from stagehil.simulate import run_simulation
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {
     "tuned defaults": {},
-    "paper's estimator at a 300 Hz surface, no observer": {"surface_hz": 300.0, "bias_gain": 0.0, "decorrelate": False},
-    "no disturbance observer (bias_gain = 0)": {"bias_gain": 0.0},
+    "the paper's law with the exact inverse (300 Hz surface, measured y, no leakage)": {
+        "surface_hz": 300.0, "observer_gain": 1.0, "leakage": 0.0,
+    },
+    "no position observer (observer_gain = 1)": {"observer_gain": 1.0},
     "estimates frozen at nominal (adapt = false)": {"adapt": False},
-    "paper's regressors (decorrelate = false)": {"decorrelate": False},
+    "no leakage": {"leakage": 0.0},
+    "with the disturbance observer (bias_gain = 0.1)": {"bias_gain": 0.1},
+    "decorrelated regressors (decorrelate = true)": {"decorrelate": True},
     "ZOH second tap modelled (zoh_tap = true)": {"zoh_tap": True},
     "surface at 700 Hz": {"surface_hz": 700.0},
     "dead zone 0.05 um": {"dead_zone_um": 0.05},

@@ -60,6 +60,8 @@ TUNING_GRIDS: dict[str, dict[str, list[Any]]] = {
         "zoh_tap": [True, False],
         "decorrelate": [True, False],
         "leakage": [0.0, 1e-4, 1e-3],
+        "observer_gain": [1.0, 0.5, 0.3, 0.15, 0.08, 0.04],
+        "observer_offset_gain": [0.01, 0.05, 0.2],
     },
 }
 

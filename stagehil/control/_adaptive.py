@@ -22,6 +22,8 @@ class SurfaceParams(Params):
     leakage: float = Field(0.0, ge=0.0, lt=1.0, description="per-sample pull of the estimates toward nominal")
     bias_gain: float = Field(0.0, ge=0.0, lt=1.0, description="fast offset estimate (disturbance observer), per sample")
     zoh_tap: bool = Field(False, description="model the hold's second b tap (estimate on H-bar, realise it by a lead)")
+    observer_gain: float = Field(1.0, gt=0.0, le=1.0, description="1: the law uses y as measured; < 1: a position observer")
+    observer_offset_gain: float = Field(0.05, gt=0.0, le=0.1, description="the observer's offset adaptation, per sample (0.2 diverges)")
 
     @model_validator(mode="after")
     def _bounds(self):
@@ -55,6 +57,9 @@ class AdaptiveSurfaceBase(ControllerBase):
             leakage=params.leakage,
             bias_gain=params.bias_gain,
             zoh_beta=ctx.plant.b1 / (ctx.plant.b0 + ctx.plant.b1) if params.zoh_tap else 0.0,
+            observer_gain=params.observer_gain,
+            observer_offset_gain=params.observer_offset_gain,
+            plant=(ctx.plant.a1, ctx.plant.a2, ctx.plant.b0 + ctx.plant.b1),
         )
         super().__init__(params, ctx)
 

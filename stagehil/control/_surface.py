@@ -65,6 +65,18 @@ bounded disturbances). Options beyond the paper, each measured in docs/control.m
   :math:`H(k) = \bar H_d(k) + \beta(\bar H_d(k) - \bar H_d(k-1))`, which realises
   :math:`\bar H_d` exactly along ramps without cancelling the zero at
   :math:`-\beta/(1-\beta) \approx -0.97` (cancelling it rings at the Nyquist frequency).
+- ``observer_gain``: the law needs :math:`y(k), y(k-1)`, and at a fast surface
+  :math:`\psi` contains about :math:`0.73\,y(k) - 0.80\,y(k-1)`, which turns the ADC's
+  24 nm steps and the sensor noise into voltage steps that ring the resonance. So the law
+  may use a model-based estimate :math:`q` of the position instead: the nominal plant in
+  the paper's form with a position offset :math:`o`,
+
+  .. math::  q^-(k) = -a_1 q(k-1) - a_2 q(k-2) + b H(k-2) + (1 + a_1 + a_2)\,o,\quad
+             \nu = y(k) - q^-(k),\quad q(k) = q^- + L\nu,\quad o \mathrel{+}= L_o \nu
+
+  (:math:`L = 1` is the measurement itself, the paper). The estimator still learns from the
+  measurement; the offset state gives the filter no steady-state bias under creep and
+  model error.
 """
 
 from __future__ import annotations
@@ -120,6 +132,9 @@ class SurfaceLaw:
         leakage: float = 0.0,
         bias_gain: float = 0.0,
         zoh_beta: float = 0.0,
+        observer_gain: float = 1.0,
+        observer_offset_gain: float = 0.05,
+        plant: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ):
         self.c1, self.c2 = c1, c2
         self.theta0 = tuple(float(x) for x in theta0)
@@ -132,6 +147,8 @@ class SurfaceLaw:
             )
         self.adapt, self.bias, self.decorrelate, self.leakage = adapt, bias, decorrelate, leakage
         self.bias_gain, self.zoh_beta = bias_gain, zoh_beta
+        self.observer_gain, self.observer_offset_gain = observer_gain, observer_offset_gain
+        self.pa1, self.pa2, self.pb = plant  # nominal a1, a2 and b (paper form) for the observer
         self.reset()
 
     def reset(self) -> None:
@@ -143,6 +160,8 @@ class SurfaceLaw:
         self.sigma = 0.0
         self.error = 0.0
         self.h_raw = 0.0  # last H(k) itself (the histories hold H-bar when zoh_beta > 0)
+        self.q1 = self.q2 = 0.0  # the position the law uses: q(k-1), q(k-2) (y itself without observer)
+        self.off = 0.0  # the observer's position offset
         self.hbar_des = 0.0
         self._primed = 0
 
@@ -150,6 +169,8 @@ class SurfaceLaw:
         """Fill the histories as if the loop had been at rest at (y, h, yd)."""
         self.y1 = self.y2 = self.y3 = y
         self.h1 = self.h2 = self.h3 = h
+        self.q1 = self.q2 = y
+        self.off = y - h
         self.h_raw = self.hbar_des = h
         self.yd1 = self.yd2 = yd
         self._primed = 1
@@ -200,14 +221,23 @@ class SurfaceLaw:
             self.g0 = self.g0_min
         elif self.g0 > self.g0_max:
             self.g0 = self.g0_max
-        self.sigma = (y - yd) + c1 * (self.y1 - self.yd1) + c2 * (self.y2 - self.yd2)
+        if self.observer_gain < 1.0:
+            a1, a2 = self.pa1, self.pa2
+            pred = -a1 * self.q1 - a2 * self.q2 + self.pb * self.h2 + (1.0 + a1 + a2) * self.off
+            inn = y - pred
+            q = pred + self.observer_gain * inn
+            self.off += self.observer_offset_gain * inn
+        else:
+            q = y
+        self.sigma = (q - yd) + c1 * (self.q1 - self.yd1) + c2 * (self.q2 - self.yd2)
         self.y3, self.y2, self.y1 = self.y2, self.y1, y
+        self.q2, self.q1 = self.q1, q
         self.yd2, self.yd1 = self.yd1, yd
 
     def psi(self, yd0: float, yd1: float, yd2: float) -> float:
         """Right-hand side of g0 H(k) = psi(k) (eq 24 with the reaching term's sign derived)."""
         cyd = yd2 + self.c1 * yd1 + self.c2 * yd0
-        return cyd - self.f0 * self.y1 - self.f1 * self.y2 - self.g1 * self.h1 - self.d + self.kappa * self.sigma
+        return cyd - self.f0 * self.q1 - self.f1 * self.q2 - self.g1 * self.h1 - self.d + self.kappa * self.sigma
 
     def realize(self, hbar_des: float) -> float:
         """The H(k) to ask for so that the held input the stage sees is ``hbar_des`` (see ``zoh_beta``)."""

@@ -3,7 +3,9 @@
 Where the paper chases :math:`\\hat g_0 H[u](k) = \\psi(k)` by gradient steps, this law solves
 it: :math:`u(k) = H^{-1}(\\psi(k) / \\hat g_0)` for the current memory, exactly and in one
 vectorised pass (``KPModel.inverse``). The estimator options beyond the paper that the
-measurements asked for (docs/control.md) are on by default here.
+measurements asked for (docs/control.md) are tuned like every other parameter; the
+position observer and leakage came out on, the disturbance observer, decorrelation and
+the ZOH tap off.
 """
 
 from __future__ import annotations
@@ -16,12 +18,11 @@ from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams
 
 
 class AdaptiveKPInverseParams(SurfaceParams):
-    # Defaults: `stagehil tune --controller adaptive-kp-inverse` (docs/tuning.md).
+    # Defaults: `stagehil tune --controller adaptive-kp-inverse` (docs/control.md, docs/tuning/).
     surface_hz: float = Field(1500.0, gt=0.0, le=5000.0, description="bandwidth of c(z^-1) = (1 - p z^-1)^2, Hz")
     dead_zone_um: float = Field(0.01, ge=0.0, description="no estimator update while |estimation error| is below this")
-    decorrelate: bool = Field(True, description="estimate in sum/difference coordinates")
-    bias_gain: float = Field(0.1, ge=0.0, lt=1.0, description="fast offset estimate (disturbance observer), per sample")
-    zoh_tap: bool = Field(False, description="model the hold's second b tap (estimate on H-bar, realise it by a lead)")
+    leakage: float = Field(0.001, ge=0.0, lt=1.0, description="per-sample pull of the estimates toward nominal")
+    observer_gain: float = Field(0.04, gt=0.0, le=1.0, description="1: the law uses y as measured; < 1: a position observer")
 
 
 class AdaptiveKPInverse(AdaptiveSurfaceBase):
