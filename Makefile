@@ -15,11 +15,18 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-# Until the daemon exists, `make run` identifies the simulated stage and prints the result.
-run: $(STAMP)
+MODEL  := models/sim-kp.json
+
+# The KP model the default controller inverts; identified once on the simulated stage.
+$(MODEL): | $(STAMP)
 	$(BIN)/stagehil identify --config $(CONFIG)
 
+# The daemon on the simulated stage, in the foreground (Ctrl-C or SIGTERM ends it).
+run: $(STAMP) $(MODEL)
+	$(BIN)/stagehil run --config $(CONFIG)
+
 test: $(STAMP)
+	@command -v systemd-analyze >/dev/null 2>&1 || { apt-get install -y --no-install-recommends systemd >/dev/null 2>&1 || echo "systemd-analyze not available: unit-file checks will be skipped"; }
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

@@ -93,6 +93,27 @@ def _cmd_reproduce(args) -> dict:
     return {"out": str(args.out), "results": str(args.out / "results.md"), **summary["complex_reduction_vs_smc_pct"]}
 
 
+def _cmd_run(args) -> dict:
+    from stagehil.daemon import run_daemon
+
+    run_daemon(args.config)
+    return {}
+
+
+def _cmd_safe_state(args) -> dict:
+    """Open the configured driver, put its outputs in the safe state, close (systemd's ExecStopPost)."""
+    from stagehil.daq import create_driver
+
+    cfg = load_config(args.config)
+    driver = create_driver(cfg.driver.name, cfg.driver.options)
+    try:
+        driver.open(cfg.period_s, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
+        driver.safe_state()
+    finally:
+        driver.close()
+    return {"ok": True, "driver": cfg.driver.name}
+
+
 def _cmd_config_check(args) -> dict:
     cfg = load_config(args.file)
     from stagehil.daq import create_driver
@@ -140,6 +161,21 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, required=True)
     rp.add_argument("--json", action="store_true")
     rp.set_defaults(func=_cmd_reproduce, show=lambda r: print(f"written {r['results']}"))
+
+    run = sub.add_parser("run", help="the daemon, in the foreground (what systemd runs)")
+    run.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    run.set_defaults(func=_cmd_run, show=lambda r: None)
+
+    from stagehil.benchloop import add_bench_parser
+    from stagehil.client import add_client_parser
+
+    add_bench_parser(sub)
+    add_client_parser(sub)
+
+    safe = sub.add_parser("safe-state", help="put the configured driver's outputs in the safe state and exit")
+    safe.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    safe.add_argument("--json", action="store_true")
+    safe.set_defaults(func=_cmd_safe_state, show=lambda r: print(f"{r['driver']}: outputs in the safe state"))
 
     cfg = sub.add_parser("config", help="configuration files")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True)

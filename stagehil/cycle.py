@@ -62,3 +62,31 @@ class Cycle:
         row[5] = u
         row[6] = ao[0]
         row[self._n_base :] = self.controller.tel
+
+    def hold(self, k: int, u_v: float, row: np.ndarray) -> float:
+        """A cycle without the controller (idle, stopping): hold ``u_v``; returns the position.
+
+        The row has ``yd_um`` = ``y_um`` (no setpoint, so no error) and the controller's
+        values at rest.
+        """
+        ai, ao = self._ai, self._ao
+        self.driver.read(ai)
+        y = ai[0] * self._scale + self._offset
+        if not self.safety.position_ok(y):
+            self.driver.safe_state()
+            raise SafetyFault(
+                f"position {y:.3f} um left the safety range [{self.safety.y_min}, {self.safety.y_max}] um "
+                f"at cycle {k} while holding {u_v:.3f} V; outputs set to the safe state"
+            )
+        u = self.safety.limit(u_v)
+        ao[0] = u * self._inv_gain
+        self.driver.write(ao)
+        row[0] = k * self.dt_s
+        row[1] = k
+        row[2] = y
+        row[3] = y
+        row[4] = 0.0
+        row[5] = u
+        row[6] = ao[0]
+        row[self._n_base :] = self.controller.tel
+        return y

@@ -97,6 +97,7 @@ class ControllerBase:
     name: ClassVar[str] = ""
     Params: ClassVar[type[pydantic.BaseModel]]
     fields: ClassVar[tuple[str, ...]] = ()
+    safe_keys: ClassVar[frozenset[str]] = frozenset()  # parameters `set_params` may change while running
 
     def __init__(self, params: pydantic.BaseModel, ctx: ControllerContext):
         self.params = params

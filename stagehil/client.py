@@ -1,0 +1,191 @@
+"""`stagehil.client.Client`: talk to a running daemon (docs/protocol.md), and `stagehil client`.
+
+    with Client() as c:
+        c.load_builtin("paper-triangle")
+        c.start()
+        header, rows = c.telemetry(seconds=1.0)
+
+A REQ socket with a receive timeout: a daemon that does not answer is an error
+(``DaemonTimeout``), never a hang, and the socket is rebuilt so the next call works.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zmq
+
+from stagehil import protocol
+from stagehil.errors import StagehilError
+
+
+class DaemonError(StagehilError, RuntimeError):
+    """The daemon refused a request; ``code`` is the protocol's error code."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class DaemonTimeout(StagehilError, TimeoutError):
+    """No answer from the daemon in time (is `stagehil run` running, on this address?)."""
+
+
+class Client:
+    def __init__(self, command: str = "tcp://127.0.0.1:5556", telemetry: str = "tcp://127.0.0.1:5555", *, timeout_s: float = 5.0):
+        self.command_addr, self.telemetry_addr, self.timeout_s = command, telemetry, timeout_s
+        self.ctx = zmq.Context()
+        self._req = None
+        self._connect()
+
+    def _connect(self) -> None:
+        if self._req is not None:
+            self._req.close(0)
+        self._req = self.ctx.socket(zmq.REQ)
+        self._req.setsockopt(zmq.LINGER, 0)
+        self._req.setsockopt(zmq.RCVTIMEO, int(self.timeout_s * 1000))
+        self._req.connect(self.command_addr)
+
+    def close(self) -> None:
+        self._req.close(0)
+        self.ctx.term()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def request(self, cmd: str, args: dict | None = None, setpoints=None) -> Any:
+        self._req.send_multipart(protocol.encode_request(cmd, args, setpoints))
+        try:
+            frames = self._req.recv_multipart()
+        except zmq.Again:
+            self._connect()  # a REQ socket that missed its reply cannot send again
+            raise DaemonTimeout(f"no reply from {self.command_addr} within {self.timeout_s} s") from None
+        reply = protocol.decode_reply(frames)
+        if not reply["ok"]:
+            raise DaemonError(reply["error"]["code"], reply["error"]["message"])
+        return reply["result"]
+
+    # the commands
+    def status(self) -> dict:
+        return self.request("status")
+
+    def load_builtin(self, ref: str, *, duration_s: float | None = None) -> dict:
+        args = {"builtin": ref} | ({"duration": duration_s} if duration_s else {})
+        return self.request("load_reference", args)
+
+    def load_setpoints(self, setpoints_um, dt_s: float, *, append: bool = False) -> dict:
+        return self.request("load_reference", {"dt": dt_s, "append": append}, np.asarray(setpoints_um, dtype="<f8"))
+
+    def start(self) -> dict:
+        return self.request("start")
+
+    def stop(self) -> dict:
+        return self.request("stop")
+
+    def estop(self) -> dict:
+        return self.request("estop")
+
+    def reset_fault(self) -> dict:
+        return self.request("reset_fault")
+
+    def set_controller(self, name: str, params: dict | None = None) -> dict:
+        return self.request("set_controller", {"name": name, "params": params or {}})
+
+    def set_params(self, params: dict) -> dict:
+        return self.request("set_params", {"params": params})
+
+    def telemetry(self, *, seconds: float) -> tuple[list[str], np.ndarray, int]:
+        """Subscribe for ``seconds``; returns (fields, rows, rows missed by k0 gaps)."""
+        sub = self.ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.SUBSCRIBE, b"tel")
+        sub.setsockopt(zmq.RCVTIMEO, 1000)
+        sub.connect(self.telemetry_addr)
+        chunks, missed, fields, prev = [], 0, [], None
+        t_end = time.monotonic() + seconds
+        try:
+            while time.monotonic() < t_end:
+                try:
+                    frames = sub.recv_multipart()
+                except zmq.Again:
+                    continue
+                if frames[0] != b"tel":
+                    continue
+                header, rows = protocol.decode_telemetry(frames)
+                if prev is not None:
+                    missed += protocol.gap_between(prev, header)
+                prev, fields = header, header["fields"]
+                chunks.append(rows)
+        finally:
+            sub.close(0)
+        rows = np.vstack(chunks) if chunks else np.empty((0, len(fields)))
+        return fields, rows, missed
+
+
+# -- `stagehil client` --------------------------------------------------------------------
+
+
+def add_client_parser(sub) -> None:
+    p = sub.add_parser("client", help="talk to a running daemon")
+    p.add_argument("--command", default="tcp://127.0.0.1:5556")
+    p.add_argument("--telemetry", default="tcp://127.0.0.1:5555")
+    p.add_argument("--timeout", type=float, default=5.0)
+    p.add_argument("--json", action="store_true")
+    verbs = p.add_subparsers(dest="verb", required=True)
+    verbs.add_parser("status")
+    load = verbs.add_parser("load", help="load a built-in REF or a CSV file (t, yd)")
+    load.add_argument("ref", help="built-in name[:key=value,...] or a .csv file")
+    load.add_argument("--duration", type=float, help="length of a built-in, s")
+    load.add_argument("--dt", type=float, default=1e-4, help="loop period the CSV is resampled to, s")
+    for verb in ("start", "stop", "estop", "reset-fault"):
+        verbs.add_parser(verb)
+    stream = verbs.add_parser("stream", help="print telemetry to the terminal")
+    stream.add_argument("--seconds", type=float, default=5.0)
+    rec = verbs.add_parser("record", help="record telemetry to an HDF5 file (the recording format)")
+    rec.add_argument("file", type=Path)
+    rec.add_argument("--seconds", type=float, default=5.0)
+    p.set_defaults(func=_cmd_client, show=_show_client)
+
+
+def _cmd_client(args) -> dict:
+    with Client(args.command, args.telemetry, timeout_s=args.timeout) as c:
+        verb = args.verb
+        if verb == "status":
+            return c.status()
+        if verb == "load":
+            if args.ref.endswith(".csv"):
+                from stagehil.reference import parse_reference
+
+                ref = parse_reference(args.ref, dt_s=args.dt, duration_s=1.0, base_dir=Path.cwd())
+                return c.load_setpoints(ref.yd_um, args.dt)
+            return c.load_builtin(args.ref, duration_s=args.duration)
+        if verb in ("start", "stop", "estop"):
+            return getattr(c, verb)()
+        if verb == "reset-fault":
+            return c.reset_fault()
+        fields, rows, missed = c.telemetry(seconds=args.seconds)
+        if verb == "record":
+            from stagehil.record import Recorder
+
+            with Recorder(args.file, fields, meta={"kind": "daemon", "command": args.command}) as r:
+                if rows.size:
+                    r.append(rows)
+            return {"file": str(args.file), "rows": int(rows.shape[0]), "missed_rows": missed}
+        summary = {"rows": int(rows.shape[0]), "missed_rows": missed, "fields": fields}
+        if rows.size and "e_um" in fields:
+            e = rows[:, fields.index("e_um")]
+            summary |= {"rms_error_um": float(np.sqrt(np.mean(e * e))), "max_abs_error_um": float(np.max(np.abs(e)))}
+        return summary
+
+
+def _show_client(r: dict) -> None:
+    import json
+
+    print(json.dumps(r, indent=1, default=str))
