@@ -297,8 +297,10 @@ def run_bench_loop(
     controller : str, optional
         Controller name (default ``[controller] name``, with its ``params``).
     overrun_fault_after : int or None
-        Consecutive overruns the real loop tolerates; one more ends it with a fault, reported
-        under ``fault`` (outputs to the safe state) rather than raised.
+        Consecutive overruns the real loop tolerates, as the daemon would; one more is a
+        :class:`~stagehil.loop.LoopOverrunFault`. The benchmark records it (``overrun_faults``,
+        the first one's message under ``fault``) and carries on with the next cycle on a new
+        deadline grid, so that the figures cover the whole duration; the daemon would stop.
 
     Returns
     -------
@@ -308,7 +310,11 @@ def run_bench_loop(
         ``max``; jitter is ``|start - deadline|``, compute the cycle's own time),
         ``telemetry_dropped``, ``realtime`` (what the process actually got), ``baseline`` (the
         same timing figures of the bare spin loop), plus ``max_consecutive_overruns``,
-        ``missed_deadlines``, ``telemetry`` (the breakdown) and ``fault``.
+        ``missed_deadlines``, ``telemetry`` (the breakdown), ``overrun_fault_after``,
+        ``overrun_faults`` and ``fault``.
+
+    Spawns helper processes (multiprocessing, spawn): a script that calls this must guard its
+    top level with ``if __name__ == "__main__":`` (``python -c`` and the CLI need nothing).
     """
     from stagehil.control import create_controller
     from stagehil.cycle import BASE_FIELDS, Cycle
@@ -349,6 +355,7 @@ def run_bench_loop(
     helpers = None
     rt_on = False
     fault = None
+    faults = 0
     try:
         driver.open(dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
         cycle = Cycle(driver=driver, controller=ctl, io=cfg.io, safety=SafetyLimits(cfg.safety, dt), dt_s=dt)
@@ -391,11 +398,15 @@ def run_bench_loop(
 
         engine = LoopEngine(real_cycle, period_s=dt, clock=clock, stats=TimingStats(dt),
                             overrun_fault_after=overrun_fault_after)
-        try:
-            engine.run(n)
-        except LoopOverrunFault as exc:
-            driver.safe_state()
-            fault = str(exc)
+        done = missed = 0
+        while done < n:  # a fault is recorded and the run carries on, so the figures cover it all
+            try:
+                engine.run(n - done, first_k=done)
+            except LoopOverrunFault as exc:
+                faults += 1
+                fault = fault or str(exc)
+            done += engine.cycles
+            missed += engine.missed_deadlines
         ring.finish()
         driver.safe_state()
         realtime_restore()
@@ -414,7 +425,7 @@ def run_bench_loop(
             ring.unlink()
 
     real = engine.stats.report()
-    written = engine.cycles
+    written = done
     if tel is not None:
         pub = tel["publisher"]
         per_sub = []
@@ -436,13 +447,15 @@ def run_bench_loop(
         "cycles": real["cycles"],
         "overruns": real["overruns"],
         "max_consecutive_overruns": real["max_consecutive_overruns"],
-        "missed_deadlines": engine.missed_deadlines,
+        "missed_deadlines": missed,
         "jitter_us": real["jitter_us"],
         "compute_us": real["compute_us"],
         "telemetry_dropped": int(dropped),
         "telemetry": telemetry,
         "realtime": rt,
         "baseline": baseline,
+        "overrun_fault_after": overrun_fault_after,
+        "overrun_faults": faults,
         "fault": fault,
     }
 
@@ -481,7 +494,8 @@ def _print_bench_loop(r: dict) -> None:
     print(f"  telemetry: {r['telemetry_dropped']} rows dropped, {t['subscribers']} subscriber(s)"
           + (f", {t['batches']} batches on {t['endpoint']}" if t.get("batches") is not None else ""))
     if r["fault"]:
-        print(f"  FAULT: {r['fault']}")
+        print(f"  {r['overrun_faults']} overrun fault(s) (more than {r['overrun_fault_after']} consecutive overruns; "
+              f"the daemon would have stopped), the first: {r['fault']}")
 
 
 def add_bench_parser(sub):

@@ -33,9 +33,11 @@ from stagehil.safety import SafetyFault
 
 STOP_RAMP_S = 0.2  # ramp from the last setpoint's voltage to the hold voltage
 COMMAND_POLL_HZ = 1000.0
-RING_SECONDS = 2.0  # telemetry the ring holds: the publisher must drain it within this
+RING_SECONDS = 5.0  # telemetry the ring holds: the publisher must drain it within this
 MAX_FIELDS = 24  # ring width: the base fields plus any controller's own
 SHUTDOWN = "__shutdown__"
+RELOAD_MODEL = "__reload_model__"  # internal: after an identify job, use the new model
+JOB_BUSY_OK = frozenset({"status", "estop", SHUTDOWN})
 
 
 # -- the loop process ---------------------------------------------------------------------
@@ -73,6 +75,8 @@ class LoopState:
         self.y_last = self.cycle.read_position()
         self.ramp = None  # (k_start, n, u_from) while stopping
         self.engine = None
+        self.k_now = -1  # the cycle index, continuous over the daemon's life
+        self.job = None  # an identification job: plays buf[0] open loop, records buf[1]
 
     def _build_controller(self) -> None:
         from stagehil.control import create_controller
@@ -89,12 +93,12 @@ class LoopState:
 
     # The cycle: called by the engine once per period. Allocation-light, no logging.
     def cycle_fn(self, k: int) -> None:
+        self.k_now = k
         row = self.ring.row(k)[: self.n_fields]
         try:
             self._cycle(k, row)
         except SafetyFault as exc:  # outputs are already in the safe state (Cycle did it)
-            self.state, self.fault = "fault", str(exc)
-            self.hold_u = self.cfg.safety.u_min_v
+            self.enter_fault(str(exc))
             row[:] = np.nan
             row[0], row[1] = k * self.dt, k
         self.ring.commit(k)
@@ -107,6 +111,15 @@ class LoopState:
                 self.k_ref = j + 1
             self.hold_u = row[5]
             self.y_last = row[3]
+        elif self.job is not None and not self.job["done"]:
+            job = self.job
+            i = job["i"]
+            buf = job["buf"]
+            buf[1, i] = self.cycle.hold(k, buf[0, i], row)  # y read before u[i] is written
+            job["i"] = i + 1
+            if i + 1 == job["n"]:
+                job["done"] = True
+                self.hold_u = buf[0, i]
         else:
             u = self.hold_u
             if self.state == "stopping":
@@ -125,6 +138,21 @@ class LoopState:
             return self.status()
         if cmd == SHUTDOWN:
             return None
+        if self.job is not None and not self.job["done"] and cmd not in JOB_BUSY_OK and not cmd.startswith("__"):
+            raise protocol.ProtocolError(
+                "bad_state", f"identification in progress ({100 * self.job['i'] / self.job['n']:.0f} %): "
+                f"command {cmd} must wait until status.job.done"
+            )
+        if cmd == "__job_clear__":
+            self._close_job()
+            return self.status()
+        if cmd == RELOAD_MODEL:
+            from stagehil.hysteresis import KPModel
+
+            self._close_job()
+            self.model = KPModel.load(args["path"])
+            self._build_controller()
+            return self.status()
         after = protocol.next_state(self.state, cmd, append=args.get("append"), keys=list(args.get("params", {})),
                                     safe_keys=frozenset(self.controller.safe_keys))
         extra: dict[str, Any] = {}
@@ -134,15 +162,26 @@ class LoopState:
             if self.traj is None:
                 raise protocol.ProtocolError("bad_state", "no reference loaded: send load_reference first")
             self._start()
-            extra["k_start"] = self.engine.cycles if self.engine else 0
+            extra["k_start"] = self.k_now + 1
         elif cmd == "stop":
-            self.ramp = (self.engine.cycles if self.engine else 0, max(1, int(STOP_RAMP_S / self.dt)), self.hold_u)
+            self.ramp = (self.k_now + 1, max(1, int(STOP_RAMP_S / self.dt)), self.hold_u)
         elif cmd == "estop":
+            if self.job is not None:
+                self.job["done"], self.job["aborted"] = True, True
             self.driver.safe_state()
             self.hold_u = self.cfg.safety.u_min_v
             self.fault = "estop: outputs in the safe state; send reset_fault to clear"
         elif cmd == "reset_fault":
             self.fault = None
+        elif cmd == "set_params" and self.state == "running":  # next_state allowed only safe keys
+            from stagehil.control import validate_params
+
+            params = {**self.controller_params, **args["params"]}
+            try:
+                self.controller.apply_live(validate_params(self.controller_name, params, where="args.params"))
+            except StagehilError as exc:
+                raise protocol.ProtocolError("bad_value", str(exc)) from None
+            self.controller_params = params
         elif cmd in ("set_controller", "set_params"):
             name = args.get("name", self.controller_name)
             params = args.get("params", {}) if cmd == "set_controller" else {**self.controller_params, **args["params"]}
@@ -154,7 +193,7 @@ class LoopState:
                 self.controller_name, self.controller_params = old
                 raise protocol.ProtocolError("bad_value", str(exc)) from None
         elif cmd == "identify":
-            raise protocol.ProtocolError("bad_state", "identify runs with `stagehil identify` while the daemon is stopped (not yet as a daemon job)")
+            self._start_job(args)
         self.state = after
         return self.status() | extra
 
@@ -195,6 +234,24 @@ class LoopState:
         self.controller.reset()
         self.cycle.safety.reset(self.hold_u)
 
+    def _start_job(self, args: dict) -> None:
+        from multiprocessing import shared_memory
+
+        shm = shared_memory.SharedMemory(name=args["_shm"])
+        buf = np.ndarray((2, args["_n"]), dtype=np.float64, buffer=shm.buf)
+        self.job = {"name": "identify", "shm": shm, "buf": buf, "i": 0, "n": int(args["_n"]), "done": False, "aborted": False}
+
+    def _close_job(self) -> None:
+        if self.job is not None:
+            self.job["buf"] = None
+            self.job["shm"].close()
+            self.job = None
+
+    def enter_fault(self, why: str) -> None:
+        self.driver.safe_state()
+        self.state, self.fault = "fault", why
+        self.hold_u = self.cfg.safety.u_min_v
+
     def status(self) -> dict:
         """The `status` result of docs/protocol.md (the service adds `telemetry` and `limits`)."""
         engine = self.engine
@@ -212,6 +269,10 @@ class LoopState:
                            "values": self.controller.telemetry()},
             "reference": reference,
             "fault": self.fault,
+            "job": None if self.job is None else {
+                "name": self.job["name"], "progress": self.job["i"] / self.job["n"],
+                "done": self.job["done"], "aborted": self.job["aborted"],
+            },
             "loop": {"rate_hz": self.cfg.loop.rate_hz, "dt": self.dt,
                      "cycles": engine.cycles if engine else 0,
                      "overruns": stats.overruns if stats else 0,
@@ -223,7 +284,9 @@ class LoopState:
 
 def loop_main(config_path: str, conn, ring_name: str, capacity: int) -> None:
     """Entry point of the loop process (spawned)."""
-    from stagehil.loop import LoopEngine, MonotonicClock, TelemetryRing, TimingStats, realtime_restore, realtime_setup
+    from stagehil.loop import (
+        LoopEngine, LoopOverrunFault, MonotonicClock, TelemetryRing, TimingStats, realtime_restore, realtime_setup,
+    )
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service process decides when to stop
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -241,8 +304,10 @@ def loop_main(config_path: str, conn, ring_name: str, capacity: int) -> None:
     stopping = [False]
     cycle = st.cycle_fn
     poll, recv, send = conn.poll, conn.recv, conn.send
+    base = [0]  # cycles run before the last restart of the engine (after an overrun fault)
 
-    def cycle_fn(k: int) -> None:
+    def cycle_fn(j: int) -> None:
+        k = j + base[0]
         if k % every == 0 and poll():
             msg = recv()
             try:
@@ -256,10 +321,16 @@ def loop_main(config_path: str, conn, ring_name: str, capacity: int) -> None:
                 stopping[0] = True
         cycle(k)
 
-    engine = LoopEngine(cycle_fn, period_s=st.dt, clock=MonotonicClock(), stats=TimingStats(st.dt), overrun_fault_after=None)
+    engine = LoopEngine(cycle_fn, period_s=st.dt, clock=MonotonicClock(), stats=TimingStats(st.dt),
+                        overrun_fault_after=cfg.loop.max_consecutive_overruns)
     st.engine = engine
     try:
-        engine.run(until=lambda: stopping[0])
+        while not stopping[0]:
+            try:
+                engine.run(until=lambda: stopping[0])
+            except LoopOverrunFault as exc:  # latch the fault, keep cycling with the outputs safe
+                base[0] += engine.cycles
+                st.enter_fault(f"overrun: {exc}")
     finally:
         realtime_restore()
         try:
@@ -315,6 +386,9 @@ class Service:
         self.seq = 0
         self.dropped = 0
         self.fields: list[str] = []
+        self.last_state = "idle"
+        self.job = None  # (signal, shared memory, method, out path, fitting thread, result holder)
+        self.job_result = None
 
     def start(self) -> dict:
         self.proc.start()
@@ -341,11 +415,19 @@ class Service:
         except protocol.ProtocolError as exc:
             return protocol.encode_reply_error(exc.code, exc.message)
         args = req.args.model_dump(exclude_none=True)
+        if req.cmd == "identify":
+            if self.job is not None:
+                return protocol.encode_reply_error("bad_state", "an identification job is already running")
+            args = self._prepare_job(args)
         reply = self._forward(req.cmd, args, None if req.setpoints is None else np.array(req.setpoints))
         if not reply["ok"]:
             return protocol.encode_reply_error(reply["code"], reply["message"])
         result = reply["result"]
+        if isinstance(result, dict) and result.get("state") != self.last_state:
+            self.last_state = result.get("state")
+            systemd.status(f"{self.last_state}: controller {result['controller']['name']}, reference {(result.get('reference') or {}).get('name')}")
         if isinstance(result, dict) and "fields" in result:
+            result["job_result"] = self.job_result
             self.fields = result.pop("fields")
             t, s = self.cfg.telemetry, self.cfg.safety
             result["telemetry"] = {"pub": t.pub, "fields": self.fields, "seq": self.seq, "batch_hz": t.batch_hz,
@@ -353,6 +435,70 @@ class Service:
             result["limits"] = {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "u_min_v": s.u_min_v, "u_max_v": s.u_max_v,
                                 "max_bytes": protocol.DEFAULT_MAX_BYTES, "max_samples": protocol.DEFAULT_MAX_SAMPLES}
         return protocol.encode_reply_ok(result)
+
+    def _prepare_job(self, args: dict) -> dict:
+        """The excitation goes to the loop through shared memory; the fit happens here, later."""
+        from multiprocessing import shared_memory
+
+        from stagehil.identify import identification_signal
+
+        signal_ = identification_signal(self.cfg)
+        n = signal_.u_v.size
+        shm = shared_memory.SharedMemory(create=True, size=16 * n)
+        buf = np.ndarray((2, n), dtype=np.float64, buffer=shm.buf)
+        buf[0] = signal_.u_v
+        buf[1] = np.nan
+        out = args.get("out")
+        path = Path(out) if out and Path(out).is_absolute() else (self.cfg._resolve(Path(out)) if out else self.cfg.model_path)
+        self.job = {"signal": signal_, "shm": shm, "buf": buf, "method": args.get("method"), "path": path, "thread": None, "holder": {}}
+        self.job_result = {"state": "collecting", "samples": n, "duration_s": n * self.cfg.period_s, "model_path": str(path)}
+        return {"_shm": shm.name, "_n": n}
+
+    def poll_job(self) -> None:
+        """Advance the identification job: collecting (loop) -> fitting (thread here) -> reload."""
+        import threading
+
+        from stagehil.identify import fit_identification
+
+        job = self.job
+        if job["thread"] is None:
+            reply = self._forward("status", {})
+            info = reply["result"]["job"] if reply["ok"] else None
+            if info is None or not info["done"]:
+                if info is not None:
+                    self.job_result["progress"] = info["progress"]
+                return
+            if info["aborted"]:
+                self.job_result = {"state": "aborted", "model_path": str(job["path"])}
+                self._end_job(reload=False)
+                return
+            y = job["buf"][1].copy()
+
+            def fit():
+                try:
+                    job["holder"]["result"] = fit_identification(self.cfg, job["signal"], y, method=job["method"], out_path=job["path"])
+                except Exception as exc:  # reported in status.job_result, never kills the service
+                    job["holder"]["error"] = f"{type(exc).__name__}: {exc}"
+
+            job["thread"] = threading.Thread(target=fit, name="identify-fit", daemon=True)
+            job["thread"].start()
+            self.job_result["state"] = "fitting"
+        elif not job["thread"].is_alive():
+            holder = job["holder"]
+            if "error" in holder:
+                self.job_result = {"state": "failed", "error": holder["error"]}
+                self._end_job(reload=False)
+            else:
+                self.job_result = {"state": "done", **holder["result"]}
+                self.log.info("identify.done", model=holder["result"]["model_path"],
+                              validation_max_error_pct=holder["result"]["validation"]["max_error_pct"])
+                self._end_job(reload=True)
+
+    def _end_job(self, *, reload: bool) -> None:
+        job, self.job = self.job, None
+        self._forward(RELOAD_MODEL, {"path": str(job["path"])}) if reload else self._forward("__job_clear__", {})
+        job["shm"].close()
+        job["shm"].unlink()
 
     def publish(self, json_every: int) -> None:
         got = self.ring.read_since(self.read_count)
@@ -376,7 +522,7 @@ class Service:
         batch_s = 1.0 / self.cfg.telemetry.batch_hz
         json_every = max(1, int(round(self.cfg.loop.rate_hz / self.cfg.telemetry.json_hz)))
         wd = systemd.watchdog_interval_s()
-        next_batch = next_wd = time.monotonic()
+        next_batch = next_wd = next_job = time.monotonic()
         last_rows = self.ring.rows_written
         while not self.stop_requested:
             if poller.poll(timeout=max(0.0, (next_batch - time.monotonic()) * 1000.0)):
@@ -390,6 +536,9 @@ class Service:
                 if rows > last_rows and self.proc.is_alive():  # pet only while the loop advances
                     systemd.watchdog()
                 last_rows, next_wd = rows, now + wd / 2
+            if self.job is not None and now >= next_job:
+                self.poll_job()
+                next_job = now + 0.25
             if not self.proc.is_alive():
                 raise StagehilError("the loop process died")
 

@@ -13,6 +13,7 @@ The fit does not assume ``d``: it estimates the lag that fits best.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -62,30 +63,54 @@ def best_lag(u: np.ndarray, y: np.ndarray, *, make_operator, fit_from: int, dt_s
     return int(np.argmin(residuals))
 
 
-def run_identification(cfg: Config, *, method: str | None = None, out_path=None) -> dict[str, Any]:
-    """Identify the configured stage; returns the `identify --json` result (design page)."""
+@dataclass(frozen=True)
+class IdentificationSignal:
+    """The piezo voltages to play: the excitation (training) then the held-out complex wave."""
+
+    u_v: np.ndarray
+    n_train: int
+    precondition: int
+
+
+def identification_signal(cfg: Config) -> IdentificationSignal:
     idc = cfg.identify
-    method = method or idc.method
-    rate, dt = cfg.loop.rate_hz, cfg.period_s
+    rate = cfg.loop.rate_hz
     exc = excitation.identification_excitation(
         idc.u_min_v, idc.u_max_v, rate_hz=rate, slew_per_s=idc.slew_v_per_s, reversals=idc.reversals, seed=idc.seed
     )
     t_val = np.arange(int(round(idc.validation_s * rate))) / rate
     u_val = np.clip(excitation.paper_complex_voltage(t_val), idc.u_min_v, idc.u_max_v)
-    u = np.concatenate((exc.u, u_val))
+    return IdentificationSignal(np.concatenate((exc.u, u_val)), exc.u.size, exc.precondition_samples)
 
+
+def run_identification(cfg: Config, *, method: str | None = None, out_path=None) -> dict[str, Any]:
+    """Identify the configured stage; returns the `identify --json` result (design page)."""
+    signal = identification_signal(cfg)
     driver = create_driver(cfg.driver.name, cfg.driver.options)
     try:
-        driver.open(dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        y = drive_open_loop(driver, cfg.io, u)
+        driver.open(cfg.period_s, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
+        y = drive_open_loop(driver, cfg.io, signal.u_v)
         driver.safe_state()
     finally:
         driver.close()
+    return fit_identification(cfg, signal, y, method=method, out_path=out_path)
+
+
+def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray, *, method: str | None = None, out_path=None) -> dict[str, Any]:
+    """Fit, validate and save the model from the measured response ``y`` to ``signal``.
+
+    ``y[k]`` is the position read at the start of cycle k, before ``u_v[k]`` was written (the
+    daemon's job and `drive_open_loop` both measure it so).
+    """
+    idc = cfg.identify
+    method = method or idc.method
+    rate, dt = cfg.loop.rate_hz, cfg.period_s
+    u = signal.u_v
 
     def make_operator():
         return KPOperator(idc.u_min_v, idc.u_max_v, idc.levels)
 
-    n_train, pre = exc.u.size, exc.precondition_samples
+    n_train, pre = signal.n_train, signal.precondition
     lag = best_lag(u[:n_train], y[:n_train], make_operator=make_operator, fit_from=pre, dt_s=dt)
     u_fit, y_fit = u[: u.size - lag], y[lag:]  # u_fit[k] produced y_fit[k]
     stride = max(1, (n_train - lag - pre) // FIT_ROWS)

@@ -571,16 +571,21 @@ class LoopEngine:
         """
         self._stop = True
 
-    def run(self, n_cycles: int | None = None, until: Callable[[], bool] | None = None) -> int:
+    def run(self, n_cycles: int | None = None, until: Callable[[], bool] | None = None, *, first_k: int = 0) -> int:
         """Run cycles until ``n_cycles`` are done, ``until()`` is true, or :meth:`stop`.
 
-        ``until`` is called before every cycle. Returns the number of cycles run by this call
-        (also ``self.cycles``). Raises :class:`LoopOverrunFault` on a run of more than
-        ``overrun_fault_after`` consecutive overruns, right after that cycle.
+        ``until`` is called before every cycle. Cycle indices passed to ``cycle_fn`` start at
+        ``first_k`` (to carry on numbering after an earlier run); each run starts a new
+        deadline grid, ``t0`` one ``start_delay_s`` after the call, and a new run of
+        consecutive overruns (the statistics otherwise accumulate). Returns the number of
+        cycles run by this call (also ``self.cycles``). Raises :class:`LoopOverrunFault` on a
+        run of more than ``overrun_fault_after`` consecutive overruns, right after that cycle.
         """
         if n_cycles is not None and (isinstance(n_cycles, bool) or not isinstance(n_cycles, int) or n_cycles < 0):
             raise ParameterError(f"n_cycles must be an integer >= 0 or None, got {n_cycles!r}")
-        limit = n_cycles if n_cycles is not None else sys.maxsize
+        if isinstance(first_k, bool) or not isinstance(first_k, int) or first_k < 0:
+            raise ParameterError(f"first_k must be an integer >= 0, got {first_k!r}")
+        limit = first_k + n_cycles if n_cycles is not None else sys.maxsize
         cycle_fn = self.cycle_fn
         clock = self.clock
         now = clock.now_ns
@@ -591,11 +596,12 @@ class LoopEngine:
         fault_after = self.overrun_fault_after
         self.cycles = 0
         self.missed_deadlines = 0
+        stats.consecutive_overruns = 0
         t0 = now() + self.start_delay_ns
         self.t0_ns = t0
         deadline = t0
-        j = 0  # deadline slot of cycle k
-        k = 0
+        j = 0  # deadline slot of the next cycle on this run's grid
+        k = first_k
         try:
             while k < limit and not self._stop and (until is None or not until()):
                 sleep_until(deadline)
@@ -605,7 +611,7 @@ class LoopEngine:
                 j += 1
                 nxt = t0 + (j * num) // den
                 k += 1
-                self.cycles = k
+                self.cycles = k - first_k
                 if end > nxt:  # overrun: skip the slots whose deadlines this cycle already ran past
                     jj = ((end - t0) * den) // num + 1
                     self.missed_deadlines += jj - j
@@ -624,7 +630,7 @@ class LoopEngine:
                     deadline = nxt
         finally:
             self._stop = False
-        return k
+        return k - first_k
 
 
 # ---------------------------------------------------------------------------------------------

@@ -38,6 +38,9 @@ def daemon(kp_config, tmp_path_factory):
     text = text.replace('pub = "tcp://127.0.0.1:5555"', f'pub = "tcp://127.0.0.1:{pub_port}"')
     # No SCHED_FIFO in the suite: a spinning real-time loop on a 2-core CI machine would starve it.
     text = text.replace('realtime = "auto"', 'realtime = "off"')
+    # A shorter identification excitation, for the daemon-job test.
+    assert text.count("seed = 1\n") == 1
+    text = text.replace("seed = 1\n", "seed = 1\nreversals = 10\nvalidation_s = 1.0\n")
     config = tmp_path_factory.mktemp("daemon") / "daemon.toml"
     config.write_text(text)
     proc = subprocess.Popen(
@@ -190,6 +193,26 @@ def test_the_cli_client_loads_starts_streams_and_records(daemon, tmp_path):
     assert "e_um" in meta["fields"] and rows.size == result["rows"]
     assert run_cli(*common, "stop").returncode == 0
     wait_state(daemon["client"], "idle")
+
+
+def test_identify_runs_as_a_daemon_job_and_the_loop_uses_the_new_model(daemon, tmp_path):
+    c = daemon["client"]
+    out = tmp_path / "job-kp.json"
+    reply = c.request("identify", {"out": str(out)})
+    assert reply["job"]["name"] == "identify" and reply["job_result"]["state"] == "collecting"
+    with pytest.raises(DaemonError, match="identification in progress"):
+        c.start()  # the stage is busy: the loop refuses, the service stays responsive
+    deadline = time.monotonic() + 300.0
+    while True:
+        result = c.status()["job_result"]
+        if result["state"] in ("done", "failed", "aborted") or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    assert result["state"] == "done", result
+    assert out.exists() and result["model_path"] == str(out)
+    assert result["validation"]["max_error_pct"] < 2.0
+    status = c.status()
+    assert status["state"] == "idle" and status["job"] is None
 
 
 def test_sigterm_ends_the_daemon_cleanly(daemon):

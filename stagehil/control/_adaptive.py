@@ -36,6 +36,15 @@ class AdaptiveSurfaceBase(ControllerBase):
     """Estimator, surface and histories; subclasses decide how u is found from psi."""
 
     fields = ("f0_hat", "f1_hat", "g0_hat", "g1_hat", "d_hat", "sigma_um", "eps_um", "h_um")
+    # Gains of the estimator and the reaching term: changing them between two samples is
+    # harmless (no state to re-initialise), so `set_params` may change them while running.
+    safe_keys = frozenset({"gamma", "dead_zone_um", "leakage", "kappa"})
+
+    def apply_live(self, params: SurfaceParams) -> None:
+        """Take new values of the ``safe_keys`` without resetting anything."""
+        self.params = params
+        law = self.law
+        law.gamma, law.dead_zone, law.leakage, law.kappa = params.gamma, params.dead_zone_um, params.leakage, params.kappa
 
     def __init__(self, params: SurfaceParams, ctx: ControllerContext):
         self.model = ctx.require_model(self.name)
