@@ -64,6 +64,20 @@ def _parent_gone(parent_pid: int) -> bool:
 
 
 def _publisher_main(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: float, parent_pid: int) -> None:
+    try:
+        _publish(conn, ring_name, fields, dt_s, batch_hz, parent_pid)
+    except (EOFError, BrokenPipeError, ConnectionResetError):  # the parent went away: just end
+        pass
+
+
+def _subscriber_main(conn, endpoint: str, parent_pid: int) -> None:
+    try:
+        _subscribe(conn, endpoint, parent_pid)
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        pass
+
+
+def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: float, parent_pid: int) -> None:
     """Drain the ring at ``batch_hz`` and publish each batch on a PUB socket (a helper process).
 
     Protocol with the parent over ``conn``: sends ``{"endpoint": ...}`` once bound; publishes
@@ -125,7 +139,7 @@ def _publisher_main(conn, ring_name: str, fields: list[str], dt_s: float, batch_
         ring.close()
 
 
-def _subscriber_main(conn, endpoint: str, parent_pid: int) -> None:
+def _subscribe(conn, endpoint: str, parent_pid: int) -> None:
     """A SUB client (a helper process): count rows and gaps by ``seq`` and ``k0``.
 
     Tells the parent ``"ready"`` on its first ``tel.hello`` (its subscription is live), and
@@ -247,16 +261,17 @@ class _Helpers:
         return {"publisher": pub, "subscribers": subs}
 
     def close(self) -> None:
+        """Close the pipes (a helper still waiting on one ends), join, terminate stragglers."""
+        for conn in [self.pub_conn, *self.sub_conns]:
+            if conn is not None:
+                conn.close()
+        self.pub_conn, self.sub_conns = None, []
         for p in self.procs:
             p.join(timeout=5.0)
         for p in self.procs:
             if p.is_alive():
                 p.terminate()
                 p.join(timeout=2.0)
-        for conn in [self.pub_conn, *self.sub_conns]:
-            if conn is not None:
-                conn.close()
-        self.pub_conn, self.sub_conns = None, []
 
 
 # ---------------------------------------------------------------------------------------------
@@ -279,7 +294,7 @@ def run_bench_loop(
     duration_s: float = 10.0,
     subscribers: int = 1,
     controller: str | None = None,
-    overrun_fault_after: int | None = DEFAULT_OVERRUN_FAULT_AFTER,
+    overrun_fault_after: int | None | str = "config",
 ) -> dict[str, Any]:
     """Time the bare spin loop, then the real loop with telemetry streaming; return the figures.
 
@@ -296,8 +311,10 @@ def run_bench_loop(
         SUB clients (0: no publisher at all, and nothing can be dropped).
     controller : str, optional
         Controller name (default ``[controller] name``, with its ``params``).
-    overrun_fault_after : int or None
-        Consecutive overruns the real loop tolerates, as the daemon would; one more is a
+    overrun_fault_after : int, None or "config"
+        Consecutive overruns the real loop tolerates, as the daemon would (default: the
+        config's ``[loop] max_consecutive_overruns``, else
+        :data:`~stagehil.loop.DEFAULT_OVERRUN_FAULT_AFTER`); one more is a
         :class:`~stagehil.loop.LoopOverrunFault`. The benchmark records it (``overrun_faults``,
         the first one's message under ``fault``) and carries on with the next cycle on a new
         deadline grid, so that the figures cover the whole duration; the daemon would stop.
@@ -331,6 +348,8 @@ def run_bench_loop(
         raise ParameterError(f"duration must be > 0 and <= 3600 s, got {duration_s!r}")
     if isinstance(subscribers, bool) or not isinstance(subscribers, int) or not 0 <= subscribers <= 64:
         raise ParameterError(f"subscribers must be an integer 0..64, got {subscribers!r}")
+    if overrun_fault_after == "config":
+        overrun_fault_after = getattr(cfg.loop, "max_consecutive_overruns", DEFAULT_OVERRUN_FAULT_AFTER)
     n = int(round(duration_s * rate))
     if n < 2:
         raise ParameterError(f"duration {duration_s} s at {rate:g} Hz is fewer than 2 cycles")

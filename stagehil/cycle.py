@@ -39,17 +39,22 @@ class Cycle:
         self.driver.read(self._ai)
         return self._ai[0] * self._scale + self._offset
 
-    def step(self, k: int, window: np.ndarray, row: np.ndarray) -> None:
-        """Cycle k with setpoints ``window = (yd(k), yd(k+1), yd(k+2))``; fills ``row``."""
-        ai, ao = self._ai, self._ao
-        self.driver.read(ai)
-        y = ai[0] * self._scale + self._offset
+    def _read_checked(self, k: int) -> float:
+        """Read the position (um); outside the safety range: outputs safe, SafetyFault."""
+        self.driver.read(self._ai)
+        y = self._ai[0] * self._scale + self._offset
         if not self.safety.position_ok(y):
             self.driver.safe_state()
             raise SafetyFault(
                 f"position {y:.3f} um left the safety range [{self.safety.y_min}, {self.safety.y_max}] um "
                 f"at cycle {k}; outputs set to the safe state"
             )
+        return y
+
+    def step(self, k: int, window: np.ndarray, row: np.ndarray) -> None:
+        """Cycle k with setpoints ``window = (yd(k), yd(k+1), yd(k+2))``; fills ``row``."""
+        ao = self._ao
+        y = self._read_checked(k)
         u = self.safety.limit(self.controller.step(y, window))
         ao[0] = u * self._inv_gain
         self.driver.write(ao)
@@ -69,15 +74,8 @@ class Cycle:
         The row has ``yd_um`` = ``y_um`` (no setpoint, so no error) and the controller's
         values at rest.
         """
-        ai, ao = self._ai, self._ao
-        self.driver.read(ai)
-        y = ai[0] * self._scale + self._offset
-        if not self.safety.position_ok(y):
-            self.driver.safe_state()
-            raise SafetyFault(
-                f"position {y:.3f} um left the safety range [{self.safety.y_min}, {self.safety.y_max}] um "
-                f"at cycle {k} while holding {u_v:.3f} V; outputs set to the safe state"
-            )
+        ao = self._ao
+        y = self._read_checked(k)
         u = self.safety.limit(u_v)
         ao[0] = u * self._inv_gain
         self.driver.write(ao)

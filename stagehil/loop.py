@@ -411,9 +411,11 @@ class TelemetryRing:
         return None if self._shm is None else self._shm.name
 
     def close(self) -> None:
-        """Drop this process's mapping (the rows and ``array`` are unusable afterwards).
+        """Drop this process's mapping of the block.
 
-        If a caller still holds a view of ``array`` the mapping stays until that view is gone.
+        Nothing taken from the ring may be used afterwards: numpy does not pin the shared
+        buffer, so a view kept from ``array`` or :meth:`row` would point at unmapped memory.
+        (:meth:`read_since` returns copies, which stay valid.)
         """
         hdr, self._hdr = self._hdr, None
         self.array = None
@@ -422,7 +424,7 @@ class TelemetryRing:
         if self._shm is not None:
             try:
                 self._shm.close()
-            except BufferError:  # a row view is still referenced somewhere; the OS unmaps at exit
+            except BufferError:  # an export of the buffer is still alive; the OS unmaps at exit
                 pass
 
     def unlink(self) -> None:
