@@ -650,8 +650,18 @@ _RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0x40000000)
 _saved: dict | None = None  # what realtime_setup changed, for realtime_restore
 
 
+_LIBC = None
+
+
 def _libc():
-    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    """libc, loaded once (``find_library`` runs a subprocess: only as a fallback, and never twice)."""
+    global _LIBC
+    if _LIBC is None:
+        try:
+            _LIBC = ctypes.CDLL("libc.so.6", use_errno=True)
+        except OSError:
+            _LIBC = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    return _LIBC
 
 
 def _vm_locked_kb() -> int | None:
