@@ -509,6 +509,8 @@ def _print_bench_loop(r: dict) -> None:
     print(f"    compute  {_fmt(r['compute_us'])}")
     print(f"  baseline {b['cycles']:>9} cycles, {b['overruns']} overruns (bare spin loop, the machine's floor)")
     print(f"    jitter   {_fmt(b['jitter_us'])}")
+    for w in rt.get("warnings", []):
+        print(f"  warning: {w}")
     t = r["telemetry"]
     print(f"  telemetry: {r['telemetry_dropped']} rows dropped, {t['subscribers']} subscriber(s)"
           + (f", {t['batches']} batches on {t['endpoint']}" if t.get("batches") is not None else ""))

@@ -30,7 +30,7 @@ class LoopConfig(_Section):
     cpu: int | None = Field(None, ge=0, description="CPU to pin the loop to")
     priority: int = Field(80, ge=1, le=99, description="SCHED_FIFO priority")
     max_consecutive_overruns: int | None = Field(
-        100, ge=0, description="this many overrunning cycles in a row latch a fault (outputs safe); none: only count"
+        100, ge=0, description="more overrunning cycles in a row than this latch a fault (outputs safe); none: only count"
     )
 
 

@@ -36,7 +36,7 @@ AO_CHANNELS = 2
 DIO_BITS = 16
 RANGE_V = (0.0, 10.0)
 #: Sensor noise is drawn this many samples at a time, so the hot path never calls the RNG.
-NOISE_BLOCK = 4096
+NOISE_BLOCK = 256  # small: a refill costs ~10 us (4096 cost ~130-280 us, an overrun at 10 kHz); same stream either way
 
 
 class _Converter:
