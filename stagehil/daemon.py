@@ -47,7 +47,6 @@ class LoopState:
     """The loop process's state: trajectory, controller, and the command handler."""
 
     def __init__(self, cfg: Config, ring):
-        from stagehil.control import ControllerContext  # noqa: F401  (import cost before RT)
         from stagehil.cycle import Cycle
         from stagehil.daq import create_driver
         from stagehil.safety import SafetyLimits

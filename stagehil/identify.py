@@ -21,7 +21,7 @@ import numpy as np
 from stagehil import excitation
 from stagehil.config import Config, IoConfig
 from stagehil.daq import DaqDriver, create_driver
-from stagehil.hysteresis import KPModel, KPOperator, fit_stats, identify_lms, identify_nnls
+from stagehil.hysteresis import KPOperator, fit_stats, identify_lms, identify_nnls
 
 FIT_ROWS = 60_000  # rows the NNLS fit keeps after thinning (KP is rate independent)
 LMS_ROWS = 2_000  # rows per LMS epoch: many short epochs converge faster than a few long ones

@@ -16,7 +16,7 @@ from stagehil.config import Config
 from stagehil.control import ControllerContext, create_controller
 from stagehil.cycle import Cycle
 from stagehil.daq import Capabilities, create_driver
-from stagehil.errors import ConfigError, ModelFileError, ParameterError
+from stagehil.errors import ConfigError, ParameterError
 from stagehil.hysteresis import KPModel
 from stagehil.metrics import measurement_floor_um, tracking_metrics
 from stagehil.plant import discretize_resonance
@@ -88,7 +88,6 @@ def run_simulation(
         raise ConfigError(f"simulate needs a simulated driver; [driver] name = {cfg.driver.name!r} is real hardware")
 
     n = int(round(duration_s / dt))
-    recorder = None
     try:
         driver.open(dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
         safety = SafetyLimits(cfg.safety, dt)

@@ -16,7 +16,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import SIM_CONFIG, run_cli_json
 from stagehil.config import load_config
 from stagehil.control import controller_names, create_controller
 from stagehil.control._surface import SurfaceLaw, diophantine, surface_polynomial

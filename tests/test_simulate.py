@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import SIM_CONFIG, run_cli, run_cli_json
+from conftest import run_cli, run_cli_json
 from stagehil.control import controller_class
 from stagehil.cycle import BASE_FIELDS
 from stagehil.record import read_recording
