@@ -338,8 +338,8 @@ def run_bench_loop(
     from stagehil.daq import create_driver
     from stagehil.errors import ConfigError
     from stagehil.reference import parse_reference, with_ramp_in
-    from stagehil.safety import SafetyLimits
-    from stagehil.simulate import controller_context, load_model_if_any
+    from stagehil.control import ControllerContext
+    from stagehil.simulate import load_model_if_any
 
     rate = float(cfg.loop.rate_hz if rate_hz is None else rate_hz)
     if not (math.isfinite(rate) and 0 < rate <= 100_000):
@@ -367,7 +367,7 @@ def run_bench_loop(
         raise ConfigError(
             f"bench loop runs the simulated stage; [driver] name = {cfg.driver.name!r} is real hardware"
         )
-    ctl = create_controller(name, params, controller_context(cfg, model, caps))
+    ctl = create_controller(name, params, ControllerContext.from_config(cfg, model, caps))
     fields = BASE_FIELDS + tuple(ctl.fields)
 
     ring = TelemetryRing.create(capacity=_ring_capacity(rate), n_fields=len(fields))
@@ -377,7 +377,7 @@ def run_bench_loop(
     faults = 0
     try:
         driver.open(dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        cycle = Cycle(driver=driver, controller=ctl, io=cfg.io, safety=SafetyLimits(cfg.safety, dt), dt_s=dt)
+        cycle = Cycle.from_config(cfg, driver=driver, controller=ctl)
         y0 = cycle.read_position()
         ref = with_ramp_in(ref, y0)
         yd = ref.padded(2)

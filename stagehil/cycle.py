@@ -34,6 +34,11 @@ class Cycle:
         self._inv_gain = 1.0 / io.amplifier_gain
         self._n_base = len(BASE_FIELDS)
 
+    @classmethod
+    def from_config(cls, cfg, *, driver: DaqDriver, controller: ControllerBase) -> "Cycle":
+        """The cycle of a loop configured by ``cfg``: its ``[io]`` scaling and ``[safety]`` limits."""
+        return cls(driver=driver, controller=controller, io=cfg.io, safety=SafetyLimits(cfg.safety, cfg.period_s), dt_s=cfg.period_s)
+
     def read_position(self) -> float:
         """One read outside the loop (e.g. where the stage is before a ramp-in)."""
         self.driver.read(self._ai)

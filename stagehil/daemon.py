@@ -49,8 +49,8 @@ class LoopState:
     def __init__(self, cfg: Config, ring):
         from stagehil.cycle import Cycle
         from stagehil.daq import create_driver
-        from stagehil.safety import SafetyLimits
-        from stagehil.simulate import controller_context, load_model_if_any
+        from stagehil.control import ControllerContext
+        from stagehil.simulate import load_model_if_any
 
         self.cfg = cfg
         self.dt = cfg.period_s
@@ -58,8 +58,8 @@ class LoopState:
         self.driver = create_driver(cfg.driver.name, cfg.driver.options)
         self.caps = self.driver.capabilities()
         self.model = load_model_if_any(cfg)
-        self._context = lambda: controller_context(cfg, self.model, self.caps)
-        self._Cycle, self._Safety = Cycle, SafetyLimits
+        self._context = lambda: ControllerContext.from_config(cfg, self.model, self.caps)
+        self._Cycle = Cycle
         self.controller_name = cfg.controller.name
         self.controller_params = dict(cfg.controller.params)
         self.driver.open(self.dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
@@ -81,10 +81,7 @@ class LoopState:
         from stagehil.control import create_controller
 
         self.controller = create_controller(self.controller_name, self.controller_params, self._context())
-        self.cycle = self._Cycle(
-            driver=self.driver, controller=self.controller, io=self.cfg.io,
-            safety=self._Safety(self.cfg.safety, self.dt), dt_s=self.dt,
-        )
+        self.cycle = self._Cycle.from_config(self.cfg, driver=self.driver, controller=self.controller)
         self.fields = self.cycle.fields
         self.n_fields = len(self.fields)
         if self.n_fields > MAX_FIELDS:
@@ -342,15 +339,16 @@ def loop_main(config_path: str, conn, ring_name: str, capacity: int) -> None:
 
 
 def _ramp_to_safe(st: LoopState) -> None:
-    """Outputs ramped to the safe value over STOP_RAMP_S (not a step: the stage would ring)."""
+    """Outputs ramped to the safe value over STOP_RAMP_S (not a step: the stage would ring),
+    through the same hold cycle, limits and position check as the loop's own stop."""
     n = max(1, int(STOP_RAMP_S / st.dt))
-    ao = np.zeros(1)
-    ai = np.zeros(1)
+    row = np.empty(st.n_fields)
     u0, u1 = st.hold_u, st.cfg.safety.u_min_v
     for j in range(1, n + 1):
-        ao[0] = (u0 + (u1 - u0) * j / n) / st.cfg.io.amplifier_gain
-        st.driver.read(ai)
-        st.driver.write(ao)
+        try:
+            st.cycle.hold(st.k_now + j, u0 + (u1 - u0) * j / n, row)
+        except SafetyFault:
+            return  # the cycle already put the outputs in the safe state
         time.sleep(st.dt)
 
 

@@ -119,11 +119,11 @@ def reproduce(cfg: Config, out: Path, *, log=print) -> dict[str, Any]:
     model = KPModel.load(out / "sim-kp.json")
     paper_ident = paper_identification(cfg)
 
-    def sim(controller, reference, *, stage=cfg, record=None, model=model):
-        fresh = KPModel.from_dict(model.to_dict())
+    def sim(controller, reference, *, stage=cfg, record=None):
+        # each controller takes its own copy of the model (ControllerContext.require_model)
         return run_simulation(
             stage, controller=controller, reference=reference, duration_s=DURATION_S, settle_s=SETTLE_S,
-            model=fresh, record=record,
+            model=model, record=record,
         )
 
     log("every controller on both paper references")

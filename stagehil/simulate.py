@@ -15,31 +15,11 @@ import numpy as np
 from stagehil.config import Config
 from stagehil.control import ControllerContext, create_controller
 from stagehil.cycle import Cycle
-from stagehil.daq import Capabilities, create_driver
+from stagehil.daq import create_driver
 from stagehil.errors import ConfigError, ParameterError
 from stagehil.hysteresis import KPModel
 from stagehil.metrics import measurement_floor_um, tracking_metrics
-from stagehil.plant import discretize_resonance
 from stagehil.reference import parse_reference, with_ramp_in
-from stagehil.safety import SafetyLimits
-
-
-def controller_context(cfg: Config, model: KPModel | None, caps: Capabilities | None = None) -> ControllerContext:
-    """What the controllers are told: the loop, the actuator range, the nominal plant, the model,
-    and (from the driver's capabilities) the output's resolution."""
-    dt = cfg.period_s
-    u_step = 0.0
-    if caps is not None and caps.ao_bits:
-        u_step = (caps.ao_range_v[1] - caps.ao_range_v[0]) / 2**caps.ao_bits * cfg.io.amplifier_gain
-    return ControllerContext(
-        dt_s=dt,
-        u_min_v=cfg.safety.u_min_v,
-        u_max_v=cfg.safety.u_max_v,
-        plant=discretize_resonance(cfg.plant.resonance_hz, cfg.plant.damping_ratio, dt),
-        delay_samples=1 + cfg.plant.delay_samples,
-        model=model,
-        u_step_v=u_step,
-    )
 
 
 def load_model_if_any(cfg: Config) -> KPModel | None:
@@ -82,7 +62,7 @@ def run_simulation(
     model = model if model is not None else load_model_if_any(cfg)
     driver = create_driver(cfg.driver.name, cfg.driver.options)
     caps = driver.capabilities()
-    ctx = controller_context(cfg, model, caps)
+    ctx = ControllerContext.from_config(cfg, model, caps)
     ctl = create_controller(controller, params, ctx)
     if not caps.simulated:
         raise ConfigError(f"simulate needs a simulated driver; [driver] name = {cfg.driver.name!r} is real hardware")
@@ -90,8 +70,7 @@ def run_simulation(
     n = int(round(duration_s / dt))
     try:
         driver.open(dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        safety = SafetyLimits(cfg.safety, dt)
-        cycle = Cycle(driver=driver, controller=ctl, io=cfg.io, safety=safety, dt_s=dt)
+        cycle = Cycle.from_config(cfg, driver=driver, controller=ctl)
         y0 = cycle.read_position()
         ref = with_ramp_in(ref, y0)
         yd = ref.padded(2)

@@ -1,7 +1,7 @@
 """Controllers through their public interface: registry, output contract, reset, parameters, surface maths.
 
 In-process and fast: controllers are built with ``stagehil.control.create_controller`` on the
-context ``stagehil.simulate.controller_context`` gives the simulator, with a KP model that the
+context ``ControllerContext.from_config`` gives the simulator, with a KP model that the
 real ``stagehil identify`` writes once per session.
 """
 
@@ -17,12 +17,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stagehil.config import load_config
-from stagehil.control import controller_names, create_controller
+from stagehil.control import ControllerContext, controller_names, create_controller
 from stagehil.control._surface import SurfaceLaw, diophantine, surface_polynomial
 from stagehil.errors import ParameterError
 from stagehil.hysteresis import KPModel
 from stagehil.plant import discretize_resonance
-from stagehil.simulate import controller_context
 
 EXPECTED_CONTROLLERS = {
     "adaptive-kp",
@@ -70,7 +69,7 @@ def make_ctx(cfg, model_doc):
     """A fresh context with its own copy of the model (controllers advance the model's memory)."""
 
     def make(with_model: bool = True):
-        return controller_context(cfg, KPModel.from_dict(model_doc) if with_model else None)
+        return ControllerContext.from_config(cfg, KPModel.from_dict(model_doc) if with_model else None)
 
     return make
 

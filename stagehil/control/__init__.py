@@ -53,6 +53,27 @@ class ControllerContext:
     model: KPModel | None = None
     u_step_v: float = 0.0  # the output's resolution in piezo volts (DAC step x amplifier gain), 0: none
 
+    @classmethod
+    def from_config(cls, cfg, model: KPModel | None, caps=None) -> "ControllerContext":
+        """The context for a loop configured by ``cfg`` (a ``stagehil.config.Config``): the rate,
+        the actuator range of ``[safety]``, the nominal plant of ``[plant]``, the KP model, and
+        (from the driver's ``Capabilities``) the output's resolution in piezo volts."""
+        from stagehil.plant import discretize_resonance
+
+        dt = cfg.period_s
+        u_step = 0.0
+        if caps is not None and caps.ao_bits:
+            u_step = (caps.ao_range_v[1] - caps.ao_range_v[0]) / 2**caps.ao_bits * cfg.io.amplifier_gain
+        return cls(
+            dt_s=dt,
+            u_min_v=cfg.safety.u_min_v,
+            u_max_v=cfg.safety.u_max_v,
+            plant=discretize_resonance(cfg.plant.resonance_hz, cfg.plant.damping_ratio, dt),
+            delay_samples=1 + cfg.plant.delay_samples,
+            model=model,
+            u_step_v=u_step,
+        )
+
     def require_model(self, controller: str) -> KPModel:
         """A private copy of the KP model (a controller's memory is its own)."""
         if self.model is None:

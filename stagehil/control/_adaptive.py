@@ -9,7 +9,8 @@ from stagehil.control._surface import SurfaceLaw, nominal_theta
 
 
 class SurfaceParams(Params):
-    surface_hz: float = Field(300.0, gt=0.0, le=5000.0, description="bandwidth of c(z^-1) = (1 - p z^-1)^2, Hz")
+    # 1500 Hz: tuned for both adaptive laws (`stagehil tune`, docs/tuning/).
+    surface_hz: float = Field(1500.0, gt=0.0, le=5000.0, description="bandwidth of c(z^-1) = (1 - p z^-1)^2, Hz")
     kappa: float = Field(0.0, ge=0.0, lt=1.0, description="reaching factor: sigma(k+2) = kappa sigma(k)")
     gamma: float = Field(0.2, gt=0.0, lt=2.0, description="normalised estimator gain (paper: gamma = 0.2)")
     mu: float = Field(1.0, gt=0.0, description="regulariser of the normalisation, um^2")

@@ -21,7 +21,6 @@ from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams
 
 class AdaptiveKPParams(SurfaceParams):
     # Defaults: `stagehil tune --controller adaptive-kp` (docs/tuning.md).
-    surface_hz: float = Field(1500.0, gt=0.0, le=5000.0, description="bandwidth of c(z^-1) = (1 - p z^-1)^2, Hz")
     eta_v_per_um: float = Field(2.0, gt=0.0, le=1000.0, description="gradient step of eq 23, V per um")
 
 

@@ -19,7 +19,6 @@ from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams
 
 class AdaptiveKPInverseParams(SurfaceParams):
     # Defaults: `stagehil tune --controller adaptive-kp-inverse` (docs/control.md, docs/tuning/).
-    surface_hz: float = Field(1500.0, gt=0.0, le=5000.0, description="bandwidth of c(z^-1) = (1 - p z^-1)^2, Hz")
     dead_zone_um: float = Field(0.01, ge=0.0, description="no estimator update while |estimation error| is below this")
     leakage: float = Field(0.001, ge=0.0, lt=1.0, description="per-sample pull of the estimates toward nominal")
     observer_gain: float = Field(0.04, gt=0.0, le=1.0, description="1: the law uses y as measured; < 1: a position observer")
