@@ -5,12 +5,48 @@ One KP step over 171 kernels is about ten numpy calls of half a microsecond each
 nothing, and are the only implementation of the per-sample recursion, the output for a
 trial input and the exact inverse; ``stagehil.hysteresis`` wraps them with checks and
 documents the mathematics. ``cache=True`` keeps the machine code between runs.
+
+Packed layout
+-------------
+A compiled call pays for every array it is handed (about 0.1 us each to unbox), so a KP
+model's arrays live in two flat buffers and the model-level kernels (``model_*``) take just
+those: a float buffer ``fb`` of ``HEADER`` scalars followed by the regions named by
+:func:`regions` (memory ``k``, thresholds ``alpha/a`` and ``beta/a``, weights, the inverse's
+scratch), and an int buffer ``ib`` holding each kernel's falling-ramp cell and then its
+rising-ramp cell. ``KPOperator`` and ``KPModel`` keep views into them, so the Python methods
+and the fused controller kernels see one state.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+
+# Scalar slots at the head of the float buffer.
+S_INV_A = 0  # 1 / a
+S_U_MIN = 1
+S_U_MAX = 2
+S_SPACING = 3  # a
+S_OFFSET = 4  # h0, the model's output with every kernel at 0
+S_LAST = 5  # the last input applied (NaN: none since the last reset)
+S_LEVELS = 6  # L
+S_N = 7  # N, the number of kernels
+HEADER = 8
+
+
+@njit(cache=True, nogil=True, inline="always")
+def regions(n):
+    """Start offsets in the float buffer of a model with n kernels:
+    ``(k, alpha/a, beta/a, weights, kinks, slopes, cell sums)``; each region is n long
+    except the cell sums (L + 1 <= n)."""
+    k = HEADER
+    return k, k + n, k + 2 * n, k + 3 * n, k + 4 * n, k + 5 * n, k + 6 * n
+
+
+def buffer_sizes(n: int, levels: int) -> tuple[int, int]:
+    """Lengths of the float and int buffers of a model with n kernels on L = ``levels``."""
+    return HEADER + 6 * n + levels + 1, 2 * n
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -72,7 +108,7 @@ def dot(w, k):
 
 
 @njit(cache=True, nogil=True)
-def inverse(k, w, level, cell, u_lo, spacing, levels, delta, rising, cell_sum, kinks, slopes):
+def inverse(k, w, cell, u_lo, spacing, levels, delta, rising, cell_sum, kinks, slopes):
     """Exact input that moves the output by ``delta`` > 0 up (``rising``) or down; NaN if out of reach.
 
     Every kernel ramps inside one mesh cell: rising, kernel i climbs from its kink
@@ -140,3 +176,62 @@ def inverse(k, w, level, cell, u_lo, spacing, levels, delta, rising, cell_sum, k
     if need > 0.0:
         x = spacing  # reached only at the far edge (round-off)
     return bottom + x if rising else top - x
+
+
+# ---------------------------------------------------------------------------------------------
+# Model-level kernels on the packed buffers (see the module docstring)
+
+
+@njit(cache=True, nogil=True)
+def model_current(fb):
+    """Output for the present memory: h0 + w . k."""
+    n = int(fb[S_N])
+    rk, _, _, rw, _, _, _ = regions(n)
+    return fb[S_OFFSET] + dot(fb[rw : rw + n], fb[rk : rk + n])
+
+
+@njit(cache=True, nogil=True)
+def model_output(fb, u):
+    """Output that input u would give from the present memory (memory unchanged)."""
+    n = int(fb[S_N])
+    rk, ra, rb, rw, _, _, _ = regions(n)
+    t = u * fb[S_INV_A]
+    return fb[S_OFFSET] + peek_dot(fb[rk : rk + n], fb[ra : ra + n], fb[rb : rb + n], t, fb[rw : rw + n])
+
+
+@njit(cache=True, nogil=True)
+def model_step(fb, u):
+    """Apply input u (the memory advances, eq 5) and return the output h0 + w . k."""
+    n = int(fb[S_N])
+    rk, ra, rb, rw, _, _, _ = regions(n)
+    fb[S_LAST] = u
+    t = u * fb[S_INV_A]
+    return fb[S_OFFSET] + advance_dot(fb[rk : rk + n], fb[ra : ra + n], fb[rb : rb + n], t, fb[rw : rw + n])
+
+
+@njit(cache=True, nogil=True)
+def model_inverse(fb, ib, h):
+    """The input that makes the output h from the present memory (memory unchanged).
+
+    Rising if h is above the present output, falling if below; within round-off of it, the
+    last input (u_min after a reset). Out of reach: u_max or u_min (the actuator saturates).
+    Needs w >= 0 (``KPModel`` checks before it calls).
+    """
+    levels = int(fb[S_LEVELS])
+    n = int(fb[S_N])
+    rk, _, _, rw, rki, rsl, rcs = regions(n)
+    k = fb[rk : rk + n]
+    w = fb[rw : rw + n]
+    u_min = fb[S_U_MIN]
+    u_max = fb[S_U_MAX]
+    delta = h - (fb[S_OFFSET] + dot(w, k))
+    if abs(delta) <= 1e-12 * (1.0 + abs(h)):
+        last = fb[S_LAST]
+        return u_min if last != last else last
+    rising = delta > 0.0
+    cell = ib[n:] if rising else ib[:n]
+    u = inverse(k, w, cell, u_min, fb[S_SPACING], levels, abs(delta), rising,
+                fb[rcs : rcs + levels + 1], fb[rki : rki + n], fb[rsl : rsl + n])
+    if u != u:
+        return u_max if rising else u_min
+    return min(max(u, u_min), u_max)

@@ -33,6 +33,10 @@ class Cycle:
         self._scale, self._offset = io.sensor_um_per_v, io.sensor_offset_um
         self._inv_gain = 1.0 / io.amplifier_gain
         self._n_base = len(BASE_FIELDS)
+        # Bound methods and limits looked up once: at 10 kHz every attribute lookup shows.
+        self._read, self._write = driver.read, driver.write
+        self._control, self._limit, self._tel = controller.step, safety.limit, controller.tel
+        self._y_min, self._y_max = safety.y_min, safety.y_max
 
     @classmethod
     def from_config(cls, cfg, *, driver: DaqDriver, controller: ControllerBase) -> "Cycle":
@@ -46,9 +50,10 @@ class Cycle:
 
     def _read_checked(self, k: int) -> float:
         """Read the position (um); outside the safety range: outputs safe, SafetyFault."""
-        self.driver.read(self._ai)
-        y = self._ai[0] * self._scale + self._offset
-        if not self.safety.position_ok(y):
+        ai = self._ai
+        self._read(ai)
+        y = ai.item(0) * self._scale + self._offset
+        if not self._y_min <= y <= self._y_max:  # also catches NaN
             self.driver.safe_state()
             raise SafetyFault(
                 f"position {y:.3f} um left the safety range [{self.safety.y_min}, {self.safety.y_max}] um "
@@ -57,21 +62,21 @@ class Cycle:
         return y
 
     def step(self, k: int, window: np.ndarray, row: np.ndarray) -> None:
-        """Cycle k with setpoints ``window = (yd(k), yd(k+1), yd(k+2))``; fills ``row``."""
-        ao = self._ao
+        """Cycle k with setpoints ``window = (yd(k), yd(k+1), yd(k+2))`` (float64); fills ``row``."""
         y = self._read_checked(k)
-        u = self.safety.limit(self.controller.step(y, window))
-        ao[0] = u * self._inv_gain
-        self.driver.write(ao)
-        yd = window[0]
+        u = self._limit(self._control(y, window))
+        ao = self._ao
+        v = ao[0] = u * self._inv_gain
+        self._write(ao)
+        yd = window.item(0)
         row[0] = k * self.dt_s
         row[1] = k
         row[2] = yd
         row[3] = y
         row[4] = y - yd
         row[5] = u
-        row[6] = ao[0]
-        row[self._n_base :] = self.controller.tel
+        row[6] = v
+        row[self._n_base :] = self._tel
 
     def hold(self, k: int, u_v: float, row: np.ndarray) -> float:
         """A cycle without the controller (idle, stopping): hold ``u_v``; returns the position.
@@ -79,17 +84,17 @@ class Cycle:
         The row has ``yd_um`` = ``y_um`` (no setpoint, so no error) and the controller's
         values at rest.
         """
-        ao = self._ao
         y = self._read_checked(k)
-        u = self.safety.limit(u_v)
-        ao[0] = u * self._inv_gain
-        self.driver.write(ao)
+        u = self._limit(u_v)
+        ao = self._ao
+        v = ao[0] = u * self._inv_gain
+        self._write(ao)
         row[0] = k * self.dt_s
         row[1] = k
         row[2] = y
         row[3] = y
         row[4] = 0.0
         row[5] = u
-        row[6] = ao[0]
-        row[self._n_base :] = self.controller.tel
+        row[6] = v
+        row[self._n_base :] = self._tel
         return y

@@ -105,16 +105,47 @@ class KPOperator:
         i, j = np.triu_indices(self.levels + 1)
         self.alpha = p[i]
         self.beta = p[j]
-        self.size = self.alpha.size
+        self.size = n = self.alpha.size
         self._inv_a = 1.0 / self.spacing
+        # Everything the compiled kernels need, packed into two buffers (``_kpjit`` layout);
+        # the arrays below are views into them. A model fills in its weights and offset.
+        f_size, i_size = _kpjit.buffer_sizes(n, self.levels)
+        fb = self._fb = np.zeros(f_size)
+        ib = self._ib = np.empty(i_size, dtype=np.int64)
+        fb[_kpjit.S_INV_A], fb[_kpjit.S_SPACING] = self._inv_a, self.spacing
+        fb[_kpjit.S_U_MIN], fb[_kpjit.S_U_MAX] = u_min, u_max
+        fb[_kpjit.S_LEVELS], fb[_kpjit.S_N] = self.levels, n
+        fb[_kpjit.S_LAST] = np.nan
+        rk, ra, rb, *_ = _kpjit.regions(n)
+        self._k = fb[rk : rk + n]
         # Thresholds in units of the spacing, so a step is u/a minus these.
-        self._alpha_s = self.alpha * self._inv_a
-        self._beta_s = self.beta * self._inv_a
-        self._k = np.zeros(self.size)
-        self.last_input: float | None = None
-        # Mesh cell of each kernel's rising ramp (its beta level) and falling ramp (alpha level).
-        self._beta_cell = j.astype(np.int64)
-        self._alpha_cell = i.astype(np.int64)
+        self._alpha_s = fb[ra : ra + n]
+        self._beta_s = fb[rb : rb + n]
+        self._alpha_s[:] = self.alpha * self._inv_a
+        self._beta_s[:] = self.beta * self._inv_a
+        # Mesh cell of each kernel's falling ramp (its alpha level) and rising ramp (beta level).
+        self._alpha_cell = ib[:n]
+        self._beta_cell = ib[n:]
+        self._alpha_cell[:] = i
+        self._beta_cell[:] = j
+        self._owner: "KPModel | None" = None
+
+    @property
+    def last_input(self) -> float | None:
+        """The last input applied, or None since the last reset (or state assignment)."""
+        v = self._fb[_kpjit.S_LAST]
+        return None if v != v else float(v)
+
+    @last_input.setter
+    def last_input(self, value: float | None) -> None:
+        self._fb[_kpjit.S_LAST] = np.nan if value is None else value
+
+    def copy(self) -> "KPOperator":
+        """An independent operator on the same mesh with the same memory and last input."""
+        twin = KPOperator(self.u_min, self.u_max, self.levels)
+        twin._k[:] = self._k
+        twin.last_input = self.last_input
+        return twin
 
     def __repr__(self) -> str:
         return f"KPOperator(u_min={self.u_min}, u_max={self.u_max}, levels={self.levels})"
@@ -142,7 +173,7 @@ class KPOperator:
     def _advance(self, u: float) -> None:
         """One recursion step in place (eq 5 as a clip); ``u`` already checked finite."""
         _kpjit.advance(self._k, self._alpha_s, self._beta_s, u * self._inv_a)
-        self.last_input = u
+        self._fb[_kpjit.S_LAST] = u
 
     def step(self, u: float) -> np.ndarray:
         """Apply input ``u`` and return a copy of the N kernel outputs after it."""
@@ -256,17 +287,20 @@ class KPModel:
             raise ParameterError(
                 f"weights must have {operator.size} entries for levels={operator.levels}, got {w.size}"
             )
+        if operator._owner is not None:  # two models never share a memory (or a weights buffer)
+            operator = operator.copy()
+        operator._owner = self
         self.operator = operator
-        self.weights = w.copy()
+        self._fb, self._ib = operator._fb, operator._ib
+        n = operator.size
+        rw = _kpjit.regions(n)[3]
+        self._fb[rw : rw + n] = w
+        self.weights = self._fb[rw : rw + n].view()
         self.weights.flags.writeable = False
-        self.offset = finite_scalar("offset", offset)
+        self._fb[_kpjit.S_OFFSET] = finite_scalar("offset", offset)
         self.creep = creep
         self.info = dict(info or {})
         self._monotone = bool((w >= 0.0).all())
-        # Scratch space for the compiled inverse (no allocation per call).
-        self._cell_sum = np.empty(operator.levels + 1)
-        self._kinks = np.empty(operator.size)
-        self._slopes = np.empty(operator.size)
 
     def __repr__(self) -> str:
         op = self.operator
@@ -280,6 +314,30 @@ class KPModel:
         return twin
 
     @property
+    def offset(self) -> float:
+        """h0: the output with every kernel at 0, in the weights' units."""
+        return float(self._fb[_kpjit.S_OFFSET])
+
+    @property
+    def monotone(self) -> bool:
+        """All weights >= 0: the output rises with the input and the inverse exists."""
+        return self._monotone
+
+    def require_monotone(self) -> None:
+        """``ParameterError`` unless the model can be inverted (see ``inverse``)."""
+        if not self._monotone:
+            raise ParameterError(
+                "the inverse needs non-negative weights (a monotone model); refit with "
+                "identify_nnls or identify_lms(..., nonnegative=True)"
+            )
+
+    @property
+    def jit_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        """The packed float and int buffers for the ``_kpjit.model_*`` kernels (the model's
+        live state, not a copy: a compiled loop that steps them steps this model)."""
+        return self._fb, self._ib
+
+    @property
     def output_range(self) -> tuple[float, float]:
         """(H at all kernels 0, H at all kernels 1): the bounds of any output."""
         return self.offset, self.offset + float(self.weights.sum())
@@ -287,7 +345,7 @@ class KPModel:
     @property
     def current(self) -> float:
         """Output for the present memory."""
-        return self.offset + _kpjit.dot(self.weights, self.operator._k)
+        return _kpjit.model_current(self._fb)
 
     def reset(self) -> None:
         self.operator.reset()
@@ -302,16 +360,11 @@ class KPModel:
 
     def output(self, u: float) -> float:
         """Output that input ``u`` would give from the current memory (memory unchanged)."""
-        op = self.operator
-        t = finite_scalar("u", u) * op._inv_a
-        return self.offset + _kpjit.peek_dot(op._k, op._alpha_s, op._beta_s, t, self.weights)
+        return _kpjit.model_output(self._fb, finite_scalar("u", u))
 
     def step(self, u: float) -> float:
         """Apply ``u`` (memory advances) and return the output."""
-        op = self.operator
-        u = finite_scalar("u", u)
-        op.last_input = u
-        return self.offset + _kpjit.advance_dot(op._k, op._alpha_s, op._beta_s, u * op._inv_a, self.weights)
+        return _kpjit.model_step(self._fb, finite_scalar("u", u))
 
     def run(self, u) -> np.ndarray:
         """Apply a whole signal (memory advances); returns the output for every sample."""
@@ -334,33 +387,8 @@ class KPModel:
         can reach give ``u_max`` or ``u_min`` (the actuator saturates). Memory unchanged.
         """
         h = finite_scalar("h", h)
-        if not self._monotone:
-            raise ParameterError(
-                "the inverse needs non-negative weights (a monotone model); refit with "
-                "identify_nnls or identify_lms(..., nonnegative=True)"
-            )
-        op = self.operator
-        delta = h - self.current
-        if abs(delta) <= 1e-12 * (1.0 + abs(h)):
-            return op.last_input if op.last_input is not None else op.u_min
-        rising = delta > 0.0
-        u = _kpjit.inverse(
-            op._k,
-            self.weights,
-            op.beta if rising else op.alpha,
-            op._beta_cell if rising else op._alpha_cell,
-            op.u_min,
-            op.spacing,
-            op.levels,
-            abs(delta),
-            rising,
-            self._cell_sum,
-            self._kinks,
-            self._slopes,
-        )
-        if u != u:  # out of reach: the actuator saturates
-            return op.u_max if rising else op.u_min
-        return min(max(u, op.u_min), op.u_max)
+        self.require_monotone()
+        return _kpjit.model_inverse(self._fb, self._ib, h)
 
     # -- model files -------------------------------------------------------------------
 

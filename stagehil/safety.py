@@ -35,6 +35,3 @@ class SafetyLimits:
             u = self.u_max
         self.u_last = u
         return u
-
-    def position_ok(self, y_um: float) -> bool:
-        return self.y_min <= y_um <= self.y_max

@@ -278,6 +278,37 @@ def test_a_controller_that_inverts_the_hysteresis_without_a_model_says_how_to_ma
     assert name in str(info.value)
 
 
+@pytest.mark.parametrize("name", ("adaptive-kp-inverse", "inverse-feedforward", "inverse-feedforward+pid"))
+def test_a_controller_that_inverts_refuses_a_non_monotone_model_when_built(cfg, model_doc, name):
+    doc = dict(model_doc, weights=[-0.01] + model_doc["weights"][1:])
+    ctx = ControllerContext.from_config(cfg, KPModel.from_dict(doc))
+    with pytest.raises(ParameterError, match="non-negative weights") as info:
+        create_controller(name, None, ctx)  # now, not at the first step inside the loop
+    assert name in str(info.value)
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED_CONTROLLERS))
+def test_the_setpoint_window_may_be_any_sequence_of_three(make_ctx, name):
+    """The loop's numpy slice, a tuple, a list and a longer array's first three give one answer."""
+    y, yd = _tracking_inputs(40)
+    outputs = []
+    for as_window in (lambda w: w, tuple, list, lambda w: np.concatenate((w, [1e9]))):
+        ctl = create_controller(name, None, make_ctx())
+        outputs.append([ctl.step(float(y[k]), as_window(_window(yd, k))) for k in range(y.size)])
+    assert outputs[1:] == [outputs[0]] * 3
+
+
+def test_live_parameter_changes_reach_the_compiled_law(make_ctx):
+    ctl = create_controller("adaptive-kp-inverse", None, make_ctx())
+    params = ctl.params.model_copy(update={"gamma": 0.05, "dead_zone_um": 0.5, "leakage": 0.0, "kappa": 0.3})
+    ctl.apply_live(params)
+    law = ctl.law
+    assert (law.gamma, law.dead_zone, law.leakage, law.kappa) == (0.05, 0.5, 0.0, 0.3)
+    from stagehil.control import _surface as sf
+
+    assert (law.s[sf.GAMMA], law.s[sf.DEAD_ZONE], law.s[sf.LEAKAGE], law.s[sf.KAPPA]) == (0.05, 0.5, 0.0, 0.3)
+
+
 @pytest.mark.parametrize("name", MODEL_FREE)
 def test_controllers_without_inversion_run_without_a_model(make_ctx, name):
     ctx = make_ctx(with_model=False)

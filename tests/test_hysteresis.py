@@ -185,6 +185,29 @@ def test_inverse_refuses_a_non_monotone_model():
     model = KPModel(KPOperator(U_MIN, U_MAX, LEVELS), w)
     with pytest.raises(ParameterError, match="non-negative weights"):
         model.inverse(3.0)
+    assert not model.monotone
+
+
+def test_two_models_built_on_one_operator_keep_their_own_memory_and_weights():
+    op = KPOperator(U_MIN, U_MAX, LEVELS)
+    first = KPModel(op, np.full(op.size, 0.1))
+    second = KPModel(op, np.full(op.size, 0.2), offset=1.0)
+    first.step(60.0)
+    assert second.current == 1.0  # the second model's kernels are still at rest
+    assert first.current == pytest.approx(0.1 * float(first.state.sum()))
+    assert_array_equal(first.weights, np.full(op.size, 0.1))
+    assert first.operator is op and second.operator is not op
+
+
+def test_the_packed_buffers_are_the_models_live_state():
+    model = random_model(3)
+    fb, _ = model.jit_buffers
+    before = fb.copy()
+    model.step(55.0)
+    assert not np.array_equal(fb, before)  # the step moved the memory in the buffer itself
+    assert model.operator.last_input == 55.0
+    model.reset()
+    assert model.operator.last_input is None
 
 
 # -- identification ----------------------------------------------------------------------

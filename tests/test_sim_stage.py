@@ -8,6 +8,7 @@ the hysteresis alone (wiping-out). Fixed periods, fixed seeds, no wall-clock ass
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pydantic
@@ -399,3 +400,46 @@ def test_creep_rises_about_its_percentage_per_decade():
     assert per_decade_pct == pytest.approx(1.0, abs=0.15)
     assert at(1.0) - at(0.1) == pytest.approx(at(10.0) - at(1.0), rel=0.2)  # logarithmic, not exponential
     assert at(10.0) < static  # still creeping towards the static gain
+
+
+# -- the compiled stage against the recorded pure-Python one --------------------------------
+
+RECORDED = Path(__file__).parent / "data" / "sim-stage-readings.npz"
+
+
+def _recorded_drive(n: int = 3000) -> np.ndarray:
+    """The drive the recording used (DAQ volts at 10 kHz): a triangle with a fast sine on top,
+    reversing on every scale, clipped past both ends of the DAC range."""
+    t = np.arange(n) * 1e-4
+    tri = 5.0 + 4.5 * (2 * np.abs((t * 13.0) % 1.0 - 0.5) * 2 - 1)
+    return np.clip(tri + 0.8 * np.sin(2 * np.pi * 130 * t) + 0.3 * np.sin(2 * np.pi * 11 * t), -0.5, 10.5)
+
+
+@pytest.mark.parametrize(
+    ("case", "options"),
+    [("preisach", {}), ("bouc_wen", {"hysteresis": "bouc-wen"}), ("none", {"hysteresis": "none", "delay_samples": 3})],
+)
+def test_the_compiled_stage_gives_the_readings_of_the_recorded_one_bit_for_bit(case, options):
+    """The per-sample stage (hysteresis, creep, resonance, delay, noise, converters) was moved
+    from Python floats into compiled kernels with the same arithmetic in the same order. The
+    recording holds what the Python stage (commit a41f4a3) read for this drive: AI 0, AI 1
+    (the monitor), the true position and the piezo voltage, per sample, default seed."""
+    recorded = np.load(RECORDED)[case]
+    driver = opened(ai=(0, 1), **options)
+    ai, ao = np.zeros(2), np.zeros(1)
+    got = np.empty_like(recorded)
+    for k, v in enumerate(_recorded_drive()):
+        ao[0] = v
+        driver.write(ao)
+        driver.read(ai)
+        got[k] = ai[0], ai[1], driver.true_position_um, driver.piezo_v
+    assert_array_equal(got, recorded)
+
+
+@pytest.mark.parametrize("x", [-0.1, 1.5, math.nan, math.inf])
+@pytest.mark.parametrize("model", [lambda: PreisachHysteresis(0.12), lambda: BoucWenHysteresis(0.29, 2.0, 1.0, 1.0)])
+def test_a_hysteresis_refuses_inputs_outside_the_unit_interval(model, x):
+    h = model()
+    with pytest.raises(ParameterError):
+        h.step(x)
+    assert h.step(0.5) == model().step(0.5)  # and nothing changed

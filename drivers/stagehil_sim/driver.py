@@ -24,12 +24,13 @@ import math
 from typing import ClassVar
 
 import numpy as np
+from numba import njit
 
 from stagehil.daq import Capabilities
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
 
 from stagehil_sim.options import SimOptions
-from stagehil_sim.physics import StagePhysics
+from stagehil_sim.physics import StagePhysics, physics_step
 
 AI_CHANNELS = 2
 AO_CHANNELS = 2
@@ -39,23 +40,52 @@ RANGE_V = (0.0, 10.0)
 NOISE_BLOCK = 256  # small: a refill costs ~10 us (4096 cost ~130-280 us, an overrun at 10 kHz); same stream either way
 
 
-class _Converter:
-    """Uniform quantiser over 0..10 V: LSB ``10 / 2**bits``, codes ``0 .. 2**bits - 1``."""
+@njit(cache=True, nogil=True)
+def quantize(v, per_lsb, lsb_v, top_code):
+    """A converter over 0..10 V: the nearest of the codes ``0 .. top_code`` (clipped), in volts."""
+    code = v * per_lsb + 0.5  # round half up, after clipping below
+    if code < 1.0:
+        return 0.0
+    if code >= top_code:
+        return top_code * lsb_v
+    return int(code) * lsb_v
 
-    __slots__ = ("lsb_v", "per_lsb", "top_code")
 
-    def __init__(self, bits: int) -> None:
-        self.lsb_v = (RANGE_V[1] - RANGE_V[0]) / 2**bits
-        self.per_lsb = 1.0 / self.lsb_v
-        self.top_code = 2**bits - 1
+# The driver's state vector: what is held and sensed, the converters (per LSB, LSB, top code),
+# the amplifier, the delay line's and the noise block's cursors, then the delay line
+# (delay_samples + 1 entries) and the noise block.
+(D_U_PIEZO, D_MONITOR, D_AO0, D_AO1, D_TRUE_Y, D_V_PER_UM, D_ADC_PER_LSB, D_ADC_LSB, D_ADC_TOP,
+ D_DAC_PER_LSB, D_DAC_LSB, D_DAC_TOP, D_GAIN, D_U_MAX, D_DELAY_I, D_DELAY_N, D_NOISE_I, D_HEAD) = range(18)
 
-    def __call__(self, v: float) -> float:
-        code = v * self.per_lsb + 0.5  # round half up, after clipping below
-        if code < 1.0:
-            return 0.0
-        if code >= self.top_code:
-            return self.top_code * self.lsb_v
-        return int(code) * self.lsb_v
+
+@njit(cache=True, nogil=True)
+def _read(ds, st, hs, table):
+    """One period of the stage with the held output, then the sensor through delay, noise and ADC."""
+    y_um = physics_step(st, hs, table, ds[D_U_PIEZO])
+    ds[D_TRUE_Y] = y_um
+    n = int(ds[D_DELAY_N])
+    i = int(ds[D_DELAY_I])
+    ds[D_HEAD + i] = y_um
+    i += 1
+    if i == n:
+        i = 0
+    ds[D_DELAY_I] = i  # the oldest entry, delay_samples periods old, is the one read now
+    k = int(ds[D_NOISE_I])
+    ds[D_NOISE_I] = k + 1
+    sensor_v = ds[D_HEAD + i] * ds[D_V_PER_UM] + ds[D_HEAD + n + k]
+    return quantize(sensor_v, ds[D_ADC_PER_LSB], ds[D_ADC_LSB], ds[D_ADC_TOP])
+
+
+@njit(cache=True, nogil=True)
+def _write_ao0(ds, v):
+    """AO 0 through the DAC and the amplifier (clipped to u_max_v); the monitor follows."""
+    ao = ds[D_AO0] = quantize(v, ds[D_DAC_PER_LSB], ds[D_DAC_LSB], ds[D_DAC_TOP])
+    u = ao * ds[D_GAIN]
+    u = ds[D_U_PIEZO] = u if u < ds[D_U_MAX] else ds[D_U_MAX]
+    ds[D_MONITOR] = quantize(u / ds[D_GAIN], ds[D_ADC_PER_LSB], ds[D_ADC_LSB], ds[D_ADC_TOP])
+
+
+_quantize_py = quantize.py_func
 
 
 class SimDriver:
@@ -76,12 +106,9 @@ class SimDriver:
     def __init__(self, options: SimOptions) -> None:
         self.options = options
         self._physics: StagePhysics | None = None
+        self._ds: np.ndarray | None = None  # the state vector (D_* slots), built by open()
         self._ai_map: tuple[int, ...] = ()
         self._ao_map: tuple[int, ...] = ()
-        self._ao_v = [0.0] * AO_CHANNELS
-        self._u_piezo_v = 0.0
-        self._monitor_v = 0.0
-        self._true_position_um = 0.0
         self._do_bits = 0
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -128,29 +155,32 @@ class SimDriver:
         physics = StagePhysics(opts, period)
         self._rng = np.random.default_rng(opts.seed)
         self._noise_v_rms = opts.noise_nm_rms * 1e-3 * 10.0 / opts.travel_um
-        self._noise = self._draw_noise()
-        self._noise_i = 0
-        self._delay_line = [0.0] * (opts.delay_samples + 1)
-        self._delay_i = 0
-        self._v_per_um = 10.0 / opts.travel_um
-        self._adc = _Converter(opts.adc_bits)
-        self._dac = _Converter(opts.dac_bits)
-        self._amplifier_gain = opts.amplifier_gain
-        self._u_max_v = opts.u_max_v
+        n_delay = opts.delay_samples + 1
+        ds = np.zeros(D_HEAD + n_delay + NOISE_BLOCK)
+        ds[D_V_PER_UM] = 10.0 / opts.travel_um
+        for slot, bits in ((D_ADC_PER_LSB, opts.adc_bits), (D_DAC_PER_LSB, opts.dac_bits)):
+            lsb_v = (RANGE_V[1] - RANGE_V[0]) / 2**bits
+            ds[slot], ds[slot + 1], ds[slot + 2] = 1.0 / lsb_v, lsb_v, 2**bits - 1
+        ds[D_GAIN] = opts.amplifier_gain
+        ds[D_U_MAX] = opts.u_max_v
+        ds[D_DELAY_N] = n_delay
+        self._draw_noise(ds)
+        self._ds = ds
         self._ai_map = ai_map
         self._ao_map = ao_map
         self._n_ai = len(ai_map)
         self._n_ao = len(ao_map)
+        self._sensor_only = ai_map == (0,)
         self._do_bits = 0
-        self._true_position_um = 0.0
         self.safe_state()
         self._physics = physics
+        self._kernel_args = (ds, physics.state, physics.hysteresis.state, physics.hysteresis.table)
 
     def safe_state(self) -> None:
         """All analog outputs to 0 V (amplifier off). Works in any state."""
-        self._ao_v = [0.0] * AO_CHANNELS
-        self._u_piezo_v = 0.0
-        self._monitor_v = 0.0
+        ds = self._ds
+        if ds is not None:
+            ds[D_AO0] = ds[D_AO1] = ds[D_U_PIEZO] = ds[D_MONITOR] = 0.0
 
     def close(self) -> None:
         """Go to the safe state and release the stage. Idempotent; works even if never opened."""
@@ -163,30 +193,19 @@ class SimDriver:
 
     def read(self, ai_v: np.ndarray) -> None:
         """Advance the stage one period with the held output, then sample the opened inputs."""
-        physics = self._physics
-        if physics is None:
+        if self._physics is None:
             raise DriverStateError("read() on a simulated stage that is not open; call open() first")
         if len(ai_v) != self._n_ai:
             raise ParameterError(f"ai_v must have {self._n_ai} entries (one per opened AI channel), got {len(ai_v)}")
-        self._true_position_um = y_um = physics.step(self._u_piezo_v)
-
-        line = self._delay_line
-        i = self._delay_i
-        line[i] = y_um
-        i += 1
-        if i == len(line):
-            i = 0
-        self._delay_i = i  # the oldest entry, delay_samples periods old, is the one read now
-
-        k = self._noise_i
-        if k == NOISE_BLOCK:
-            self._noise = self._draw_noise()
-            k = 0
-        self._noise_i = k + 1
-        sensor_v = self._adc(line[i] * self._v_per_um + self._noise[k])
-
-        for slot, channel in enumerate(self._ai_map):
-            ai_v[slot] = sensor_v if channel == 0 else self._monitor_v
+        ds = self._ds
+        if ds[D_NOISE_I] == NOISE_BLOCK:
+            self._draw_noise(ds)
+        sensor_v = _read(*self._kernel_args)
+        if self._sensor_only:
+            ai_v[0] = sensor_v
+        else:
+            for slot, channel in enumerate(self._ai_map):
+                ai_v[slot] = sensor_v if channel == 0 else ds[D_MONITOR]
 
     def write(self, ao_v: np.ndarray) -> None:
         """Hold ``ao_v`` (DAQ volts, one per opened AO channel) until the next write.
@@ -197,17 +216,18 @@ class SimDriver:
             raise DriverStateError("write() on a simulated stage that is not open; call open() first")
         if len(ao_v) != self._n_ao:
             raise ParameterError(f"ao_v must have {self._n_ao} entries (one per opened AO channel), got {len(ao_v)}")
-        values = [float(v) for v in ao_v]
+        values = ao_v.tolist() if type(ao_v) is np.ndarray else [float(v) for v in ao_v]
         for slot, v in enumerate(values):
             if not math.isfinite(v):
                 raise ParameterError(
                     f"ao_v[{slot}] (AO {self._ao_map[slot]}) must be finite, got {v!r}; outputs left unchanged"
                 )
+        ds = self._ds
         for channel, v in zip(self._ao_map, values):
-            self._ao_v[channel] = self._dac(v)
-        u = self._ao_v[0] * self._amplifier_gain
-        self._u_piezo_v = u if u < self._u_max_v else self._u_max_v
-        self._monitor_v = self._adc(self._u_piezo_v / self._amplifier_gain)
+            if channel == 0:
+                _write_ao0(ds, v)
+            else:  # AO 1 holds its value and drives nothing
+                ds[D_AO1] = _quantize_py(v, ds[D_DAC_PER_LSB], ds[D_DAC_LSB], ds[D_DAC_TOP])
 
     # -- digital I/O -------------------------------------------------------------------------
 
@@ -230,15 +250,18 @@ class SimDriver:
     @property
     def true_position_um(self) -> float:
         """Position (um) after the last ``read``: before delay, noise and ADC."""
-        return self._true_position_um
+        return 0.0 if self._ds is None else float(self._ds[D_TRUE_Y])
 
     @property
     def piezo_v(self) -> float:
         """Amplifier output (piezo volts) now held."""
-        return self._u_piezo_v
+        return 0.0 if self._ds is None else float(self._ds[D_U_PIEZO])
 
-    def _draw_noise(self) -> list[float]:
-        return (self._rng.standard_normal(NOISE_BLOCK) * self._noise_v_rms).tolist()
+    def _draw_noise(self, ds: np.ndarray) -> None:
+        """The next NOISE_BLOCK sensor-noise samples (V) into ``ds``, from the seeded generator."""
+        start = D_HEAD + int(ds[D_DELAY_N])
+        np.multiply(self._rng.standard_normal(NOISE_BLOCK), self._noise_v_rms, out=ds[start:])
+        ds[D_NOISE_I] = 0.0
 
 
 def _check_channels(kind: str, channels, available: int, legend: str) -> tuple[int, ...]:

@@ -9,8 +9,12 @@ This is the "truth" the KP identification and the controllers are tested against
 hysteresis is deliberately *not* a KP operator: the default is a classical Preisach model
 with a smooth density evaluated exactly through its memory staircase, and a Bouc-Wen
 differential model is the alternative. Nothing here knows about DAQ volts, converters or
-noise (see ``driver``); everything is deterministic. The per-sample ``step`` methods use
-plain Python floats, which beat numpy scalars by far for this kind of scalar recursion.
+noise (see ``driver``); everything is deterministic.
+
+The per-sample recursions are compiled (numba) kernels over one float64 state vector per
+object (``state``), with named slots, so the simulated stage costs the 10 kHz loop well under
+a microsecond per period; the classes hold the state and document the mathematics, and the
+driver calls the same kernels. They are the only implementation.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
+from numba import njit
 from scipy.optimize import brentq
 
 from stagehil.errors import ParameterError
@@ -106,16 +111,146 @@ def preisach_major_loop_width(cells: np.ndarray) -> float:
 
 
 @lru_cache(maxsize=8)
-def _calibrated_everett(width_frac: float, asymmetry: float, grid: int) -> tuple[float, list[float], list[float]]:
-    """Width scale ``s`` giving the requested major-loop width, and the table as flat lists."""
+def _calibrated_everett(width_frac: float, asymmetry: float, grid: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """Width scale ``s`` giving the requested major-loop width, the table (flat, read-only,
+    shared by every model with these parameters) and its diagonal cells' values."""
 
     def excess(s: float) -> float:
         return preisach_major_loop_width(preisach_cells(s, asymmetry, grid)) - width_frac
 
     scale = brentq(excess, 1e-3, 1e3, xtol=1e-9, rtol=1e-10)
     table = everett_table(preisach_cells(scale, asymmetry, grid))
-    diag = [float(table[i + 1, i]) for i in range(grid)]
-    return scale, table.ravel().tolist(), diag
+    diag = np.array([table[i + 1, i] for i in range(grid)])
+    flat = np.ascontiguousarray(table.ravel())
+    flat.flags.writeable = False
+    return scale, flat, diag
+
+
+# --------------------------------------------------------------------------------------------
+# Compiled kernels. Every hysteresis keeps its state in a vector ``hs`` whose first slots are
+# common (kind, last input, last output); the Preisach model also reads its Everett table.
+
+H_KIND, H_X, H_Y = 0, 1, 2
+KIND_PREISACH, KIND_BOUC_WEN, KIND_NONE = 0, 1, 2
+# Preisach: direction, staircase length m, grid, then the staircase (extrema and running sums,
+# MEMORY_CAP each) and the diagonal cells' Everett values (grid).
+P_RISING, P_M, P_GRID, P_HEAD = 3, 4, 5, 6
+MEMORY_CAP = MAX_MEMORY + 1  # one reversal more than kept, before the innermost pair goes
+# Bouc-Wen: the internal variable h and the scaled coefficients.
+BW_H, BW_A, BW_BETA, BW_GAMMA, BW_N, BW_PER_RANGE, BW_SIZE = 3, 4, 5, 6, 7, 8, 9
+BW_MAX_STEP = 1e-3
+
+
+@njit(cache=True, nogil=True)
+def _everett(hs, table, a, b):
+    """Normalised Everett function T(a, b), 1 >= a >= b >= 0: bilinear off the diagonal, linear
+    on the lower triangle of a diagonal cell (so T(a, a) = 0 exactly)."""
+    n = int(hs[P_GRID])
+    fa = a * n
+    i = int(fa)
+    if i >= n:
+        i = n - 1
+    ta = fa - i
+    fb = b * n
+    j = int(fb)
+    if j >= n:
+        j = n - 1
+    tb = fb - j
+    if i == j:
+        return (ta - tb) * hs[P_HEAD + 2 * MEMORY_CAP + i]
+    k = i * (n + 1) + j
+    e00 = table[k]
+    e01 = table[k + 1]
+    lower = e00 + ta * (table[k + n + 1] - e00)
+    upper = e01 + ta * (table[k + n + 2] - e01)
+    return lower + tb * (upper - lower)
+
+
+@njit(cache=True, nogil=True)
+def _preisach_reset(hs):
+    hs[H_X] = 0.0
+    hs[H_Y] = 0.0
+    hs[P_RISING] = 1.0
+    hs[P_M] = 1.0
+    hs[P_HEAD] = 0.0  # the staircase starts at the minimum 0 ...
+    hs[P_HEAD + MEMORY_CAP] = 0.0  # ... with nothing summed
+
+
+@njit(cache=True, nogil=True)
+def _preisach_step(hs, table, x):
+    """See ``PreisachHysteresis``: extrema at ``hs[E:E+m]``, running sums at ``hs[S:S+m]``."""
+    last = hs[H_X]
+    if x == last:
+        return hs[H_Y]
+    e = P_HEAD
+    sm = P_HEAD + MEMORY_CAP
+    m = int(hs[P_M])
+    rising = hs[P_RISING] != 0.0
+    if rising and x < last:  # reversal at a maximum
+        hs[sm + m] = hs[sm + m - 1] + _everett(hs, table, last, hs[e + m - 1])
+        hs[e + m] = last
+        m += 1
+        rising = False
+    elif not rising and x > last:  # reversal at a minimum
+        hs[sm + m] = hs[sm + m - 1] - _everett(hs, table, hs[e + m - 1], last)
+        hs[e + m] = last
+        m += 1
+        rising = True
+    if m > MAX_MEMORY:  # forget the pair just before the latest reversal point, re-sum that point
+        hs[e + m - 3] = hs[e + m - 1]
+        m -= 2
+        start, end = hs[e + m - 2], hs[e + m - 1]
+        if end > start:
+            hs[sm + m - 1] = hs[sm + m - 2] + _everett(hs, table, end, start)
+        else:
+            hs[sm + m - 1] = hs[sm + m - 2] - _everett(hs, table, start, end)
+    if rising:
+        while m > 1 and x >= hs[e + m - 2]:  # wipe out the passed maximum
+            m -= 2
+        y = hs[sm + m - 1] + _everett(hs, table, x, hs[e + m - 1])
+    else:
+        while m > 1 and x <= hs[e + m - 2]:  # wipe out the passed minimum
+            m -= 2
+        if m == 0:  # fell back to 0 from the staircase's floor: the virgin state
+            _preisach_reset(hs)
+            return 0.0
+        y = hs[sm + m - 1] - _everett(hs, table, hs[e + m - 1], x)
+    hs[P_M] = m
+    hs[P_RISING] = 1.0 if rising else 0.0
+    hs[H_X] = x
+    hs[H_Y] = y
+    return y
+
+
+@njit(cache=True, nogil=True)
+def _bouc_wen_step(hs, x):
+    """See ``BoucWenHysteresis``: Euler sub-steps of at most ``BW_MAX_STEP``."""
+    dx = x - hs[H_X]
+    if dx != 0.0:
+        substeps = int(abs(dx) / BW_MAX_STEP) + 1
+        d = dx / substeps
+        a, beta, gamma, n1 = hs[BW_A] * d, hs[BW_BETA] * abs(d), hs[BW_GAMMA] * d, hs[BW_N] - 1.0
+        h = hs[BW_H]
+        for _ in range(substeps):
+            power = abs(h) ** n1
+            h += a - (beta * h + gamma * abs(h)) * power
+        hs[BW_H] = h
+        hs[H_X] = x
+    return (x - hs[BW_H]) * hs[BW_PER_RANGE]
+
+
+@njit(cache=True, nogil=True)
+def hysteresis_step(hs, table, x):
+    """Normalised output after the input moved (monotonically) from its last value to x in [0, 1]."""
+    kind = int(hs[H_KIND])
+    if kind == KIND_PREISACH:
+        return _preisach_step(hs, table, x)
+    if kind == KIND_BOUC_WEN:
+        return _bouc_wen_step(hs, x)
+    return x
+
+
+_NO_TABLE = np.zeros(1)  # the table argument of the hysteresis models that have none
 
 
 class PreisachHysteresis:
@@ -153,88 +288,37 @@ class PreisachHysteresis:
     """
 
     def __init__(self, width_frac: float, asymmetry: float = 0.0, *, grid: int = EVERETT_GRID) -> None:
-        self.width_scale, self._table, self._diag = _calibrated_everett(float(width_frac), float(asymmetry), grid)
-        self._grid = grid
+        self.width_scale, self.table, diag = _calibrated_everett(float(width_frac), float(asymmetry), grid)
+        self.state = np.zeros(P_HEAD + 2 * MEMORY_CAP + grid)
+        self.state[H_KIND] = KIND_PREISACH
+        self.state[P_GRID] = grid
+        self.state[P_HEAD + 2 * MEMORY_CAP :] = diag
         self.reset()
 
     def reset(self) -> None:
-        self._extrema = [0.0]  # memory staircase, ends with the latest reversal point
-        self._sums = [0.0]  # output contributed by the staircase up to each extremum
-        self._rising = True
-        self._x = 0.0
-        self._y = 0.0
+        _preisach_reset(self.state)
 
     @property
     def memory(self) -> tuple[float, ...]:
         """The stored reversal points (normalised input), oldest first, starting with 0."""
-        return tuple(self._extrema)
+        m = int(self.state[P_M])
+        return tuple(self.state[P_HEAD : P_HEAD + m].tolist())
 
     def everett(self, a: float, b: float) -> float:
         """Normalised Everett function ``T(a, b)`` for ``1 >= a >= b >= 0``."""
-        n = self._grid
-        fa = a * n
-        i = int(fa)
-        if i >= n:
-            i = n - 1
-        ta = fa - i
-        fb = b * n
-        j = int(fb)
-        if j >= n:
-            j = n - 1
-        tb = fb - j
-        if i == j:
-            return (ta - tb) * self._diag[i]
-        table = self._table
-        k = i * (n + 1) + j
-        e00 = table[k]
-        e01 = table[k + 1]
-        lower = e00 + ta * (table[k + n + 1] - e00)
-        upper = e01 + ta * (table[k + n + 2] - e01)
-        return lower + tb * (upper - lower)
+        return _everett(self.state, self.table, a, b)
 
     def step(self, x: float) -> float:
         """Output (0..1) after the input moved monotonically from its last value to ``x`` in [0, 1]."""
-        last = self._x
-        if x == last:
-            return self._y
-        extrema = self._extrema
-        sums = self._sums
-        if self._rising and x < last:  # reversal at a maximum
-            sums.append(sums[-1] + self.everett(last, extrema[-1]))
-            extrema.append(last)
-            self._rising = False
-        elif not self._rising and x > last:  # reversal at a minimum
-            sums.append(sums[-1] - self.everett(extrema[-1], last))
-            extrema.append(last)
-            self._rising = True
-        if len(extrema) > MAX_MEMORY:
-            self._forget_innermost()
-        if self._rising:
-            while len(extrema) > 1 and x >= extrema[-2]:  # wipe out the passed maximum
-                del extrema[-2:], sums[-2:]
-            y = sums[-1] + self.everett(x, extrema[-1])
-        else:
-            while len(extrema) > 1 and x <= extrema[-2]:  # wipe out the passed minimum
-                del extrema[-2:], sums[-2:]
-            if extrema:
-                y = sums[-1] - self.everett(extrema[-1], x)
-            else:  # fell back to 0 from the staircase's floor: the virgin state
-                self.reset()
-                return 0.0
-        self._x = x
-        self._y = y
-        return y
+        return _preisach_step(self.state, self.table, _unit_input(x))
 
-    def _forget_innermost(self) -> None:
-        """Drop the stored pair just before the latest reversal point and re-sum that point."""
-        extrema = self._extrema
-        sums = self._sums
-        del extrema[-3:-1], sums[-3:-1]
-        start, end = extrema[-2], extrema[-1]
-        if end > start:
-            sums[-1] = sums[-2] + self.everett(end, start)
-        else:
-            sums[-1] = sums[-2] - self.everett(start, end)
+
+def _unit_input(x: float) -> float:
+    """``x`` as a float in [0, 1]; anything else is a ``ParameterError`` (the kernels index with it)."""
+    x = finite_scalar("x", x)
+    if not 0.0 <= x <= 1.0:
+        raise ParameterError(f"the normalised hysteresis input must lie in [0, 1], got {x}")
+    return x
 
 
 # --------------------------------------------------------------------------------------------
@@ -257,46 +341,42 @@ class BoucWenHysteresis:
     origin: at ``x = 0`` the output stays at about 10 % of the range.
     """
 
-    MAX_STEP = 1e-3
+    MAX_STEP = BW_MAX_STEP
+    table = _NO_TABLE
 
     def __init__(self, a: float, beta: float, gamma: float, n: float) -> None:
-        self._a = float(a)
-        self._beta = float(beta)
-        self._gamma = float(gamma)
-        self._n = float(n)
-        self._per_range = 1.0
+        self.state = np.zeros(BW_SIZE)
+        st = self.state
+        st[H_KIND] = KIND_BOUC_WEN
+        st[BW_A], st[BW_BETA], st[BW_GAMMA], st[BW_N] = float(a), float(beta), float(gamma), float(n)
+        st[BW_PER_RANGE] = 1.0
         _, output_range = major_loop(self)
-        self._per_range = 1.0 / output_range
+        st[BW_PER_RANGE] = 1.0 / output_range
         self.reset()
 
     def reset(self) -> None:
-        self._x = 0.0
-        self._h = 0.0
+        self.state[H_X] = 0.0
+        self.state[BW_H] = 0.0
 
     def step(self, x: float) -> float:
         """Normalised output after the input moved from its last value to ``x`` in [0, 1]."""
-        dx = x - self._x
-        if dx != 0.0:
-            substeps = int(abs(dx) / self.MAX_STEP) + 1
-            d = dx / substeps
-            a, beta, gamma, n1 = self._a * d, self._beta * abs(d), self._gamma * d, self._n - 1.0
-            h = self._h
-            for _ in range(substeps):
-                power = abs(h) ** n1
-                h += a - (beta * h + gamma * abs(h)) * power
-            self._h = h
-            self._x = x
-        return (x - self._h) * self._per_range
+        return _bouc_wen_step(self.state, _unit_input(x))
 
 
 class NoHysteresis:
     """Linear actuator: ``H = x``."""
 
+    table = _NO_TABLE
+
+    def __init__(self) -> None:
+        self.state = np.zeros(3)
+        self.state[H_KIND] = KIND_NONE
+
     def reset(self) -> None:
         """Stateless."""
 
     def step(self, x: float) -> float:
-        return x
+        return _unit_input(x)
 
 
 def major_loop(hysteresis: Hysteresis, *, points: int = 2000, cycles: int = 3) -> tuple[float, float]:
@@ -362,8 +442,6 @@ class StagePhysics:
     def __init__(self, options: SimOptions, dt_s: float) -> None:
         self.dt_s = finite_scalar("dt_s", dt_s)
         ad, bd, _ = resonance_state_space(options.resonance_hz, options.damping_ratio, self.dt_s)
-        (self._a00, self._a01), (self._a10, self._a11) = ad.tolist()
-        self._b0, self._b1 = bd.tolist()
         self.hysteresis = make_hysteresis(
             options.hysteresis,
             hysteresis_pct=options.hysteresis_pct,
@@ -373,49 +451,68 @@ class StagePhysics:
             bw_gamma=options.bw_gamma,
             bw_n=options.bw_n,
         )
-        self._hysteresis_step = self.hysteresis.step
-        self._per_u_max = 1.0 / options.u_max_v
-        self._stroke_um = options.gain_um_per_v * options.u_max_v
-        self._creep_weight = options.creep_pct_per_decade / 100.0
-        taus = CREEP_TIME_CONSTANTS_S if self._creep_weight > 0.0 else ()
-        self._creep_decay = [math.exp(-self.dt_s / tau) for tau in taus]
-        self._creep_direct = 1.0 - self._creep_weight * len(taus)
+        creep_weight = options.creep_pct_per_decade / 100.0
+        taus = CREEP_TIME_CONSTANTS_S if creep_weight > 0.0 else ()
+        st = self.state = np.zeros(S_HEAD + 2 * len(taus))
+        (st[S_A00], st[S_A01]), (st[S_A10], st[S_A11]) = ad.tolist()
+        st[S_B0], st[S_B1] = bd.tolist()
+        st[S_PER_U_MAX] = 1.0 / options.u_max_v
+        st[S_STROKE] = options.gain_um_per_v * options.u_max_v
+        st[S_CREEP_W] = creep_weight
+        st[S_CREEP_DIRECT] = 1.0 - creep_weight * len(taus)
+        st[S_MODES] = len(taus)
+        st[S_HEAD : S_HEAD + len(taus)] = [math.exp(-self.dt_s / tau) for tau in taus]
         self.reset()
 
     def reset(self) -> None:
         """Back to rest: zero volts since forever, everything at 0."""
         self.hysteresis.reset()
-        self._creep_modes = [0.0] * len(self._creep_decay)
-        self._y = 0.0
-        self._v = 0.0
+        st = self.state
+        n = int(st[S_MODES])
+        st[S_HEAD + n :] = 0.0
+        st[S_Y] = st[S_V] = 0.0
 
     @property
     def position_um(self) -> float:
         """True position (um) after the last ``step``."""
-        return self._y
+        return float(self.state[S_Y])
 
     def step(self, u_piezo_v: float) -> float:
-        """True position (um) one period after applying ``u_piezo_v`` (clipped to 0..u_max_v).
-
-        Hot path: no argument check (a NaN input raises ``ValueError`` from the hysteresis).
-        """
-        x = u_piezo_v * self._per_u_max
-        if x < 0.0:
-            x = 0.0
-        elif x > 1.0:
-            x = 1.0
-        h = self._hysteresis_step(x) * self._stroke_um
-        modes = self._creep_modes
-        drive = self._creep_direct * h + self._creep_weight * sum(modes)
-        for k, decay in enumerate(self._creep_decay):
-            modes[k] = h + (modes[k] - h) * decay
-        y = self._y
-        v = self._v
-        self._y = y_next = self._a00 * y + self._a01 * v + self._b0 * drive
-        self._v = self._a10 * y + self._a11 * v + self._b1 * drive
-        return y_next
+        """True position (um) one period after applying ``u_piezo_v`` (clipped to 0..u_max_v)."""
+        return physics_step(self.state, self.hysteresis.state, self.hysteresis.table, finite_scalar("u_piezo_v", u_piezo_v))
 
     def run(self, u_piezo_v) -> np.ndarray:
         """Positions (um) for a sequence of piezo voltages, one ``step`` each, from the current state."""
         u = finite_array("u_piezo_v", u_piezo_v)
         return np.array([self.step(value) for value in u.tolist()])
+
+
+# The stage's state vector: the resonance's ZOH matrices, the scalings, the creep, [y, y'],
+# then the creep modes' decays and their states (S_MODES of each).
+(S_A00, S_A01, S_A10, S_A11, S_B0, S_B1, S_PER_U_MAX, S_STROKE, S_CREEP_W, S_CREEP_DIRECT, S_MODES,
+ S_Y, S_V, S_HEAD) = range(14)
+
+
+@njit(cache=True, nogil=True)
+def physics_step(st, hs, table, u_piezo_v):
+    """``StagePhysics.step`` on the state vectors: hysteresis, creep, resonance, one period."""
+    x = u_piezo_v * st[S_PER_U_MAX]
+    if not x > 0.0:  # also a NaN, which the kernels must never index with
+        x = 0.0
+    elif x > 1.0:
+        x = 1.0
+    h = hysteresis_step(hs, table, x) * st[S_STROKE]
+    n = int(st[S_MODES])
+    total = 0.0
+    for i in range(n):
+        total += st[S_HEAD + n + i]
+    drive = st[S_CREEP_DIRECT] * h + st[S_CREEP_W] * total
+    for i in range(n):
+        z = S_HEAD + n + i
+        st[z] = h + (st[z] - h) * st[S_HEAD + i]
+    y = st[S_Y]
+    v = st[S_V]
+    y_next = st[S_A00] * y + st[S_A01] * v + st[S_B0] * drive
+    st[S_V] = st[S_A10] * y + st[S_A11] * v + st[S_B1] * drive
+    st[S_Y] = y_next
+    return y_next

@@ -28,6 +28,7 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import pydantic
+from numba import njit
 
 from stagehil.daq import format_validation_error
 from stagehil.errors import ParameterError
@@ -74,13 +75,19 @@ class ControllerContext:
             u_step_v=u_step,
         )
 
-    def require_model(self, controller: str) -> KPModel:
-        """A private copy of the KP model (a controller's memory is its own)."""
+    def require_model(self, controller: str, *, invertible: bool = False) -> KPModel:
+        """A private copy of the KP model (a controller's memory is its own); ``invertible``:
+        one whose inverse exists (non-negative weights), checked now rather than in the loop."""
         if self.model is None:
             raise ParameterError(
                 f"controller {controller!r} needs a KP model: run `stagehil identify` to write the "
                 "[model] path of the config, or pick a controller without hysteresis inversion"
             )
+        if invertible:
+            try:
+                self.model.require_monotone()
+            except ParameterError as exc:
+                raise ParameterError(f"controller {controller!r}: {exc}") from None
         return self.model.copy()
 
     def surface(self, bandwidth_hz: float) -> tuple[float, float]:
@@ -119,6 +126,9 @@ class ControllerBase:
     Params: ClassVar[type[pydantic.BaseModel]]
     fields: ClassVar[tuple[str, ...]] = ()
     safe_keys: ClassVar[frozenset[str]] = frozenset()  # parameters `set_params` may change while running
+    # True for a controller whose ``_step`` ends in ``guard_output`` itself (a compiled step):
+    # the base class then does not guard the same value twice.
+    step_guards_output: ClassVar[bool] = False
 
     def __init__(self, params: pydantic.BaseModel, ctx: ControllerContext):
         self.params = params
@@ -129,7 +139,8 @@ class ControllerBase:
 
     def reset(self) -> None:
         self._u_last = self.ctx.u_min_v
-        self._ref_last: tuple[float, float, float] | None = None
+        self._ref_ok = False  # a good setpoint window seen since the reset (kept in _r0.._r2)
+        self._r0 = self._r1 = self._r2 = 0.0
         self.tel[:] = 0.0
 
     def step(self, y_um: float, ref) -> float:
@@ -138,14 +149,19 @@ class ControllerBase:
         y = float(y_um)
         if not -lim < y < lim:
             y = math.nan
-        r0, r1, r2 = float(ref[0]), float(ref[1]), float(ref[2])
+        if type(ref) is np.ndarray and ref.shape == (3,):  # the loop's window: one conversion for all three
+            r0, r1, r2 = ref.tolist()
+        else:
+            r0, r1, r2 = float(ref[0]), float(ref[1]), float(ref[2])
         if -lim < r0 < lim and -lim < r1 < lim and -lim < r2 < lim:
-            self._ref_last = (r0, r1, r2)
-        elif self._ref_last is not None:
-            r0, r1, r2 = self._ref_last
+            self._r0, self._r1, self._r2 = r0, r1, r2
+            self._ref_ok = True
+        elif self._ref_ok:
+            r0, r1, r2 = self._r0, self._r1, self._r2
         else:  # no good setpoint yet: hold the output
             return self._guard(self._u_last)
-        return self._guard(self._step(y, r0, r1, r2))
+        u = self._step(y, r0, r1, r2)
+        return u if self.step_guards_output else self._guard(u)
 
     def _step(self, y: float, yd0: float, yd1: float, yd2: float) -> float:
         raise NotImplementedError
@@ -160,16 +176,32 @@ class ControllerBase:
         having applied (its KP memory, its estimator histories) is what the stage got.
         """
         ctx = self.ctx
-        if not math.isfinite(u):
-            u = self._u_last
-        if ctx.u_step_v > 0.0:
-            u = round(u / ctx.u_step_v) * ctx.u_step_v
-        if u < ctx.u_min_v:
-            u = ctx.u_min_v
-        elif u > ctx.u_max_v:
-            u = ctx.u_max_v
-        self._u_last = u
+        u = self._u_last = _guard_py(u, self._u_last, ctx.u_step_v, ctx.u_min_v, ctx.u_max_v)
         return u
+
+
+@njit(cache=True, nogil=True)
+def guard_output(u, u_last, u_step, u_min, u_max):
+    """The output contract of ``ControllerBase._guard``, compiled for controllers whose whole
+    step is one kernel (``_guard`` runs the same code as Python, which is quicker to call):
+    non-finite -> ``u_last``; clipped to the range; rounded to the grid ``u_step`` (0: none),
+    and clipped again in case the range's ends are off the grid."""
+    if not math.isfinite(u):
+        u = u_last
+    if u < u_min:  # first, so that round() never sees a huge value
+        u = u_min
+    elif u > u_max:
+        u = u_max
+    if u_step > 0.0:
+        u = round(u / u_step) * u_step
+        if u < u_min:
+            u = u_min
+        elif u > u_max:
+            u = u_max
+    return u
+
+
+_guard_py = guard_output.py_func
 
 
 @cache

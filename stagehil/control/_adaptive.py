@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from numba import njit
 from pydantic import Field, model_validator
 
+from stagehil._kpjit import model_current
 from stagehil.control import ControllerBase, ControllerContext, Params
-from stagehil.control._surface import SurfaceLaw, nominal_theta
+from stagehil.control._surface import PRIMED, SurfaceLaw, law_observe, law_prime, nominal_theta
 
 
 class SurfaceParams(Params):
@@ -34,12 +36,20 @@ class SurfaceParams(Params):
 
 
 class AdaptiveSurfaceBase(ControllerBase):
-    """Estimator, surface and histories; subclasses decide how u is found from psi."""
+    """Estimator, surface and histories; subclasses decide how u is found from psi.
+
+    A subclass's ``_step`` is one compiled call on the law's state ``law.s`` and the model's
+    packed buffers (``KPModel.jit_buffers``): at 10 kHz the Python version of the same
+    arithmetic took most of the cycle, and its cache misses after every interruption of the
+    CPU made the slowest cycles slower still (docs/architecture.md, "The cycle's cost").
+    """
 
     fields = ("f0_hat", "f1_hat", "g0_hat", "g1_hat", "d_hat", "sigma_um", "eps_um", "h_um")
     # Gains of the estimator and the reaching term: changing them between two samples is
     # harmless (no state to re-initialise), so `set_params` may change them while running.
     safe_keys = frozenset({"gamma", "dead_zone_um", "leakage", "kappa"})
+    invertible = False  # the law inverts the KP model (needs non-negative weights)
+    step_guards_output = True
 
     def apply_live(self, params: SurfaceParams) -> None:
         """Take new values of the ``safe_keys`` without resetting anything."""
@@ -48,7 +58,7 @@ class AdaptiveSurfaceBase(ControllerBase):
         law.gamma, law.dead_zone, law.leakage, law.kappa = params.gamma, params.dead_zone_um, params.leakage, params.kappa
 
     def __init__(self, params: SurfaceParams, ctx: ControllerContext):
-        self.model = ctx.require_model(self.name)
+        self.model = ctx.require_model(self.name, invertible=self.invertible)
         c1, c2 = ctx.surface(params.surface_hz)
         theta0 = nominal_theta(ctx.plant, c1, c2)
         g0 = theta0[2]
@@ -72,23 +82,23 @@ class AdaptiveSurfaceBase(ControllerBase):
             plant=(ctx.plant.a1, ctx.plant.a2, ctx.plant.b0 + ctx.plant.b1),
         )
         super().__init__(params, ctx)
+        # What the compiled step is handed, looked up once (each lookup costs at 10 kHz).
+        self._s = self.law.s
+        self._fb, self._ib = self.model.jit_buffers
+        self._u_step, self._u_min, self._u_max = ctx.u_step_v, ctx.u_min_v, ctx.u_max_v
 
     def reset(self) -> None:
         super().reset()
         self.law.reset()
         self.model.reset()
-        self._started = False
 
-    def _observe(self, y: float, yd0: float) -> None:
-        """Start the histories on the first call; learn from y(k) unless the read failed (NaN)."""
-        if y != y:  # a failed read: hold on, learn nothing
-            return
-        if not self._started:
-            self.law.prime(y, self.model.current, yd0)
-            self._started = True
-        self.law.observe(y, yd0)
 
-    def _publish(self, h: float) -> None:
-        law, tel = self.law, self.tel
-        tel[0], tel[1], tel[2], tel[3] = law.f0, law.f1, law.g0, law.g1
-        tel[4], tel[5], tel[6], tel[7] = law.d, law.sigma, law.error, h
+@njit(cache=True, nogil=True)
+def observe_measurement(s, fb, y, yd0):
+    """Start the histories on the first good sample (at rest, at the model's present output),
+    then learn from y(k); a failed read (NaN) holds on and learns nothing."""
+    if y != y:
+        return
+    if s[PRIMED] == 0.0:
+        law_prime(s, y, model_current(fb), yd0)
+    law_observe(s, y, yd0)

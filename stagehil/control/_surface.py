@@ -83,6 +83,9 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+from numba import njit
+
 from stagehil.errors import ParameterError
 from stagehil.plant import DiscreteSecondOrder
 
@@ -107,12 +110,170 @@ def nominal_theta(plant: DiscreteSecondOrder, c1: float, c2: float) -> tuple[flo
     return diophantine(paper.a1, paper.a2, paper.b1, c1, c2)
 
 
+# ---------------------------------------------------------------------------------------------
+# The law's state: one float64 vector, so that a compiled controller step unboxes one array.
+# Settings first (written at construction, the live-safe gains by ``set_params``), then the
+# estimates and histories. ``SurfaceLaw`` exposes every slot as an attribute of its name.
+
+_SLOTS = (
+    # settings
+    "c1", "c2", "kappa", "gamma", "mu", "dead_zone", "g0_min", "g0_max",
+    "adapt", "bias", "decorrelate", "leakage", "bias_gain", "zoh_beta",
+    "observer_gain", "observer_offset_gain", "pa1", "pa2", "pb",
+    "f0_nom", "f1_nom", "g0_nom", "g1_nom",
+    # estimates and histories
+    "f0", "f1", "g0", "g1", "d",
+    "y1", "y2", "y3",  # y(k-1), y(k-2), y(k-3)
+    "h1", "h2", "h3",  # H(k-1), H(k-2), H(k-3) (H-bar when zoh_beta > 0)
+    "yd1", "yd2", "sigma", "error",
+    "h_raw",  # the last H(k) itself
+    "q1", "q2",  # the position the law uses, q(k-1), q(k-2) (y itself without the observer)
+    "off",  # the observer's position offset
+    "hbar_des", "primed",
+)
+(C1, C2, KAPPA, GAMMA, MU, DEAD_ZONE, G0_MIN, G0_MAX, ADAPT, BIAS, DECORRELATE, LEAKAGE, BIAS_GAIN,
+ ZOH_BETA, OBS_GAIN, OBS_OFF_GAIN, PA1, PA2, PB, F0_NOM, F1_NOM, G0_NOM, G1_NOM,
+ F0, F1, G0, G1, D, Y1, Y2, Y3, H1, H2, H3, YD1, YD2, SIGMA, ERROR, H_RAW, Q1, Q2, OFF,
+ HBAR_DES, PRIMED) = range(len(_SLOTS))
+N_SLOTS = len(_SLOTS)
+_FLAGS = frozenset({"adapt", "bias", "decorrelate", "primed"})
+
+
+@njit(cache=True, nogil=True)
+def law_reset(s):
+    """Estimates back to nominal, histories to zero, not primed."""
+    s[F0], s[F1], s[G0], s[G1] = s[F0_NOM], s[F1_NOM], s[G0_NOM], s[G1_NOM]
+    for i in range(D, N_SLOTS):
+        s[i] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def law_prime(s, y, h, yd):
+    """Fill the histories as if the loop had been at rest at (y, h, yd)."""
+    s[Y1] = s[Y2] = s[Y3] = y
+    s[H1] = s[H2] = s[H3] = h
+    s[Q1] = s[Q2] = y
+    s[OFF] = y - h
+    s[H_RAW] = s[HBAR_DES] = h
+    s[YD1] = s[YD2] = yd
+    s[PRIMED] = 1.0
+
+
+@njit(cache=True, nogil=True)
+def law_observe(s, y, yd):
+    """New measurement y(k) and setpoint yd(k): estimator update (eqs 17-22) and sigma(k)."""
+    if s[PRIMED] == 0.0:
+        law_prime(s, y, 0.0, yd)
+    c1, c2 = s[C1], s[C2]
+    cy = y + c1 * s[Y1] + c2 * s[Y2]
+    y2, y3, h2, h3 = s[Y2], s[Y3], s[H2], s[H3]
+    err = cy - (s[F0] * y2 + s[F1] * y3 + s[G0] * h2 + s[G1] * h3 + s[D])
+    s[ERROR] = err
+    if s[ADAPT] != 0.0 and abs(err) > s[DEAD_ZONE]:
+        decorrelate = s[DECORRELATE] != 0.0
+        if decorrelate:
+            # theta' = [f0 + f1, -f1, g0 + g1, -g1] on phi' = [y2, y2 - y3, h2, h2 - h3]
+            p0, p1, p2, p3 = y2, y2 - y3, h2, h2 - h3
+        else:
+            p0, p1, p2, p3 = y2, y3, h2, h3
+        norm = s[MU] + p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3 + (1.0 if s[BIAS] != 0.0 else 0.0)
+        step = s[GAMMA] * err / norm
+        if decorrelate:
+            s0 = s[F0] + s[F1] + step * p0
+            n1 = -s[F1] + step * p1
+            s2 = s[G0] + s[G1] + step * p2
+            n3 = -s[G1] + step * p3
+            s[F1], s[G1] = -n1, -n3
+            s[F0], s[G0] = s0 - s[F1], s2 - s[G1]
+        else:
+            s[F0] += step * p0
+            s[F1] += step * p1
+            s[G0] += step * p2
+            s[G1] += step * p3
+        if s[BIAS] != 0.0:
+            s[D] += step
+    if s[BIAS_GAIN] != 0.0:
+        s[D] += s[BIAS_GAIN] * err
+    r = s[LEAKAGE]
+    if r != 0.0:
+        s[F0] -= r * (s[F0] - s[F0_NOM])
+        s[F1] -= r * (s[F1] - s[F1_NOM])
+        s[G0] -= r * (s[G0] - s[G0_NOM])
+        s[G1] -= r * (s[G1] - s[G1_NOM])
+        s[D] -= r * s[D]
+    if s[G0] < s[G0_MIN]:  # projection: the law divides by g0
+        s[G0] = s[G0_MIN]
+    elif s[G0] > s[G0_MAX]:
+        s[G0] = s[G0_MAX]
+    if s[OBS_GAIN] < 1.0:
+        a1, a2 = s[PA1], s[PA2]
+        pred = -a1 * s[Q1] - a2 * s[Q2] + s[PB] * s[H2] + (1.0 + a1 + a2) * s[OFF]
+        inn = y - pred
+        q = pred + s[OBS_GAIN] * inn
+        s[OFF] += s[OBS_OFF_GAIN] * inn
+    else:
+        q = y
+    s[SIGMA] = (q - yd) + c1 * (s[Q1] - s[YD1]) + c2 * (s[Q2] - s[YD2])
+    s[Y3], s[Y2], s[Y1] = s[Y2], s[Y1], y
+    s[Q2], s[Q1] = s[Q1], q
+    s[YD2], s[YD1] = s[YD1], yd
+
+
+@njit(cache=True, nogil=True)
+def law_psi(s, yd0, yd1, yd2):
+    """Right-hand side of g0 H(k) = psi(k) (eq 24 with the reaching term's sign derived)."""
+    cyd = yd2 + s[C1] * yd1 + s[C2] * yd0
+    return cyd - s[F0] * s[Q1] - s[F1] * s[Q2] - s[G1] * s[H1] - s[D] + s[KAPPA] * s[SIGMA]
+
+
+@njit(cache=True, nogil=True)
+def law_realize(s, hbar_des):
+    """The H(k) to ask for so that the held input the stage sees is ``hbar_des`` (see ``zoh_beta``)."""
+    h = hbar_des + s[ZOH_BETA] * (hbar_des - s[HBAR_DES])
+    s[HBAR_DES] = hbar_des
+    return h
+
+
+@njit(cache=True, nogil=True)
+def law_commit(s, h):
+    """Record H(k), the KP output of the input just chosen."""
+    b = s[ZOH_BETA]
+    hbar = (1.0 - b) * h + b * s[H_RAW] if b != 0.0 else h
+    s[H_RAW] = h
+    s[H3], s[H2], s[H1] = s[H2], s[H1], hbar
+
+
+@njit(cache=True, nogil=True)
+def law_publish(s, tel, h):
+    """The adaptive laws' telemetry: f0, f1, g0, g1, d, sigma, eps and H (their ``fields``)."""
+    tel[0], tel[1], tel[2], tel[3] = s[F0], s[F1], s[G0], s[G1]
+    tel[4], tel[5], tel[6], tel[7] = s[D], s[SIGMA], s[ERROR], h
+
+
+class _Slot:
+    """One named entry of ``SurfaceLaw.s`` as an attribute."""
+
+    def __init__(self, index: int, flag: bool):
+        self.index, self.flag = index, flag
+
+    def __get__(self, law, owner=None):
+        if law is None:
+            return self
+        v = law.s[self.index]
+        return bool(v) if self.flag else float(v)
+
+    def __set__(self, law, value) -> None:
+        law.s[self.index] = float(value)
+
+
 class SurfaceLaw:
-    """Error surface, predictor and estimator state for the two-step-ahead laws. Pure floats.
+    """Error surface, predictor and estimator state for the two-step-ahead laws.
 
     Call ``observe(y, yd)`` once per sample with the new measurement, then ``psi(ref)`` for the
     right-hand side of :math:`\\hat g_0 H(k) = \\psi(k)`, then ``commit(h)`` with the KP output the
-    chosen input produces.
+    chosen input produces. The state is the vector ``s`` (slots named as the attributes); the
+    methods are the compiled ``law_*`` kernels, which a controller may also call directly on
+    ``s`` from its own compiled step.
     """
 
     def __init__(
@@ -136,118 +297,52 @@ class SurfaceLaw:
         observer_offset_gain: float = 0.05,
         plant: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ):
-        self.c1, self.c2 = c1, c2
-        self.theta0 = tuple(float(x) for x in theta0)
-        self.kappa, self.gamma, self.mu, self.dead_zone = kappa, gamma, mu, dead_zone
-        self.g0_min, self.g0_max = g0_bounds
-        if not 0 < self.g0_min <= self.theta0[2] <= self.g0_max:
+        g0_min, g0_max = g0_bounds
+        if not 0 < g0_min <= theta0[2] <= g0_max:
             raise ParameterError(
-                f"the nominal g0 = {self.theta0[2]:.4g} must lie inside g0_bounds {g0_bounds}; "
+                f"the nominal g0 = {theta0[2]:.4g} must lie inside g0_bounds {g0_bounds}; "
                 "widen the bounds or check [plant]"
             )
+        self.s = np.zeros(N_SLOTS)
+        self.c1, self.c2 = c1, c2
+        self.f0_nom, self.f1_nom, self.g0_nom, self.g1_nom = theta0
+        self.kappa, self.gamma, self.mu, self.dead_zone = kappa, gamma, mu, dead_zone
+        self.g0_min, self.g0_max = g0_min, g0_max
         self.adapt, self.bias, self.decorrelate, self.leakage = adapt, bias, decorrelate, leakage
         self.bias_gain, self.zoh_beta = bias_gain, zoh_beta
         self.observer_gain, self.observer_offset_gain = observer_gain, observer_offset_gain
         self.pa1, self.pa2, self.pb = plant  # nominal a1, a2 and b (paper form) for the observer
         self.reset()
 
+    @property
+    def theta0(self) -> tuple[float, float, float, float]:
+        """The nominal estimates ``(f0, f1, g0, g1)`` (start values and the leakage's target)."""
+        return self.f0_nom, self.f1_nom, self.g0_nom, self.g1_nom
+
     def reset(self) -> None:
-        self.f0, self.f1, self.g0, self.g1 = self.theta0
-        self.d = 0.0
-        self.y1 = self.y2 = self.y3 = 0.0  # y(k-1), y(k-2), y(k-3)
-        self.h1 = self.h2 = self.h3 = 0.0  # H(k-1), H(k-2), H(k-3)
-        self.yd1 = self.yd2 = 0.0
-        self.sigma = 0.0
-        self.error = 0.0
-        self.h_raw = 0.0  # last H(k) itself (the histories hold H-bar when zoh_beta > 0)
-        self.q1 = self.q2 = 0.0  # the position the law uses: q(k-1), q(k-2) (y itself without observer)
-        self.off = 0.0  # the observer's position offset
-        self.hbar_des = 0.0
-        self._primed = 0
+        law_reset(self.s)
 
     def prime(self, y: float, h: float, yd: float) -> None:
         """Fill the histories as if the loop had been at rest at (y, h, yd)."""
-        self.y1 = self.y2 = self.y3 = y
-        self.h1 = self.h2 = self.h3 = h
-        self.q1 = self.q2 = y
-        self.off = y - h
-        self.h_raw = self.hbar_des = h
-        self.yd1 = self.yd2 = yd
-        self._primed = 1
+        law_prime(self.s, y, h, yd)
 
     def observe(self, y: float, yd: float) -> None:
         """New measurement y(k) and setpoint yd(k): estimator update (eq 17-22) and sigma(k)."""
-        if not self._primed:
-            self.prime(y, 0.0, yd)
-        c1, c2 = self.c1, self.c2
-        cy = y + c1 * self.y1 + c2 * self.y2
-        y2, y3, h2, h3 = self.y2, self.y3, self.h2, self.h3
-        pred = self.f0 * y2 + self.f1 * y3 + self.g0 * h2 + self.g1 * h3 + self.d
-        err = cy - pred
-        self.error = err
-        if self.adapt and abs(err) > self.dead_zone:
-            if self.decorrelate:
-                # theta' = [f0 + f1, -f1, g0 + g1, -g1] on phi' = [y2, y2 - y3, h2, h2 - h3]
-                p0, p1, p2, p3 = y2, y2 - y3, h2, h2 - h3
-            else:
-                p0, p1, p2, p3 = y2, y3, h2, h3
-            norm = self.mu + p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3 + (1.0 if self.bias else 0.0)
-            step = self.gamma * err / norm
-            if self.decorrelate:
-                s0 = self.f0 + self.f1 + step * p0
-                n1 = -self.f1 + step * p1
-                s2 = self.g0 + self.g1 + step * p2
-                n3 = -self.g1 + step * p3
-                self.f1, self.g1 = -n1, -n3
-                self.f0, self.g0 = s0 - self.f1, s2 - self.g1
-            else:
-                self.f0 += step * p0
-                self.f1 += step * p1
-                self.g0 += step * p2
-                self.g1 += step * p3
-            if self.bias:
-                self.d += step
-        if self.bias_gain:
-            self.d += self.bias_gain * err
-        if self.leakage:
-            r = self.leakage
-            f0n, f1n, g0n, g1n = self.theta0
-            self.f0 -= r * (self.f0 - f0n)
-            self.f1 -= r * (self.f1 - f1n)
-            self.g0 -= r * (self.g0 - g0n)
-            self.g1 -= r * (self.g1 - g1n)
-            self.d -= r * self.d
-        if self.g0 < self.g0_min:  # projection: the law divides by g0
-            self.g0 = self.g0_min
-        elif self.g0 > self.g0_max:
-            self.g0 = self.g0_max
-        if self.observer_gain < 1.0:
-            a1, a2 = self.pa1, self.pa2
-            pred = -a1 * self.q1 - a2 * self.q2 + self.pb * self.h2 + (1.0 + a1 + a2) * self.off
-            inn = y - pred
-            q = pred + self.observer_gain * inn
-            self.off += self.observer_offset_gain * inn
-        else:
-            q = y
-        self.sigma = (q - yd) + c1 * (self.q1 - self.yd1) + c2 * (self.q2 - self.yd2)
-        self.y3, self.y2, self.y1 = self.y2, self.y1, y
-        self.q2, self.q1 = self.q1, q
-        self.yd2, self.yd1 = self.yd1, yd
+        law_observe(self.s, y, yd)
 
     def psi(self, yd0: float, yd1: float, yd2: float) -> float:
         """Right-hand side of g0 H(k) = psi(k) (eq 24 with the reaching term's sign derived)."""
-        cyd = yd2 + self.c1 * yd1 + self.c2 * yd0
-        return cyd - self.f0 * self.q1 - self.f1 * self.q2 - self.g1 * self.h1 - self.d + self.kappa * self.sigma
+        return law_psi(self.s, yd0, yd1, yd2)
 
     def realize(self, hbar_des: float) -> float:
         """The H(k) to ask for so that the held input the stage sees is ``hbar_des`` (see ``zoh_beta``)."""
-        h = hbar_des + self.zoh_beta * (hbar_des - self.hbar_des)
-        self.hbar_des = hbar_des
-        return h
+        return law_realize(self.s, hbar_des)
 
     def commit(self, h: float) -> None:
         """Record H(k), the KP output of the input just chosen."""
-        b = self.zoh_beta
-        hbar = (1.0 - b) * h + b * self.h_raw if b else h
-        self.h_raw = h
-        self.h3, self.h2, self.h1 = self.h2, self.h1, hbar
+        law_commit(self.s, h)
+
+
+for _i, _name in enumerate(_SLOTS):
+    setattr(SurfaceLaw, _name, _Slot(_i, _name in _FLAGS))
+del _i, _name

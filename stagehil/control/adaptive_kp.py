@@ -14,9 +14,13 @@ surface and reaching term are in ``_surface``.
 
 from __future__ import annotations
 
+from numba import njit
 from pydantic import Field
 
-from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams
+from stagehil._kpjit import model_current, model_step
+from stagehil.control import guard_output
+from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams, observe_measurement
+from stagehil.control._surface import G0, law_commit, law_psi, law_publish
 
 
 class AdaptiveKPParams(SurfaceParams):
@@ -29,11 +33,18 @@ class AdaptiveKP(AdaptiveSurfaceBase):
     Params = AdaptiveKPParams
 
     def _step(self, y: float, yd0: float, yd1: float, yd2: float) -> float:
-        law, model = self.law, self.model
-        self._observe(y, yd0)
-        psi = law.psi(yd0, yd1, yd2)
-        u = self._guard(self._u_last + self.params.eta_v_per_um * (psi - law.g0 * model.current))
-        h = model.step(u)
-        law.commit(h)
-        self._publish(h)
+        u = self._u_last = _step(self._s, self._fb, self.tel, y, yd0, yd1, yd2, self._u_last,
+                                 self.params.eta_v_per_um, self._u_step, self._u_min, self._u_max)
         return u
+
+
+@njit(cache=True, nogil=True)
+def _step(s, fb, tel, y, yd0, yd1, yd2, u_last, eta, u_step, u_min, u_max):
+    """Eq 23: u(k) = u(k-1) + eta (psi(k) - g0_hat H[u(k-1)]), then the memory and histories advance."""
+    observe_measurement(s, fb, y, yd0)
+    psi = law_psi(s, yd0, yd1, yd2)
+    u = guard_output(u_last + eta * (psi - s[G0] * model_current(fb)), u_last, u_step, u_min, u_max)
+    h = model_step(fb, u)
+    law_commit(s, h)
+    law_publish(s, tel, h)
+    return u

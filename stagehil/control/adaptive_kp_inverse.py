@@ -12,9 +12,13 @@ from __future__ import annotations
 
 import math
 
+from numba import njit
 from pydantic import Field
 
-from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams
+from stagehil._kpjit import model_inverse, model_step
+from stagehil.control import guard_output
+from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams, observe_measurement
+from stagehil.control._surface import G0, law_commit, law_psi, law_publish, law_realize
 
 
 class AdaptiveKPInverseParams(SurfaceParams):
@@ -27,13 +31,22 @@ class AdaptiveKPInverseParams(SurfaceParams):
 class AdaptiveKPInverse(AdaptiveSurfaceBase):
     name = "adaptive-kp-inverse"
     Params = AdaptiveKPInverseParams
+    invertible = True
 
     def _step(self, y: float, yd0: float, yd1: float, yd2: float) -> float:
-        law, model = self.law, self.model
-        self._observe(y, yd0)
-        target = law.realize(law.psi(yd0, yd1, yd2) / law.g0)
-        u = self._guard(model.inverse(target) if math.isfinite(target) else math.nan)
-        h = model.step(u)
-        law.commit(h)
-        self._publish(h)
+        u = self._u_last = _step(self._s, self._fb, self._ib, self.tel, y, yd0, yd1, yd2,
+                                 self._u_last, self._u_step, self._u_min, self._u_max)
         return u
+
+
+@njit(cache=True, nogil=True)
+def _step(s, fb, ib, tel, y, yd0, yd1, yd2, u_last, u_step, u_min, u_max):
+    """u(k) = H^-1(psi(k) / g0_hat) for the present memory, then the memory and histories advance."""
+    observe_measurement(s, fb, y, yd0)
+    target = law_realize(s, law_psi(s, yd0, yd1, yd2) / s[G0])
+    u = model_inverse(fb, ib, target) if math.isfinite(target) else math.nan
+    u = guard_output(u, u_last, u_step, u_min, u_max)
+    h = model_step(fb, u)
+    law_commit(s, h)
+    law_publish(s, tel, h)
+    return u

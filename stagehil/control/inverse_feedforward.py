@@ -19,7 +19,7 @@ class InverseFeedforward(ControllerBase):
     fields = ("h_um",)
 
     def __init__(self, params: InverseFeedforwardParams, ctx: ControllerContext):
-        self.model = ctx.require_model(self.name)
+        self.model = ctx.require_model(self.name, invertible=True)
         super().__init__(params, ctx)
 
     def reset(self) -> None:

@@ -30,7 +30,7 @@ class InverseFeedforwardPID(ControllerBase):
     fields = ("h_um", "correction_um")
 
     def __init__(self, params: InverseFeedforwardPIDParams, ctx: ControllerContext):
-        self.model = ctx.require_model(self.name)
+        self.model = ctx.require_model(self.name, invertible=True)
         self.core = PIDCore(params, ctx.dt_s)
         super().__init__(params, ctx)
 
