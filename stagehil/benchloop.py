@@ -48,8 +48,7 @@ from stagehil.loop import (
 
 REFERENCE = "paper-triangle"
 WARMUP_CYCLES = 2000  # unpaced cycles holding the start position: JIT code loaded, caches warm
-HELPER_TIMEOUT_S = 30.0
-DEFAULT_SLICE_S = 1.0  # baseline and loop alternate in slices this long (0 or None: one of each)  # spawn + imports of a helper process, and the subscribers' handshake
+HELPER_TIMEOUT_S = 30.0  # spawn + imports of a helper process, and the subscribers' handshake
 
 
 class BenchError(StagehilError, RuntimeError):
@@ -296,7 +295,6 @@ def run_bench_loop(
     subscribers: int = 1,
     controller: str | None = None,
     overrun_fault_after: int | None | str = "config",
-    slice_s: float | None = DEFAULT_SLICE_S,
 ) -> dict[str, Any]:
     """Time the bare spin loop, then the real loop with telemetry streaming; return the figures.
 
@@ -309,13 +307,6 @@ def run_bench_loop(
         Loop rate, Hz (default ``[loop] rate_hz``).
     duration_s : float
         Length of each of the two runs, s: ``round(duration_s * rate_hz)`` cycles.
-    slice_s : float or None
-        The two runs alternate in slices this long (default 1 s): every slice of the loop
-        starts right after a slice of the bare spin of the same length, and each run's figures
-        are over all its slices. On this shared VM the machine's noise drifts over seconds (the
-        bare spin's overruns measured 25, 92 and 246 in three consecutive 10 s runs), so a
-        whole baseline followed by the whole loop compares two different machines. 0 or None:
-        one baseline of the whole duration, then the loop.
     subscribers : int
         SUB clients (0: no publisher at all, and nothing can be dropped).
     controller : str, optional
@@ -355,8 +346,6 @@ def run_bench_loop(
         raise ParameterError(f"rate must be > 0 and <= 100000 Hz, got {rate_hz!r}")
     if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and 0 < duration_s <= 3600):
         raise ParameterError(f"duration must be > 0 and <= 3600 s, got {duration_s!r}")
-    if slice_s is not None and not (isinstance(slice_s, (int, float)) and math.isfinite(slice_s) and slice_s >= 0):
-        raise ParameterError(f"slice must be a number of seconds >= 0, got {slice_s!r}")
     if isinstance(subscribers, bool) or not isinstance(subscribers, int) or not 0 <= subscribers <= 64:
         raise ParameterError(f"subscribers must be an integer 0..64, got {subscribers!r}")
     if overrun_fault_after == "config":
@@ -416,6 +405,9 @@ def run_bench_loop(
         clock = MonotonicClock()
         # 1. the machine's floor: the same engine and clock, no work
         base = LoopEngine(_bare_cycle, period_s=dt, clock=clock, stats=TimingStats(dt), overrun_fault_after=None)
+        base.run(n)
+        baseline = {**base.stats.report(), "missed_deadlines": base.missed_deadlines}
+
         # 2. the real loop
         step, row, commit = cycle.step, ring.row, ring.commit
 
@@ -425,24 +417,15 @@ def run_bench_loop(
 
         engine = LoopEngine(real_cycle, period_s=dt, clock=clock, stats=TimingStats(dt),
                             overrun_fault_after=overrun_fault_after)
-        # Each slice of the loop runs right after a slice of the bare spin as long: the
-        # machine's noise drifts over seconds, so only a paired figure compares like with like.
-        chunk = n if not slice_s else max(1, min(n, int(round(slice_s * rate))))
-        done = missed = base_missed = 0
-        while done < n:
-            m = min(chunk, n - done)
-            base.run(m)
-            base_missed += base.missed_deadlines
-            end = done + m
-            while done < end:  # a fault is recorded and the run carries on, so the figures cover it all
-                try:
-                    engine.run(end - done, first_k=done)
-                except LoopOverrunFault as exc:
-                    faults += 1
-                    fault = fault or str(exc)
-                done += engine.cycles
-                missed += engine.missed_deadlines
-        baseline = {**base.stats.report(), "missed_deadlines": base_missed}
+        done = missed = 0
+        while done < n:  # a fault is recorded and the run carries on, so the figures cover it all
+            try:
+                engine.run(n - done, first_k=done)
+            except LoopOverrunFault as exc:
+                faults += 1
+                fault = fault or str(exc)
+            done += engine.cycles
+            missed += engine.missed_deadlines
         ring.finish()
         driver.safe_state()
         realtime_restore()
@@ -478,7 +461,6 @@ def run_bench_loop(
     return {
         "rate_hz": rate,
         "duration_s": float(duration_s),
-        "slice_s": float(chunk / rate),
         "controller": name,
         "reference": REFERENCE,
         "cycles": real["cycles"],
@@ -506,7 +488,7 @@ def _cmd_bench_loop(args) -> dict:
 
     cfg = load_config(args.config)
     return run_bench_loop(cfg, rate_hz=args.rate, duration_s=args.duration, subscribers=args.subscribers,
-                          controller=args.controller, slice_s=args.slice)
+                          controller=args.controller)
 
 
 def _fmt(t: dict) -> str:
@@ -517,8 +499,7 @@ def _print_bench_loop(r: dict) -> None:
     """A human summary of :func:`run_bench_loop`'s result."""
     rt = r["realtime"]
     b = r["baseline"]
-    print(f"bench loop: {r['controller']} on {r['reference']} at {r['rate_hz']:g} Hz for {r['duration_s']:g} s"
-          f" (baseline and loop alternating in {r['slice_s']:g} s slices)")
+    print(f"bench loop: {r['controller']} on {r['reference']} at {r['rate_hz']:g} Hz for {r['duration_s']:g} s")
     print(f"  realtime: {rt['scheduler']} priority {rt['priority']}, CPUs {rt['cpu_affinity']}, "
           f"memory {'locked' if rt['memory_locked'] else 'not locked'}, gc {'frozen' if rt['gc_frozen'] else 'on'}, "
           f"{rt['threads']} thread(s)" + (f"; refused: {'; '.join(rt['refused'])}" if rt["refused"] else ""))
@@ -550,9 +531,6 @@ def add_bench_parser(sub):
     lp.add_argument("--rate", type=float, help="loop rate, Hz (default: [loop] rate_hz)")
     lp.add_argument("--duration", type=float, default=10.0, help="seconds, for the baseline and for the loop (default 10)")
     lp.add_argument("--subscribers", type=int, default=1, help="telemetry SUB clients (default 1; 0: no publisher)")
-    lp.add_argument("--slice", type=float, default=DEFAULT_SLICE_S,
-                    help=f"baseline and loop alternate in slices of this many seconds (default {DEFAULT_SLICE_S:g}; "
-                         "0: the whole baseline, then the whole loop)")
     lp.add_argument("--controller", help="controller name (default: [controller] name)")
     lp.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     lp.set_defaults(func=_cmd_bench_loop, show=_print_bench_loop)

@@ -519,15 +519,14 @@ def bench_result(tmp_path_factory):
     assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update this fixture"
     path = tmp_path_factory.mktemp("bench") / "sim.toml"
     path.write_text(text.replace(line, 'path = "no-model-here.json"'))
-    # Four slices of baseline and loop, alternating, as the default 1 s slices do over 30 s.
-    return run_bench_loop(load_config(path), rate_hz=RATE, duration_s=1.0, subscribers=1, controller="pid", slice_s=0.25)
+    return run_bench_loop(load_config(path), rate_hz=RATE, duration_s=1.0, subscribers=1, controller="pid")
 
 
 def test_bench_loop_returns_the_contract(bench_result):
     r = bench_result
     for key in CONTRACT + ("duration_s", "controller"):
         assert key in r, key
-    assert r["rate_hz"] == RATE and r["duration_s"] == 1.0 and r["controller"] == "pid" and r["slice_s"] == 0.25
+    assert r["rate_hz"] == RATE and r["duration_s"] == 1.0 and r["controller"] == "pid"
     assert abs(r["cycles"] - RATE) <= 0.05 * RATE  # within 5 % of rate x duration
     for part in (r, r["baseline"]):
         assert abs(part["cycles"] - RATE) <= 0.05 * RATE
@@ -559,8 +558,6 @@ def test_bench_parser_and_summary(bench_result, capsys):
     add_bench_parser(sub)
     args = p.parse_args(["bench", "loop", "--rate", "20000", "--duration", "30", "--subscribers", "2", "--json"])
     assert (args.rate, args.duration, args.subscribers, args.json, args.controller) == (20000.0, 30.0, 2, True, None)
-    assert args.slice == 1.0  # baseline and loop alternate in 1 s slices unless told otherwise
-    assert p.parse_args(["bench", "loop", "--slice", "0"]).slice == 0.0
     assert callable(args.func) and callable(args.show)
     args.show(bench_result)
     out = capsys.readouterr().out
@@ -577,5 +574,3 @@ def test_bench_rejects_bad_arguments():
         run_bench_loop(Config(), rate_hz=1000, duration_s=-1)
     with pytest.raises(ParameterError):
         run_bench_loop(Config(), rate_hz=1000, duration_s=1, subscribers=-1)
-    with pytest.raises(ParameterError, match="slice"):
-        run_bench_loop(Config(), rate_hz=1000, duration_s=1, slice_s=-1.0)

@@ -40,8 +40,7 @@ class AdaptiveSurfaceBase(ControllerBase):
 
     A subclass's ``_step`` is one compiled call on the law's state ``law.s`` and the model's
     packed buffers (``KPModel.jit_buffers``): at 10 kHz the Python version of the same
-    arithmetic took most of the cycle, and its cache misses after every interruption of the
-    CPU made the slowest cycles slower still (docs/architecture.md, "The cycle's cost").
+    arithmetic took most of the cycle (docs/architecture.md, "The cycle's cost").
     """
 
     fields = ("f0_hat", "f1_hat", "g0_hat", "g1_hat", "d_hat", "sigma_um", "eps_um", "h_um")
