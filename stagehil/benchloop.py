@@ -327,6 +327,8 @@ def run_bench_loop(
         ``max``; jitter is ``|start - deadline|``, compute the cycle's own time),
         ``telemetry_dropped``, ``realtime`` (what the process actually got), ``baseline`` (the
         same timing figures of the bare spin loop), plus ``max_consecutive_overruns``,
+        ``overruns_late_start`` and ``overruns_long_compute`` (what made the overruns, see
+        :meth:`~stagehil.loop.TimingStats.report`; the baseline has them too),
         ``missed_deadlines``, ``telemetry`` (the breakdown), ``overrun_fault_after``,
         ``overrun_faults`` and ``fault``.
 
@@ -465,6 +467,8 @@ def run_bench_loop(
         "reference": REFERENCE,
         "cycles": real["cycles"],
         "overruns": real["overruns"],
+        "overruns_late_start": real["overruns_late_start"],
+        "overruns_long_compute": real["overruns_long_compute"],
         "max_consecutive_overruns": real["max_consecutive_overruns"],
         "missed_deadlines": missed,
         "jitter_us": real["jitter_us"],
@@ -503,11 +507,13 @@ def _print_bench_loop(r: dict) -> None:
     print(f"  realtime: {rt['scheduler']} priority {rt['priority']}, CPUs {rt['cpu_affinity']}, "
           f"memory {'locked' if rt['memory_locked'] else 'not locked'}, gc {'frozen' if rt['gc_frozen'] else 'on'}, "
           f"{rt['threads']} thread(s)" + (f"; refused: {'; '.join(rt['refused'])}" if rt["refused"] else ""))
-    print(f"  loop     {r['cycles']:>9} cycles, {r['overruns']} overruns (max run {r['max_consecutive_overruns']}), "
+    print(f"  loop     {r['cycles']:>9} cycles, {r['overruns']} overruns ({r['overruns_late_start']} started late, "
+          f"{r['overruns_long_compute']} ran long; max run {r['max_consecutive_overruns']}), "
           f"{r['missed_deadlines']} missed deadlines")
     print(f"    jitter   {_fmt(r['jitter_us'])}")
     print(f"    compute  {_fmt(r['compute_us'])}")
-    print(f"  baseline {b['cycles']:>9} cycles, {b['overruns']} overruns (bare spin loop, the machine's floor)")
+    print(f"  baseline {b['cycles']:>9} cycles, {b['overruns']} overruns ({b['overruns_late_start']} started late; "
+          "bare spin loop, the machine's floor)")
     print(f"    jitter   {_fmt(b['jitter_us'])}")
     for w in rt.get("warnings", []):
         print(f"  warning: {w}")

@@ -227,6 +227,7 @@ class TimingStats:
         self.compute_hist[:] = 0
         self.cycles = 0
         self.overruns = 0
+        self.overruns_late_start = 0  # of those: the start was already later than the cycle took
         self.consecutive_overruns = 0
         self.max_consecutive_overruns = 0
         self.jitter_max_ns = 0
@@ -254,6 +255,8 @@ class TimingStats:
         self.cycles += 1
         if overrun:
             self.overruns += 1
+            if jitter_ns > compute_ns:
+                self.overruns_late_start += 1
             c = self.consecutive_overruns + 1
             self.consecutive_overruns = c
             if c > self.max_consecutive_overruns:
@@ -283,10 +286,18 @@ class TimingStats:
         raise ParameterError(f"which must be 'jitter' or 'compute', got {which!r}")
 
     def report(self) -> dict:
-        """Counters and both summaries, JSON-ready (the timing part of `bench loop --json`)."""
+        """Counters and both summaries, JSON-ready (the timing part of `bench loop --json`).
+
+        The overruns are split by what made them: ``overruns_late_start``, the cycle began
+        later than its own compute took (the machine held the loop before the cycle ran), and
+        ``overruns_long_compute``, the rest (the cycle's own time ran past the next deadline,
+        its work or a stall in the middle of it).
+        """
         return {
             "cycles": self.cycles,
             "overruns": self.overruns,
+            "overruns_late_start": self.overruns_late_start,
+            "overruns_long_compute": self.overruns - self.overruns_late_start,
             "max_consecutive_overruns": self.max_consecutive_overruns,
             "jitter_us": self.summary("jitter"),
             "compute_us": self.summary("compute"),

@@ -289,6 +289,9 @@ def test_timing_stats_percentiles_against_numpy():
     assert st.jitter_hist[-1] == 30  # the overflow bin
     rep = st.report()
     assert rep["cycles"] == jit.size and rep["jitter_us"] == st.summary("jitter")
+    late = int((over & (jit > comp)).sum())  # started later than the cycle took
+    assert (rep["overruns_late_start"], rep["overruns_long_compute"]) == (late, int(over.sum()) - late)
+    assert 0 < late < int(over.sum())  # the data has both kinds
 
 
 def test_timing_stats_record_retains_no_memory_and_reset():
@@ -531,6 +534,8 @@ def test_bench_loop_returns_the_contract(bench_result):
     for part in (r, r["baseline"]):
         assert abs(part["cycles"] - RATE) <= 0.05 * RATE
         assert isinstance(part["overruns"], int) and 0 <= part["overruns"] <= part["cycles"]
+        assert part["overruns_late_start"] + part["overruns_long_compute"] == part["overruns"]
+        assert min(part["overruns_late_start"], part["overruns_long_compute"]) >= 0
         for fig in ("jitter_us", "compute_us"):
             s = part[fig]
             assert set(s) >= {"p50", "p99", "p999", "max"}
