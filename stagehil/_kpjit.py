@@ -224,7 +224,7 @@ def model_inverse(fb, ib, h):
     w = fb[rw : rw + n]
     u_min = fb[S_U_MIN]
     u_max = fb[S_U_MAX]
-    delta = h - (fb[S_OFFSET] + dot(w, k))
+    delta = h - model_current(fb)
     if abs(delta) <= 1e-12 * (1.0 + abs(h)):
         last = fb[S_LAST]
         return u_min if last != last else last

@@ -369,7 +369,7 @@ class NoHysteresis:
     table = _NO_TABLE
 
     def __init__(self) -> None:
-        self.state = np.zeros(3)
+        self.state = np.zeros(H_Y + 1)  # the common slots only
         self.state[H_KIND] = KIND_NONE
 
     def reset(self) -> None:
