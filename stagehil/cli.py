@@ -1,7 +1,8 @@
 """The `stagehil` command line. `--json` prints exactly one JSON object on stdout; logs go to stderr.
 
-Exit codes: 0 success, 2 bad input (config, arguments, model file), 1 a runtime failure
-(driver or hardware).
+Exit codes: 0 success; 2 when running the same command again cannot help (bad input: config,
+arguments, model file; a stage or address held by another process); 1 a runtime failure (driver
+or hardware, a process that died), which systemd's ``Restart=on-failure`` retries.
 """
 
 from __future__ import annotations
@@ -13,8 +14,7 @@ from pathlib import Path
 
 from stagehil import log
 from stagehil.config import DEFAULT_CONFIG, load_config
-from stagehil.errors import DriverError, ParameterError, StagehilError
-from stagehil.safety import SafetyFault
+from stagehil.errors import ParameterError, StagehilError, restart_cannot_fix
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 
@@ -115,11 +115,12 @@ def _cmd_safe_state(args) -> dict:
 
 
 def _cmd_config_check(args) -> dict:
-    cfg = load_config(args.file)
-    from stagehil.daq import create_driver
+    """Everything `stagehil run` checks before it touches the stage (the same function)."""
+    from stagehil.daemon.startup import check_config
 
-    create_driver(cfg.driver.name, cfg.driver.options)  # validates [driver.options]; no I/O
-    return {"ok": True, "file": str(args.file), "driver": cfg.driver.name, "rate_hz": cfg.loop.rate_hz}
+    checked = check_config(load_config(args.file))
+    return {"ok": True, "file": str(args.file), "driver": checked.cfg.driver.name, "device": checked.device,
+            "rate_hz": checked.cfg.loop.rate_hz, "controller": checked.controller, "model": checked.model_path}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -179,10 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     cfg = sub.add_parser("config", help="configuration files")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True)
-    check = cfg_sub.add_parser("check", help="validate a config file (no I/O)")
+    check = cfg_sub.add_parser("check", help="check a config file as `run` would, without touching the stage")
     check.add_argument("file", type=Path)
     check.add_argument("--json", action="store_true")
-    check.set_defaults(func=_cmd_config_check, show=lambda r: print(f"{r['file']}: ok (driver {r['driver']}, {r['rate_hz']:g} Hz)"))
+    check.set_defaults(func=_cmd_config_check, show=lambda r: print(
+        f"{r['file']}: ok (driver {r['driver']}, {r['rate_hz']:g} Hz, controller {r['controller']}, model {r['model']})"))
     return p
 
 
@@ -192,12 +194,12 @@ def main(argv: list[str] | None = None) -> int:
     log.configure(args.log_level)
     try:
         result = args.func(args)
-    except (DriverError, SafetyFault) as exc:
+    except StagehilError as exc:
+        if restart_cannot_fix(exc):  # bad input or config, a stage or address taken: systemd must not retry
+            print(f"stagehil: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         print(f"stagehil: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_FAILURE
-    except StagehilError as exc:
-        print(f"stagehil: {exc}", file=sys.stderr)
-        return EXIT_USAGE
     if getattr(args, "json", False):
         json.dump(result, sys.stdout)
         sys.stdout.write("\n")

@@ -8,11 +8,12 @@ validated by the driver's model when the driver is created (``stagehil.daq``).
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from stagehil.daq import format_validation_error
 from stagehil.errors import ConfigError
@@ -102,14 +103,38 @@ class SafetyConfig(_Section):
         return self
 
 
+_TCP = re.compile(r"tcp://(\*|\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.:-]*[A-Za-z0-9_.-]):(\d+)\Z")
+
+
+def check_endpoint(value: str) -> str:
+    """A ZeroMQ bind address the daemon can use: ``tcp://HOST:PORT`` (port 1-65535) or
+    ``ipc://PATH``. Caught here, a typo is a config error naming its key, not a failure
+    of the running daemon."""
+    m = _TCP.match(value)
+    if m:
+        if not 1 <= int(m.group(2)) <= 65535:
+            raise ValueError(f"port {m.group(2)} is outside 1..65535")
+        return value
+    if value.startswith("ipc://") and len(value) > len("ipc://"):
+        return value
+    raise ValueError(
+        f"{value!r} is not an address the daemon can bind: use tcp://HOST:PORT (e.g. tcp://127.0.0.1:5556) "
+        "or ipc:///run/stagehil/NAME"
+    )
+
+
 class TelemetryConfig(_Section):
     pub: str = "tcp://127.0.0.1:5555"
     batch_hz: float = Field(100.0, gt=0, le=10_000)
     json_hz: float = Field(50.0, gt=0, le=1_000)
 
+    _pub = field_validator("pub")(check_endpoint)
+
 
 class CommandConfig(_Section):
     bind: str = "tcp://127.0.0.1:5556"
+
+    _bind = field_validator("bind")(check_endpoint)
 
 
 class Config(_Section):
@@ -124,6 +149,12 @@ class Config(_Section):
     telemetry: TelemetryConfig = TelemetryConfig()
     command: CommandConfig = CommandConfig()
     source: Path | None = Field(None, exclude=True, description="the file this was read from")
+
+    @model_validator(mode="after")
+    def _distinct_endpoints(self):
+        if self.telemetry.pub == self.command.bind:
+            raise ValueError(f"telemetry.pub and command.bind are both {self.command.bind!r}: give each its own address")
+        return self
 
     @property
     def period_s(self) -> float:

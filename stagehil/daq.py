@@ -20,6 +20,8 @@ A driver validates its own options with its own pydantic model (``Options``), so
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, ClassVar, Protocol, runtime_checkable
@@ -117,6 +119,23 @@ def format_validation_error(exc: pydantic.ValidationError, *, where: str = "") -
         else:
             lines.append(f"{path}: {err['msg']} (got {err.get('input')!r})")
     return "invalid configuration:\n  " + "\n  ".join(lines)
+
+
+def device_key(name: str, driver: Any) -> str:
+    """The name of the hardware a driver instance drives, for the daemon's exclusive lock.
+
+    A driver may say it itself with a ``device_id()`` method (a PCI-1710 driver: its PCI
+    address; a serial one: its port). Otherwise the instance is known by its driver name and
+    its validated options: two daemons with the same ``[driver]`` section drive the same
+    thing, whatever their ports.
+    """
+    own = getattr(driver, "device_id", None)
+    if callable(own):
+        return f"{name}:{own()}"
+    options = getattr(driver, "options", None)
+    doc = options.model_dump(mode="json") if isinstance(options, pydantic.BaseModel) else {}
+    digest = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+    return f"{name}:options-{digest}"
 
 
 def create_driver(name: str, options: dict[str, Any] | None = None) -> DaqDriver:

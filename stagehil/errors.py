@@ -42,3 +42,18 @@ class HardwareFaultError(DriverError):
 
 class DriverStateError(DriverError):
     """A driver method was called in a lifecycle state that does not allow it."""
+
+
+class UnavailableError(StagehilError, OSError):
+    """The machine does not give what the configuration needs: a device or an address that
+    another process holds, real-time rights that were not granted. Starting the same config
+    again cannot help until someone acts, so the daemon exits with the "do not restart" code."""
+
+
+def restart_cannot_fix(exc: BaseException) -> bool:
+    """True when running the same command again cannot succeed: bad input or configuration
+    (``ValueError``, ``LookupError``: a missing driver, an unknown controller) or
+    :class:`UnavailableError`. The command line exits 2 for these and 1 for the rest (a
+    driver that failed, a process that died), and systemd restarts only the latter
+    (``RestartPreventExitStatus=2``)."""
+    return isinstance(exc, (ValueError, LookupError, UnavailableError))

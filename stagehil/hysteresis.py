@@ -457,6 +457,14 @@ class KPModel:
             raise ModelFileError(f"{source}: {exc}") from None
 
 
+def load_model_if_any(path: str | os.PathLike) -> "KPModel | None":
+    """The KP model at ``path``, or None when no file is there yet (a defective file is an error)."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    return KPModel.load(path)
+
+
 class CreepModel:
     r"""Linear creep operator beside the KP hysteresis (Kuhnen's creep operator, on the input).
 

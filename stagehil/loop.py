@@ -55,13 +55,14 @@ from typing import Callable, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from stagehil.errors import ParameterError, StagehilError
+from stagehil.errors import ParameterError, StagehilError, UnavailableError
 
 __all__ = [
     "Clock",
     "MonotonicClock",
     "FakeClock",
     "TimingStats",
+    "histogram_percentiles_us",
     "TelemetryRing",
     "RingRead",
     "LoopEngine",
@@ -90,7 +91,7 @@ class LoopOverrunFault(StagehilError, RuntimeError):
     """
 
 
-class RealtimeError(StagehilError, OSError):
+class RealtimeError(UnavailableError):
     """``realtime = "require"`` and the OS refused part of the real-time setup.
 
     The message names what was refused and how to grant it.
@@ -203,7 +204,9 @@ class TimingStats:
         Histogram range in periods (default 10).
     """
 
-    def __init__(self, period_s: float, *, bin_ns: int = 100, range_periods: float = 10.0, max_bins: int = 200_000):
+    def __init__(
+        self, period_s: float, *, bin_ns: int = 100, range_periods: float = 10.0, max_bins: int = 200_000, buffer=None
+    ):
         if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
             raise ParameterError(f"period_s must be a finite number > 0 (seconds), got {period_s!r}")
         if isinstance(bin_ns, bool) or not isinstance(bin_ns, int) or bin_ns < 1:
@@ -214,12 +217,20 @@ class TimingStats:
         self.bin_ns = max(bin_ns, -(-range_ns // max_bins))
         self.n_bins = -(-range_ns // self.bin_ns)  # regular bins; index n_bins is the overflow bin
         self.period_s = float(period_s)
-        self.jitter_hist = np.zeros(self.n_bins + 1, dtype=np.int64)
-        self.compute_hist = np.zeros(self.n_bins + 1, dtype=np.int64)
+        if buffer is None:
+            buffer = bytearray(self.nbytes)
+        hists = np.ndarray((2, self.n_bins + 1), dtype=np.int64, buffer=buffer)
+        self.jitter_hist, self.compute_hist = hists[0], hists[1]
         # memoryviews: an element increment through them is ~2x cheaper than numpy indexing
         self._jmv = memoryview(self.jitter_hist)
         self._cmv = memoryview(self.compute_hist)
         self.reset()
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the two histograms: the size of a ``buffer`` to keep them in (shared memory,
+        so that another process can read the percentiles without asking the loop)."""
+        return 2 * 8 * (self.n_bins + 1)
 
     def reset(self) -> None:
         """Forget everything recorded (the arrays are zeroed in place)."""
@@ -264,26 +275,20 @@ class TimingStats:
         else:
             self.consecutive_overruns = 0
 
-    def _percentiles_us(self, hist: np.ndarray, max_ns: int) -> dict[str, float]:
-        n = int(hist.sum())
-        if n == 0:
-            return {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0}
-        cum = np.cumsum(hist)
-        out = {}
-        for key, q in (("p50", 0.5), ("p99", 0.99), ("p999", 0.999)):
-            b = int(np.searchsorted(cum, q * n, side="left"))
-            v = max_ns if b >= self.n_bins else min((b + 1) * self.bin_ns, max_ns)
-            out[key] = v / 1000.0
-        out["max"] = max_ns / 1000.0
-        return out
+    def summary(self, which: str = "jitter", *, max_ns: int | None = None) -> dict[str, float]:
+        """``{"p50", "p99", "p999", "max"}`` in microseconds for ``"jitter"`` or ``"compute"``.
 
-    def summary(self, which: str = "jitter") -> dict[str, float]:
-        """``{"p50", "p99", "p999", "max"}`` in microseconds for ``"jitter"`` or ``"compute"``."""
+        ``max_ns`` replaces the tracked maximum: a reader in another process sees the
+        histograms (shared ``buffer``) but not the writer's attributes, so it passes the
+        maximum the writer reported.
+        """
         if which == "jitter":
-            return self._percentiles_us(self.jitter_hist, self.jitter_max_ns)
-        if which == "compute":
-            return self._percentiles_us(self.compute_hist, self.compute_max_ns)
-        raise ParameterError(f"which must be 'jitter' or 'compute', got {which!r}")
+            hist, top = self.jitter_hist, self.jitter_max_ns
+        elif which == "compute":
+            hist, top = self.compute_hist, self.compute_max_ns
+        else:
+            raise ParameterError(f"which must be 'jitter' or 'compute', got {which!r}")
+        return histogram_percentiles_us(hist, self.bin_ns, top if max_ns is None else int(max_ns))
 
     def report(self) -> dict:
         """Counters and both summaries, JSON-ready (the timing part of `bench loop --json`).
@@ -302,6 +307,27 @@ class TimingStats:
             "jitter_us": self.summary("jitter"),
             "compute_us": self.summary("compute"),
         }
+
+
+def histogram_percentiles_us(hist: np.ndarray, bin_ns: int, max_ns: int) -> dict[str, float]:
+    """p50, p99, p99.9 and max (us) of a :class:`TimingStats` histogram (last bin: overflow).
+
+    For quantile q: the upper edge of the first bin whose cumulative count reaches ``q * n``,
+    capped at ``max_ns``, and ``max_ns`` itself when that bin is the overflow bin. All zeros
+    when the histogram is empty.
+    """
+    n = int(hist.sum())
+    if n == 0:
+        return {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0}
+    n_bins = hist.size - 1
+    cum = np.cumsum(hist)
+    out = {}
+    for key, q in (("p50", 0.5), ("p99", 0.99), ("p999", 0.999)):
+        b = int(np.searchsorted(cum, q * n, side="left"))
+        v = max_ns if b >= n_bins else min((b + 1) * bin_ns, max_ns)
+        out[key] = v / 1000.0
+    out["max"] = max_ns / 1000.0
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,7 +22,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import cont2discrete
 
 from stagehil.errors import ParameterError
 from stagehil.validate import finite_scalar
@@ -76,6 +75,8 @@ def resonance_state_space(resonance_hz: float, damping_ratio: float, dt_s: float
     a = np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
     b = np.array([[0.0], [wn * wn]])
     c = np.array([[1.0, 0.0]])
+    from scipy.signal import cont2discrete  # here, not at import: scipy.signal costs ~0.5 s to import
+
     ad, bd, _, _, _ = cont2discrete((a, b, c, np.zeros((1, 1))), dt, method="zoh")
     return ad, bd[:, 0].copy(), c[0].copy()
 

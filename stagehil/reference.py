@@ -561,10 +561,22 @@ def with_ramp_in(ref: Reference, y0_um: float, *, ramp_s: float = 0.2) -> Refere
             f"ramp_s={ramp:g} s is longer than the reference {ref.name!r} ({t_last:g} s to its last "
             "sample); use a shorter ramp_s or a longer reference"
         )
-    k_end = min(ref.n, _grid_count(ramp, ref.dt_s))  # samples with t < ramp
-    x = np.arange(k_end, dtype=np.float64) * ref.dt_s / ramp
-    s = x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
     yd = np.array(ref.yd_um)
-    yd[:k_end] += (y0 - yd[0]) * (1.0 - s)
+    blend = ramp_in_blend(y0 - yd[0], dt_s=ref.dt_s, ramp_s=ramp, n_max=ref.n)
+    yd[: blend.size] += blend
     params = {**ref.params, "ramp_in_s": ramp, "ramp_from_um": y0}
     return Reference(name=ref.name, dt_s=ref.dt_s, yd_um=yd, params=params)
+
+
+def ramp_in_blend(delta_um: float, *, dt_s: float, ramp_s: float, n_max: int) -> np.ndarray:
+    r"""The additive blend of :func:`with_ramp_in`: ``delta_um * (1 - s(t / T_r))`` for ``t < T_r``.
+
+    One sample per loop period from ``t = 0``, at most ``n_max`` of them; ``delta_um`` is
+    :math:`y_0 - y_d(0)`. Adding it to the first samples of a trajectory blends the start
+    from :math:`y_0` (the daemon adds it to a copy of the first samples, so the loaded
+    trajectory itself is never changed by a start).
+    """
+    k_end = min(int(n_max), _grid_count(ramp_s, dt_s))  # samples with t < ramp
+    x = np.arange(k_end, dtype=np.float64) * dt_s / ramp_s
+    s = x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
+    return delta_um * (1.0 - s)

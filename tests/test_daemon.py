@@ -28,42 +28,70 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def daemon(kp_config, tmp_path_factory):
-    """A daemon on the simulated stage with the session's KP model, on free loopback ports."""
-    model_path, base_config = kp_config
-    cmd_port, pub_port = free_port(), free_port()
+# Generous on purpose: these bound a hang, they do not measure anything (a shared 2-core
+# machine can be slow); latencies are measured in bench/daemon.py.
+REPLY_TIMEOUT_S = 20.0
+START_TIMEOUT_S = 240.0
+
+
+def daemon_config(base_config, directory, *, cmd_port: int, pub_port: int, seed: int = 0) -> "Path":
+    """A copy of the session's config on the given ports, realtime off, a short identification.
+
+    ``seed`` is the simulated stage's: another seed is another stage (another device lock).
+    """
     text = base_config.read_text()
     text = text.replace('bind = "tcp://127.0.0.1:5556"', f'bind = "tcp://127.0.0.1:{cmd_port}"')
     text = text.replace('pub = "tcp://127.0.0.1:5555"', f'pub = "tcp://127.0.0.1:{pub_port}"')
     # No SCHED_FIFO in the suite: a spinning real-time loop on a 2-core CI machine would starve it.
     text = text.replace('realtime = "auto"', 'realtime = "off"')
+    assert text.count("seed = 0\n") == 1 and text.count("seed = 1\n") == 1
+    text = text.replace("seed = 0\n", f"seed = {seed}\n")
     # A shorter identification excitation, for the daemon-job test.
-    assert text.count("seed = 1\n") == 1
     text = text.replace("seed = 1\n", "seed = 1\nreversals = 10\nvalidation_s = 1.0\n")
-    config = tmp_path_factory.mktemp("daemon") / "daemon.toml"
-    config.write_text(text)
+    path = directory / f"daemon-{cmd_port}.toml"
+    path.write_text(text)
+    return path
+
+
+def start_daemon(config, cmd_port: int, pub_port: int, env: dict | None = None) -> dict:
+    """`stagehil run` in a subprocess; returns once it answers status."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "stagehil.cli", "run", "--config", str(config)],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
-    client = Client(f"tcp://127.0.0.1:{cmd_port}", f"tcp://127.0.0.1:{pub_port}", timeout_s=2.0)
-    deadline = time.monotonic() + 120.0
+    client = Client(f"tcp://127.0.0.1:{cmd_port}", f"tcp://127.0.0.1:{pub_port}", timeout_s=REPLY_TIMEOUT_S)
+    deadline = time.monotonic() + START_TIMEOUT_S
     while True:
         try:
-            client.status()
-            break
+            probe = Client(client.command_addr, client.telemetry_addr, timeout_s=1.0)
+            try:
+                probe.status()
+                break
+            finally:
+                probe.close()
         except Exception:
             if proc.poll() is not None or time.monotonic() > deadline:
                 proc.kill()
                 raise RuntimeError(f"daemon did not come up: {proc.stderr.read()}")
             time.sleep(0.5)
-    yield {"proc": proc, "client": client, "config": config, "cmd": f"tcp://127.0.0.1:{cmd_port}",
-           "pub": f"tcp://127.0.0.1:{pub_port}"}
-    client.close()
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait(10)
+    return {"proc": proc, "client": client, "config": config, "cmd": client.command_addr, "pub": client.telemetry_addr}
+
+
+def stop_daemon(d: dict) -> None:
+    d["client"].close()
+    if d["proc"].poll() is None:
+        d["proc"].kill()
+        d["proc"].wait(10)
+
+
+@pytest.fixture(scope="module")
+def daemon(kp_config, tmp_path_factory):
+    """A daemon on the simulated stage with the session's KP model, on free loopback ports."""
+    cmd_port, pub_port = free_port(), free_port()
+    config = daemon_config(kp_config[1], tmp_path_factory.mktemp("daemon"), cmd_port=cmd_port, pub_port=pub_port)
+    d = start_daemon(config, cmd_port, pub_port)
+    yield d
+    stop_daemon(d)
 
 
 def wait_state(client: Client, state: str, timeout_s: float = 10.0) -> dict:
@@ -109,11 +137,11 @@ def test_bad_requests_get_error_codes_change_nothing_and_leave_no_telemetry_gap(
     ctx = zmq.Context.instance()
     req = ctx.socket(zmq.REQ)
     req.setsockopt(zmq.LINGER, 0)
-    req.setsockopt(zmq.RCVTIMEO, 3000)
+    req.setsockopt(zmq.RCVTIMEO, int(REPLY_TIMEOUT_S * 1000))
     req.connect(daemon["cmd"])
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
-    sub.setsockopt(zmq.RCVTIMEO, 3000)
+    sub.setsockopt(zmq.RCVTIMEO, int(REPLY_TIMEOUT_S * 1000))
     sub.setsockopt(zmq.SUBSCRIBE, b"tel")
     sub.connect(daemon["pub"])
     before = daemon["client"].status()
@@ -195,24 +223,150 @@ def test_the_cli_client_loads_starts_streams_and_records(daemon, tmp_path):
     wait_state(daemon["client"], "idle")
 
 
-def test_identify_runs_as_a_daemon_job_and_the_loop_uses_the_new_model(daemon, tmp_path):
+def test_identify_runs_as_a_job_while_status_answers_and_telemetry_flows(daemon, tmp_path):
     c = daemon["client"]
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, b"tel")
+    sub.connect(daemon["pub"])
+    time.sleep(0.5)  # the subscription is live before the job starts
     out = tmp_path / "job-kp.json"
     reply = c.request("identify", {"out": str(out)})
     assert reply["job"]["name"] == "identify" and reply["job_result"]["state"] == "collecting"
     with pytest.raises(DaemonError, match="identification in progress"):
-        c.start()  # the stage is busy: the loop refuses, the service stays responsive
+        c.start()  # the stage is busy: refused, and the service stays responsive
+    headers, states, latencies_ms = [], set(), []
     deadline = time.monotonic() + 300.0
-    while True:
-        result = c.status()["job_result"]
-        if result["state"] in ("done", "failed", "aborted") or time.monotonic() > deadline:
+    while time.monotonic() < deadline:
+        t0 = time.monotonic()
+        result = c.status()["job_result"]  # answers through collecting, fitting and the model reload
+        latencies_ms.append((time.monotonic() - t0) * 1e3)
+        states.add(result["state"])
+        while True:
+            try:
+                msg = sub.recv_multipart(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            if msg[0] == b"tel":
+                headers.append(protocol.decode_telemetry(msg)[0])
+        if result["state"] in ("done", "failed", "aborted"):
             break
-        time.sleep(0.5)
+        time.sleep(0.02)
+    sub.close(0)
+    print(f"status during the job: {len(latencies_ms)} requests, max {max(latencies_ms):.1f} ms")  # reported only
     assert result["state"] == "done", result
-    assert out.exists() and result["model_path"] == str(out)
+    assert {"collecting", "fitting"} <= states
+    assert out.exists() and result["model_path"] == str(out) and result["model_loaded"] is True
     assert result["validation"]["max_error_pct"] < 2.0
+    assert len(headers) > 10
+    assert sum(protocol.gap_between(a, b) for a, b in zip(headers, headers[1:])) == 0  # no telemetry gap
     status = c.status()
-    assert status["state"] == "idle" and status["job"] is None
+    assert status["state"] == "idle" and status["job"] is None and status["job_result"]["state"] == "done"
+
+
+def test_a_second_daemon_on_the_same_stage_exits_2_naming_what_is_taken(daemon, kp_config, tmp_path):
+    first_pid = daemon["proc"].pid
+    same = run_cli("run", "--config", str(daemon["config"]), timeout=120)
+    assert same.returncode == 2, same.stderr
+    lines = [line for line in same.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in same.stderr
+    assert "already driven by another stagehil daemon" in lines[0] and f"pid {first_pid}" in lines[0]
+    # The same stage on other ports: still taken (one daemon per stage, whatever its ports).
+    other_ports = daemon_config(kp_config[1], tmp_path, cmd_port=free_port(), pub_port=free_port())
+    proc = run_cli("run", "--config", str(other_ports), timeout=120)
+    assert proc.returncode == 2 and "already driven" in proc.stderr, proc.stderr
+    # Another stage on the first daemon's command port: the address is what is taken.
+    cmd_port = int(daemon["cmd"].rsplit(":", 1)[1])
+    other_stage = daemon_config(kp_config[1], tmp_path, cmd_port=cmd_port, pub_port=free_port(), seed=11)
+    proc = run_cli("run", "--config", str(other_stage), timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"command.bind = 'tcp://127.0.0.1:{cmd_port}': address already in use" in proc.stderr
+    assert daemon["client"].status()["state"] in ("idle", "running")  # the first one never noticed
+
+
+@pytest.mark.parametrize(
+    "change, expected",
+    [
+        (('name = "adaptive-kp-inverse"', 'name = "adaptive-kp-inversee"'), "unknown controller 'adaptive-kp-inversee'"),
+        ((None, None), "needs a KP model"),  # the model file is missing
+        (('rate_hz = 10000', 'rate_hz = 10000\nrealtim = "off"'), "loop.realtim: unknown key"),
+        (('bind = "tcp://127.0.0.1:5556"', 'bind = "tcp://127.0.0.1"'), "command.bind"),
+    ],
+)
+def test_config_check_and_run_reject_a_bad_config_in_one_line_with_exit_2(tmp_path, change, expected):
+    from conftest import SIM_CONFIG
+
+    text = SIM_CONFIG.read_text().replace("seed = 0\n", "seed = 21\n")  # not the module daemon's stage
+    old, new = change
+    if old is None:
+        text = text.replace('path = "../models/sim-kp.json"', f'path = "{tmp_path / "missing.json"}"')
+    else:
+        assert text.count(old) == 1
+        text = text.replace(old, new)
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    for args in (("config", "check", str(config)), ("run", "--config", str(config))):
+        proc = run_cli(*args, timeout=120)
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert expected in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) <= 2, proc.stderr  # `run`: the message, nothing else
+
+
+def test_with_a_fresh_numba_cache_every_command_answers_and_kill_9_leaves_no_process(kp_config, tmp_path):
+    """A daemon whose compiled kernels are not cached yet: it compiles them all before it is
+    ready, so nothing compiles inside the loop. Then the hardest way to end it."""
+    import os
+
+    cmd_port, pub_port = free_port(), free_port()
+    config = daemon_config(kp_config[1], tmp_path, cmd_port=cmd_port, pub_port=pub_port, seed=5)
+    cache = tmp_path / "numba-cache"
+    cache.mkdir()
+    d = start_daemon(config, cmd_port, pub_port, env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
+    try:
+        c = d["client"]
+        assert c.load_builtin("paper-triangle", duration_s=3.0)["reference"]["samples"] == 30_000
+        assert c.start()["state"] == "running"
+        assert c.status()["state"] == "running"
+        c.stop()
+        wait_state(c, "idle")
+        for name in ("smc", "pid", "adaptive-kp", "adaptive-kp-inverse"):
+            assert c.set_controller(name)["controller"]["name"] == name
+        assert any(cache.rglob("*.nbi"))  # it did compile into the empty cache
+        main = d["proc"].pid
+        children = [p for p in _pids() if _ppid(p) == main]
+        assert children, "the loop process should be a child of the main process"
+        d["proc"].send_signal(signal.SIGKILL)
+        d["proc"].wait(10)
+        t0 = time.monotonic()
+        while any(_alive(p) for p in children) and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
+        print(f"kill -9: children gone after {time.monotonic() - t0:.2f} s")  # reported, not asserted
+        assert not any(_alive(p) for p in children)
+    finally:
+        stop_daemon(d)
+
+
+def _pids() -> list[int]:
+    import os
+
+    return [int(p) for p in os.listdir("/proc") if p.isdigit()]
+
+
+def _ppid(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return -1
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
 
 
 def test_sigterm_ends_the_daemon_cleanly(daemon):
@@ -238,12 +392,15 @@ def test_a_driver_from_another_package_is_found(tmp_path):
         "class Options(pydantic.BaseModel):\n"
         "    model_config = pydantic.ConfigDict(extra='forbid')\n"
         "    gain: float = 1.0\n"
+        "from stagehil.daq import Capabilities\n"
         "class FakeDriver:\n"
         "    Options = Options\n"
         "    def __init__(self, options): self.options = options\n"
+        "    def capabilities(self):\n"
+        "        return Capabilities('fake', 1, 1, (0.0, 10.0), (0.0, 10.0), 16, 16)\n"
     )
     config = tmp_path / "fake.toml"
-    config.write_text('[driver]\nname = "fake"\n\n[driver.options]\ngain = 2.0\n')
+    config.write_text('[driver]\nname = "fake"\n\n[driver.options]\ngain = 2.0\n\n[controller]\nname = "pid"\n')
     env_code = (
         "import sys; sys.path.insert(0, %r);"
         "from stagehil.daq import available_drivers, create_driver;"

@@ -25,7 +25,6 @@ from typing import Protocol
 
 import numpy as np
 from numba import njit
-from scipy.optimize import brentq
 
 from stagehil.errors import ParameterError
 from stagehil.plant import resonance_state_space
@@ -117,6 +116,8 @@ def _calibrated_everett(width_frac: float, asymmetry: float, grid: int) -> tuple
 
     def excess(s: float) -> float:
         return preisach_major_loop_width(preisach_cells(s, asymmetry, grid)) - width_frac
+
+    from scipy.optimize import brentq  # here, not at import: a driver's import should stay cheap
 
     scale = brentq(excess, 1e-3, 1e3, xtol=1e-9, rtol=1e-10)
     table = everett_table(preisach_cells(scale, asymmetry, grid))

@@ -1,0 +1,68 @@
+"""`stagehil run`: the daemon, as two processes, one module a job.
+
+=================  ==========================================================================
+module             owns
+=================  ==========================================================================
+``startup``        the checks before anything touches a stage (``check_config``, shared with
+                   ``stagehil config check``), the one-daemon-per-stage ``DeviceLock``, and
+                   ``die_with_parent`` for the child processes
+``service``        the service process: command socket (REP), telemetry publisher (PUB),
+                   request handling, systemd notification; talks to the loop with ids
+``loopproc``       the loop process: driver, controller and the fixed-rate cycle
+                   (``LoopState``: the loop's state and command handler; ``loop_main``)
+``messages``       the calls, replies and events between the two processes
+``trajectory``     the loaded trajectory in shared memory (``TrajectoryBuffer``) and the
+                   loop's position in it (``Playback``: the ramp-in kept apart from the source)
+``jobs``           the identification job (``IdentifyJob``) and its fit worker process
+=================  ==========================================================================
+
+Start-up, in this order, so that a bad config or a stage already in use never reaches the
+driver: the stage is claimed (exit 2 naming the daemon that holds it), the config is checked
+whole (exit 2 and one line naming the problem), the sockets are bound (exit 2 naming the
+address that is taken), the loop process opens the
+driver, warms every controller's compiled code and starts cycling, and only then does the
+service tell systemd ``READY=1``. Exit codes say what systemd should do: 0 after SIGTERM or
+SIGINT, 2 when restarting cannot help (bad config, stage or address taken), 1 for a runtime
+failure (the loop process died), which ``Restart=on-failure`` restarts.
+"""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+from stagehil import log, systemd
+from stagehil.config import load_config
+
+__all__ = ["run_daemon"]
+
+
+def run_daemon(config_path: Path) -> int:
+    """The foreground daemon; returns 0 after SIGTERM/SIGINT, raises a typed error otherwise."""
+    from stagehil.daemon.startup import DeviceLock, check_config, device_of
+
+    logger = log.get_logger("daemon")
+    cfg = load_config(config_path)
+    with DeviceLock(device_of(cfg)):  # first: a second daemon on this stage exits before any heavy import
+        checked = check_config(cfg)
+        from stagehil.daemon.service import Service
+
+        service = Service(checked)
+
+        def on_signal(signum, frame):
+            service.stop_requested = True
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        try:
+            service.bind()
+            hello = service.start_loop()
+            if hello is not None:
+                logger.info("daemon.ready", command=cfg.command.bind, telemetry=cfg.telemetry.pub, driver=cfg.driver.name,
+                            device=checked.device, controller=cfg.controller.name, realtime=hello["realtime"])
+                systemd.ready(f"loop at {cfg.loop.rate_hz:g} Hz on {cfg.driver.name}, controller {cfg.controller.name}")
+                service.serve()
+        finally:
+            service.shutdown()
+            logger.info("daemon.stopped")
+    return 0

@@ -1,0 +1,159 @@
+"""The identification job, as the service sees it: the excitation goes to the loop through
+shared memory, the fit runs in a worker process, the new model goes back to the loop.
+
+    collecting (the loop plays the excitation, open loop, and records the response)
+      -> fitting (a worker process fits, validates and writes the model)
+      -> done | failed | aborted
+
+The fit takes seconds of CPU. It runs in its own process, niced and kept off the loop's
+CPU, so the service process goes on answering requests and draining telemetry, and the loop
+is never disturbed by it. The worker dies with the service (``PR_SET_PDEATHSIG``).
+
+Every path frees what the job made: :meth:`IdentifyJob.close` ends the worker and unlinks
+the shared memory, and it is called whatever the job's end (done, failed, aborted, refused
+by the loop, daemon shutdown).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+from multiprocessing import shared_memory
+from pathlib import Path
+
+import numpy as np
+
+from stagehil.config import Config
+from stagehil.daemon.startup import die_with_parent
+
+FIT_NICE = 10  # the worker yields the CPU to the service process
+
+
+class IdentifyJob:
+    """One identification job: its shared buffer, its worker, and ``result`` (``status.job_result``).
+
+    Parameters
+    ----------
+    cfg : Config
+        The daemon's configuration (``[identify]`` and the loop rate make the excitation).
+    signal_ : stagehil.identify.IdentificationSignal
+        The piezo voltages to play.
+    method : str or None
+        ``nnls`` or ``lms`` (None: ``[identify] method``).
+    path : Path
+        Where the model is written.
+    """
+
+    def __init__(self, cfg: Config, signal_, method: str | None, path: Path):
+        self.cfg = cfg
+        self.signal = signal_
+        self.method = method
+        self.path = Path(path)
+        n = signal_.u_v.size
+        self.n = n
+        self.shm: shared_memory.SharedMemory | None = shared_memory.SharedMemory(create=True, size=16 * n)
+        buf = np.ndarray((2, n), dtype=np.float64, buffer=self.shm.buf)
+        buf[0] = signal_.u_v
+        buf[1] = np.nan
+        del buf  # no view of the block outlives close()
+        self.state = "collecting"
+        self.progress = 0.0
+        self.collected = False  # the loop said the excitation is over
+        self.aborted = False
+        self.worker = None
+        self._conn = None
+        self.result: dict = {"state": "collecting", "samples": n, "duration_s": n * cfg.period_s,
+                             "model_path": str(self.path)}
+
+    @property
+    def shm_name(self) -> str:
+        return self.shm.name
+
+    def begin_fit(self) -> None:
+        """Start the worker that fits the recorded response (the loop has let go of the buffer)."""
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe(duplex=False)
+        s = self.signal
+        self.worker = ctx.Process(
+            target=fit_main, name="stagehil-identify-fit", daemon=True,
+            args=(self.cfg, self.shm.name, self.n, s.n_train, s.precondition, self.method, str(self.path), child, os.getpid()),
+        )
+        self.worker.start()
+        child.close()
+        self._conn = parent
+        self.state = "fitting"
+        self.result = {**self.result, "state": "fitting"}
+
+    def poll_fit(self) -> bool:
+        """True once the fit has ended (``state`` is then ``done`` or ``failed``)."""
+        if self.worker is None:
+            return False
+        if self._conn.poll(0):
+            try:
+                out = self._conn.recv()
+            except EOFError:
+                out = {"ok": False, "error": f"the fit worker ended without a result (exit code {self.worker.exitcode})"}
+        elif not self.worker.is_alive():
+            out = {"ok": False, "error": f"the fit worker ended without a result (exit code {self.worker.exitcode})"}
+        else:
+            return False
+        if out["ok"]:
+            self.state, self.result = "done", {"state": "done", **out["result"]}
+        else:
+            self.state, self.result = "failed", {"state": "failed", "error": out["error"], "model_path": str(self.path)}
+        return True
+
+    def abort(self) -> None:
+        self.state, self.result = "aborted", {"state": "aborted", "model_path": str(self.path)}
+
+    def close(self) -> None:
+        """End the worker if it still runs, unlink the shared memory. Idempotent."""
+        if self.worker is not None:
+            if self.worker.is_alive():
+                self.worker.kill()
+            self.worker.join(timeout=2.0)
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+        if self.shm is not None:
+            shm, self.shm = self.shm, None
+            shm.close()
+            try:
+                shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
+def fit_main(cfg: Config, shm_name: str, n: int, n_train: int, precondition: int, method, out_path: str, conn,
+             parent_pid: int) -> None:
+    """Entry point of the fit worker process: read the excitation and the response from the
+    job's shared memory, fit, validate and write the model, send ``{"ok", "result" | "error"}``."""
+    if not die_with_parent(parent_pid, signal.SIGKILL):
+        return
+    try:
+        os.nice(FIT_NICE)
+        if cfg.loop.cpu is not None and hasattr(os, "sched_setaffinity"):
+            others = set(os.sched_getaffinity(0)) - {cfg.loop.cpu}
+            if others:
+                os.sched_setaffinity(0, others)
+    except OSError:
+        pass
+    try:
+        from stagehil.identify import IdentificationSignal, fit_identification
+
+        shm = shared_memory.SharedMemory(name=shm_name)
+        try:
+            buf = np.ndarray((2, n), dtype=np.float64, buffer=shm.buf)
+            u, y = buf[0].copy(), buf[1].copy()
+            del buf
+        finally:
+            shm.close()
+        signal_ = IdentificationSignal(u_v=u, n_train=n_train, precondition=precondition)
+        result = fit_identification(cfg, signal_, y, method=method, out_path=Path(out_path))
+        conn.send({"ok": True, "result": result})
+    except Exception as exc:  # reported in status.job_result
+        conn.send({"ok": False, "error": f"{type(exc).__name__}: {exc}"})
+    finally:
+        conn.close()

@@ -1,0 +1,481 @@
+"""The loop process: the driver, the controller and the fixed-rate cycle, and nothing else.
+
+It runs :class:`~stagehil.loop.LoopEngine` under the real-time set-up, with no socket, no
+serialisation of telemetry, no logging and no other Python thread. Each cycle writes one row
+into the shared :class:`~stagehil.loop.TelemetryRing`; once a millisecond it polls its pipe
+for a :class:`~stagehil.daemon.messages.Call` from the service and answers it between two
+cycles. The timing histograms live in shared memory too, so the service reads percentiles
+without asking.
+
+:class:`LoopState` is the loop's state and its command handler (:meth:`LoopState.dispatch`),
+a plain object that the tests drive in-process. The loop's states are
+``protocol.TRANSITIONS``: idle (output held) -> running (the trajectory, blended in from
+where the stage is; at its end the last setpoint is held) -> stopping (a ramp to the safe
+value over ``STOP_RAMP_S``) -> idle; any -> fault on estop, a safety trip, a driver error or
+an overrun fault, latched until ``reset_fault``, the output held at the safe value.
+
+Nothing that goes wrong here ends the process with the stage live: a failed command is an
+error reply, a failed cycle a latched fault. The process ends when the service says so, when
+its pipe closes, or on SIGTERM, which the kernel also sends when the service process dies
+(``PR_SET_PDEATHSIG``); each way it ramps the output to the safe value first.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from multiprocessing import shared_memory
+from typing import Any
+
+import numpy as np
+
+from stagehil import protocol
+from stagehil.config import Config
+from stagehil.errors import StagehilError
+from stagehil.safety import SafetyFault
+
+from stagehil.daemon.messages import Call, Event, Internal, Reply
+from stagehil.daemon.startup import die_with_parent
+from stagehil.daemon.trajectory import Playback
+
+STOP_RAMP_S = 0.2  # from the last output to the safe value, at stop and at shutdown
+COMMAND_POLL_HZ = 1000.0
+MAX_FIELDS = 24  # ring width: the base fields plus any controller's own
+WARMUP_STEPS = 200  # steps of every controller before the loop is ready: compiled code loaded
+
+# What the loop accepts while it plays an identification excitation.
+_JOB_BUSY_OK = frozenset({"status", "estop", Internal.PEEK.value, Internal.JOB_END.value, Internal.SHUTDOWN.value})
+# Internal commands that stand for a protocol command in the state table.
+_AS_PROTOCOL = {Internal.LOAD.value: "load_reference", Internal.JOB_BEGIN.value: "identify"}
+
+
+class LoopJob:
+    """An identification excitation being played: ``buf[0]`` the piezo volts to apply, one a
+    cycle, ``buf[1]`` the position read before each (NaN until measured)."""
+
+    def __init__(self, shm_name: str, n: int):
+        self.shm = shared_memory.SharedMemory(name=shm_name)
+        self.buf = np.ndarray((2, n), dtype=np.float64, buffer=self.shm.buf)
+        self.n = n
+        self.i = 0
+        self.done = False
+        self.aborted = False
+
+    def info(self) -> dict:
+        return {"name": "identify", "progress": self.i / self.n, "done": self.done, "aborted": self.aborted}
+
+    def close(self) -> None:
+        self.buf = None
+        try:
+            self.shm.close()
+        except BufferError:
+            pass
+
+
+class LoopState:
+    """The loop process's state: driver, controller, trajectory, job, and the command handler.
+
+    Parameters
+    ----------
+    cfg : Config
+        The daemon's configuration, already checked by ``startup.check_config``.
+    ring : TelemetryRing
+        Where each cycle's row goes (``MAX_FIELDS`` wide).
+    trajectory : numpy.ndarray
+        The shared trajectory buffer (``TrajectoryBuffer.array``), written by the service.
+    send_event : callable, optional
+        ``send_event(Event)`` for what the loop does by itself (the pipe in the daemon).
+    """
+
+    def __init__(self, cfg: Config, ring, trajectory: np.ndarray, *, send_event=None):
+        from stagehil.daq import create_driver
+        from stagehil.hysteresis import load_model_if_any
+
+        self.cfg = cfg
+        self.dt = cfg.period_s
+        self.ring = ring
+        self.u_safe = cfg.safety.u_min_v
+        self.send_event = send_event or (lambda event: None)
+        self.driver = create_driver(cfg.driver.name, cfg.driver.options)
+        self.caps = self.driver.capabilities()
+        self.model = load_model_if_any(cfg.model_path)
+        self.controller_name = cfg.controller.name
+        self.controller_params = dict(cfg.controller.params)
+        self.playback = Playback(trajectory, self.dt)
+        self.state = "idle"
+        self.fault: str | None = None
+        self.hold_u = self.u_safe
+        self.ramp: tuple[int, int, float] | None = None  # (k_start, n, u_from) while stopping
+        self.k_now = -1  # the cycle index, continuous over the daemon's life
+        self.fields_from_k = 0  # first cycle whose row has the current controller's fields
+        self.job: LoopJob | None = None
+        self.stats = None  # the engine's TimingStats, once it runs
+        self._build_controller()  # before open: a controller that cannot be built never opens the driver
+        self.driver.open(self.dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
+        self.y_last = self.cycle.read_position()
+
+    # -- controller ------------------------------------------------------------------------
+
+    def _context(self):
+        from stagehil.control import ControllerContext
+
+        return ControllerContext.from_config(self.cfg, self.model, self.caps)
+
+    def _build_controller(self) -> None:
+        """The controller ``controller_name`` with ``controller_params``, and its cycle.
+        Raises (changing nothing) when it cannot be built."""
+        from stagehil.control import create_controller
+        from stagehil.cycle import Cycle
+
+        controller = create_controller(self.controller_name, self.controller_params, self._context())
+        cycle = Cycle.from_config(self.cfg, driver=self.driver, controller=controller)
+        if len(cycle.fields) > MAX_FIELDS:
+            raise StagehilError(f"controller {self.controller_name!r} has more than {MAX_FIELDS} telemetry fields")
+        if hasattr(self, "cycle"):
+            cycle.safety.reset(self.cycle.safety.u_last)  # the slew limit goes on from the output as it is
+        self.controller, self.cycle = controller, cycle
+        self.fields = cycle.fields
+        self.n_fields = len(cycle.fields)
+        self.fields_from_k = self.k_now + 1
+        self._controller_info = {"name": self.controller_name, "params": controller.params.model_dump(),
+                                 "fields": list(controller.fields), "safe_keys": sorted(controller.safe_keys)}
+
+    def warm_up(self) -> None:
+        """Step every controller this loop could be switched to, on copies, before the loop is
+        ready: their compiled kernels are then loaded (or compiled, on a fresh cache) now,
+        not inside a timed cycle at the first ``start`` or ``set_controller``. Also runs two
+        hold cycles (the driver's own kernels), which write the hold value the loop would."""
+        from stagehil.control import controller_names, create_controller
+
+        y = self.y_last
+        window = np.full(3, y)
+        ctx = self._context()
+        for name in controller_names():
+            params = self.controller_params if name == self.controller_name else {}
+            try:
+                ctl = create_controller(name, params, ctx)
+            except StagehilError:  # e.g. needs a model there is none of: it cannot be chosen either
+                continue
+            for i in range(WARMUP_STEPS):
+                ctl.step(y + 0.01 * math.sin(0.05 * i), window)
+        scratch = np.empty(self.n_fields)
+        for _ in range(2):
+            self.cycle.hold(0, self.hold_u, scratch)
+
+    # -- the cycle -------------------------------------------------------------------------
+
+    def cycle_fn(self, k: int) -> None:
+        """Cycle ``k``: called by the engine once per period. No allocation beyond two row
+        views, no logging; whatever fails becomes a latched fault, never an exception."""
+        self.k_now = k
+        row = self.ring.row(k)[: self.n_fields]
+        try:
+            self._cycle(k, row)
+        except Exception as exc:  # a safety trip, a driver error, a bug: outputs safe, fault latched
+            self.enter_fault(f"{type(exc).__name__}: {exc}" if not isinstance(exc, SafetyFault) else str(exc))
+            row[:] = np.nan
+            row[0], row[1] = k * self.dt, k
+        self.ring.commit(k)
+
+    def _cycle(self, k: int, row: np.ndarray) -> None:
+        if self.state == "running":
+            self.cycle.step(k, self.playback.window(), row)
+            self.hold_u = row[5]
+            self.y_last = row[3]
+            return
+        job = self.job
+        if job is not None and not job.done:
+            i = job.i
+            job.buf[1, i] = self.cycle.hold(k, job.buf[0, i], row)  # y read before u[i] is written
+            job.i = i + 1
+            if i + 1 == job.n:
+                job.done = True
+                self.hold_u = job.buf[0, i]
+                self.send_event(Event("job_done", state=self.state))
+            return
+        u = self.hold_u
+        if self.state == "stopping":
+            k0, n, u_from = self.ramp
+            x = (k - k0) / n
+            if x >= 1.0:
+                self.state = protocol.after_event("stopping", "done")
+                u = self.hold_u = self.u_safe
+                self.send_event(Event("done", state=self.state))
+            else:
+                u = u_from + (self.u_safe - u_from) * x
+        self.y_last = self.cycle.hold(k, u, row)
+
+    def enter_fault(self, why: str) -> None:
+        """Outputs to the safe state and the fault latched (once: a fault already latched stays
+        the first cause)."""
+        try:
+            self.driver.safe_state()
+        except Exception as exc:  # the driver cannot even do that: say so in the fault
+            why = f"{why}; safe_state failed too ({type(exc).__name__}: {exc})"
+        self.hold_u = self.u_safe
+        if self.job is not None and not self.job.done:
+            self.job.done = self.job.aborted = True
+            self.send_event(Event("job_done", message="aborted", state="fault"))
+        if self.state != "fault":
+            self.state, self.fault = protocol.after_event(self.state, "fault"), why
+            self.send_event(Event("fault", message=why, state="fault"))
+
+    # -- commands --------------------------------------------------------------------------
+
+    def dispatch(self, call: Call) -> Reply:
+        """One call from the service -> its reply. Never raises: a refusal or a failure is an
+        error reply and leaves the state as it was."""
+        try:
+            return Reply(call.id, True, self.handle(call.cmd, call.args))
+        except protocol.ProtocolError as exc:
+            return Reply(call.id, False, code=exc.code, message=exc.message)
+        except StagehilError as exc:
+            return Reply(call.id, False, code="bad_value", message=str(exc))
+        except Exception as exc:  # a bug: reported, and the loop goes on
+            return Reply(call.id, False, code="internal", message=f"{call.cmd}: {type(exc).__name__}: {exc}")
+
+    def handle(self, cmd: str, args: dict) -> Any:
+        """Carry out one command; returns its result, raises ``ProtocolError`` to refuse it."""
+        if cmd == "status":
+            return self.status()
+        if cmd == Internal.PEEK:
+            return {"state": self.state, "samples": self.playback.n, "job": None if self.job is None else self.job.info()}
+        if cmd == Internal.SHUTDOWN:
+            return None
+        if cmd == Internal.JOB_END:
+            self._close_job()
+            return {"state": self.state}
+        if self.job is not None and not self.job.done and cmd not in _JOB_BUSY_OK:
+            raise protocol.ProtocolError(
+                "bad_state", f"identification in progress ({100 * self.job.i / self.job.n:.0f} %): "
+                f"command {cmd} must wait until it is done (status.job_result.state)")
+        if cmd == Internal.RELOAD_MODEL:
+            return self._reload_model(args["path"])
+        append = bool(args.get("append"))
+        after = protocol.next_state(self.state, _AS_PROTOCOL.get(cmd, cmd), append=append,
+                                    keys=list(args.get("params", {})), safe_keys=frozenset(self.controller.safe_keys))
+        result: dict[str, Any] = {}
+        if cmd == Internal.LOAD:
+            self._load(args, append)
+            result = {"appended": int(args["samples"])}
+        elif cmd == "start":
+            if self.playback.n == 0:
+                raise protocol.ProtocolError("bad_state", "no reference loaded: send load_reference first")
+            self.playback.start(self.y_last)
+            self.controller.reset()
+            self.cycle.safety.reset(self.hold_u)
+            result = {"k_start": self.k_now + 1}
+        elif cmd == "stop":
+            if self.state == "running":  # a second stop waits for the same ramp
+                self.ramp = (self.k_now + 1, max(1, int(STOP_RAMP_S / self.dt)), self.hold_u)
+        elif cmd == "estop":
+            self.enter_fault("estop: outputs in the safe state; send reset_fault to clear")
+        elif cmd == "reset_fault":
+            self.fault = None
+        elif cmd == "set_params" and self.state == "running":  # next_state let through safe keys only
+            self._set_live_params(args["params"])
+        elif cmd in ("set_controller", "set_params"):
+            name = args["name"] if cmd == "set_controller" else self.controller_name
+            params = dict(args.get("params", {})) if cmd == "set_controller" else {**self.controller_params, **args["params"]}
+            self._switch_controller(name, params)
+            result = {"fields": list(self.fields), "fields_from_k": self.fields_from_k}
+        elif cmd == Internal.JOB_BEGIN:
+            if self.job is not None:
+                raise protocol.ProtocolError("bad_state", "an identification job is already running")
+            self.job = LoopJob(args["shm"], int(args["samples"]))
+        self.state = after
+        return {"state": self.state, "fault": self.fault,
+                "reference": self.playback.info(playing=self.state == "running"),
+                "controller": self._controller_info, **result}
+
+    def _load(self, args: dict, append: bool) -> None:
+        if append:
+            if self.playback.n == 0:
+                raise protocol.ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
+            self.playback.extend(args["samples"])
+        else:
+            self.playback.load(args["samples"], args["name"])
+
+    def _set_live_params(self, new: dict) -> None:
+        from stagehil.control import validate_params
+
+        params = {**self.controller_params, **new}
+        try:
+            self.controller.apply_live(validate_params(self.controller_name, params, where="args.params"))
+        except StagehilError as exc:
+            raise protocol.ProtocolError("bad_value", str(exc)) from None
+        self.controller_params = params
+        self._controller_info = {**self._controller_info, "params": self.controller.params.model_dump()}
+
+    def _switch_controller(self, name: str, params: dict) -> None:
+        old = (self.controller_name, self.controller_params)
+        self.controller_name, self.controller_params = name, params
+        try:
+            self._build_controller()
+        except StagehilError as exc:
+            self.controller_name, self.controller_params = old
+            raise protocol.ProtocolError("bad_value", str(exc)) from None
+
+    def _reload_model(self, path: str) -> dict:
+        """After an identify job: the new model, and the controller rebuilt on it (idle or fault only)."""
+        from stagehil.hysteresis import KPModel
+
+        if self.state not in ("idle", "fault"):
+            raise protocol.ProtocolError("bad_state", f"in state {self.state}: the new model is used from the next idle")
+        old = self.model
+        self.model = KPModel.load(path)
+        try:
+            self._build_controller()
+        except StagehilError:
+            self.model = old
+            raise
+        return {"state": self.state, "fields": list(self.fields), "fields_from_k": self.fields_from_k,
+                "controller": self._controller_info}
+
+    def _close_job(self) -> None:
+        if self.job is not None:
+            self.job.close()
+            self.job = None
+
+    def status(self) -> dict:
+        """The loop's part of ``status`` (docs/protocol.md); the service adds the timing
+        percentiles (from the shared histograms), ``telemetry``, ``limits`` and ``job_result``.
+        Cheap on purpose: it is built between two cycles."""
+        stats = self.stats
+        timing = {"cycles": 0, "overruns": 0, "overruns_late_start": 0, "max_consecutive_overruns": 0,
+                  "jitter_max_ns": 0, "compute_max_ns": 0}
+        if stats is not None:
+            timing = {"cycles": stats.cycles, "overruns": stats.overruns, "overruns_late_start": stats.overruns_late_start,
+                      "max_consecutive_overruns": stats.max_consecutive_overruns,
+                      "jitter_max_ns": stats.jitter_max_ns, "compute_max_ns": stats.compute_max_ns}
+        return {
+            "state": self.state,
+            "controller": {**self._controller_info, "values": self.controller.telemetry()},
+            "reference": self.playback.info(playing=self.state == "running"),
+            "fault": self.fault,
+            "job": None if self.job is None else self.job.info(),
+            "loop": timing,
+            "fields": list(self.fields),
+            "fields_from_k": self.fields_from_k,
+            "k": self.k_now,
+        }
+
+    def close(self) -> None:
+        """Outputs ramped to the safe value (not a step: the stage would ring), through the
+        same hold cycle and limits as a stop, then the driver closed. Always closes."""
+        try:
+            n = max(1, int(STOP_RAMP_S / self.dt))
+            row = np.empty(self.n_fields)
+            u0 = self.hold_u
+            if self.state != "fault":
+                t0 = time.monotonic_ns()
+                period_ns = self.dt * 1e9
+                for j in range(1, n + 1):  # at the loop's own rate, on the clock (a sleep per sample would drag)
+                    self.cycle.hold(self.k_now + j, u0 + (self.u_safe - u0) * j / n, row)
+                    due = t0 + j * period_ns
+                    while time.monotonic_ns() < due:
+                        pass
+        except Exception:  # the ramp failed (safety trip, driver): straight to the safe state below
+            pass
+        finally:
+            try:
+                self.driver.safe_state()
+            finally:
+                self._close_job()
+                self.driver.close()
+
+
+def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
+    """Entry point of the loop process (spawned by the service).
+
+    ``names``: the shared-memory blocks (``ring``, ``ring_capacity``, ``trajectory``,
+    ``trajectory_capacity``, ``stats``). Sends one hello (``{"ready": True, ...}`` or the
+    reason it cannot run), then serves calls between cycles until told to stop.
+    """
+    from stagehil.daemon.trajectory import TrajectoryBuffer
+    from stagehil.loop import (
+        LoopEngine, LoopOverrunFault, MonotonicClock, TelemetryRing, TimingStats, realtime_restore, realtime_setup,
+    )
+
+    stop = [False]
+
+    def on_term(signum, frame):
+        stop[0] = True
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the service, which stops us in order
+    signal.signal(signal.SIGTERM, on_term)
+    if not die_with_parent(parent_pid, signal.SIGTERM):
+        return
+    ring = TelemetryRing.attach(names["ring"], capacity=names["ring_capacity"], n_fields=MAX_FIELDS)
+    traj = TrajectoryBuffer.attach(names["trajectory"], names["trajectory_capacity"])
+    stats_shm = shared_memory.SharedMemory(name=names["stats"])
+    st = None
+    try:
+        st = LoopState(cfg, ring, traj.array, send_event=conn.send)
+        st.warm_up()
+        stats = TimingStats(st.dt, buffer=stats_shm.buf)
+        st.stats = stats
+        rt = realtime_setup(cfg.loop.realtime, cfg.loop.cpu, cfg.loop.priority)
+    except Exception as exc:  # reported to the service, which exits with the code it calls for
+        from stagehil.errors import restart_cannot_fix
+
+        conn.send({"ready": False, "error": f"{type(exc).__name__}: {exc}", "restart_cannot_fix": restart_cannot_fix(exc)})
+        if st is not None:
+            st.close()
+        for block in (ring, traj):
+            block.close()
+        stats_shm.close()
+        return
+    conn.send({"ready": True, "realtime": rt, "status": st.status()})
+
+    every = max(1, int(round(1.0 / (COMMAND_POLL_HZ * st.dt))))
+    cycle = st.cycle_fn
+    poll, recv, send = conn.poll, conn.recv, conn.send
+    base = [0]  # cycles run before the last restart of the engine (after an overrun fault)
+
+    def cycle_fn(j: int) -> None:
+        k = j + base[0]
+        if k % every == 0 and poll():
+            try:
+                call = recv()
+            except (EOFError, OSError):  # the service is gone: wind down
+                stop[0] = True
+            else:
+                try:
+                    send(st.dispatch(call))
+                except (BrokenPipeError, OSError):
+                    stop[0] = True
+                if call.cmd == Internal.SHUTDOWN:
+                    stop[0] = True
+        cycle(k)
+
+    engine = LoopEngine(cycle_fn, period_s=st.dt, clock=MonotonicClock(), stats=stats,
+                        overrun_fault_after=cfg.loop.max_consecutive_overruns)
+    try:
+        while not stop[0]:
+            try:
+                engine.run(until=lambda: stop[0], first_k=0)
+            except LoopOverrunFault as exc:  # latch the fault, keep cycling with the outputs safe
+                base[0] += engine.cycles
+                st.enter_fault(f"overrun: {exc}")
+            else:
+                base[0] += engine.cycles
+    finally:
+        realtime_restore()
+        try:
+            st.close()
+        finally:
+            ring.finish()
+            stats.jitter_hist = stats.compute_hist = stats._jmv = stats._cmv = None
+            for block in (ring, traj):
+                block.close()
+            try:
+                stats_shm.close()
+            except BufferError:
+                pass
+    # Everything this process holds is released above. Skipping the interpreter's teardown
+    # (compiled-code and module finalisers: about 0.3 s) lets the process be gone within a
+    # few hundred milliseconds of its parent, however the parent ended.
+    os._exit(0)

@@ -1,0 +1,485 @@
+"""The service process: the ZeroMQ sockets, the telemetry publisher, jobs and systemd
+notification, around the loop process.
+
+It answers every request within milliseconds and drains the telemetry ring without pause,
+whatever a request contains and whatever the loop is doing:
+
+- each request is decoded and checked here (``stagehil.protocol``) before the loop sees it;
+  anything that goes wrong while handling it becomes an error reply with a code, logged once
+  (:meth:`Service.handle_request` never raises);
+- a call to the loop carries an id and waits at most :data:`CALL_TIMEOUT_S`, publishing
+  telemetry while it waits; a late reply is recognised by its id and dropped;
+- trajectories are written into shared memory here, so the loop is told only their length;
+- ``status`` timing percentiles are read from the loop's shared histograms;
+- the identification fit runs in a worker process (``jobs``).
+
+The process ends when asked to (SIGTERM, SIGINT) or when the loop process has died, which
+is a runtime failure (exit 1, systemd restarts it).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stagehil import log, protocol, systemd
+from stagehil.errors import ConfigError, StagehilError, UnavailableError
+
+from stagehil.daemon.jobs import IdentifyJob
+from stagehil.daemon.loopproc import MAX_FIELDS, loop_main
+from stagehil.daemon.messages import Call, Event, Internal, Reply
+from stagehil.daemon.startup import CheckedConfig
+from stagehil.daemon.trajectory import TrajectoryBuffer
+
+CALL_TIMEOUT_S = 2.0  # a healthy loop answers within a millisecond or two
+HELLO_TIMEOUT_S = 120.0  # the loop process's start: imports, driver open, warm-up (a cold JIT cache)
+RING_SECONDS = 5.0  # telemetry the ring holds: the publisher must drain it within this
+JOB_POLL_S = 0.1
+PUBLISH_SLICE_S = 0.005  # while waiting for the loop, publish at least this often
+_EMPTY_TIMING = {"p50": None, "p99": None, "p999": None, "max": None}
+
+
+class LoopProcessError(StagehilError, RuntimeError):
+    """The loop process failed to start or died: a runtime failure (restarting may help)."""
+
+
+class LoopTimeout(StagehilError, TimeoutError):
+    """The loop did not answer a call in time (the daemon goes on; the call is an ``internal`` error)."""
+
+
+class Service:
+    """The sockets, the publisher, the jobs; :meth:`start_loop` spawns the loop process."""
+
+    def __init__(self, checked: CheckedConfig):
+        import zmq
+
+        from stagehil.identify import identification_signal  # imported before READY, not at the first identify
+        from stagehil.loop import TimingStats
+
+        self._identification_signal = identification_signal
+        self._TimingStats = TimingStats
+        self.cfg = cfg = checked.cfg
+        self.log = log.get_logger("daemon")
+        self.zmq = zmq
+        self.zctx = zmq.Context()
+        self.rep = self.zctx.socket(zmq.REP)
+        self.pub = self.zctx.socket(zmq.PUB)
+        for s in (self.rep, self.pub):
+            s.setsockopt(zmq.LINGER, 0)
+        self.pub.setsockopt(zmq.SNDHWM, 10_000)
+        self.dt = cfg.period_s
+        self.stop_requested = False
+        self.proc = None
+        self.conn = None
+        self.ring = self.trajectory = self.stats = self._stats_shm = None
+        self._next_id = 0
+        self.stale_replies = 0
+        self.fields: list[str] = []
+        self._layouts: list[tuple[int, list[str]]] = []  # (first cycle, fields) of layouts still to come
+        self.read_count = 0
+        self.seq = 0
+        self.dropped = 0
+        self.last_state = "idle"
+        self.job: IdentifyJob | None = None
+        self.job_result: dict | None = None
+        self._signal = None
+        self._json_every = max(1, int(round(cfg.loop.rate_hz / cfg.telemetry.json_hz)))
+        self._batch_s = 1.0 / cfg.telemetry.batch_hz
+        self._next_batch = self._next_job = time.monotonic()
+        self._wd = systemd.watchdog_interval_s()
+        self._next_wd = time.monotonic()
+        self._wd_rows = -1
+
+    # -- start-up --------------------------------------------------------------------------
+
+    def bind(self) -> None:
+        """Bind the command and telemetry sockets; an address in use is an ``UnavailableError``."""
+        zmq = self.zmq
+        for sock, address, key in ((self.rep, self.cfg.command.bind, "command.bind"),
+                                   (self.pub, self.cfg.telemetry.pub, "telemetry.pub")):
+            try:
+                sock.bind(address)
+            except zmq.ZMQError as exc:
+                if exc.errno == zmq.EADDRINUSE:
+                    raise UnavailableError(
+                        f"{key} = {address!r}: address already in use (another stagehil daemon or another "
+                        "program holds it); stop that one or give this config another address"
+                    ) from None
+                raise ConfigError(f"{key} = {address!r}: cannot bind it ({exc})") from None
+
+    def create_shared(self, *, max_samples: int = protocol.DEFAULT_MAX_SAMPLES) -> dict:
+        """The shared memory the loop attaches to: the telemetry ring, the trajectory buffer,
+        the timing histograms. Returns their names (what ``loop_main`` takes)."""
+        from stagehil.loop import TelemetryRing
+
+        ring_capacity = int(RING_SECONDS * self.cfg.loop.rate_hz)
+        self.ring = TelemetryRing.create(capacity=ring_capacity, n_fields=MAX_FIELDS)
+        self.trajectory = TrajectoryBuffer.create(max_samples)
+        self._stats_shm = shared_memory.SharedMemory(create=True, size=self._TimingStats(self.dt).nbytes)
+        self.stats = self._TimingStats(self.dt, buffer=self._stats_shm.buf)  # a reader of the loop's histograms
+        return {"ring": self.ring.name, "ring_capacity": ring_capacity, "trajectory": self.trajectory.name,
+                "trajectory_capacity": self.trajectory.capacity, "stats": self._stats_shm.name}
+
+    def start_loop(self) -> dict | None:
+        """Create the shared memory, spawn the loop process and wait for its hello.
+
+        Returns the hello, or None when a stop was requested meanwhile. Raises
+        ``UnavailableError``/``ConfigError`` when the loop cannot run this config on this
+        machine (restarting cannot help) and :class:`LoopProcessError` otherwise.
+        """
+        import multiprocessing as mp
+
+        cfg = self.cfg
+        names = self.create_shared()
+        ctx = mp.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=loop_main, args=(cfg, child, names, os.getpid()), name="stagehil-loop")
+        self.proc.start()
+        child.close()
+        deadline = time.monotonic() + HELLO_TIMEOUT_S
+        while not self.conn.poll(0.1):
+            if self.stop_requested:
+                return None
+            if not self.proc.is_alive():
+                raise LoopProcessError(f"the loop process exited (code {self.proc.exitcode}) before it was ready")
+            if time.monotonic() > deadline:
+                raise LoopProcessError(f"the loop process was not ready within {HELLO_TIMEOUT_S:g} s")
+        hello = self.conn.recv()
+        if not hello["ready"]:
+            raise (UnavailableError if hello["restart_cannot_fix"] else LoopProcessError)(
+                f"the loop cannot run: {hello['error']}")
+        status = hello["status"]
+        self.fields = status["fields"]
+        self.last_state = status["state"]
+        self.read_count = self.ring.rows_written
+        return hello
+
+    # -- talking to the loop ---------------------------------------------------------------
+
+    def _call(self, cmd: str, args: dict | None = None, *, timeout_s: float = CALL_TIMEOUT_S) -> Reply:
+        """Send one call and wait for *its* reply (publishing meanwhile); others are dropped."""
+        self._next_id += 1
+        cid = self._next_id
+        try:
+            self.conn.send(Call(cid, str(cmd.value if isinstance(cmd, Internal) else cmd), dict(args or {})))
+        except OSError as exc:
+            raise LoopProcessError(f"the loop process is gone ({exc})") from None
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise LoopTimeout(f"the loop did not answer {cmd} within {timeout_s:g} s (status.loop.cycles shows "
+                                  "whether it still cycles); the command may still take effect")
+            try:
+                ready = self.conn.poll(min(left, PUBLISH_SLICE_S))
+                msg = self.conn.recv() if ready else None
+            except (EOFError, OSError):
+                raise LoopProcessError("the loop process closed its pipe") from None
+            if isinstance(msg, Event):
+                self._on_event(msg)
+            elif isinstance(msg, Reply):
+                if msg.id == cid:
+                    return msg
+                self.stale_replies += 1  # the answer to a call that had timed out
+            self._publish_if_due()
+
+    def _forward(self, cmd: str, args: dict | None = None) -> dict:
+        """The result of a call, or its refusal raised as a ``ProtocolError``."""
+        reply = self._call(cmd, args)
+        if not reply.ok:
+            raise protocol.ProtocolError(reply.code, reply.message)
+        result = reply.result
+        if isinstance(result, dict):
+            self._adopt(result)
+        return result
+
+    def _adopt(self, result: dict) -> None:
+        """Take what a loop result says about the state and the telemetry layout."""
+        if "fields_from_k" in result and list(result["fields"]) != (self._layouts[-1][1] if self._layouts else self.fields):
+            self._layouts.append((result["fields_from_k"], list(result["fields"])))
+        state = result.get("state")
+        if state is not None and state != self.last_state:
+            self.last_state = state
+            ctl = (result.get("controller") or {}).get("name")
+            systemd.status(f"{state}: controller {ctl}" if ctl else state)
+
+    def _on_event(self, event: Event) -> None:
+        if event.kind == "fault":
+            self.log.warning("loop.fault", fault=event.message)
+            systemd.status(f"fault: {event.message}")
+        elif event.kind == "done":
+            self.log.info("loop.stopped")
+        elif event.kind == "job_done" and self.job is not None:
+            self.job.collected = True
+            self.job.aborted = event.message == "aborted"
+        if event.state:
+            self.last_state = event.state
+
+    # -- requests --------------------------------------------------------------------------
+
+    def handle_request(self, frames: list) -> list[bytes]:
+        """The reply frames for one request's frames. Never raises: whatever goes wrong is an
+        error reply with its code (``internal`` for a failure of the daemon, logged once)."""
+        cmd = "?"
+        try:
+            req = protocol.decode_request(frames)
+            cmd = req.cmd
+            return protocol.encode_reply_ok(self._dispatch(req))
+        except protocol.ProtocolError as exc:
+            return protocol.encode_reply_error(exc.code, exc.message)
+        except LoopTimeout as exc:
+            self.log.warning("request.timeout", cmd=cmd, error=str(exc))
+            return protocol.encode_reply_error("internal", str(exc))
+        except Exception as exc:
+            self.log.error("request.failed", cmd=cmd, error=f"{type(exc).__name__}: {exc}", exc_info=True)
+            return protocol.encode_reply_error("internal", f"{cmd} failed in the daemon: {type(exc).__name__}: {exc}")
+
+    def _dispatch(self, req: protocol.Request) -> Any:
+        cmd = req.cmd
+        args = req.args.model_dump(exclude_none=True)
+        if self.job is not None and cmd not in ("status", "estop"):
+            raise protocol.ProtocolError(
+                "bad_state", f"identification in progress ({self.job.state}): command {cmd} must wait until "
+                "status.job_result.state is done, failed or aborted (estop aborts it)")
+        if cmd == "status":
+            return self.status()
+        if cmd == "load_reference":
+            return self._load_reference(req, args)
+        if cmd == "identify":
+            return self._identify(args)
+        result = self._forward(cmd, args)
+        result.pop("fields", None)
+        result.pop("fields_from_k", None)
+        return result
+
+    def status(self) -> dict:
+        """The ``status`` result: the loop's part, timing percentiles from the shared histograms,
+        and what the service owns (``job_result``, ``telemetry``, ``limits``)."""
+        r = self._forward("status")
+        loop = r["loop"]
+        jmax, cmax = loop.pop("jitter_max_ns"), loop.pop("compute_max_ns")
+        stats = self.stats
+        loop.update(
+            rate_hz=self.cfg.loop.rate_hz, dt=self.dt,
+            jitter_us=stats.summary("jitter", max_ns=jmax) if loop["cycles"] else dict(_EMPTY_TIMING),
+            compute_us=stats.summary("compute", max_ns=cmax) if loop["cycles"] else dict(_EMPTY_TIMING),
+        )
+        fields = r.pop("fields")
+        r.pop("fields_from_k")
+        r.pop("k")
+        if self.job is not None:
+            r["job_result"] = {**self.job.result, "progress": (r["job"] or {}).get("progress", 1.0)}
+        else:
+            r["job_result"] = self.job_result
+        t, s = self.cfg.telemetry, self.cfg.safety
+        r["telemetry"] = {"pub": t.pub, "fields": fields, "seq": self.seq, "batch_hz": t.batch_hz,
+                          "json_hz": t.json_hz, "dropped": self.dropped}
+        r["limits"] = {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "u_min_v": s.u_min_v, "u_max_v": s.u_max_v,
+                       "max_bytes": protocol.DEFAULT_MAX_BYTES, "max_samples": self.trajectory.capacity}
+        return r
+
+    def _load_reference(self, req: protocol.Request, args: dict) -> dict:
+        """Check the trajectory, check the loop can take it, write it to shared memory, tell
+        the loop its length. Nothing changes when any step refuses."""
+        from stagehil.errors import ParameterError
+        from stagehil.reference import parse_reference
+
+        s = self.cfg.safety
+        limits = {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "loop_dt_s": self.dt,
+                  "max_samples": self.trajectory.capacity}
+        append = bool(args.get("append"))
+        if "builtin" in args:
+            duration = args.get("duration", protocol.DEFAULT_BUILTIN_DURATION_S)
+            if duration / self.dt > self.trajectory.capacity:
+                raise protocol.ProtocolError(
+                    "too_large", f"args.duration: {duration:g} s is {duration / self.dt:.0f} samples, over the limit "
+                    f"of {self.trajectory.capacity} (limits.max_samples)")
+            try:
+                ref = parse_reference(args["builtin"], dt_s=self.dt, duration_s=duration)
+            except ParameterError as exc:
+                raise protocol.ProtocolError("bad_value", f"args.builtin: {exc}") from None
+            yd = protocol.check_trajectory(np.asarray(ref.yd_um), self.dt, **limits)
+            name = args["builtin"]
+        else:
+            yd = protocol.check_trajectory(req.setpoints, args["dt"], **limits)
+            name = "binary"
+        peek = self._forward(Internal.PEEK)
+        protocol.next_state(peek["state"], "load_reference", append=append)
+        at = 0
+        if append:
+            at = peek["samples"]
+            if at == 0:
+                raise protocol.ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
+            if at + yd.size > self.trajectory.capacity:
+                raise protocol.ProtocolError(
+                    "too_large", f"{at} samples loaded + {yd.size} is over the limit of {self.trajectory.capacity}")
+        self.trajectory.write(at, yd)
+        result = self._forward(Internal.LOAD, {"samples": int(yd.size), "name": name, "append": append})
+        result.pop("controller", None)
+        return result
+
+    def _identify(self, args: dict) -> dict:
+        """Start an identification job: the loop accepts first, then the buffer is made."""
+        peek = self._forward(Internal.PEEK)
+        protocol.next_state(peek["state"], "identify")
+        if peek["job"] is not None:
+            raise protocol.ProtocolError("bad_state", "an identification job is already running")
+        out = args.get("out")
+        path = Path(out) if out and Path(out).is_absolute() else (self.cfg._resolve(Path(out)) if out else self.cfg.model_path)
+        if not path.parent.is_dir():
+            raise protocol.ProtocolError("bad_value", f"args.out: {path.parent} is not a directory on the daemon's machine")
+        if self._signal is None:
+            self._signal = self._identification_signal(self.cfg)
+        job = IdentifyJob(self.cfg, self._signal, args.get("method"), path)
+        try:
+            reply = self._call(Internal.JOB_BEGIN, {"shm": job.shm_name, "samples": job.n})
+        except BaseException:
+            job.close()
+            raise
+        if not reply.ok:
+            job.close()
+            raise protocol.ProtocolError(reply.code, reply.message)
+        self.job = job
+        self.log.info("identify.start", samples=job.n, model=str(path))
+        return self.status()
+
+    def _poll_job(self) -> None:
+        """Advance the job: collected -> fitting (worker) -> the loop reloads the model."""
+        job = self.job
+        if job.state == "collecting":
+            if not job.collected:
+                return
+            self._call(Internal.JOB_END)  # the loop lets go of the buffer
+            if job.aborted:
+                job.abort()
+                self._end_job()
+                return
+            job.begin_fit()
+        elif job.state == "fitting" and job.poll_fit():
+            if job.state == "done":
+                reply = self._call(Internal.RELOAD_MODEL, {"path": str(job.path)})
+                if reply.ok:
+                    self._adopt(reply.result)
+                    job.result["model_loaded"] = True
+                    self.log.info("identify.done", model=str(job.path),
+                                  validation_max_error_pct=job.result["validation"]["max_error_pct"])
+                else:
+                    job.result.update(model_loaded=False, reload_error=reply.message)
+                    self.log.warning("identify.model_not_loaded", error=reply.message)
+            else:
+                self.log.warning("identify.failed", error=job.result.get("error"))
+            self._end_job()
+
+    def _end_job(self) -> None:
+        job, self.job = self.job, None
+        self.job_result = job.result
+        job.close()
+
+    # -- telemetry -------------------------------------------------------------------------
+
+    def _publish_if_due(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_batch:
+            self.publish()
+            self._next_batch = now + self._batch_s
+        if self._wd and now >= self._next_wd:
+            rows = self.ring.rows_written
+            if rows > self._wd_rows and self.proc.is_alive():  # pet only while the loop advances
+                systemd.watchdog()
+            self._wd_rows, self._next_wd = rows, now + self._wd / 2
+
+    def publish(self) -> None:
+        """Drain the ring: one ``tel`` batch per telemetry layout (a controller switch changes
+        the fields from a known cycle on), and the decimated ``tel.json`` rows."""
+        got = self.ring.read_since(self.read_count)
+        self.dropped += got.dropped
+        rows, k0 = got.rows, got.start
+        while rows.shape[0]:
+            if self._layouts and self._layouts[0][0] <= k0:
+                self.fields = self._layouts.pop(0)[1]
+                continue
+            cut = rows.shape[0] if not self._layouts else min(rows.shape[0], self._layouts[0][0] - k0)
+            part = rows[:cut, : len(self.fields)]
+            self.pub.send_multipart(protocol.encode_telemetry(self.seq, k0, self.dt, k0 * self.dt, self.fields, part),
+                                    copy=False)
+            self.seq += 1
+            for msg in protocol.encode_telemetry_json(self.fields, part, self._json_every):
+                self.pub.send_multipart(msg)
+            rows, k0 = rows[cut:], k0 + cut
+        self.read_count = got.start + got.rows.shape[0]
+
+    # -- the service loop ------------------------------------------------------------------
+
+    def serve(self) -> None:
+        """Answer requests and publish until a stop is requested; raises
+        :class:`LoopProcessError` if the loop process dies."""
+        zmq = self.zmq
+        poller = zmq.Poller()
+        poller.register(self.rep, zmq.POLLIN)
+        while not self.stop_requested:
+            wait_ms = max(0.0, min(self._next_batch - time.monotonic(), PUBLISH_SLICE_S) * 1000.0)
+            if poller.poll(timeout=wait_ms):
+                self.rep.send_multipart(self.handle_request(self.rep.recv_multipart()))
+            self._publish_if_due()
+            self._drain_events()
+            now = time.monotonic()
+            if self.job is not None and now >= self._next_job:
+                try:
+                    self._poll_job()
+                except LoopTimeout as exc:  # tried again at the next poll
+                    self.log.warning("identify.loop_timeout", error=str(exc))
+                self._next_job = now + JOB_POLL_S
+            if not self.proc.is_alive():
+                raise LoopProcessError(f"the loop process died (exit code {self.proc.exitcode})")
+
+    def _drain_events(self) -> None:
+        try:
+            while self.conn.poll(0):
+                msg = self.conn.recv()
+                if isinstance(msg, Event):
+                    self._on_event(msg)
+                else:
+                    self.stale_replies += 1
+        except (EOFError, OSError):
+            pass  # the liveness check reports it
+
+    def shutdown(self) -> None:
+        """Stop the loop in order (it ramps the output to the safe value), free everything.
+        Safe to call at any point of start-up."""
+        systemd.stopping()
+        try:
+            if self.job is not None:
+                self.job.close()
+                self.job = None
+            if self.proc is not None and self.proc.is_alive():
+                try:
+                    self._call(Internal.SHUTDOWN, timeout_s=3.0)
+                except StagehilError:
+                    pass
+                self.proc.join(timeout=3.0)
+        finally:
+            if self.proc is not None and self.proc.is_alive():
+                self.proc.terminate()
+                self.proc.join(1.0)
+                if self.proc.is_alive():
+                    self.proc.kill()
+                    self.proc.join(1.0)
+            self.rep.close(0)
+            self.pub.close(0)
+            self.zctx.term()
+            self.stats = None
+            for block in (self.ring, self.trajectory):
+                if block is not None:
+                    block.close()
+                    block.unlink()
+            if self._stats_shm is not None:
+                try:
+                    self._stats_shm.close()
+                except BufferError:
+                    pass
+                self._stats_shm.unlink()

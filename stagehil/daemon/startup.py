@@ -1,0 +1,157 @@
+"""Before the daemon touches a stage: the whole config checked, and the stage claimed.
+
+``stagehil config check`` and ``stagehil run`` call the same :func:`check_config`, so a
+config that passes the check does not fail at start for a reason the check could have seen.
+:class:`DeviceLock` makes it one daemon per driver instance: it is taken before the sockets
+are bound and long before the loop process opens the driver, so a second daemon on the same
+stage exits at once, naming the daemon that holds it, and never drives the outputs.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import os
+import socket
+import struct
+from dataclasses import dataclass
+
+from stagehil.config import Config
+from stagehil.errors import ConfigError, ParameterError, UnavailableError
+
+
+@dataclass(frozen=True)
+class CheckedConfig:
+    """What :func:`check_config` found: the driver's capabilities, the stage lock's name, the model."""
+
+    cfg: Config
+    device: str
+    capabilities: object
+    model_path: str | None
+    controller: str
+
+
+def check_config(cfg: Config) -> CheckedConfig:
+    """Everything ``stagehil run`` needs from ``cfg``, checked without any I/O on the stage.
+
+    - ``[driver]``: the driver is registered and its options validate; the loop period is
+      not shorter than the driver's ``min_period_s``;
+    - ``[model]``: the model file, if there is one, loads (a defective file is an error);
+    - ``[controller]``: the name is known, the parameters validate, and the controller can be
+      built for this loop and model (one that inverts the model needs a model, and a
+      monotone one);
+    - addresses (``[command] bind``, ``[telemetry] pub``) were checked when the config loaded.
+
+    Imports every controller module (numba kernels loaded or compiled), which the daemon
+    needs done before it says it is ready anyway. Raises :class:`ConfigError` (or the
+    driver's ``DriverNotFoundError``) naming the key and how to fix it.
+    """
+    from stagehil.control import ControllerContext, create_controller
+    from stagehil.daq import create_driver, device_key
+    from stagehil.hysteresis import load_model_if_any
+
+    where = f"{cfg.source}: " if cfg.source else ""
+    driver = create_driver(cfg.driver.name, cfg.driver.options)  # validates [driver.options]; no I/O
+    device = device_key(cfg.driver.name, driver)
+    caps = driver.capabilities()
+    if caps.min_period_s and cfg.period_s < caps.min_period_s * (1 - 1e-9):
+        raise ConfigError(
+            f"{where}loop.rate_hz: {cfg.loop.rate_hz:g} Hz is faster than driver {cfg.driver.name!r} can serve "
+            f"(at most {1 / caps.min_period_s:g} Hz); lower [loop] rate_hz"
+        )
+    model = load_model_if_any(cfg.model_path)
+    try:
+        create_controller(cfg.controller.name, cfg.controller.params, ControllerContext.from_config(cfg, model, caps))
+    except ParameterError as exc:
+        hint = ""
+        if model is None and "needs a KP model" in str(exc):
+            hint = f" (there is no file at {cfg.model_path})"
+        raise ConfigError(f"{where}controller: {exc}{hint}") from None
+    return CheckedConfig(cfg=cfg, device=device, capabilities=caps,
+                         model_path=str(cfg.model_path) if model is not None else None, controller=cfg.controller.name)
+
+
+def device_of(cfg: Config) -> str:
+    """The name of the stage ``cfg`` drives (``daq.device_key``), from its ``[driver]`` section
+    alone: cheap, so a second daemon learns the stage is taken before any heavy import."""
+    from stagehil.daq import create_driver, device_key
+
+    return device_key(cfg.driver.name, create_driver(cfg.driver.name, cfg.driver.options))
+
+
+class DeviceLock:
+    """An exclusive claim on one stage, held for the life of the process.
+
+    The claim is an abstract-namespace Unix socket named after the device (Linux; no file to
+    leave behind or to make writable in a sandbox): only one process can bind a name, and the
+    kernel releases it when the process ends, however it ends. A second claimant connects to
+    the holder to learn its pid (``SO_PEERCRED``) and reports it.
+    """
+
+    PREFIX = "stagehil/device/"
+
+    def __init__(self, device: str):
+        self.device = device
+        tail = device if len(device) <= 80 else hashlib.sha256(device.encode()).hexdigest()
+        self._address = "\0" + self.PREFIX + tail
+        self._sock: socket.socket | None = None
+
+    def acquire(self) -> "DeviceLock":
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        try:
+            sock.bind(self._address)
+            sock.listen(8)
+        except OSError as exc:
+            sock.close()
+            if exc.errno != errno.EADDRINUSE:
+                raise UnavailableError(f"cannot claim stage {self.device!r}: {exc}") from None
+            raise UnavailableError(
+                f"stage {self.device!r} is already driven by another stagehil daemon{self._holder()}; "
+                "one daemon per stage: stop that one first (systemctl stop stagehil, or Ctrl-C), "
+                "or point this config at another stage"
+            ) from None
+        self._sock = sock
+        return self
+
+    def _holder(self) -> str:
+        """`` (pid N: its command line)`` of the process holding the claim, or '' if unknown."""
+        try:
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC) as probe:
+                probe.settimeout(0.5)
+                probe.connect(self._address)
+                pid, _, _ = struct.unpack("3i", probe.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, 12))
+        except OSError:
+            return ""
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmdline = " ".join(a.decode(errors="replace") for a in f.read().split(b"\0") if a)
+        except OSError:
+            cmdline = ""
+        return f" (pid {pid}: {cmdline})" if cmdline else f" (pid {pid})"
+
+    def release(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> "DeviceLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def die_with_parent(parent_pid: int, signum: int) -> bool:
+    """Ask the kernel to send ``signum`` to this process when its parent ends (Linux
+    ``PR_SET_PDEATHSIG``), whatever ends it, SIGKILL included. Returns False when the parent
+    is already gone (then the caller should end at once)."""
+    import ctypes
+    import ctypes.util
+
+    PR_SET_PDEATHSIG = 1
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    except OSError:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, int(signum), 0, 0, 0)
+    return os.getppid() == parent_pid  # the parent may have died before the call

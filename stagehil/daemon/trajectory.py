@@ -1,0 +1,145 @@
+"""The loaded trajectory in shared memory, and where the loop is in it.
+
+The service process validates a trajectory (or a chunk of one) and copies it into a
+preallocated shared buffer; the loop process is then told only how many samples there are
+now. So loading and appending cost the loop O(1), whatever their size, and no array crosses
+the pipe. The buffer holds the *source* trajectory exactly as loaded (chunks appended in
+order); a start blends its first samples from where the stage is into a private copy
+(:class:`Playback`), so a later start plays the source again, not the last ramp-in.
+
+Who writes when (the reason no lock is needed):
+
+- a replacing load is written only while the loop is ``idle``, when it reads nothing from
+  the buffer (the service asks first, and the loop cannot leave ``idle`` for ``running``
+  without a command, which only the service sends);
+- an append is written past the last sample the loop knows of, before the loop is told the
+  new length. The loop's look-ahead window may read the two padding samples right after the
+  end while they are overwritten by the chunk's first two: either value is a checked setpoint
+  and one of the two it was always going to see (aligned float64 stores do not tear).
+"""
+
+from __future__ import annotations
+
+import math
+from multiprocessing import shared_memory
+
+import numpy as np
+
+from stagehil.reference import ramp_in_blend
+
+PAD = 2
+"""Copies of the last sample after the end: the two-step look-ahead window ``yd[j:j+3]``
+holds the last setpoint after the trajectory ends."""
+
+RAMP_IN_S = 0.2
+"""Longest blend from the stage's position into a trajectory at ``start`` (s); at most half
+the trajectory."""
+
+
+class TrajectoryBuffer:
+    """``capacity`` setpoints (um, float64) plus :data:`PAD`, in a shared-memory block.
+
+    The service creates it (:meth:`create`, the owner unlinks it) and writes; the loop
+    process attaches (:meth:`attach`) and reads :attr:`array`.
+    """
+
+    def __init__(self, shm: shared_memory.SharedMemory, capacity: int, *, owner: bool):
+        self._shm = shm
+        self._owner = owner
+        self.capacity = int(capacity)
+        self.array = np.ndarray((self.capacity + PAD,), dtype=np.float64, buffer=shm.buf)
+
+    @classmethod
+    def create(cls, capacity: int) -> "TrajectoryBuffer":
+        shm = shared_memory.SharedMemory(create=True, size=8 * (int(capacity) + PAD))
+        return cls(shm, capacity, owner=True)
+
+    @classmethod
+    def attach(cls, name: str, capacity: int) -> "TrajectoryBuffer":
+        return cls(shared_memory.SharedMemory(name=name), capacity, owner=False)
+
+    @property
+    def name(self) -> str:
+        return self._shm.name
+
+    def write(self, at: int, samples: np.ndarray) -> None:
+        """Samples ``at .. at + len - 1`` of the source (:func:`write_samples`)."""
+        write_samples(self.array, at, samples)
+
+    def close(self) -> None:
+        self.array = None
+        try:
+            self._shm.close()
+        except BufferError:  # a view is still alive somewhere; the mapping goes with the process
+            pass
+
+    def unlink(self) -> None:
+        if self._owner:
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
+def write_samples(array: np.ndarray, at: int, samples: np.ndarray) -> None:
+    """Samples ``at .. at + len - 1`` of a source trajectory into ``array``, then the
+    :data:`PAD` copies of the last one after them.
+
+    The caller checked ``at + len(samples) + PAD <= array.size`` and that the loop is not
+    reading this range (see the module doc).
+    """
+    m = samples.size
+    array[at : at + m] = samples
+    array[at + m : at + m + PAD] = samples[-1]
+
+
+class Playback:
+    """The loop's position in the source trajectory (``src``, a view of the shared buffer).
+
+    ``start(y_um)`` blends the first samples from ``y_um`` (:func:`stagehil.reference.ramp_in_blend`,
+    the same quintic as ``with_ramp_in``) into :attr:`ramp`, a private array; :meth:`window`
+    then returns ``(yd(j), yd(j+1), yd(j+2))`` from the ramp while ``j`` is inside it and
+    from the source after, and holds the last setpoint at the end.
+    """
+
+    def __init__(self, src: np.ndarray, dt_s: float):
+        self.src = src
+        self.dt_s = float(dt_s)
+        self.n = 0  # source samples loaded (appended chunks included)
+        self.name: str | None = None
+        self.ramp = np.empty(math.ceil(RAMP_IN_S / self.dt_s) + 1 + PAD)
+        self.n_ramp = 0
+        self.j = 0
+
+    def load(self, n: int, name: str) -> None:
+        """A new source of ``n`` samples is in the buffer (replaces the old one)."""
+        self.n, self.name, self.j, self.n_ramp = int(n), name, 0, 0
+
+    def extend(self, m: int) -> None:
+        """``m`` more samples follow the last one (an append)."""
+        self.n += int(m)
+
+    def start(self, y_um: float) -> None:
+        """Play from the first sample, blended from the stage's position ``y_um``."""
+        ramp_s = min(RAMP_IN_S, 0.5 * self.n * self.dt_s)
+        blend = ramp_in_blend(y_um - self.src[0], dt_s=self.dt_s, ramp_s=ramp_s, n_max=self.n)
+        k = blend.size
+        np.add(self.src[:k], blend, out=self.ramp[:k])
+        self.ramp[k : k + PAD] = self.src[k : k + PAD]
+        self.n_ramp, self.j = k, 0
+
+    def window(self) -> np.ndarray:
+        """This cycle's setpoints ``yd[j : j + 3]``, then advance (held at the last sample)."""
+        j = self.j
+        w = self.ramp[j : j + 3] if j < self.n_ramp else self.src[j : j + 3]
+        if j < self.n - 1:
+            self.j = j + 1
+        return w
+
+    def info(self, *, playing: bool) -> dict | None:
+        """The ``reference`` object of ``status`` (None when nothing is loaded)."""
+        if self.n == 0:
+            return None
+        remaining = self.n - 1 - self.j if playing else 0
+        return {"name": self.name, "samples": self.n, "dt": self.dt_s, "duration_s": self.n * self.dt_s,
+                "remaining": max(0, remaining)}
