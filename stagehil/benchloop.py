@@ -341,7 +341,7 @@ def run_bench_loop(
     from stagehil.errors import ConfigError
     from stagehil.reference import parse_reference, with_ramp_in
     from stagehil.control import ControllerContext
-    from stagehil.simulate import load_model_if_any
+    from stagehil.hysteresis import load_model_if_any
 
     rate = float(cfg.loop.rate_hz if rate_hz is None else rate_hz)
     if not (math.isfinite(rate) and 0 < rate <= 100_000):
@@ -362,7 +362,7 @@ def run_bench_loop(
 
     # Everything validated and built before anything runs (as `simulate` does).
     ref = parse_reference(REFERENCE, dt_s=dt, duration_s=duration_s)
-    model = load_model_if_any(cfg)
+    model = load_model_if_any(cfg.model_path)
     driver = create_driver(cfg.driver.name, cfg.driver.options)
     caps = driver.capabilities()
     if not caps.simulated:

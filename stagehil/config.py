@@ -14,8 +14,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from stagehil.daq import format_validation_error
-from stagehil.errors import ConfigError
+from stagehil.errors import ConfigError, format_validation_error
 
 DEFAULT_CONFIG = Path("config/sim.toml")
 

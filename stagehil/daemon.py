@@ -50,14 +50,14 @@ class LoopState:
         from stagehil.cycle import Cycle
         from stagehil.daq import create_driver
         from stagehil.control import ControllerContext
-        from stagehil.simulate import load_model_if_any
+        from stagehil.hysteresis import load_model_if_any
 
         self.cfg = cfg
         self.dt = cfg.period_s
         self.ring = ring
         self.driver = create_driver(cfg.driver.name, cfg.driver.options)
         self.caps = self.driver.capabilities()
-        self.model = load_model_if_any(cfg)
+        self.model = load_model_if_any(cfg.model_path)
         self._context = lambda: ControllerContext.from_config(cfg, self.model, self.caps)
         self._Cycle = Cycle
         self.controller_name = cfg.controller.name

@@ -27,7 +27,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 import pydantic
 
-from stagehil.errors import ConfigError, DriverNotFoundError
+from stagehil.errors import ConfigError, DriverNotFoundError, format_validation_error
 
 ENTRY_POINT_GROUP = "stagehil.drivers"
 
@@ -105,18 +105,6 @@ def validate_options(model: type[pydantic.BaseModel], options: dict[str, Any], *
         return model.model_validate(options)
     except pydantic.ValidationError as exc:
         raise ConfigError(format_validation_error(exc, where=where)) from None
-
-
-def format_validation_error(exc: pydantic.ValidationError, *, where: str = "") -> str:
-    """One line per problem, each naming the full key path, e.g. ``driver.options.seed``."""
-    lines = []
-    for err in exc.errors():
-        path = ".".join(str(p) for p in (where.split(".") if where else []) + list(err["loc"]))
-        if err["type"] == "extra_forbidden":
-            lines.append(f"{path}: unknown key (check its spelling against the documentation)")
-        else:
-            lines.append(f"{path}: {err['msg']} (got {err.get('input')!r})")
-    return "invalid configuration:\n  " + "\n  ".join(lines)
 
 
 def create_driver(name: str, options: dict[str, Any] | None = None) -> DaqDriver:

@@ -457,6 +457,19 @@ class KPModel:
             raise ModelFileError(f"{source}: {exc}") from None
 
 
+
+def load_model_if_any(path: str | os.PathLike) -> KPModel | None:
+    """The KP model in the file at ``path``, or None if no file is there (yet).
+
+    For the callers that can run without a model (the loop, `simulate`, `bench loop`, `tune`:
+    a controller that needs one says so when it is built); a file that is there but defective
+    is a ``ModelFileError``, never taken for a missing one. Pass ``cfg.model_path``.
+    """
+    path = Path(path)
+    if not path.exists():
+        return None
+    return KPModel.load(path)
+
 class CreepModel:
     r"""Linear creep operator beside the KP hysteresis (Kuhnen's creep operator, on the input).
 

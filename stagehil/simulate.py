@@ -17,17 +17,9 @@ from stagehil.control import ControllerContext, create_controller
 from stagehil.cycle import Cycle
 from stagehil.daq import create_driver
 from stagehil.errors import ConfigError, ParameterError
-from stagehil.hysteresis import KPModel
+from stagehil.hysteresis import KPModel, load_model_if_any
 from stagehil.metrics import measurement_floor_um, tracking_metrics
 from stagehil.reference import parse_reference, with_ramp_in
-
-
-def load_model_if_any(cfg: Config) -> KPModel | None:
-    """The configured KP model, or None if no file is there yet (a defective file is an error)."""
-    path = cfg.model_path
-    if not path.exists():
-        return None
-    return KPModel.load(path)
 
 
 def run_simulation(
@@ -59,7 +51,7 @@ def run_simulation(
     if params is None:
         params = cfg.controller.params if controller == cfg.controller.name else {}
     ref = parse_reference(reference, dt_s=dt, duration_s=duration_s, base_dir=base_dir)
-    model = model if model is not None else load_model_if_any(cfg)
+    model = model if model is not None else load_model_if_any(cfg.model_path)
     driver = create_driver(cfg.driver.name, cfg.driver.options)
     caps = driver.capabilities()
     ctx = ControllerContext.from_config(cfg, model, caps)

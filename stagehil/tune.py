@@ -17,7 +17,8 @@ from typing import Any
 from stagehil.config import Config
 from stagehil.control import controller_class
 from stagehil.errors import StagehilError
-from stagehil.simulate import load_model_if_any, run_simulation
+from stagehil.hysteresis import load_model_if_any
+from stagehil.simulate import run_simulation
 
 TUNING_REFERENCE = "multisine"
 TUNING_DURATION_S = 3.0
@@ -82,7 +83,7 @@ def tune(cfg: Config, controller: str, *, reference: str = TUNING_REFERENCE, pas
     """Run the coordinate search; returns the best parameters, their objective and the trail."""
     cls = controller_class(controller)
     grid = TUNING_GRIDS.get(controller, {})
-    model = load_model_if_any(cfg)
+    model = load_model_if_any(cfg.model_path)
     best = cls.Params().model_dump()
     best_obj = objective(cfg, controller, best, model, reference=reference)
     trail = [{"params": dict(best), "rms_error_um": best_obj}]

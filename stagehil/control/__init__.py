@@ -30,8 +30,7 @@ import numpy as np
 import pydantic
 from numba import njit
 
-from stagehil.daq import format_validation_error
-from stagehil.errors import ParameterError
+from stagehil.errors import ParameterError, format_validation_error
 from stagehil.hysteresis import KPModel
 from stagehil.plant import DiscreteSecondOrder
 
