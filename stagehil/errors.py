@@ -35,14 +35,6 @@ class DriverNotFoundError(DriverError, LookupError):
     """No driver is registered under the requested name in the ``stagehil.drivers`` group."""
 
 
-class DriverTimeoutError(DriverError, TimeoutError):
-    """The hardware did not answer within its deadline (for example an A/D conversion)."""
-
-
-class HardwareFaultError(DriverError):
-    """The hardware reported a fault (FIFO overrun, wrong channel tag, amplifier trip)."""
-
-
 class DriverStateError(DriverError):
     """A driver method was called in a lifecycle state that does not allow it."""
 

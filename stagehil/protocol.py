@@ -236,9 +236,6 @@ ARG_MODELS: dict[str, type[_Args]] = {
 
 COMMANDS: tuple[str, ...] = tuple(ARG_MODELS)
 
-STATUS_KEYS: tuple[str, ...] = ("state", "controller", "reference", "fault", "loop")
-"""Keys every ``status`` result has (docs/protocol.md gives their contents)."""
-
 # pydantic error types that mean "well-typed but unusable value" (bad_value); the rest of the
 # schema errors (missing, extra, wrong type) are bad_request.
 _VALUE_ERROR_TYPES = frozenset(

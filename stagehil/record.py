@@ -1,8 +1,8 @@
 """Recordings of closed-loop runs: one HDF5 file per run, readable while it is being written.
 
-``stagehil simulate --record FILE`` writes this format, and so will the daemon's recorder
-(appending batches as a run goes on). It needs only h5py to read, in any language that has
-an HDF5 library.
+``stagehil simulate --record FILE`` writes this format, and so does ``stagehil client record
+FILE`` (the telemetry a client received from a running daemon); the daemon itself records
+nothing. It needs only h5py to read, in any language that has an HDF5 library.
 
 File layout
 -----------

@@ -11,7 +11,7 @@
 
 Writes ``results.md`` (the tables), ``results.json`` and PNG figures into DIR. The stage is
 ``config/sim.toml`` unless ``--config`` says otherwise; the controllers run with their
-tuned defaults (docs/tuning.md).
+tuned defaults (docs/tuning/).
 """
 
 from __future__ import annotations

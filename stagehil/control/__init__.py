@@ -24,7 +24,7 @@ import math
 import pkgutil
 from dataclasses import dataclass
 from functools import cache
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar
 
 import numpy as np
 import pydantic
@@ -97,18 +97,6 @@ class ControllerContext:
             return surface_polynomial(bandwidth_hz, self.dt_s)
         except ParameterError as exc:
             raise ParameterError(f"controller.params.surface_hz: {exc}") from None
-
-
-class Controller(Protocol):
-    name: ClassVar[str]
-    fields: ClassVar[tuple[str, ...]]
-    tel: np.ndarray
-
-    def reset(self) -> None: ...
-
-    def step(self, y_um: float, ref) -> float: ...
-
-    def telemetry(self) -> dict[str, float]: ...
 
 
 INPUT_LIMIT_UM = 1.0e6  # a metre: no stage reads or targets that; beyond it an input is garbage

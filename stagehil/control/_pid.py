@@ -18,10 +18,15 @@ class PIDGains(Params):
 
 
 class PIDCore:
-    r"""Parallel PID on :math:`e = y_d(k + \text{lead}) - y(k)`, backward Euler.
+    r"""Parallel PID on :math:`e = y_d(k + \text{lead}) - y(k)`, integrator by backward Euler.
 
-    .. math::  v = k_p e + I + D,\quad I \mathrel{+}= k_i\,dt\,e,\quad
-               D = \frac{D_{-1} + k_d (e - e_{-1}) / dt \cdot (1 - a)}{1}\ \text{(filtered)}
+    .. math::  v = k_p e + I + D,\qquad I \mathrel{+}= k_i\,dt\,e,\qquad
+               D = a\,D_{-1} + (1 - a)\,k_d\,\frac{e - e_{-1}}{dt},\qquad a = e^{-2\pi f_d\,dt}
+
+    The D term is the backward difference of the error (not of the measurement, so a setpoint
+    step kicks it too) through a first-order low-pass of unit DC gain, corner frequency
+    ``d_filter_hz`` (:math:`f_d`; :math:`a` is the image of its continuous pole). On the first update after ``reset`` the previous error is
+    taken equal to the present one, so the derivative starts at zero.
 
     Anti-windup by conditional integration: the integrator does not grow in the direction
     in which the actuator is saturated (``saturated`` is -1, 0 or +1 from the last sample).

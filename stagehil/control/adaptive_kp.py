@@ -24,7 +24,7 @@ from stagehil.control._surface import G0, law_commit, law_psi, law_publish
 
 
 class AdaptiveKPParams(SurfaceParams):
-    # Defaults: `stagehil tune --controller adaptive-kp` (docs/tuning.md).
+    # Defaults: `stagehil tune --controller adaptive-kp` (docs/tuning/).
     eta_v_per_um: float = Field(2.0, gt=0.0, le=1000.0, description="gradient step of eq 23, V per um")
 
 

@@ -17,7 +17,7 @@ from stagehil.control._pid import PIDCore, PIDGains
 
 class InverseFeedforwardPIDParams(PIDGains):
     """Gains in um/um, 1/s, s: the correction is in micrometres of setpoint.
-    Defaults: `stagehil tune --controller inverse-feedforward+pid` (docs/tuning.md)."""
+    Defaults: `stagehil tune --controller inverse-feedforward+pid` (docs/tuning/)."""
 
     kp: float = Field(0.05, ge=0.0, description="proportional gain, um/um")
     ki_per_s: float = Field(700.0, ge=0.0, description="integral gain, 1/s")

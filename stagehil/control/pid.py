@@ -9,7 +9,7 @@ from stagehil.control._pid import PIDCore, PIDGains
 
 
 class PIDParams(PIDGains):
-    """Gains in V/um, V/(um s), V s/um. Defaults: `stagehil tune --controller pid` (docs/tuning.md)."""
+    """Gains in V/um, V/(um s), V s/um. Defaults: `stagehil tune --controller pid` (docs/tuning/)."""
 
     ki_per_s: float = Field(1500.0, ge=0.0, description="integral gain, V/(um s)")
     kd_s: float = Field(5e-5, ge=0.0, description="derivative gain, V s/um")

@@ -34,7 +34,7 @@ from stagehil.control._surface import SurfaceLaw, nominal_theta
 
 
 class SMCParams(Params):
-    # Defaults: `stagehil tune --controller smc` (docs/tuning.md).
+    # Defaults: `stagehil tune --controller smc` (docs/tuning/).
     surface_hz: float = Field(500.0, gt=0.0, le=5000.0, description="bandwidth of c(z^-1), Hz")
     q_per_s: float = Field(2000.0, ge=0.0, lt=5000.0, description="exponential reaching rate q, 1/s (q T < 1 at 10 kHz)")
     eps_um_per_s: float = Field(1000.0, ge=0.0, description="switching gain epsilon, um/s")
