@@ -12,10 +12,15 @@ What it does, in one command:
 
 Telemetry (``subscribers > 0``): a publisher in *another process* (multiprocessing, spawn) attaches
 to the ring and publishes batches at ``[telemetry] batch_hz`` on a ZeroMQ PUB socket on a free
-port of 127.0.0.1, as the protocol says: frames ``[b"tel", header, rows]``, the header a JSON
-object ``{seq, k0, n, dt, t0, fields, dtype: "<f8"}``. ``subscribers`` SUB client processes count
-the rows they receive and the gaps in ``seq``/``k0``. ``telemetry_dropped`` = rows the publisher
-could not read before the loop overwrote them + rows published that a subscriber never received.
+port of 127.0.0.1, framed by the daemon's own :func:`stagehil.protocol.encode_telemetry` and sent
+without a copy as the daemon sends them. ``subscribers`` SUB client processes decode each batch
+with :func:`~stagehil.protocol.decode_telemetry` (a batch it refuses counts as ``malformed``)
+and count the rows they receive and the gaps in ``seq`` and ``k0``
+(:func:`~stagehil.protocol.batches_missed`, :func:`~stagehil.protocol.gap_between`).
+``telemetry_dropped`` = rows the publisher could not read before the loop overwrote them + rows
+published that a subscriber never received. Two control topics of the benchmark's own,
+:data:`TOPIC_HELLO` and :data:`TOPIC_END`, share the ``tel`` subscription (a prefix match);
+the daemon sends neither, and this publisher does not send the daemon's ``tel.json``.
 The loop's process does no socket or serialisation work and runs no other thread (the GIL);
 the helpers are started before the real-time setup, so they stay ordinary processes, and are
 moved off the loop's CPU when the loop is pinned to one.
@@ -34,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from stagehil import protocol
 from stagehil.errors import ParameterError, StagehilError
 from stagehil.loop import (
     DEFAULT_OVERRUN_FAULT_AFTER,
@@ -49,6 +55,13 @@ from stagehil.loop import (
 REFERENCE = "paper-triangle"
 WARMUP_CYCLES = 2000  # unpaced cycles holding the start position: JIT code loaded, caches warm
 HELPER_TIMEOUT_S = 30.0  # spawn + imports of a helper process, and the subscribers' handshake
+
+TOPIC_HELLO = b"tel.hello"
+"""The benchmark's own: ``[TOPIC_HELLO, b"{}"]``, sent until the parent says go, so that a
+subscriber can confirm its subscription is live before any row is published."""
+
+TOPIC_END = b"tel.end"
+"""The benchmark's own: ``[TOPIC_END, {"seq", "rows"}]`` (JSON), after the last batch."""
 
 
 class BenchError(StagehilError, RuntimeError):
@@ -80,10 +93,11 @@ def _subscriber_main(conn, endpoint: str, parent_pid: int) -> None:
 def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: float, parent_pid: int) -> None:
     """Drain the ring at ``batch_hz`` and publish each batch on a PUB socket (a helper process).
 
-    Protocol with the parent over ``conn``: sends ``{"endpoint": ...}`` once bound; publishes
-    ``tel.hello`` until the parent says ``"go"`` (so subscribers can confirm their subscription
-    is live before any row is published); after the ring's writer finishes and every row is
-    out, publishes ``[b"tel.end", {"seq", "rows"}]`` and sends its counts to the parent.
+    Each batch is ``protocol.encode_telemetry``'s frames, sent with ``copy=False`` (the daemon's
+    publisher path). Protocol with the parent over ``conn``: sends ``{"endpoint": ...}`` once
+    bound; publishes :data:`TOPIC_HELLO` until the parent says ``"go"``; after the ring's
+    writer finishes and every row is out, publishes :data:`TOPIC_END` and sends its counts to
+    the parent.
     """
     import zmq
 
@@ -96,7 +110,7 @@ def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: flo
         pub.bind("tcp://127.0.0.1:*")
         conn.send({"endpoint": pub.getsockopt_string(zmq.LAST_ENDPOINT)})
         while not conn.poll(0.02):
-            pub.send_multipart([b"tel.hello", b"{}"])
+            pub.send_multipart([TOPIC_HELLO, b"{}"])
             if _parent_gone(parent_pid):
                 return
         if conn.recv() != "go":
@@ -112,9 +126,8 @@ def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: flo
             ring_dropped += got.dropped
             n = len(got.rows)
             if n:
-                header = {"seq": seq, "k0": got.start, "n": n, "dt": dt_s, "t0": got.start * dt_s,
-                          "fields": fields, "dtype": "<f8"}
-                pub.send_multipart([b"tel", json.dumps(header).encode(), got.rows.tobytes()])
+                frames = protocol.encode_telemetry(seq, got.start, dt_s, got.start * dt_s, fields, got.rows)
+                pub.send_multipart(frames, copy=False)
                 seq += 1
                 rows_out += n
                 max_batch = max(max_batch, n)
@@ -129,7 +142,7 @@ def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: flo
                 time.sleep(delay)
             else:
                 t_next = time.monotonic()
-        pub.send_multipart([b"tel.end", json.dumps({"seq": seq, "rows": rows_out}).encode()])
+        pub.send_multipart([TOPIC_END, json.dumps({"seq": seq, "rows": rows_out}).encode()])
         conn.send({"published_rows": rows_out, "batches": seq, "ring_dropped": ring_dropped,
                    "max_batch_rows": max_batch, "rows_written": ring.rows_written})
         conn.poll(HELPER_TIMEOUT_S)  # keep the socket up until the parent has the subscribers' counts
@@ -139,11 +152,37 @@ def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: flo
         ring.close()
 
 
-def _subscribe(conn, endpoint: str, parent_pid: int) -> None:
-    """A SUB client (a helper process): count rows and gaps by ``seq`` and ``k0``.
+def _count_batch(counts: dict, prev: dict | None, frames) -> dict | None:
+    """Count one ``tel`` message into a subscriber's ``counts``; returns the header the next
+    batch is compared with (``prev`` again when this one is refused)."""
+    try:
+        header, rows = protocol.decode_telemetry(frames)
+    except protocol.ProtocolError:
+        counts["malformed"] += 1
+        return prev
+    try:
+        if prev is None:  # the subscription was live before the first row: k0 should be 0
+            counts["missing_rows"] += int(header["k0"])
+        else:
+            counts["seq_gaps"] += protocol.batches_missed(prev, header)
+            counts["missing_rows"] += protocol.gap_between(prev, header)
+    except protocol.ProtocolError:  # seq or k0 went back: count it, start over from this batch
+        counts["malformed"] += 1
+    counts["received_rows"] += rows.shape[0]
+    counts["batches"] += 1
+    return header
 
-    Tells the parent ``"ready"`` on its first ``tel.hello`` (its subscription is live), and
-    sends its counts on ``tel.end`` or when the parent says ``"finish"``.
+
+def _subscribe(conn, endpoint: str, parent_pid: int) -> None:
+    """A SUB client (a helper process): decode each batch as a daemon client does, count rows
+    and gaps by ``seq`` and ``k0``.
+
+    ``seq_gaps`` are batches missed (``protocol.batches_missed``), ``missing_rows`` the rows
+    before the first batch received plus those between batches (``protocol.gap_between``), and
+    ``malformed`` the batches ``protocol.decode_telemetry`` refuses or whose ``seq``/``k0`` went
+    back (counting starts over from such a batch). Tells the parent ``"ready"`` on its first
+    :data:`TOPIC_HELLO` (its subscription is live), and sends its counts on :data:`TOPIC_END`
+    or when the parent says ``"finish"``.
     """
     import zmq
 
@@ -152,34 +191,23 @@ def _subscribe(conn, endpoint: str, parent_pid: int) -> None:
     sub.setsockopt(zmq.RCVHWM, 100_000)
     sub.setsockopt(zmq.LINGER, 0)
     sub.connect(endpoint)
-    sub.setsockopt(zmq.SUBSCRIBE, b"tel")
+    sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)  # also delivers TOPIC_HELLO and TOPIC_END
     counts = {"received_rows": 0, "batches": 0, "seq_gaps": 0, "missing_rows": 0, "malformed": 0, "end_seen": False}
     try:
         ready = False
-        next_seq = None
-        next_k = 0
+        prev = None  # the header of the last batch received
         while True:
             if sub.poll(100):
-                topic, *rest = sub.recv_multipart()
-                if topic == b"tel":
-                    h = json.loads(rest[0])
-                    n = int(h["n"])
-                    if len(rest) != 2 or len(rest[1]) != n * len(h["fields"]) * 8 or h.get("dtype") != "<f8":
-                        counts["malformed"] += 1
-                    if next_seq is not None and h["seq"] != next_seq:
-                        counts["seq_gaps"] += abs(h["seq"] - next_seq)
-                    next_seq = h["seq"] + 1
-                    if h["k0"] > next_k:
-                        counts["missing_rows"] += h["k0"] - next_k
-                    next_k = h["k0"] + n
-                    counts["received_rows"] += n
-                    counts["batches"] += 1
-                elif topic == b"tel.hello":
+                frames = sub.recv_multipart()
+                topic = frames[0]
+                if topic == protocol.TOPIC_TEL:
+                    prev = _count_batch(counts, prev, frames)
+                elif topic == TOPIC_HELLO:
                     if not ready:
                         conn.send("ready")
                         ready = True
-                elif topic == b"tel.end":
-                    end = json.loads(rest[0])
+                elif topic == TOPIC_END:
+                    end = json.loads(frames[1])
                     counts["end_seen"] = True
                     counts["published_rows"] = end["rows"]
                     break
