@@ -3,10 +3,13 @@
     with Client() as c:
         c.load_builtin("paper-triangle")
         c.start()
-        header, rows = c.telemetry(seconds=1.0)
+        fields, rows, missed = c.telemetry(seconds=1.0)
 
 A REQ socket with a receive timeout: a daemon that does not answer is an error
-(``DaemonTimeout``), never a hang, and the socket is rebuilt so the next call works.
+(``DaemonTimeout``), never a hang, and the socket is rebuilt so the next call works. The
+framing, the endpoints and the error a refused request raises
+(:class:`stagehil.protocol.CommandError`, with the protocol's error code) are the protocol
+module's; this module adds only the sockets.
 """
 
 from __future__ import annotations
@@ -22,21 +25,35 @@ from stagehil import protocol
 from stagehil.errors import StagehilError
 
 
-class DaemonError(StagehilError, RuntimeError):
-    """The daemon refused a request; ``code`` is the protocol's error code."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
-
-
 class DaemonTimeout(StagehilError, TimeoutError):
     """No answer from the daemon in time (is `stagehil run` running, on this address?)."""
 
 
 class Client:
-    def __init__(self, command: str = "tcp://127.0.0.1:5556", telemetry: str = "tcp://127.0.0.1:5555", *, timeout_s: float = 5.0):
+    """A connection to a daemon's command socket (REQ), and on demand to its telemetry (SUB).
+
+    Parameters
+    ----------
+    command, telemetry : str
+        The daemon's command and telemetry endpoints (defaults
+        :data:`~stagehil.protocol.COMMAND_ENDPOINT`, :data:`~stagehil.protocol.TELEMETRY_ENDPOINT`;
+        ``[command] bind`` and ``[telemetry] pub`` in the daemon's config).
+    timeout_s : float
+        How long a request waits for its reply before :class:`DaemonTimeout` (s).
+
+    Every command method returns the reply's ``result`` and raises
+    :class:`~stagehil.protocol.CommandError` (``code`` one of ``protocol.ERROR_CODES``) when
+    the daemon refuses it. Constructing connects (ZeroMQ connects lazily: no daemon needs to
+    be up yet); use it as a context manager, or call :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        command: str = protocol.COMMAND_ENDPOINT,
+        telemetry: str = protocol.TELEMETRY_ENDPOINT,
+        *,
+        timeout_s: float = 5.0,
+    ):
         self.command_addr, self.telemetry_addr, self.timeout_s = command, telemetry, timeout_s
         self.ctx = zmq.Context()
         self._req = None
@@ -51,6 +68,7 @@ class Client:
         self._req.connect(self.command_addr)
 
     def close(self) -> None:
+        """Close the sockets (unsent requests are dropped: linger 0)."""
         self._req.close(0)
         self.ctx.term()
 
@@ -61,51 +79,68 @@ class Client:
         self.close()
 
     def request(self, cmd: str, args: dict | None = None, setpoints=None) -> Any:
+        """Send one command (``protocol.encode_request``) and return its result.
+
+        Raises :class:`~stagehil.protocol.CommandError` for an error reply,
+        :class:`~stagehil.protocol.ProtocolError` (``bad_reply``) for a reply that does not fit
+        the protocol, and :class:`DaemonTimeout` when none comes within ``timeout_s``.
+        """
         self._req.send_multipart(protocol.encode_request(cmd, args, setpoints))
         try:
             frames = self._req.recv_multipart()
         except zmq.Again:
             self._connect()  # a REQ socket that missed its reply cannot send again
             raise DaemonTimeout(f"no reply from {self.command_addr} within {self.timeout_s} s") from None
-        reply = protocol.decode_reply(frames)
-        if not reply["ok"]:
-            raise DaemonError(reply["error"]["code"], reply["error"]["message"])
-        return reply["result"]
+        return protocol.reply_result(frames)
 
     # the commands
     def status(self) -> dict:
+        """The loop's state, controller, reference, fault and timing statistics."""
         return self.request("status")
 
     def load_builtin(self, ref: str, *, duration_s: float | None = None) -> dict:
+        """Load a built-in REF (``"paper-triangle"``, ``"triangle:low=5,high=20"``), ``duration_s`` long."""
         args = {"builtin": ref} | ({"duration": duration_s} if duration_s else {})
         return self.request("load_reference", args)
 
     def load_setpoints(self, setpoints_um, dt_s: float, *, append: bool = False) -> dict:
-        return self.request("load_reference", {"dt": dt_s, "append": append}, np.asarray(setpoints_um, dtype="<f8"))
+        """Load setpoints (um) sampled every ``dt_s`` (the loop period); ``append``: add them to
+        the end of the loaded trajectory (also while running) instead of replacing it."""
+        return self.request("load_reference", {"dt": dt_s, "append": append}, setpoints_um)
 
     def start(self) -> dict:
+        """Run the loaded reference from its first sample."""
         return self.request("start")
 
     def stop(self) -> dict:
+        """Ramp the output down; the state goes through ``stopping`` to ``idle``."""
         return self.request("stop")
 
     def estop(self) -> dict:
+        """Outputs to the safe state at once; a fault stays latched until :meth:`reset_fault`."""
         return self.request("estop")
 
     def reset_fault(self) -> dict:
+        """Clear a latched fault (state ``idle``)."""
         return self.request("reset_fault")
 
     def set_controller(self, name: str, params: dict | None = None) -> dict:
+        """Switch to the controller ``name`` with ``params`` (while idle)."""
         return self.request("set_controller", {"name": name, "params": params or {}})
 
     def set_params(self, params: dict) -> dict:
+        """Change some parameters of the current controller (while running: its safe keys only)."""
         return self.request("set_params", {"params": params})
 
     def telemetry(self, *, seconds: float) -> tuple[list[str], np.ndarray, int]:
-        """Subscribe for ``seconds``; returns (fields, rows, rows missed by k0 gaps)."""
+        """Subscribe for ``seconds``; returns (fields, rows, rows missed by k0 gaps).
+
+        Batches are decoded with ``protocol.decode_telemetry`` and gaps counted with
+        ``protocol.gap_between``; ``tel.json`` messages are skipped.
+        """
         sub = self.ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.LINGER, 0)
-        sub.setsockopt(zmq.SUBSCRIBE, b"tel")
+        sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)
         sub.setsockopt(zmq.RCVTIMEO, 1000)
         sub.connect(self.telemetry_addr)
         chunks, missed, fields, prev = [], 0, [], None
@@ -116,7 +151,7 @@ class Client:
                     frames = sub.recv_multipart()
                 except zmq.Again:
                     continue
-                if frames[0] != b"tel":
+                if frames[0] != protocol.TOPIC_TEL:  # the prefix subscription also brings tel.json
                     continue
                 header, rows = protocol.decode_telemetry(frames)
                 if prev is not None:
@@ -134,8 +169,8 @@ class Client:
 
 def add_client_parser(sub) -> None:
     p = sub.add_parser("client", help="talk to a running daemon")
-    p.add_argument("--command", default="tcp://127.0.0.1:5556")
-    p.add_argument("--telemetry", default="tcp://127.0.0.1:5555")
+    p.add_argument("--command", default=protocol.COMMAND_ENDPOINT, help="the daemon's command endpoint")
+    p.add_argument("--telemetry", default=protocol.TELEMETRY_ENDPOINT, help="the daemon's telemetry endpoint")
     p.add_argument("--timeout", type=float, default=5.0)
     p.add_argument("--json", action="store_true")
     verbs = p.add_subparsers(dest="verb", required=True)

@@ -17,7 +17,7 @@ import zmq
 
 from conftest import ROOT, run_cli
 from stagehil import protocol
-from stagehil.client import Client, DaemonError
+from stagehil.client import Client
 from stagehil.config import load_config
 from stagehil.simulate import run_simulation
 
@@ -158,7 +158,7 @@ def test_estop_latches_a_fault_until_reset(daemon):
     c.estop()
     s = c.status()
     assert s["state"] == "fault" and "estop" in s["fault"]
-    with pytest.raises(DaemonError, match="fault"):
+    with pytest.raises(protocol.CommandError, match="fault"):
         c.start()
     c.reset_fault()
     assert c.status()["state"] == "idle"
@@ -200,7 +200,7 @@ def test_identify_runs_as_a_daemon_job_and_the_loop_uses_the_new_model(daemon, t
     out = tmp_path / "job-kp.json"
     reply = c.request("identify", {"out": str(out)})
     assert reply["job"]["name"] == "identify" and reply["job_result"]["state"] == "collecting"
-    with pytest.raises(DaemonError, match="identification in progress"):
+    with pytest.raises(protocol.CommandError, match="identification in progress"):
         c.start()  # the stage is busy: the loop refuses, the service stays responsive
     deadline = time.monotonic() + 300.0
     while True:
