@@ -5,7 +5,8 @@ The numeric core (``hysteresis``, ``plant``, ``excitation``, ``reference``, ``me
 layers: the loop (``loop``, ``cycle``, ``safety``, and ``daq``, the driver protocol), the wire
 (``protocol``, ``client``), the daemon (``daemon``), the offline tools (``identify``,
 ``simulate``, ``tune``, ``reproduce``, ``record``, ``report``, ``benchloop``) and the shell
-(``cli``, ``systemd``, and ``config`` and ``log``, which the loop uses too).
+(``cli``, ``systemd``, and ``config`` and ``log``, which the loop uses too). What each layer
+may import is written down, and checked, in ``tests/test_layers.py``.
 """
 
 __version__ = "0.1.0"

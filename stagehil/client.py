@@ -1,4 +1,4 @@
-"""`stagehil.client.Client`: talk to a running daemon (docs/protocol.md), and `stagehil client`.
+"""`stagehil.client.Client`: talk to a running daemon (docs/protocol.md) from Python.
 
     with Client() as c:
         c.load_builtin("paper-triangle")
@@ -9,13 +9,14 @@ A REQ socket with a receive timeout: a daemon that does not answer is an error
 (``DaemonTimeout``), never a hang, and the socket is rebuilt so the next call works. The
 framing, the endpoints and the error a refused request raises
 (:class:`stagehil.protocol.CommandError`, with the protocol's error code) are the protocol
-module's; this module adds only the sockets.
+module's; this module adds only the sockets. The `stagehil client` command is in
+``stagehil.cli`` (its ``record`` verb writes with ``stagehil.record``, an offline tool the
+wire does not import).
 """
 
 from __future__ import annotations
 
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -162,65 +163,3 @@ class Client:
             sub.close(0)
         rows = np.vstack(chunks) if chunks else np.empty((0, len(fields)))
         return fields, rows, missed
-
-
-# -- `stagehil client` --------------------------------------------------------------------
-
-
-def add_client_parser(sub) -> None:
-    p = sub.add_parser("client", help="talk to a running daemon")
-    p.add_argument("--command", default=protocol.COMMAND_ENDPOINT, help="the daemon's command endpoint")
-    p.add_argument("--telemetry", default=protocol.TELEMETRY_ENDPOINT, help="the daemon's telemetry endpoint")
-    p.add_argument("--timeout", type=float, default=5.0)
-    p.add_argument("--json", action="store_true")
-    verbs = p.add_subparsers(dest="verb", required=True)
-    verbs.add_parser("status")
-    load = verbs.add_parser("load", help="load a built-in REF or a CSV file (t, yd)")
-    load.add_argument("ref", help="built-in name[:key=value,...] or a .csv file")
-    load.add_argument("--duration", type=float, help="length of a built-in, s")
-    load.add_argument("--dt", type=float, default=1e-4, help="loop period the CSV is resampled to, s")
-    for verb in ("start", "stop", "estop", "reset-fault"):
-        verbs.add_parser(verb)
-    stream = verbs.add_parser("stream", help="print telemetry to the terminal")
-    stream.add_argument("--seconds", type=float, default=5.0)
-    rec = verbs.add_parser("record", help="record telemetry to an HDF5 file (the recording format)")
-    rec.add_argument("file", type=Path)
-    rec.add_argument("--seconds", type=float, default=5.0)
-    p.set_defaults(func=_cmd_client, show=_show_client)
-
-
-def _cmd_client(args) -> dict:
-    with Client(args.command, args.telemetry, timeout_s=args.timeout) as c:
-        verb = args.verb
-        if verb == "status":
-            return c.status()
-        if verb == "load":
-            if args.ref.endswith(".csv"):
-                from stagehil.reference import parse_reference
-
-                ref = parse_reference(args.ref, dt_s=args.dt, duration_s=1.0, base_dir=Path.cwd())
-                return c.load_setpoints(ref.yd_um, args.dt)
-            return c.load_builtin(args.ref, duration_s=args.duration)
-        if verb in ("start", "stop", "estop"):
-            return getattr(c, verb)()
-        if verb == "reset-fault":
-            return c.reset_fault()
-        fields, rows, missed = c.telemetry(seconds=args.seconds)
-        if verb == "record":
-            from stagehil.record import Recorder
-
-            with Recorder(args.file, fields, meta={"kind": "daemon", "command": args.command}) as r:
-                if rows.size:
-                    r.append(rows)
-            return {"file": str(args.file), "rows": int(rows.shape[0]), "missed_rows": missed}
-        summary = {"rows": int(rows.shape[0]), "missed_rows": missed, "fields": fields}
-        if rows.size and "e_um" in fields:
-            e = rows[:, fields.index("e_um")]
-            summary |= {"rms_error_um": float(np.sqrt(np.mean(e * e))), "max_abs_error_um": float(np.max(np.abs(e)))}
-        return summary
-
-
-def _show_client(r: dict) -> None:
-    import json
-
-    print(json.dumps(r, indent=1, default=str))
