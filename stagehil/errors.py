@@ -2,10 +2,13 @@
 
 A caller can catch ``StagehilError`` for everything the project raises on purpose, or the
 builtin (``ValueError``, ``OSError``) where that is the natural contract. Messages say what
-was wrong and how to fix it.
+was wrong and how to fix it; :func:`format_validation_error` is the one wording of a
+pydantic validation error (a key path per problem).
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 
 class StagehilError(Exception):
@@ -32,16 +35,32 @@ class DriverNotFoundError(DriverError, LookupError):
     """No driver is registered under the requested name in the ``stagehil.drivers`` group."""
 
 
-class DriverTimeoutError(DriverError, TimeoutError):
-    """The hardware did not answer within its deadline (for example an A/D conversion)."""
-
-
-class HardwareFaultError(DriverError):
-    """The hardware reported a fault (FIFO overrun, wrong channel tag, amplifier trip)."""
-
-
 class DriverStateError(DriverError):
     """A driver method was called in a lifecycle state that does not allow it."""
+
+
+def format_validation_error(exc: Any, *, where: str = "") -> str:
+    """The text of a pydantic ``ValidationError``, on one line: each problem naming its full
+    key path, e.g. ``driver.options.seed``, separated by ``;``.
+
+    ``exc`` is anything with pydantic's ``errors()`` method (a list of dicts with ``loc``,
+    ``type``, ``msg`` and ``input``); ``where`` is the key path prefix, e.g.
+    ``"driver.options"``. The config, driver options and controller parameters word their
+    errors this way; the caller wraps the text in the error type that fits (``ConfigError``,
+    ``ParameterError``).
+    """
+    lines = []
+    for err in exc.errors():
+        loc = list(err["loc"])
+        path = ".".join(str(p) for p in (where.split(".") if where else []) + loc) or "config"
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            lines.append(f"{path}: unknown key (check its spelling against the documentation)")
+        elif not loc:  # a check across keys: its message names them, the input is the whole section
+            lines.append(f"{path}: {msg}")
+        else:
+            lines.append(f"{path}: {msg} (got {err.get('input')!r})")
+    return "invalid configuration: " + "; ".join(lines)  # one line: what a log or a terminal shows whole
 
 
 class UnavailableError(StagehilError, OSError):
