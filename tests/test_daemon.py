@@ -94,6 +94,17 @@ def daemon(kp_config, tmp_path_factory):
     stop_daemon(d)
 
 
+def drain_headers(sub, headers: list) -> None:
+    """Append the header of every ``tel`` batch waiting on ``sub`` (without blocking)."""
+    while True:
+        try:
+            msg = sub.recv_multipart(flags=zmq.NOBLOCK)
+        except zmq.Again:
+            return
+        if msg[0] == protocol.TOPIC_TEL:
+            headers.append(protocol.decode_telemetry(msg)[0])
+
+
 def wait_state(client: Client, state: str, timeout_s: float = 10.0) -> dict:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -161,13 +172,7 @@ def test_bad_requests_get_error_codes_change_nothing_and_leave_no_telemetry_gap(
         reply = json.loads(req.recv())
         assert reply["ok"] is False and reply["error"]["code"] == code, (code, reply)
         assert reply["error"]["message"]
-        while True:  # keep draining telemetry between requests
-            try:
-                msg = sub.recv_multipart(flags=zmq.NOBLOCK)
-            except zmq.Again:
-                break
-            if msg[0] == b"tel":
-                headers.append(protocol.decode_telemetry(msg)[0])
+        drain_headers(sub, headers)  # keep draining telemetry between requests
     time.sleep(0.3)
     for _ in range(20):
         msg = sub.recv_multipart()
@@ -242,13 +247,7 @@ def test_identify_runs_as_a_job_while_status_answers_and_telemetry_flows(daemon,
         result = c.status()["job_result"]  # answers through collecting, fitting and the model reload
         latencies_ms.append((time.monotonic() - t0) * 1e3)
         states.add(result["state"])
-        while True:
-            try:
-                msg = sub.recv_multipart(flags=zmq.NOBLOCK)
-            except zmq.Again:
-                break
-            if msg[0] == b"tel":
-                headers.append(protocol.decode_telemetry(msg)[0])
+        drain_headers(sub, headers)
         if result["state"] in ("done", "failed", "aborted"):
             break
         time.sleep(0.02)
