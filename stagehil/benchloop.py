@@ -76,9 +76,10 @@ def _parent_gone(parent_pid: int) -> bool:
     return os.getppid() != parent_pid
 
 
-def _publisher_main(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: float, parent_pid: int) -> None:
+def _publisher_main(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: float, json_decimate: int,
+                    parent_pid: int) -> None:
     try:
-        _publish(conn, ring_name, fields, dt_s, batch_hz, parent_pid)
+        _publish(conn, ring_name, fields, dt_s, batch_hz, json_decimate, parent_pid)
     except (EOFError, BrokenPipeError, ConnectionResetError):  # the parent went away: just end
         pass
 
@@ -90,11 +91,12 @@ def _subscriber_main(conn, endpoint: str, parent_pid: int) -> None:
         pass
 
 
-def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: float, parent_pid: int) -> None:
+def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: float, json_decimate: int,
+             parent_pid: int) -> None:
     """Drain the ring at ``batch_hz`` and publish each batch on a PUB socket (a helper process).
 
-    Each batch is ``protocol.encode_telemetry``'s frames, sent with ``copy=False`` (the daemon's
-    publisher path). Protocol with the parent over ``conn``: sends ``{"endpoint": ...}`` once
+    Each batch is ``protocol.encode_batch``'s messages (the ``tel`` batch and its decimated
+    ``tel.json`` rows), sent with ``copy=False``: the daemon's publisher path. Protocol with the parent over ``conn``: sends ``{"endpoint": ...}`` once
     bound; publishes :data:`TOPIC_HELLO` until the parent says ``"go"``; after the ring's
     writer finishes and every row is out, publishes :data:`TOPIC_END` and sends its counts to
     the parent.
@@ -126,8 +128,8 @@ def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: flo
             ring_dropped += got.dropped
             n = len(got.rows)
             if n:
-                frames = protocol.encode_telemetry(seq, got.start, dt_s, got.start * dt_s, fields, got.rows)
-                pub.send_multipart(frames, copy=False)
+                for msg in protocol.encode_batch(seq, got.start, dt_s, fields, got.rows, json_decimate=json_decimate):
+                    pub.send_multipart(msg, copy=False)
                 seq += 1
                 rows_out += n
                 max_batch = max(max_batch, n)
@@ -233,12 +235,12 @@ class _Helpers:
         self.sub_conns: list = []
         self.endpoint = None
 
-    def start(self, ring: TelemetryRing, fields, dt_s: float, batch_hz: float, subscribers: int) -> None:
+    def start(self, ring: TelemetryRing, fields, dt_s: float, batch_hz: float, json_decimate: int, subscribers: int) -> None:
         """Spawn the publisher, then the subscribers; return once every subscription is live."""
         me = os.getpid()
         parent, child = self._mp.Pipe()
         p = self._mp.Process(target=_publisher_main, name="stagehil-bench-publisher",
-                             args=(child, ring.name, list(fields), dt_s, batch_hz, me), daemon=True)
+                             args=(child, ring.name, list(fields), dt_s, batch_hz, json_decimate, me), daemon=True)
         p.start()
         child.close()
         self.procs.append(p)
@@ -422,7 +424,8 @@ def run_bench_loop(
 
         if subscribers > 0:  # before the real-time setup: the helpers stay ordinary processes
             helpers = _Helpers()
-            helpers.start(ring, fields, dt, cfg.telemetry.batch_hz, subscribers)
+            json_decimate = max(1, int(round(rate / cfg.telemetry.json_hz)))  # as the daemon decimates
+            helpers.start(ring, fields, dt, cfg.telemetry.batch_hz, json_decimate, subscribers)
 
         rt = realtime_setup(cfg.loop.realtime, cfg.loop.cpu, cfg.loop.priority)
         rt_on = True

@@ -24,7 +24,8 @@ Telemetry (PUB)
     ``[b"tel", header_json, payload]``: :func:`encode_telemetry` / :func:`decode_telemetry`;
     gaps from ``seq`` and ``k0``: :func:`gap_between`, :func:`batches_missed`.
     ``[b"tel.json", object_json]``, one decimated row per message, for generic plotters:
-    :func:`encode_telemetry_json` / :func:`decode_telemetry_json`.
+    :func:`encode_telemetry_json` / :func:`decode_telemetry_json`. :func:`encode_batch`: both,
+    for one batch, as a publisher sends them.
 
 Nothing is ever pickled: JSON and raw little-endian float64, nothing else.
 """
@@ -967,6 +968,14 @@ def encode_telemetry_json(fields: Sequence[str], rows: np.ndarray, decimate: int
             obj["k"] = int(row[k_col])
         out.append([TOPIC_TEL_JSON, json.dumps(obj, allow_nan=False).encode()])
     return out
+
+
+def encode_batch(seq: int, k0: int, dt: float, fields: Sequence[str], rows: np.ndarray, *, json_decimate: int) -> list[list]:
+    """Every message one drained batch of rows makes, in the order a publisher sends them:
+    the ``tel`` batch (:func:`encode_telemetry`, ``t0 = k0 * dt``), then its decimated
+    ``tel.json`` rows (:func:`encode_telemetry_json`). The daemon's publisher sends exactly
+    this, and so does ``stagehil bench loop``'s, so that the bench measures the same work."""
+    return [encode_telemetry(seq, k0, dt, k0 * dt, fields, rows), *encode_telemetry_json(fields, rows, json_decimate)]
 
 
 def decode_telemetry_json(frames: Sequence[Any]) -> dict:

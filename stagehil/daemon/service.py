@@ -405,11 +405,9 @@ class Service:
                 continue
             cut = rows.shape[0] if not self._layouts else min(rows.shape[0], self._layouts[0][0] - k0)
             part = rows[:cut, : len(self.fields)]
-            self.pub.send_multipart(protocol.encode_telemetry(self.seq, k0, self.dt, k0 * self.dt, self.fields, part),
-                                    copy=False)
+            for msg in protocol.encode_batch(self.seq, k0, self.dt, self.fields, part, json_decimate=self._json_every):
+                self.pub.send_multipart(msg, copy=False)
             self.seq += 1
-            for msg in protocol.encode_telemetry_json(self.fields, part, self._json_every):
-                self.pub.send_multipart(msg)
             rows, k0 = rows[cut:], k0 + cut
         self.read_count = got.start + got.rows.shape[0]
 
