@@ -133,11 +133,13 @@ class Client:
         """Change some parameters of the current controller (while running: its safe keys only)."""
         return self.request("set_params", {"params": params})
 
-    def telemetry(self, *, seconds: float) -> tuple[list[str], np.ndarray, int]:
-        """Subscribe for ``seconds``; returns (fields, rows, rows missed by k0 gaps).
+    def telemetry(self, *, seconds: float, until_k: int | None = None) -> tuple[list[str], np.ndarray, int]:
+        """Subscribe for ``seconds`` (wall clock), or until a row of cycle ``until_k`` or later
+        has arrived if that comes first; returns (fields, rows, rows missed by k0 gaps).
 
         Batches are decoded with ``protocol.decode_telemetry`` and gaps counted with
-        ``protocol.gap_between``; ``tel.json`` messages are skipped.
+        ``protocol.gap_between``; ``tel.json`` messages are skipped. If the fields change on
+        the way (``set_controller``), the rows returned are those of the newest layout.
         """
         sub = self.ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.LINGER, 0)
@@ -157,8 +159,12 @@ class Client:
                 header, rows = protocol.decode_telemetry(frames)
                 if prev is not None:
                     missed += protocol.gap_between(prev, header)
+                if header["fields"] != fields:
+                    chunks = []
                 prev, fields = header, header["fields"]
                 chunks.append(rows)
+                if until_k is not None and header["k0"] + header["n"] > until_k:
+                    break
         finally:
             sub.close(0)
         rows = np.vstack(chunks) if chunks else np.empty((0, len(fields)))

@@ -128,12 +128,13 @@ def test_tracks_paper_triangle_as_simulate_does(daemon, kp_config):
     c = daemon["client"]
     c.load_builtin("paper-triangle", duration_s=10.0)
     k_start = c.start()["k_start"]
-    fields, rows, missed = c.telemetry(seconds=3.0)
+    # 3 s of loop time, however long a loaded machine takes to run them (bounded, not timed).
+    fields, rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 30_000)
     c.stop()
     wait_state(c, "idle")
     k = rows[:, fields.index("k")]
-    settled = rows[k >= k_start + 10_000]  # after 1 s, as `--settle 1`
-    assert settled.shape[0] > 5_000
+    settled = rows[(k >= k_start + 10_000) & (k < k_start + 30_000)]  # after 1 s, as `--settle 1`
+    assert settled.shape[0] == 20_000
     assert missed == 0
     e = settled[:, fields.index("e_um")]
     rms_daemon = float(np.sqrt(np.mean(e * e)))
@@ -219,7 +220,7 @@ def test_the_cli_client_loads_starts_streams_and_records(daemon, tmp_path):
     proc = run_cli(*common, "--json", "record", str(rec), "--seconds", "1.5")
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert result["rows"] > 5_000 and result["missed_rows"] == 0
+    assert result["rows"] > 1_000 and result["missed_rows"] == 0  # however fast a loaded machine ran the loop
     from stagehil.record import read_recording
 
     rows, meta = read_recording(rec)
