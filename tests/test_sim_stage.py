@@ -8,13 +8,15 @@ the hysteresis alone (wiping-out). Fixed periods, fixed seeds, no wall-clock ass
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pydantic
 import pytest
+from numba.core.dispatcher import Dispatcher
 from numpy.testing import assert_allclose, assert_array_equal
 
+import stagehil_sim.driver as sim_driver
+import stagehil_sim.physics as sim_physics
 from stagehil.daq import DaqDriver, create_driver
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
 from stagehil_sim import SimDriver, SimOptions
@@ -188,6 +190,7 @@ def test_nan_write_raises_and_changes_nothing():
         with pytest.raises(ParameterError, match="finite"):
             driver.write(np.array([bad]))
         assert driver.piezo_v == held
+    # Exact: the same compiled code on the same numbers in one process, on any machine.
     assert_array_equal(hold(driver, 50), hold(twin, 50))
 
 
@@ -227,9 +230,10 @@ def test_same_seed_same_readings_and_reopen_replays():
     a = drive(opened(seed=7, **FINE_ADC), wave)
     b = drive(opened(seed=7, **FINE_ADC), wave)
     c = drive(opened(seed=8, **FINE_ADC), wave)
-    assert_array_equal(a, b)
+    assert_array_equal(a, b)  # exact: the same code, seed and numpy in one process
     assert not np.array_equal(a, c)
-    assert np.std(a - c) == pytest.approx(3e-3 * math.sqrt(2), rel=0.1)  # 3 nm RMS each
+    # 3 nm RMS each; the standard deviation of 2000 samples is good to ~1.6 %: rel=0.1 is 6 sigma.
+    assert np.std(a - c) == pytest.approx(3e-3 * math.sqrt(2), rel=0.1)
     driver = opened(seed=7, **FINE_ADC)
     drive(driver, wave[:100])
     driver.close()
@@ -243,6 +247,8 @@ def test_delay_samples_shifts_the_response_exactly(delay):
     reference = drive(opened(delay_samples=0, **QUIET), wave)
     delayed = drive(opened(delay_samples=delay, **QUIET), wave)
     assert_array_equal(delayed[:delay], 0.0)
+    # Exact on any machine: both stages compute the same numbers with the same code, and the
+    # delay line only copies them (no noise here to draw).
     assert_array_equal(delayed[delay:], reference[: reference.size - delay])
 
 
@@ -273,6 +279,7 @@ def test_adc_readback_moves_in_lsb_steps():
     lsb_v = 10.0 / 2**8
     volts = drive(driver, np.linspace(0.0, 10.0, 3000)) / 10.0  # travel 100 um: 10 um per V
     codes = volts / lsb_v
+    # Readings are code * LSB, here scaled by 10 and back: a few roundings, ~1e-13 of a code.
     assert_allclose(codes, np.round(codes), atol=1e-9)
     steps = np.diff(np.round(codes))
     assert set(np.unique(steps)) <= {0.0, 1.0}  # a slow ramp: never skips a code
@@ -324,6 +331,8 @@ def test_preisach_wiping_out_restores_reversal_points_exactly():
     # Nested minor loops inside (0.2, 0.7), then back to the reversal points.
     for x in ramp(0.7, 0.4) + ramp(0.4, 0.6) + ramp(0.6, 0.45) + ramp(0.45, 0.7):
         y = h.step(x)
+    # Exact on any machine: back at a reversal point the output is the same stored running
+    # sum plus the same Everett look-up as when the point was first reached.
     assert y == at_max
     for x in ramp(0.7, 0.3) + ramp(0.3, 0.5) + ramp(0.5, 0.2):
         y = h.step(x)
@@ -332,7 +341,7 @@ def test_preisach_wiping_out_restores_reversal_points_exactly():
     # Above the first maximum the whole history is wiped: back on the virgin branch.
     for x in ramp(0.2, 1.0):
         y = h.step(x)
-    assert y == pytest.approx(1.0, abs=1e-12)
+    assert y == pytest.approx(1.0, abs=1e-12)  # T(1, 0) / T(1, 0): a few roundings of numbers <= 1
     assert h.memory == (0.0,)
 
 
@@ -341,6 +350,7 @@ def test_preisach_is_continuous_at_reversals_and_rate_independent():
     for x in ramp(0.0, 0.8):
         h.step(x)
     y_top = h.step(0.8)
+    # Continuous: a 1e-9 step moves the output by at most the Everett slope (< 10) times 1e-9.
     assert h.step(0.8 - 1e-9) == pytest.approx(y_top, abs=1e-8)
     coarse = PreisachHysteresis(0.12)
     fine = PreisachHysteresis(0.12)
@@ -349,6 +359,8 @@ def test_preisach_is_continuous_at_reversals_and_rate_independent():
         y_coarse = coarse.step(end)
         for x in ramp(start, end, 500):
             y_fine = fine.step(x)
+        # The same reversal points give the same stored sums and one look-up each: any
+        # difference is the rounding of a few additions of numbers <= 1 (~1e-16).
         assert y_fine == pytest.approx(y_coarse, abs=1e-12)
 
 
@@ -381,6 +393,8 @@ def test_step_response_overshoot_and_ringing_match_the_resonance():
     t = np.arange(1, y.size + 1) * PERIOD_S
     wn, wd = 2 * math.pi * fn, 2 * math.pi * fn * math.sqrt(1 - zeta**2)
     exact = final * (1 - np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta / math.sqrt(1 - zeta**2) * np.sin(wd * t)))
+    # What separates them is the 24-bit ADC's rounding, half an LSB = 3e-6 um (measured 3.0e-6);
+    # np.exp/np.cos rounding (CPU-dependent, ~1e-14 um) is far below. 1e-4 um: ~30x margin.
     assert_allclose(y, exact, atol=1e-4)
     # Ringing frequency from the zero crossings of y - final.
     e = y - final
@@ -402,38 +416,106 @@ def test_creep_rises_about_its_percentage_per_decade():
     assert at(10.0) < static  # still creeping towards the static gain
 
 
-# -- the compiled stage against the recorded pure-Python one --------------------------------
-
-RECORDED = Path(__file__).parent / "data" / "sim-stage-readings.npz"
+# -- the compiled stage against its own Python original ---------------------------------------
 
 
-def _recorded_drive(n: int = 3000) -> np.ndarray:
-    """The drive the recording used (DAQ volts at 10 kHz): a triangle with a fast sine on top,
-    reversing on every scale, clipped past both ends of the DAC range."""
+def _python_kernels(monkeypatch) -> set[str]:
+    """Rebind every compiled kernel of the stage's modules to its ``.py_func``, numba's
+    pure-Python original of the same function. The kernels reach each other through these
+    module-level names (the driver's ``read`` calls ``_read``, which calls ``physics_step``,
+    which calls ``hysteresis_step`` ...), so with all of them swapped the whole stage runs as
+    Python, in this process, with this numpy. Returns the names swapped."""
+    swapped = set()
+    for module in (sim_physics, sim_driver):
+        for name, obj in list(vars(module).items()):
+            if isinstance(obj, Dispatcher):
+                monkeypatch.setattr(module, name, obj.py_func)
+                swapped.add(f"{module.__name__}.{name}")
+    return swapped
+
+
+STAGE_KERNELS = {
+    "stagehil_sim.physics." + name
+    for name in ("_everett", "_preisach_reset", "_preisach_step", "_bouc_wen_step", "hysteresis_step", "physics_step")
+} | {"stagehil_sim.driver." + name for name in ("physics_step", "quantize", "_read", "_write_ao0")}
+
+
+def _rich_drive(n: int = 3000) -> np.ndarray:
+    """DAQ volts at 10 kHz: a triangle with a fast sine on top, reversing on every scale,
+    clipped past both ends of the DAC range."""
     t = np.arange(n) * 1e-4
     tri = 5.0 + 4.5 * (2 * np.abs((t * 13.0) % 1.0 - 0.5) * 2 - 1)
     return np.clip(tri + 0.8 * np.sin(2 * np.pi * 130 * t) + 0.3 * np.sin(2 * np.pi * 11 * t), -0.5, 10.5)
 
 
-@pytest.mark.parametrize(
-    ("case", "options"),
-    [("preisach", {}), ("bouc_wen", {"hysteresis": "bouc-wen"}), ("none", {"hysteresis": "none", "delay_samples": 3})],
-)
-def test_the_compiled_stage_gives_the_readings_of_the_recorded_one_bit_for_bit(case, options):
-    """The per-sample stage (hysteresis, creep, resonance, delay, noise, converters) was moved
-    from Python floats into compiled kernels with the same arithmetic in the same order. The
-    recording holds what the Python stage (commit a41f4a3) read for this drive: AI 0, AI 1
-    (the monitor), the true position and the piezo voltage, per sample, default seed."""
-    recorded = np.load(RECORDED)[case]
+def _stage_readings(options: dict) -> np.ndarray:
+    """Per sample of ``_rich_drive``: AI 0 (sensor, V), AI 1 (monitor, V), the true position
+    (um) and the piezo voltage (V); default seed, so noise and creep are on."""
+    drive_v = _rich_drive()
     driver = opened(ai=(0, 1), **options)
     ai, ao = np.zeros(2), np.zeros(1)
-    got = np.empty_like(recorded)
-    for k, v in enumerate(_recorded_drive()):
+    out = np.empty((drive_v.size, 4))
+    for k, v in enumerate(drive_v):
         ao[0] = v
         driver.write(ao)
         driver.read(ai)
-        got[k] = ai[0], ai[1], driver.true_position_um, driver.piezo_v
-    assert_array_equal(got, recorded)
+        out[k] = ai[0], ai[1], driver.true_position_um, driver.piezo_v
+    return out
+
+
+def _assert_same_codes(got: np.ndarray, want: np.ndarray, lsb: float, what: str) -> None:
+    """Converter outputs (multiples of ``lsb``) from inputs that agree within rounding.
+
+    A code can differ only where the unquantised value lies within that rounding (~1e-13 V
+    for the sensor, from the ~1e-12 um bound below) of a code boundary (one every 2.4 mV):
+    about 1e-10 of the samples, so in practice never. Allowed: a difference of exactly one
+    code, on at most one sample in a thousand.
+    A real fault (a sample of delay, a wrong noise draw, a wrong scale) moves several codes
+    or many samples."""
+    steps = np.round((got - want) / lsb)
+    assert_allclose(got - want, steps * lsb, rtol=0, atol=1e-9 * lsb, err_msg=f"{what}: not whole codes apart")
+    assert np.abs(steps).max() <= 1, (what, np.abs(steps).max())
+    assert np.count_nonzero(steps) <= got.size // 1000, (what, np.count_nonzero(steps))
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        pytest.param({}, id="preisach"),
+        pytest.param({"hysteresis_pct": 25.0, "asymmetry": -0.5}, id="preisach-wide-asymmetric"),
+        pytest.param({"hysteresis": "bouc-wen"}, id="bouc-wen"),
+        pytest.param({"hysteresis": "bouc-wen", "bw_n": 2.5}, id="bouc-wen-n2.5"),  # a real pow() per sub-step
+        pytest.param({"hysteresis": "none", "delay_samples": 3}, id="none-delay3"),
+    ],
+)
+def test_the_compiled_stage_reads_what_its_python_original_reads(options, monkeypatch):
+    """The per-sample stage (hysteresis, creep, resonance, delay, noise, converters) runs as
+    compiled kernels; each kernel's ``.py_func`` is the same function as plain Python. Both
+    run here, in one process with one numpy, so the Everett table, the ZOH matrices, the
+    exp() of the creep decays and the noise stream are the same numbers for both: only the
+    kernels' code differs."""
+    compiled = _stage_readings(options)
+    with monkeypatch.context() as m:
+        assert _python_kernels(m) >= STAGE_KERNELS
+        python = _stage_readings(options)
+    assert sim_driver._read is not sim_driver._read.py_func  # compiled again for the next test
+
+    # The true position (um; up to ~130 here, the clipped drive makes the resonance ring).
+    # Same IEEE-754 operations in the same order, so on one machine the two agree to the last
+    # bit; what a compiler may legitimately change is rounding, an ulp (2.8e-14 um at 128 um)
+    # here and there, e.g. with its own pow() in Bouc-Wen.
+    # The hysteresis is continuous in its input and the rest is linear and stable (the
+    # resonance's impulse response sums to about 1 / (zeta wn dt) = 20 in magnitude, the creep
+    # modes are unit-gain lags), so an ulp per sample stays around 1e-12 um over the run.
+    # 1e-9 um leaves a factor 1000 and is 7 orders below one ADC step (0.024 um).
+    assert_allclose(python[:, 2], compiled[:, 2], rtol=0, atol=1e-9)
+    adc_lsb_v = 10.0 / 2**12
+    _assert_same_codes(python[:, 0], compiled[:, 0], adc_lsb_v, "AI 0, the sensor")
+    _assert_same_codes(python[:, 1], compiled[:, 1], adc_lsb_v, "AI 1, the monitor")
+    _assert_same_codes(python[:, 3], compiled[:, 3], 10.0 / 2**12 * 10.0, "piezo volts (DAC x amplifier)")
+    # The comparison has teeth: the drive clips at 0 V, nearly spans the stroke, and moves.
+    assert compiled[:, 3].min() == 0.0 and compiled[:, 3].max() > 95.0
+    assert np.ptp(compiled[:, 2]) > 50.0 and np.unique(compiled[:, 0]).size > 1000
 
 
 @pytest.mark.parametrize("x", [-0.1, 1.5, math.nan, math.inf])

@@ -269,9 +269,10 @@ class PreisachHysteresis:
     ``x`` subtracting :math:`T(M, x)`. Running sums of the stored segments are kept, so a step
     costs one Everett look-up (two at a reversal). Wiping-out: passing an earlier maximum
     (rising) or minimum (falling) erases that extremum and the one after it, so returning to
-    a reversal point restores its output exactly (bit for bit). Should nested reversals ever
-    fill ``MAX_MEMORY`` entries, the innermost stored pair is dropped (a loss of memory of a
-    minor loop that small).
+    a reversal point restores its output exactly (bit for bit, on any machine: the same stored
+    running sum and the same look-up as when the point was first reached). Should nested
+    reversals ever fill ``MAX_MEMORY`` entries, the innermost stored pair is dropped (a loss
+    of memory of a minor loop that small).
 
     ``T`` is interpolated in an ``EVERETT_GRID`` x ``EVERETT_GRID`` table over the
     normalised plane: bilinearly off the diagonal, linearly on the lower triangle of a
