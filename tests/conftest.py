@@ -1,13 +1,22 @@
-"""Shared fixtures: the repository's own files and a way to run the real command line."""
+"""Shared fixtures: the repository's own files, a way to run the real command line, and a
+guard that no test changes the test process's own scheduling."""
 
 from __future__ import annotations
 
+import ctypes
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
+
+# Hypothesis: no per-example deadline and no "input generation is slow" health check, both
+# wall-clock bounds that a loaded machine can exceed. Tests' own @settings add to this.
+settings.register_profile("stagehil", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("stagehil")
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "config" / "sim.toml"
@@ -58,3 +67,50 @@ def kp_config(tmp_path_factory):
         assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update this fixture"
         config_path.write_text(text.replace(line, f'path = "{model_path}"'))
     return model_path, config_path
+
+
+def _scheduling() -> dict:
+    """What a test must leave as it found it in the test process: scheduler, priority, CPU
+    affinity and locked memory (Linux; empty where the OS has no such calls)."""
+    view: dict = {}
+    if hasattr(os, "sched_getscheduler"):
+        view["policy"] = os.sched_getscheduler(0)
+        view["priority"] = os.sched_getparam(0).sched_priority
+        view["cpus"] = sorted(os.sched_getaffinity(0))
+    try:
+        with open("/proc/self/status") as f:
+            view["locked_kb"] = next(int(line.split()[1]) for line in f if line.startswith("VmLck:"))
+    except (OSError, StopIteration):
+        pass
+    return view
+
+
+@pytest.fixture(scope="session")
+def _scheduling_at_start() -> dict:
+    return _scheduling()
+
+
+@pytest.fixture(autouse=True)
+def _the_test_process_keeps_its_scheduling(_scheduling_at_start):
+    """Fail the test after which pytest itself is no longer scheduled as it started.
+
+    A test process under SCHED_FIFO, pinned to one CPU or with its memory locked can starve,
+    or be starved by, everything else on a small CI machine, so tests never do that to it:
+    real-time setup is tested in a child interpreter (tests/test_loop.py) or with realtime
+    "off". Whatever changed is put back, so that the rest of the session runs as it should.
+    """
+    yield
+    now = _scheduling()
+    if now == _scheduling_at_start:
+        return
+    start = _scheduling_at_start
+    try:
+        if "policy" in start:
+            os.sched_setscheduler(0, start["policy"], os.sched_param(start["priority"]))
+            os.sched_setaffinity(0, start["cpus"])
+        if start.get("locked_kb") == 0 and now.get("locked_kb"):
+            ctypes.CDLL(None).munlockall()
+    except (OSError, AttributeError):
+        pass
+    pytest.fail(f"the test process's scheduling changed during this test: {now}, was {start}; "
+                "run real-time setup in a subprocess, or with realtime = \"off\"")

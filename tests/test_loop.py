@@ -1,16 +1,24 @@
 """The loop engine (stagehil.loop) and `bench loop` (stagehil.benchloop).
 
 Timing is never asserted: deadline arithmetic, overruns and faults are tested on a FakeClock;
-the real-clock tests check only structure and consistency.
+the real-clock tests check only structure and consistency, and wait on the real clock only as
+a guard against hanging. The test process itself never goes real-time: real-time setup is
+tested in a child interpreter, and `bench loop` runs with ``realtime = "off"``.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import inspect
+import json
 import multiprocessing as mp
 import os
+import subprocess
+import sys
+import textwrap
 import threading
+import time
 import tracemalloc
 
 import numpy as np
@@ -31,6 +39,10 @@ from stagehil.loop import (
 )
 
 P = 100_000  # 10 kHz period, ns
+#: How long a real-clock test or a child process may take before it is taken to hang. A guard
+#: that turns a hang into a failure, never a bound on how fast anything runs: the work guarded
+#: takes milliseconds to a few seconds even on a loaded machine.
+HANG_GUARD_S = 300.0
 
 
 def engine_on_fake(cycle, *, period_s=1e-4, fault_after=None, **kw):
@@ -244,10 +256,13 @@ def test_stop_from_another_thread_on_the_real_clock():
             started.set()
 
     eng = LoopEngine(cycle, period_s=1e-4, overrun_fault_after=None)
-    t = threading.Thread(target=lambda: (started.wait(10), eng.stop()))
+    # The thread stops the loop once cycle 50 has run, however long that takes on a busy
+    # machine; the guard only keeps a broken engine from hanging the suite.
+    t = threading.Thread(target=lambda: (started.wait(HANG_GUARD_S), eng.stop()), daemon=True)
     t.start()
     n = eng.run()  # no limit: only stop() ends it
-    t.join(10)
+    t.join(HANG_GUARD_S)
+    assert started.is_set() and not t.is_alive()
     assert n >= 51 and n == len(count) == eng.stats.cycles
 
 
@@ -267,9 +282,15 @@ def test_timing_stats_percentiles_against_numpy():
     rng = np.random.default_rng(3)
     period_s = 1e-4
     st = TimingStats(period_s)  # 100 ns bins over [0, 1 ms)
-    jit = np.concatenate([rng.lognormal(7.0, 1.2, 20_000), rng.uniform(1.2e6, 3e6, 30)]).astype(np.int64)
+    # Random data, but what the assertions below rely on is made certain, not likely, so that
+    # they hold for any random stream (numpy does not promise its streams across versions):
+    # exactly 30 values in the jitter histogram's overflow bin, overruns of both kinds.
+    below_1ms = rng.lognormal(7.0, 1.2, 20_000).clip(max=999_999)
+    jit = np.concatenate([below_1ms, rng.uniform(1.2e6, 3e6, 30)]).astype(np.int64)
     comp = rng.normal(15_000, 2_000, jit.size).clip(0).astype(np.int64)
     over = rng.random(jit.size) < 0.01
+    over[-30:] = True  # the 30 huge jitters overran: started late
+    jit[0], comp[0], over[0] = 1_000, 150_000, True  # one cycle whose own time ran long
     for j, c, o in zip(jit.tolist(), comp.tolist(), over.tolist()):
         st.record(j, c, o)
     for which, data in (("jitter", jit), ("compute", comp)):
@@ -388,6 +409,7 @@ def test_shared_ring_across_a_spawned_process():
             TelemetryRing.attach(name, capacity=1024)
         proc = mp.get_context("spawn").Process(target=_ring_writer, args=(name, n))
         proc.start()
+        give_up = time.monotonic() + HANG_GUARD_S
         count = received = dropped = 0
         while True:
             done = ring.finished
@@ -402,7 +424,10 @@ def test_shared_ring_across_a_spawned_process():
                 break
             if not proc.is_alive() and not ring.finished:
                 pytest.fail(f"writer exited with {proc.exitcode} before finishing")
-        proc.join(30)
+            if time.monotonic() > give_up:
+                proc.kill()
+                pytest.fail(f"writer still not finished after {HANG_GUARD_S:g} s ({count} of {n} rows)")
+        proc.join(HANG_GUARD_S)
         assert proc.exitcode == 0
         assert ring.rows_written == n and received + dropped == n
     finally:
@@ -431,13 +456,43 @@ def _os_view() -> dict:
     }
 
 
-def assert_honest(report: dict) -> None:
-    os_view = _os_view()
+def assert_honest(report: dict, os_view: dict, gc_frozen: bool) -> None:
+    """``report`` says what the OS says (``os_view``, read in the same process at the same time)."""
     for key, value in os_view.items():
         assert report[key] == value, (key, report[key], value)
-    assert report["gc_frozen"] == (gc.get_freeze_count() > 0 and not gc.isenabled())
+    assert report["gc_frozen"] == gc_frozen
     assert isinstance(report["refused"], list) and isinstance(report["warnings"], list)
     assert report["threads"] >= 1 and report["python_threads"] >= 1
+
+
+def _gc_frozen() -> bool:
+    return gc.get_freeze_count() > 0 and not gc.isenabled()
+
+
+def in_a_child(body: str) -> dict:
+    """Run ``body`` in a fresh interpreter and return the JSON object it prints last.
+
+    Real-time setup changes the scheduler, CPU affinity and memory lock of the process that
+    calls it. The test process must never get them (a SCHED_FIFO pytest pinned to a CPU can
+    starve, or be starved by, everything else on a 2-core CI machine), so the setup runs in a
+    child, which can do what it likes with its own scheduling: a few milliseconds of work, no
+    spinning, then it restores and exits. ``_os_view`` and ``_gc_frozen`` are defined there too.
+    """
+    helpers = [inspect.getsource(_os_view), inspect.getsource(_gc_frozen)]
+    code = "\n".join(["import gc, json, os", *helpers, textwrap.dedent(body)])
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_GUARD_S)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def assert_restored(child: dict) -> None:
+    """After ``realtime_restore`` the child is back where it started."""
+    restored, before, after = child["restored"], child["before"], child["after"]
+    assert restored["scheduler"] == after["scheduler"] == before["scheduler"]
+    assert restored["priority"] == after["priority"] == before["priority"]
+    assert restored["cpu_affinity"] == after["cpu_affinity"] == before["cpu_affinity"]
+    assert restored["memory_locked"] == after["memory_locked"]
+    assert restored["gc_enabled"] and not restored["gc_frozen"] and after["gc_enabled"]
 
 
 @pytest.fixture
@@ -451,51 +506,80 @@ def restore_realtime():
 
 
 def test_realtime_off_changes_nothing_and_reports_the_os(restore_realtime):
+    # "off" touches nothing, so this one may run in the test process itself.
     before = _os_view()
     rep = realtime_setup("off", None, 80)
-    assert_honest(rep)
+    assert_honest(rep, _os_view(), _gc_frozen())
     assert rep["refused"] == [] and rep["mode"] == "off"
     assert _os_view() == before
 
 
-def test_realtime_auto_takes_what_it_can_and_says_so(restore_realtime):
-    cpu = min(os.sched_getaffinity(0))
-    rep = realtime_setup("auto", cpu, 10)
-    assert_honest(rep)
-    assert rep["gc_frozen"] and not gc.isenabled()
+def test_realtime_auto_takes_what_it_can_and_says_so():
+    child = in_a_child("""
+        from stagehil.loop import realtime_restore, realtime_setup
+        before = _os_view()
+        cpu = min(os.sched_getaffinity(0))
+        rep = realtime_setup("auto", cpu, 10)
+        during, frozen = _os_view(), _gc_frozen()
+        restored = realtime_restore()
+        print(json.dumps({"cpu": cpu, "rep": rep, "during": during, "gc_frozen": frozen,
+                          "restored": restored, "before": before, "after": _os_view()}))
+    """)
+    rep, cpu = child["rep"], child["cpu"]
+    assert_honest(rep, child["during"], child["gc_frozen"])
+    assert rep["gc_frozen"] and not child["during"]["gc_enabled"]
     # every step either took effect or is listed as refused
     fifo_ok = rep["scheduler"] == "SCHED_FIFO" and rep["priority"] == 10
     assert fifo_ok or any("SCHED_FIFO" in r for r in rep["refused"])
     assert rep["cpu_affinity"] == [cpu] or any("affinity" in r for r in rep["refused"])
     assert rep["memory_locked"] or any("mlockall" in r for r in rep["refused"])
-    restored = realtime_restore()
-    assert restored["gc_enabled"] and not restored["gc_frozen"]
-    assert restored["memory_locked"] == (_os_view()["memory_locked"])
+    assert_restored(child)
 
 
-def test_realtime_require_succeeds_or_says_what_was_refused(restore_realtime):
-    try:
-        rep = realtime_setup("require", None, 10)
-    except RealtimeError as exc:
-        msg = str(exc)
+def test_realtime_require_succeeds_or_says_what_was_refused():
+    child = in_a_child("""
+        from stagehil.loop import RealtimeError, realtime_restore, realtime_setup
+        out = {"before": _os_view()}
+        try:
+            out["rep"] = realtime_setup("require", None, 10)
+        except RealtimeError as exc:
+            out["error"] = str(exc)
+        out["during"], out["gc_frozen"] = _os_view(), _gc_frozen()
+        out["restored"] = realtime_restore()
+        out["after"] = _os_view()
+        print(json.dumps(out))
+    """)
+    if "error" in child:
+        msg = child["error"]
         assert "refused" in msg
         assert any(h in msg for h in ("LimitRTPRIO", "LimitMEMLOCK", "CAP_SYS_NICE", "CAP_IPC_LOCK", "cpu"))
-        assert gc.isenabled()  # the collector is given back on failure
-        fifo = _os_view()["scheduler"] == "SCHED_FIFO"
+        assert child["during"]["gc_enabled"]  # the collector is given back on failure
+        fifo = child["during"]["scheduler"] == "SCHED_FIFO"
         assert fifo != ("SCHED_FIFO" in msg)  # it names exactly what the OS refused
     else:
-        assert_honest(rep)
+        rep = child["rep"]
+        assert_honest(rep, child["during"], child["gc_frozen"])
         assert rep["refused"] == []
         assert rep["scheduler"] == "SCHED_FIFO" and rep["priority"] == 10 and rep["memory_locked"]
+    assert_restored(child)
 
 
 def test_realtime_rejects_bad_arguments():
-    with pytest.raises(ParameterError):
-        realtime_setup("sometimes")
-    with pytest.raises(ParameterError):
-        realtime_setup("auto", None, 0)
-    with pytest.raises(ParameterError):
-        realtime_setup("auto", -1, 50)
+    child = in_a_child("""
+        from stagehil.errors import ParameterError
+        from stagehil.loop import realtime_setup
+        before, raised = _os_view(), []
+        for args in (("sometimes",), ("auto", None, 0), ("auto", -1, 50)):
+            try:
+                realtime_setup(*args)
+            except ParameterError:
+                raised.append(True)
+            else:
+                raised.append(False)
+        print(json.dumps({"raised": raised, "before": before, "after": _os_view()}))
+    """)
+    assert child["raised"] == [True, True, True]
+    assert child["after"] == child["before"]  # refused before anything was changed
 
 
 # ---------------------------------------------------------------------------------------------
@@ -511,18 +595,28 @@ RATE = 2000
 @pytest.fixture(scope="module")
 def bench_result(tmp_path_factory):
     """One short real run: sim.toml with no model file (so no identification is needed) and
-    the PID controller (the engine and telemetry path do not depend on the controller)."""
+    the PID controller (the engine and telemetry path do not depend on the controller).
+
+    ``realtime = "off"``: the benchmark runs its loop in the calling process, here pytest's,
+    which must never go SCHED_FIFO or be pinned (its timing is not asserted anyway; the
+    figures with real-time setup are what ``stagehil bench loop`` reports, see bench/).
+    """
     from stagehil.benchloop import run_bench_loop
     from stagehil.config import load_config
 
     from conftest import SIM_CONFIG
 
     text = SIM_CONFIG.read_text()
-    line = 'path = "../models/sim-kp.json"'
-    assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update this fixture"
+    for line, replacement in (('path = "../models/sim-kp.json"', 'path = "no-model-here.json"'),
+                              ('realtime = "auto"', 'realtime = "off"')):
+        assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update this fixture"
+        text = text.replace(line, replacement)
     path = tmp_path_factory.mktemp("bench") / "sim.toml"
-    path.write_text(text.replace(line, 'path = "no-model-here.json"'))
-    return run_bench_loop(load_config(path), rate_hz=RATE, duration_s=1.0, subscribers=1, controller="pid")
+    path.write_text(text)
+    before = _os_view()
+    result = run_bench_loop(load_config(path), rate_hz=RATE, duration_s=1.0, subscribers=1, controller="pid")
+    assert _os_view() == before  # the test process's scheduling, affinity, memory lock, collector
+    return result
 
 
 def test_bench_loop_returns_the_contract(bench_result):
@@ -530,9 +624,10 @@ def test_bench_loop_returns_the_contract(bench_result):
     for key in CONTRACT + ("duration_s", "controller"):
         assert key in r, key
     assert r["rate_hz"] == RATE and r["duration_s"] == 1.0 and r["controller"] == "pid"
-    assert abs(r["cycles"] - RATE) <= 0.05 * RATE  # within 5 % of rate x duration
+    # Cycles are counted, not timed: rate x duration of them, exactly, however busy the
+    # machine (an overrun skips deadline slots, not cycles).
     for part in (r, r["baseline"]):
-        assert abs(part["cycles"] - RATE) <= 0.05 * RATE
+        assert part["cycles"] == RATE
         assert isinstance(part["overruns"], int) and 0 <= part["overruns"] <= part["cycles"]
         assert part["overruns_late_start"] + part["overruns_long_compute"] == part["overruns"]
         assert min(part["overruns_late_start"], part["overruns_long_compute"]) >= 0
@@ -540,16 +635,21 @@ def test_bench_loop_returns_the_contract(bench_result):
             s = part[fig]
             assert set(s) >= {"p50", "p99", "p999", "max"}
             assert 0 <= s["p50"] <= s["p99"] <= s["p999"] <= s["max"]
-    assert r["compute_us"]["p50"] > r["baseline"]["compute_us"]["p50"]  # the real loop does work
     assert isinstance(r["telemetry_dropped"], int) and r["telemetry_dropped"] >= 0
     tel = r["telemetry"]
+    # The real loop does work, shown by what it wrote rather than by how long it took: one
+    # telemetry row per cycle (the baseline's cycle writes none). The ring holds more rows
+    # than the run writes, so the publisher cannot be lapped however late it runs: every row
+    # is published.
     assert tel["rows_written"] == r["cycles"]
-    assert tel["published_rows"] + tel["ring_dropped"] == tel["rows_written"]
+    assert tel["ring_capacity"] > r["cycles"]
+    assert tel["ring_dropped"] == 0 and tel["published_rows"] == tel["rows_written"]
     (client,) = tel["clients"]
     assert client["malformed"] == 0 and client["received_rows"] <= tel["published_rows"]
     rt = r["realtime"]
     for key in ("scheduler", "priority", "cpu_affinity", "memory_locked", "gc_frozen", "refused"):
         assert key in rt
+    assert rt["mode"] == "off" and rt["refused"] == [] and not rt["gc_frozen"]
     assert gc.isenabled()  # restored after the run
     print(f"bench loop {RATE} Hz x 1 s:", {k: r[k] for k in ("cycles", "overruns", "telemetry_dropped")},
           "jitter", r["jitter_us"], "baseline jitter", r["baseline"]["jitter_us"])
