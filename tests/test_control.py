@@ -201,7 +201,7 @@ def test_reset_restores_the_initial_telemetry_and_outputs(make_ctx, name):
     ctl.reset()
     assert ctl.telemetry() == initial
     second = _run(ctl, y, yd)
-    assert second == first
+    assert second == first  # exact: the same compiled code on the same numbers, on any machine
     np.testing.assert_array_equal(list(ctl.telemetry().values()), list(after_first.values()))
 
 
@@ -329,6 +329,9 @@ def test_surface_polynomial_has_its_roots_inside_the_unit_circle(bandwidth_hz):
     roots = np.roots([1.0, c1, c2])  # z^2 c(z^-1)
     assert np.all(np.abs(roots) < 1.0)
     # A double real pole at exp(-2 pi f dt): the error decays at the surface bandwidth.
+    # np.roots finds it as eigenvalues of the companion matrix (LAPACK, CPU-dependent), and a
+    # double root is only determined to about sqrt(eps) = 1.5e-8 relative (measured 1.3e-8):
+    # rtol=1e-6 is that with margin.
     np.testing.assert_allclose(roots, math.exp(-2.0 * math.pi * bandwidth_hz * DT), rtol=1e-6)
 
 
@@ -354,8 +357,10 @@ def test_diophantine_identity_holds_as_polynomials(paper_plant, bandwidth_hz):
     e1 = c1 - a1
     # c(z^-1) = (1 + e1 z^-1) a(z^-1) + z^-2 (f0 + f1 z^-1), coefficients of z^0..z^-3
     rhs = np.polymul([1.0, e1], [1.0, a1, a2]) + np.array([0.0, 0.0, f0, f1])
+    # Coefficients of magnitude < 2, each a few products and sums: rounding is a few 1e-16
+    # (measured <= 6e-17); 1e-14 leaves a factor 30 for other CPUs' instruction choices.
     np.testing.assert_allclose(rhs, [1.0, c1, c2, 0.0], atol=1e-14)
-    # g = b e
+    # g = b e: one product each, the same one on both sides up to its rounding (1e-16 relative)
     np.testing.assert_allclose([g0, g1], np.polymul([b], [1.0, e1]), rtol=1e-14)
 
 
@@ -376,6 +381,8 @@ def test_the_predictor_is_exact_on_the_paper_form_plant(paper_plant, bandwidth_h
     k = np.arange(3, h.size)
     lhs = y[k] + c1 * y[k - 1] + c2 * y[k - 2]  # c(z^-1) y(k)
     rhs = f0 * y[k - 2] + f1 * y[k - 3] + g0 * h[k - 2] + g1 * h[k - 3]
+    # An identity, up to the rounding of sums of terms up to ~200 (y reaches 110): measured
+    # 5e-14; 1e-9 is far from both that and any real prediction error (the plant's own scale).
     assert np.max(np.abs(lhs - rhs)) < 1e-9
 
 

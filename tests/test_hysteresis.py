@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numba.core.dispatcher import Dispatcher
 from numpy.testing import assert_allclose, assert_array_equal
 
+from stagehil import _kpjit
 from stagehil.errors import ModelFileError, ParameterError
 from stagehil.excitation import identification_turning_points, through_points, triangle
 from stagehil.hysteresis import CreepModel, KPModel, KPOperator, identify_lms, identify_nnls, kernel_count
@@ -25,6 +27,16 @@ def random_model(seed: int, *, sparsity: float = 0.5, offset: float = -1.5) -> K
     w = rng.uniform(0.0, 1.0, kernel_count(LEVELS))
     w[rng.uniform(size=w.size) < sparsity] = 0.0
     return KPModel(KPOperator(U_MIN, U_MAX, LEVELS), w, offset=offset)
+
+
+def output_rounding(model: KPModel) -> float:
+    """A bound on how far two evaluations of one output h0 + w . k (|k| <= 1) can differ in
+    rounding alone, whatever order and instructions compute them (a compiled loop, numpy,
+    BLAS, which sums in a CPU-dependent order and uses FMA where the CPU has it): each is
+    within n u sum|w| of the exact value (u = eps / 2, n terms, plus the offset), so the two
+    within n eps sum|w|; twice that for margin. About 3e-12 for the models here."""
+    n = model.weights.size + 1
+    return 2.0 * n * np.finfo(float).eps * (np.abs(model.weights).sum() + abs(model.offset))
 
 
 # -- construction and bad input ----------------------------------------------------------
@@ -88,6 +100,9 @@ def test_kernel_outputs_stay_in_the_ridge_range(us):
 @settings(max_examples=60, deadline=None)
 @given(inputs)
 def test_run_equals_stepping_sample_by_sample(us):
+    """Exact on any IEEE-754 machine, although ``run`` broadcasts with numpy and ``step`` runs a
+    compiled kernel: both compute each kernel from the same correctly rounded u / a and
+    (u / a) - threshold with min/max only, and those give the same bits in any order, SIMD or not."""
     a, b = KPOperator(U_MIN, U_MAX, LEVELS), KPOperator(U_MIN, U_MAX, LEVELS)
     assert_array_equal(a.run(us), np.array([b.step(u) for u in us]))
     assert_array_equal(a.state, b.state)
@@ -100,6 +115,7 @@ def test_no_jump_at_a_reversal(us):
     op = KPOperator(U_MIN, U_MAX, LEVELS)
     k = op.run(us)
     du = np.abs(np.diff(us))
+    # 1e-12: the rounding of u / a and of one subtraction (u / a <= 19 here: ~4e-15).
     assert (np.abs(np.diff(k, axis=0)).max(axis=1, initial=0.0) <= du / op.spacing + 1e-12).all()
 
 
@@ -113,7 +129,9 @@ def test_loops_are_counter_clockwise(lo, hi):
     descending = model.run(up[::-1])[::-1]
     model.run(up)  # ascend again over the same stretch (the loop closes: wiping-out)
     ascending = model.run(np.concatenate((up[::-1], up)))[200:]
-    assert (descending >= ascending - 1e-12).all()
+    # Where the branches meet (the loop's ends) they are equal up to rounding, and the
+    # outputs are BLAS dot products: allow exactly that rounding.
+    assert (descending >= ascending - output_rounding(model)).all()
 
 
 @settings(max_examples=60, deadline=None)
@@ -124,6 +142,7 @@ def test_wiping_out_restores_the_state_exactly(history, peak, depth):
     op.run(history + [U_MIN])
     at_peak = op.step(peak)
     op.run([peak - depth * 20.0, peak - depth * 5.0, peak - depth * 12.0])
+    # Kernels in [0, 1] from the same u / a and thresholds: equal up to ~1e-15 at most.
     assert_allclose(op.step(peak), at_peak, atol=1e-12)
 
 
@@ -135,6 +154,7 @@ def test_rate_independence(us, extra):
     fine = np.concatenate([np.linspace(a, b, extra + 1, endpoint=False) for a, b in zip(us[:-1], us[1:])] + [us[-1:]])
     coarse = KPOperator(U_MIN, U_MAX, LEVELS).run(us)
     dense = KPOperator(U_MIN, U_MAX, LEVELS).run(fine)
+    # At the original samples both compute clip((u / a) - threshold) from the same u: rounding only.
     assert_allclose(dense[:: extra + 1], coarse, atol=1e-12)
 
 
@@ -145,6 +165,7 @@ def test_state_save_and_restore():
     expected = model.run([50.0, 20.0, 65.0])
     model.run([100.0, 0.0])
     model.state = saved
+    # The same code from the same restored memory: equal (1e-12 is far below anything else).
     assert_allclose(model.run([50.0, 20.0, 65.0]), expected, atol=1e-12)
     with pytest.raises(ParameterError, match=r"shape \(171,\)"):
         model.state = np.zeros(3)
@@ -194,7 +215,8 @@ def test_two_models_built_on_one_operator_keep_their_own_memory_and_weights():
     second = KPModel(op, np.full(op.size, 0.2), offset=1.0)
     first.step(60.0)
     assert second.current == 1.0  # the second model's kernels are still at rest
-    assert first.current == pytest.approx(0.1 * float(first.state.sum()))
+    # A compiled dot against numpy's sum: rounding apart, ~1e-15 relative; rel=1e-6 is ample.
+    assert first.current == pytest.approx(0.1 * float(first.state.sum()), rel=1e-6)
     assert_array_equal(first.weights, np.full(op.size, 0.1))
     assert first.operator is op and second.operator is not op
 
@@ -242,6 +264,7 @@ def test_nnls_recovers_the_three_kernel_weights_exactly():
     u = triangle(np.arange(0.0, 4.0, 0.01), low=0.0, high=1.0, freq_hz=0.5)
     y = KPModel(KPOperator(0.0, 1.0, 1), THREE_KERNELS).run(u)
     model = identify_nnls(KPOperator(0.0, 1.0, 1), u, y, ridge=0.0)
+    # An exact fit up to the least-squares solve's rounding (measured 4e-13, LAPACK-dependent).
     assert_allclose(model.run(u), y, atol=1e-9)
 
 
@@ -251,6 +274,7 @@ def test_nnls_recovers_a_random_171_kernel_model_from_the_excitation():
     y = truth.run(u)
     model = identify_nnls(KPOperator(U_MIN, U_MAX, LEVELS), u, y, ridge=0.0)
     assert (model.weights >= 0).all()
+    # Exact up to the solve's rounding: measured 8e-12 of the range (LAPACK-dependent).
     assert np.abs(model.run(u) - y).max() < 1e-6 * np.ptp(y)
 
 
@@ -294,7 +318,9 @@ def test_model_file_round_trip(tmp_path):
     assert back.offset == model.offset
     assert back.info["fit"] == {"method": "nnls"}
     u = [0.0, 90.0, 10.0, 55.0]
-    assert_allclose(back.run(u), model.run(u))
+    # The weights came back exactly (above), so this is one computation done twice: equal up
+    # to rounding at most.
+    assert_allclose(back.run(u), model.run(u), rtol=0, atol=output_rounding(model))
 
 
 def test_model_file_that_is_not_json(tmp_path):
@@ -364,4 +390,55 @@ def test_model_file_keeps_the_creep_terms(tmp_path):
     )
     back = KPModel.load(model.save(tmp_path / "m.json"))
     u = np.linspace(0.0, 80.0, 400)
-    assert_allclose(back.predict(u), model.predict(u))
+    # Floats round-trip exactly through the JSON file: the same computation twice, equal up
+    # to rounding at most (outputs up to 33: 1e-12 is ~140 ulps).
+    assert_allclose(back.predict(u), model.predict(u), rtol=0, atol=1e-12)
+
+
+# -- the compiled kernels against their own Python originals -----------------------------
+
+
+def test_the_compiled_kp_kernels_give_what_their_python_originals_give(monkeypatch):
+    """``stagehil._kpjit`` compiles the model's per-sample step, trial output and exact inverse;
+    each kernel's ``.py_func`` is the same function as plain Python. Run both here, in one
+    process, on the same model and inputs: only the kernels' code differs."""
+    points = identification_turning_points(U_MIN, U_MAX, reversals=8, seed=5)
+    u = through_points(points, slew_per_s=800.0, rate_hz=100.0)  # 309 samples
+    k = np.arange(u.size)
+    trial = np.clip(u + 15.0 * np.sin(0.7 * k), U_MIN, U_MAX)  # inputs tried from each memory
+    offset = 4.0 * np.sin(0.3 * k)  # outputs to invert, around the present one
+
+    def run() -> np.ndarray:
+        model = random_model(21)
+        out = np.empty((u.size, 4))
+        for i in range(u.size):
+            h = model.step(u[i])
+            u_inv = model.inverse(h + offset[i])
+            out[i] = h, model.output(trial[i]), u_inv, model.output(u_inv)
+        return out
+
+    compiled = run()
+    with monkeypatch.context() as m:
+        swapped = set()
+        for name, obj in list(vars(_kpjit).items()):
+            if isinstance(obj, Dispatcher):  # the kernels call each other through these names
+                m.setattr(_kpjit, name, obj.py_func)
+                swapped.add(name)
+        assert swapped >= {"advance", "advance_dot", "peek", "peek_dot", "dot", "inverse", "regions",
+                           "model_current", "model_output", "model_step", "model_inverse"}
+        python = run()
+    assert isinstance(_kpjit.model_step, Dispatcher)  # compiled again for the next test
+
+    # Step and trial outputs: one dot product each, in the same order in both; on one machine
+    # they agree to the last bit, and a compiler may change rounding at most (see output_rounding).
+    tol = output_rounding(random_model(21))
+    assert_allclose(python[:, :2], compiled[:, :2], rtol=0, atol=tol)
+    # The inverse: what matters is the output it reaches, which both reach to within that
+    # rounding plus the inverse's own tolerance (1e-12 of the change asked for), unless the
+    # target is out of reach and the input saturates. The inputs themselves are not compared:
+    # where the output is flat, a rounding difference may pick another point of the stretch.
+    reached = np.isin(compiled[:, 2], (U_MIN, U_MAX), invert=True)
+    assert reached.mean() > 0.5
+    assert_allclose(python[:, 3], compiled[:, 3], rtol=0, atol=4 * tol)
+    target = compiled[:, 0] + offset
+    assert_allclose(compiled[reached, 3], target[reached], rtol=0, atol=2 * tol + 1e-11)

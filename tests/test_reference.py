@@ -68,6 +68,7 @@ def test_paper_triangle_defaults_2_to_50_um_at_1_hz_starting_low_and_rising():
     assert r.yd_um[0] == pytest.approx(2.0) and r.yd_um[1] > r.yd_um[0]
     assert at(r, 0.5) == pytest.approx(50.0)
     period = int(round(1.0 / DT))
+    # Periodic up to the rounding of the phase t f mod 1 (t <= 3 s: ~1e-15, times 96 um/period)
     np.testing.assert_allclose(r.yd_um[period:], r.yd_um[:-period], atol=1e-9)
     assert r.params == {"low": 2.0, "high": 50.0, "freq": 1.0}
 
@@ -140,9 +141,12 @@ def test_chirp_overrides():
 
 def test_multisine_peaks_are_exactly_center_plus_minus_amplitude_and_deterministic():
     r = ref("multisine", duration_s=3.0)
+    # Mapped affinely onto [center - amplitude, center + amplitude] from its own sampled extremes:
+    # exact by construction up to one or two roundings of numbers ~50 (~1e-14), whatever the
+    # CPU's np.sin gives for the samples in between.
     assert r.yd_um.max() == pytest.approx(45.0, abs=1e-12)
     assert r.yd_um.min() == pytest.approx(5.0, abs=1e-12)
-    np.testing.assert_array_equal(r.yd_um, ref("multisine", duration_s=3.0).yd_um)
+    np.testing.assert_array_equal(r.yd_um, ref("multisine", duration_s=3.0).yd_um)  # same code, same process
     assert r.params == {"center": 25.0, "amplitude": 20.0, "n": 5, "f0": 0.5, "f1": 10.0}
 
 

@@ -92,6 +92,8 @@ def test_adaptive_kp_inverse_tracks_the_paper_triangle_and_open_loop_does_not(ru
 def test_the_same_command_twice_gives_the_same_result(sim_config):
     a = simulate_json(sim_config, "adaptive-kp-inverse", "paper-complex", duration="1", settle="0.5")
     b = simulate_json(sim_config, "adaptive-kp-inverse", "paper-complex", duration="1", settle="0.5")
+    # Exact: both runs on this machine, the same code, seed and numpy (deterministic, not
+    # a claim about other CPUs, where the figures agree only within rounding).
     assert a["rms_error_um"] == b["rms_error_um"]
     assert a["max_abs_error_um"] == b["max_abs_error_um"]
 
@@ -111,14 +113,18 @@ def test_the_recording_holds_every_cycle_and_reproduces_the_result(runs, control
     assert meta["controller"] == controller
     assert data.size == round(2.0 * RATE_HZ)
     np.testing.assert_array_equal(data["k"], np.arange(data.size))
+    # The loop computes these its own way (k * dt, y - yd, u / gain): equal up to an ulp or
+    # two (t <= 2 s: 4e-16; e, y <= ~60 um: 1e-14; a relative 2e-16 for ao_v).
     np.testing.assert_allclose(data["t"], data["k"] / RATE_HZ, rtol=0, atol=1e-12)
     np.testing.assert_allclose(data["e_um"], data["y_um"] - data["yd_um"], rtol=0, atol=1e-12)
     assert np.all((data["u_v"] >= 0.0) & (data["u_v"] <= 100.0))  # [safety] of sim.toml
     np.testing.assert_allclose(data["ao_v"], data["u_v"] / 10.0, rtol=1e-12)  # [io] amplifier_gain
     after = data["e_um"][round(0.5 * RATE_HZ) :]
     assert after.size == result["samples"]
+    # The same formula in another process over a strided column of the file: numpy may sum
+    # in another order, ~log2(15000) eps = 3e-15 relative at most. The maximum is exact.
     assert float(np.sqrt(np.mean(after**2))) == pytest.approx(result["rms_error_um"], rel=1e-12)
-    assert float(np.max(np.abs(after))) == pytest.approx(result["max_abs_error_um"], rel=1e-12)
+    assert float(np.max(np.abs(after))) == result["max_abs_error_um"]
 
 
 @pytest.mark.parametrize(
