@@ -43,7 +43,9 @@ def daemon_config(base_config, directory, *, cmd_port: int, pub_port: int, seed:
     text = text.replace('bind = "tcp://127.0.0.1:5556"', f'bind = "tcp://127.0.0.1:{cmd_port}"')
     text = text.replace('pub = "tcp://127.0.0.1:5555"', f'pub = "tcp://127.0.0.1:{pub_port}"')
     # No SCHED_FIFO in the suite: a spinning real-time loop on a 2-core CI machine would starve it.
-    text = text.replace('realtime = "auto"', 'realtime = "off"')
+    # And without it a loaded machine may hold the loop back for many periods in a row, which
+    # must not latch an overrun fault in the middle of a test of something else.
+    text = text.replace('realtime = "auto"', 'realtime = "off"\nmax_consecutive_overruns = 1000000')
     assert text.count("seed = 0\n") == 1 and text.count("seed = 1\n") == 1
     text = text.replace("seed = 0\n", f"seed = {seed}\n")
     # A shorter identification excitation, for the daemon-job test.
@@ -105,7 +107,7 @@ def drain_headers(sub, headers: list) -> None:
             headers.append(protocol.decode_telemetry(msg)[0])
 
 
-def wait_state(client: Client, state: str, timeout_s: float = 10.0) -> dict:
+def wait_state(client: Client, state: str, timeout_s: float = 60.0) -> dict:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         status = client.status()
@@ -174,8 +176,7 @@ def test_bad_requests_get_error_codes_change_nothing_and_leave_no_telemetry_gap(
         assert reply["ok"] is False and reply["error"]["code"] == code, (code, reply)
         assert reply["error"]["message"]
         drain_headers(sub, headers)  # keep draining telemetry between requests
-    time.sleep(0.3)
-    for _ in range(20):
+    for _ in range(20):  # and telemetry still flows (each receive bounded by REPLY_TIMEOUT_S)
         msg = sub.recv_multipart()
         if msg[0] == b"tel":
             headers.append(protocol.decode_telemetry(msg)[0])
