@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from collections import deque
 
 import numpy as np
@@ -61,7 +62,7 @@ def call(st: LoopState, cmd, args=None):
 
 def load(st: LoopState, yd, *, append=False, at=0):
     write_samples(st.traj, at, np.asarray(yd, dtype=float))
-    return call(st, Internal.LOAD, {"samples": len(yd), "name": "binary", "append": append})
+    return call(st, Internal.LOAD, {"samples": len(yd), "name": "binary", "append": append, "at": at})
 
 
 # -- LoopState ----------------------------------------------------------------------------
@@ -77,7 +78,7 @@ def load(st: LoopState, yd, *, append=False, at=0):
         ("estop", "set_controller", {"name": "pid"}, "fault"),
         (None, "set_controller", {"name": "no-such-controller"}, "bad_value"),
         (None, "set_params", {"params": {"surface_hz": -1.0}}, "bad_value"),
-        (None, Internal.LOAD, {"samples": 10, "name": "binary", "append": True}, "bad_state"),  # nothing to append to
+        (None, Internal.LOAD, {"samples": 10, "name": "binary", "append": True, "at": 0}, "bad_state"),  # nothing to append to
     ],
 )
 def test_the_loop_refuses_with_a_code_and_changes_nothing(loop, prepare, cmd, args, code):
@@ -182,31 +183,46 @@ def test_a_driver_error_latches_a_fault_with_the_output_safe_and_the_loop_keeps_
 # -- Service.handle_request, with the loop in this process -----------------------------------
 
 
-class LocalLoop:
-    """The service's end of the pipe, answered by a LoopState in this process. Each call
-    runs a few cycles first (the loop answers between cycles); ``hold`` keeps replies back,
-    as a stalled loop would."""
+class LoopThread:
+    """The loop process's side, played by a thread of this process: it runs cycles and answers
+    the calls the service posts in its mailbox, as ``loop_main`` does between cycles.
+    ``hold`` stops it answering (a stalled loop); events reach the service as through its pipe."""
 
-    def __init__(self, st: LoopState):
-        self.st = st
-        self.q = deque()
-        self.held = []
+    def __init__(self, st: LoopState, calls, replies):
+        import threading
+
+        self.st, self.calls, self.replies = st, calls, replies
+        self.events = deque()
+        st.send_event = self.events.append
         self.hold = False
-        st.send_event = self.q.append
+        self._stop = False
+        self._lock = threading.Lock()  # the test body also drives `st` (run, fields) now and then
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
 
-    def send(self, call):
-        run(self.st, 5)
-        (self.held if self.hold else self.q).append(self.st.dispatch(call))
+    def _run(self):
+        import time
 
+        last = self.calls.seq
+        while not self._stop:
+            with self._lock:
+                if not self.hold:
+                    run(self.st, 5)
+                if not self.hold and self.calls.seq not in (0, last):
+                        last, call = self.calls.take()
+                        self.replies.post(call.id, self.st.dispatch(call))
+            time.sleep(0.0002)
+
+    def stop(self):
+        self._stop = True
+        self._thread.join(10)
+
+    # the pipe's interface, for events
     def poll(self, timeout=0.0):
-        return bool(self.q)
+        return bool(self.events)
 
     def recv(self):
-        return self.q.popleft()
-
-    def release(self):
-        self.q.extend(self.held)
-        self.held.clear()
+        return self.events.popleft()
 
 
 @pytest.fixture
@@ -214,10 +230,11 @@ def svc(cfg):
     service = Service(check_config(cfg))
     service.create_shared(max_samples=20_000)
     st = LoopState(cfg, service.ring, service.trajectory.array)
-    service.conn = LocalLoop(st)
     service.fields = list(st.fields)
     service.loop = st
+    service.conn = service.link = LoopThread(st, service.calls, service.replies)
     yield service
+    service.link.stop()
     st.close()
     service.shutdown()
 
@@ -286,14 +303,22 @@ def test_an_exception_while_handling_is_an_internal_reply_and_the_service_goes_o
 
 def test_a_late_reply_is_dropped_by_its_id_and_never_answers_the_next_call(svc, monkeypatch):
     monkeypatch.setattr(service_mod, "CALL_TIMEOUT_S", 0.05)
-    svc.conn.hold = True
+    with svc.link._lock:
+        svc.link.hold = True
     r = request(svc, "set_controller", {"name": "pid"})
     assert r["error"]["code"] == "internal" and "did not answer" in r["error"]["message"]
-    svc.conn.hold = False
-    svc.conn.release()  # the set_controller reply arrives now, late
+    late = svc.calls.seq
+    svc.link.hold = False
+    for _ in range(10_000):  # the loop comes back and answers the call that timed out
+        if svc.replies.seq == late:
+            break
+        time.sleep(0.001)
+    assert svc.replies.seq == late
+    monkeypatch.setattr(service_mod, "CALL_TIMEOUT_S", 20.0)
     status = request(svc, "status")["result"]
     assert "loop" in status and "cycles" in status["loop"]  # the status reply, not the late one
     assert svc.stale_replies == 1
+    assert status["controller"]["name"] == "pid"  # the late command did take effect, as the message warned
 
 
 def test_a_refused_identify_leaves_no_job_and_no_shared_memory(svc):
@@ -315,7 +340,8 @@ def test_status_takes_the_percentiles_from_the_shared_histograms(svc):
     stats = TimingStats(svc.dt, buffer=svc._stats_shm.buf)  # the loop's side of the same block
     for i in range(1000):
         stats.record(1000 + i, 5000, False)
-    svc.loop.stats = stats
+    with svc.link._lock:
+        svc.loop.stats = stats
     loop = request(svc, "status")["result"]["loop"]
     assert loop["cycles"] == 1000
     assert loop["jitter_us"]["max"] == pytest.approx(1.999) and 1.0 <= loop["jitter_us"]["p50"] <= 1.6

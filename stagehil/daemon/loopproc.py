@@ -2,9 +2,9 @@
 
 It runs :class:`~stagehil.loop.LoopEngine` under the real-time set-up, with no socket, no
 serialisation of telemetry, no logging and no other Python thread. Each cycle writes one row
-into the shared :class:`~stagehil.loop.TelemetryRing`; once a millisecond it polls its pipe
-for a :class:`~stagehil.daemon.messages.Call` from the service and answers it between two
-cycles. The timing histograms live in shared memory too, so the service reads percentiles
+into the shared :class:`~stagehil.loop.TelemetryRing`; once a millisecond it looks in its
+mailbox (shared memory: no system call) for a :class:`~stagehil.daemon.messages.Call` from
+the service and answers it between two cycles, into another mailbox. The timing histograms live in shared memory too, so the service reads percentiles
 without asking.
 
 :class:`LoopState` is the loop's state and its command handler (:meth:`LoopState.dispatch`),
@@ -36,7 +36,7 @@ from stagehil.config import Config
 from stagehil.errors import StagehilError
 from stagehil.safety import SafetyFault
 
-from stagehil.daemon.messages import Call, Event, Internal, Reply
+from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
 from stagehil.daemon.startup import die_with_parent
 from stagehil.daemon.trajectory import Playback
 
@@ -139,8 +139,16 @@ class LoopState:
         self.fields = cycle.fields
         self.n_fields = len(cycle.fields)
         self.fields_from_k = self.k_now + 1
-        self._controller_info = {"name": self.controller_name, "params": controller.params.model_dump(),
-                                 "fields": list(controller.fields), "safe_keys": sorted(controller.safe_keys)}
+        self._describe_controller()
+
+    def _describe_controller(self) -> None:
+        """The controller's description, built once per change (``status`` sends only a
+        revision number, and the service asks for the description when it changed)."""
+        self.controller_rev = getattr(self, "controller_rev", 0) + 1
+        ctl = self.controller
+        self._controller_info = {"name": self.controller_name, "params": ctl.params.model_dump(),
+                                 "fields": list(ctl.fields), "safe_keys": sorted(ctl.safe_keys),
+                                 "rev": self.controller_rev, "layout": list(self.fields)}
 
     def warm_up(self) -> None:
         """Step every controller this loop could be switched to, on copies, before the loop is
@@ -242,6 +250,8 @@ class LoopState:
             return self.status()
         if cmd == Internal.PEEK:
             return {"state": self.state, "samples": self.playback.n, "job": None if self.job is None else self.job.info()}
+        if cmd == Internal.CONTROLLER:
+            return self._controller_info
         if cmd == Internal.SHUTDOWN:
             return None
         if cmd == Internal.JOB_END:
@@ -276,24 +286,28 @@ class LoopState:
             self.fault = None
         elif cmd == "set_params" and self.state == "running":  # next_state let through safe keys only
             self._set_live_params(args["params"])
+            result = {"controller": self._controller_info}
         elif cmd in ("set_controller", "set_params"):
             name = args["name"] if cmd == "set_controller" else self.controller_name
             params = dict(args.get("params", {})) if cmd == "set_controller" else {**self.controller_params, **args["params"]}
             self._switch_controller(name, params)
-            result = {"fields": list(self.fields), "fields_from_k": self.fields_from_k}
+            result = {"fields": list(self.fields), "fields_from_k": self.fields_from_k, "controller": self._controller_info}
         elif cmd == Internal.JOB_BEGIN:
             if self.job is not None:
                 raise protocol.ProtocolError("bad_state", "an identification job is already running")
             self.job = LoopJob(args["shm"], int(args["samples"]))
         self.state = after
         return {"state": self.state, "fault": self.fault,
-                "reference": self.playback.info(playing=self.state == "running"),
-                "controller": self._controller_info, **result}
+                "reference": self.playback.info(playing=self.state == "running"), **result}
 
     def _load(self, args: dict, append: bool) -> None:
         if append:
             if self.playback.n == 0:
                 raise protocol.ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
+            if args["at"] != self.playback.n:  # the service wrote the chunk where it believed the end was
+                raise protocol.ProtocolError(
+                    "bad_state", f"the trajectory changed while this chunk was on its way ({self.playback.n} samples "
+                    "loaded now); send the chunk again")
             self.playback.extend(args["samples"])
         else:
             self.playback.load(args["samples"], args["name"])
@@ -307,7 +321,7 @@ class LoopState:
         except StagehilError as exc:
             raise protocol.ProtocolError("bad_value", str(exc)) from None
         self.controller_params = params
-        self._controller_info = {**self._controller_info, "params": self.controller.params.model_dump()}
+        self._describe_controller()
 
     def _switch_controller(self, name: str, params: dict) -> None:
         old = (self.controller_name, self.controller_params)
@@ -340,9 +354,10 @@ class LoopState:
             self.job = None
 
     def status(self) -> dict:
-        """The loop's part of ``status`` (docs/protocol.md); the service adds the timing
-        percentiles (from the shared histograms), ``telemetry``, ``limits`` and ``job_result``.
-        Cheap on purpose: it is built between two cycles."""
+        """The loop's part of ``status`` (docs/protocol.md); the service adds the controller's
+        description (which it keeps, by ``controller_rev``), the timing percentiles (from the
+        shared histograms), ``telemetry``, ``limits`` and ``job_result``. Small on purpose: it
+        is built and sent between two cycles."""
         stats = self.stats
         timing = {"cycles": 0, "overruns": 0, "overruns_late_start": 0, "max_consecutive_overruns": 0,
                   "jitter_max_ns": 0, "compute_max_ns": 0}
@@ -352,12 +367,12 @@ class LoopState:
                       "jitter_max_ns": stats.jitter_max_ns, "compute_max_ns": stats.compute_max_ns}
         return {
             "state": self.state,
-            "controller": {**self._controller_info, "values": self.controller.telemetry()},
+            "controller_rev": self.controller_rev,  # the description itself: Internal.CONTROLLER
+            "values": self.controller.telemetry(),
             "reference": self.playback.info(playing=self.state == "running"),
             "fault": self.fault,
             "job": None if self.job is None else self.job.info(),
             "loop": timing,
-            "fields": list(self.fields),
             "fields_from_k": self.fields_from_k,
             "k": self.k_now,
         }
@@ -391,8 +406,9 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     """Entry point of the loop process (spawned by the service).
 
     ``names``: the shared-memory blocks (``ring``, ``ring_capacity``, ``trajectory``,
-    ``trajectory_capacity``, ``stats``). Sends one hello (``{"ready": True, ...}`` or the
-    reason it cannot run), then serves calls between cycles until told to stop.
+    ``trajectory_capacity``, ``stats``, and the ``calls`` and ``replies`` mailboxes). Sends
+    one hello over ``conn`` (``{"ready": True, ...}`` or the reason it cannot run), then
+    serves calls between cycles until told to stop; ``conn`` then carries only events.
     """
     from stagehil.daemon.trajectory import TrajectoryBuffer
     from stagehil.loop import (
@@ -411,6 +427,8 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     ring = TelemetryRing.attach(names["ring"], capacity=names["ring_capacity"], n_fields=MAX_FIELDS)
     traj = TrajectoryBuffer.attach(names["trajectory"], names["trajectory_capacity"])
     stats_shm = shared_memory.SharedMemory(name=names["stats"])
+    box_shm = [shared_memory.SharedMemory(name=names[key]) for key in ("calls", "replies")]
+    calls, replies = (Mailbox(b.buf) for b in box_shm)
     st = None
     try:
         st = LoopState(cfg, ring, traj.array, send_event=conn.send)
@@ -424,31 +442,28 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
         conn.send({"ready": False, "error": f"{type(exc).__name__}: {exc}", "restart_cannot_fix": restart_cannot_fix(exc)})
         if st is not None:
             st.close()
-        for block in (ring, traj):
+        for box in (calls, replies):
+            box.release()
+        for block in (ring, traj, *box_shm):
             block.close()
         stats_shm.close()
         return
-    conn.send({"ready": True, "realtime": rt, "status": st.status()})
+    conn.send({"ready": True, "realtime": rt, "status": st.status(), "controller": st._controller_info})
 
     every = max(1, int(round(1.0 / (COMMAND_POLL_HZ * st.dt))))
     cycle = st.cycle_fn
-    poll, recv, send = conn.poll, conn.recv, conn.send
+    pending = calls._hdr  # seq of the last call posted: one memory read to see a new one
+    last = [calls.seq]
     base = [0]  # cycles run before the last restart of the engine (after an overrun fault)
 
     def cycle_fn(j: int) -> None:
         k = j + base[0]
-        if k % every == 0 and poll():
-            try:
-                call = recv()
-            except (EOFError, OSError):  # the service is gone: wind down
+        if k % every == 0 and pending[0] != last[0] and pending[0] != 0:
+            seq, call = calls.take()
+            last[0] = seq
+            replies.post(call.id, st.dispatch(call))
+            if call.cmd == Internal.SHUTDOWN:
                 stop[0] = True
-            else:
-                try:
-                    send(st.dispatch(call))
-                except (BrokenPipeError, OSError):
-                    stop[0] = True
-                if call.cmd == Internal.SHUTDOWN:
-                    stop[0] = True
         cycle(k)
 
     engine = LoopEngine(cycle_fn, period_s=st.dt, clock=MonotonicClock(), stats=stats,
@@ -469,7 +484,9 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
         finally:
             ring.finish()
             stats.jitter_hist = stats.compute_hist = stats._jmv = stats._cmv = None
-            for block in (ring, traj):
+            for box in (calls, replies):
+                box.release()
+            for block in (ring, traj, *box_shm):
                 block.close()
             try:
                 stats_shm.close()

@@ -8,7 +8,8 @@ whatever a request contains and whatever the loop is doing:
   anything that goes wrong while handling it becomes an error reply with a code, logged once
   (:meth:`Service.handle_request` never raises);
 - a call to the loop carries an id and waits at most :data:`CALL_TIMEOUT_S`, publishing
-  telemetry while it waits; a late reply is recognised by its id and dropped;
+  telemetry while it waits; a late reply is recognised by its id and dropped (calls and
+  replies go through shared-memory mailboxes, events through the pipe: ``messages``);
 - trajectories are written into shared memory here, so the loop is told only their length;
 - ``status`` timing percentiles are read from the loop's shared histograms;
 - the identification fit runs in a worker process (``jobs``).
@@ -32,7 +33,7 @@ from stagehil.errors import ConfigError, StagehilError, UnavailableError
 
 from stagehil.daemon.jobs import IdentifyJob
 from stagehil.daemon.loopproc import MAX_FIELDS, loop_main
-from stagehil.daemon.messages import Call, Event, Internal, Reply
+from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
 from stagehil.daemon.startup import CheckedConfig
 from stagehil.daemon.trajectory import TrajectoryBuffer
 
@@ -41,6 +42,7 @@ HELLO_TIMEOUT_S = 120.0  # the loop process's start: imports, driver open, warm-
 RING_SECONDS = 5.0  # telemetry the ring holds: the publisher must drain it within this
 JOB_POLL_S = 0.1
 PUBLISH_SLICE_S = 0.005  # while waiting for the loop, publish at least this often
+REPLY_POLL_S = 0.0001  # how often a waiting call looks in the reply mailbox
 _EMPTY_TIMING = {"p50": None, "p99": None, "p999": None, "max": None}
 
 
@@ -77,6 +79,9 @@ class Service:
         self.proc = None
         self.conn = None
         self.ring = self.trajectory = self.stats = self._stats_shm = None
+        self.calls = self.replies = None
+        self._box_shm: list = []
+        self._reply_seen = 0
         self._next_id = 0
         self.stale_replies = 0
         self.fields: list[str] = []
@@ -85,6 +90,8 @@ class Service:
         self.seq = 0
         self.dropped = 0
         self.last_state = "idle"
+        self.controller_info: dict = {}  # the loop's controller description (by revision)
+        self._n_src: int | None = 0  # samples the loop holds, as its replies said (None: ask it)
         self.job: IdentifyJob | None = None
         self.job_result: dict | None = None
         self._signal = None
@@ -122,8 +129,11 @@ class Service:
         self.trajectory = TrajectoryBuffer.create(max_samples)
         self._stats_shm = shared_memory.SharedMemory(create=True, size=self._TimingStats(self.dt).nbytes)
         self.stats = self._TimingStats(self.dt, buffer=self._stats_shm.buf)  # a reader of the loop's histograms
+        self._box_shm = [shared_memory.SharedMemory(create=True, size=Mailbox.SIZE) for _ in range(2)]
+        self.calls, self.replies = (Mailbox(b.buf) for b in self._box_shm)
         return {"ring": self.ring.name, "ring_capacity": ring_capacity, "trajectory": self.trajectory.name,
-                "trajectory_capacity": self.trajectory.capacity, "stats": self._stats_shm.name}
+                "trajectory_capacity": self.trajectory.capacity, "stats": self._stats_shm.name,
+                "calls": self._box_shm[0].name, "replies": self._box_shm[1].name}
 
     def start_loop(self) -> dict | None:
         """Create the shared memory, spawn the loop process and wait for its hello.
@@ -154,7 +164,8 @@ class Service:
             raise (UnavailableError if hello["restart_cannot_fix"] else LoopProcessError)(
                 f"the loop cannot run: {hello['error']}")
         status = hello["status"]
-        self.fields = status["fields"]
+        self.controller_info = hello["controller"]
+        self.fields = list(self.controller_info["layout"])
         self.last_state = status["state"]
         self.read_count = self.ring.rows_written
         return hello
@@ -162,31 +173,27 @@ class Service:
     # -- talking to the loop ---------------------------------------------------------------
 
     def _call(self, cmd: str, args: dict | None = None, *, timeout_s: float = CALL_TIMEOUT_S) -> Reply:
-        """Send one call and wait for *its* reply (publishing meanwhile); others are dropped."""
+        """Post one call and wait for *its* reply (publishing meanwhile); others are dropped."""
         self._next_id += 1
         cid = self._next_id
-        try:
-            self.conn.send(Call(cid, str(cmd.value if isinstance(cmd, Internal) else cmd), dict(args or {})))
-        except OSError as exc:
-            raise LoopProcessError(f"the loop process is gone ({exc})") from None
+        self.calls.post(cid, Call(cid, str(cmd.value if isinstance(cmd, Internal) else cmd), dict(args or {})))
         deadline = time.monotonic() + timeout_s
+        replies = self.replies
         while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
+            seq = replies.seq
+            if seq == cid:
+                self._reply_seen = cid
+                return replies.take()[1]
+            if seq not in (0, self._reply_seen):  # the answer to a call that had timed out
+                self._reply_seen = seq
+                self.stale_replies += 1
+            if time.monotonic() > deadline:
                 raise LoopTimeout(f"the loop did not answer {cmd} within {timeout_s:g} s (status.loop.cycles shows "
                                   "whether it still cycles); the command may still take effect")
-            try:
-                ready = self.conn.poll(min(left, PUBLISH_SLICE_S))
-                msg = self.conn.recv() if ready else None
-            except (EOFError, OSError):
-                raise LoopProcessError("the loop process closed its pipe") from None
-            if isinstance(msg, Event):
-                self._on_event(msg)
-            elif isinstance(msg, Reply):
-                if msg.id == cid:
-                    return msg
-                self.stale_replies += 1  # the answer to a call that had timed out
+            if self.proc is not None and not self.proc.is_alive():
+                raise LoopProcessError(f"the loop process died (exit code {self.proc.exitcode})")
             self._publish_if_due()
+            time.sleep(REPLY_POLL_S)
 
     def _forward(self, cmd: str, args: dict | None = None) -> dict:
         """The result of a call, or its refusal raised as a ``ProtocolError``."""
@@ -199,8 +206,14 @@ class Service:
         return result
 
     def _adopt(self, result: dict) -> None:
-        """Take what a loop result says about the state and the telemetry layout."""
-        if "fields_from_k" in result and list(result["fields"]) != (self._layouts[-1][1] if self._layouts else self.fields):
+        """Take what a loop result says about the state, the controller, the trajectory and the
+        telemetry layout."""
+        if "controller" in result:
+            self.controller_info = result["controller"]
+        if "reference" in result:
+            self._n_src = (result["reference"] or {}).get("samples", 0)
+        if "fields_from_k" in result and "fields" in result and \
+                list(result["fields"]) != (self._layouts[-1][1] if self._layouts else self.fields):
             self._layouts.append((result["fields_from_k"], list(result["fields"])))
         state = result.get("state")
         if state is not None and state != self.last_state:
@@ -255,7 +268,14 @@ class Service:
         result = self._forward(cmd, args)
         result.pop("fields", None)
         result.pop("fields_from_k", None)
+        if "controller" in result:
+            result["controller"] = self._public_controller(result["controller"])
         return result
+
+    @staticmethod
+    def _public_controller(info: dict) -> dict:
+        """``status.controller`` without the service's bookkeeping (``rev``, ``layout``)."""
+        return {k: info[k] for k in ("name", "params", "fields", "safe_keys")}
 
     def status(self) -> dict:
         """The ``status`` result: the loop's part, timing percentiles from the shared histograms,
@@ -269,7 +289,10 @@ class Service:
             jitter_us=stats.summary("jitter", max_ns=jmax) if loop["cycles"] else dict(_EMPTY_TIMING),
             compute_us=stats.summary("compute", max_ns=cmax) if loop["cycles"] else dict(_EMPTY_TIMING),
         )
-        fields = r.pop("fields")
+        if r.pop("controller_rev") != self.controller_info.get("rev"):  # changed behind a timed-out call
+            self.controller_info = self._forward(Internal.CONTROLLER)
+        r["controller"] = {**self._public_controller(self.controller_info), "values": r.pop("values")}
+        fields = list(self.controller_info["layout"])
         r.pop("fields_from_k")
         r.pop("k")
         if self.job is not None:
@@ -308,20 +331,29 @@ class Service:
         else:
             yd = protocol.check_trajectory(req.setpoints, args["dt"], **limits)
             name = "binary"
-        peek = self._forward(Internal.PEEK)
-        protocol.next_state(peek["state"], "load_reference", append=append)
-        at = 0
-        if append:
-            at = peek["samples"]
+        if append and self._n_src is not None:
+            # Past the last sample the loop holds, which it never reads (trajectory module doc);
+            # the loop checks `at` and refuses a chunk that would not follow its last sample.
+            at = self._n_src
             if at == 0:
                 raise protocol.ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
-            if at + yd.size > self.trajectory.capacity:
-                raise protocol.ProtocolError(
-                    "too_large", f"{at} samples loaded + {yd.size} is over the limit of {self.trajectory.capacity}")
+        else:
+            # A replacing load writes where the loop may read while it runs: ask it first. (A
+            # loop that is not running cannot start without a command, and only we send those.)
+            peek = self._forward(Internal.PEEK)
+            protocol.next_state(peek["state"], "load_reference", append=append)
+            at = peek["samples"] if append else 0
+            if append and at == 0:
+                raise protocol.ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
+        if at + yd.size > self.trajectory.capacity:
+            raise protocol.ProtocolError(
+                "too_large", f"{at} samples loaded + {yd.size} is over the limit of {self.trajectory.capacity}")
         self.trajectory.write(at, yd)
-        result = self._forward(Internal.LOAD, {"samples": int(yd.size), "name": name, "append": append})
-        result.pop("controller", None)
-        return result
+        try:
+            return self._forward(Internal.LOAD, {"samples": int(yd.size), "name": name, "append": append, "at": at})
+        except LoopTimeout:
+            self._n_src = None  # it may still take effect: ask before the next append
+            raise
 
     def _identify(self, args: dict) -> dict:
         """Start an identification job: the loop accepts first, then the buffer is made."""
@@ -438,11 +470,7 @@ class Service:
     def _drain_events(self) -> None:
         try:
             while self.conn.poll(0):
-                msg = self.conn.recv()
-                if isinstance(msg, Event):
-                    self._on_event(msg)
-                else:
-                    self.stale_replies += 1
+                self._on_event(self.conn.recv())
         except (EOFError, OSError):
             pass  # the liveness check reports it
 
@@ -471,6 +499,12 @@ class Service:
             self.pub.close(0)
             self.zctx.term()
             self.stats = None
+            for box in (self.calls, self.replies):
+                if box is not None:
+                    box.release()
+            for block in self._box_shm:
+                block.close()
+                block.unlink()
             for block in (self.ring, self.trajectory):
                 if block is not None:
                     block.close()
