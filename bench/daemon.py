@@ -5,7 +5,8 @@
 
 Each scenario starts its own daemon (a subprocess, free loopback ports, the config's own
 real-time settings: as root the loop process gets SCHED_FIFO on its CPU, the benchmark and
-the service stay ordinary processes) and talks to it as a client would:
+the service stay ordinary processes, kept off the loop's CPU) and talks to it as a client
+would:
 
 - ``identify``: status latency (p50, p99, max over every request, one every 20 ms) and the
   telemetry a subscriber receives (rows missing by ``k0``, batches missing by ``seq``) while
@@ -15,10 +16,10 @@ the service stay ordinary processes) and talks to it as a client would:
   10 s run (second 1 against second 10: nothing compiles inside the loop);
 - ``refused_identify``: identify after an estop: the error code, and the shared-memory
   blocks and the job before and after;
-- ``append``: 4 M samples appended in 100 k chunks while running: the loop's overruns in
-  the seconds the appends take, in as many seconds of the same run without appends, and
-  a bare spin loop's over as long (the machine's floor, measured just before, same
-  real-time settings);
+- ``append``: 4 M samples appended in 100 k chunks while running, five times: the loop's
+  overruns in the seconds the appends take, in as many seconds of the same runs without
+  appends, and a bare spin loop's over as long (the machine's floor, measured just after,
+  same real-time settings);
 - ``second_daemon``: a second `stagehil run` on the same config: its exit code, time to
   exit and message; the first daemon's overruns per second and jitter before and after;
 - ``kill_9``: SIGKILL to the main process: the time until none of its children is left.
@@ -46,6 +47,7 @@ import zmq
 from _out import emit
 from stagehil import protocol
 from stagehil.client import Client
+from stagehil.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -150,13 +152,14 @@ def scenario_identify(config: Path, work: Path) -> dict:
         sub = subscriber(d.pub_port)
         time.sleep(0.5)
         headers: list = []
-        latencies, states = [], []
+        latencies, states, by_phase = [], [], {}
         c = d.client
         c.request("identify", {"out": str(work / "bench-kp.json")})
         while True:
             ms, s = d.timed(c.status)
             latencies.append(ms)
             state = s["job_result"]["state"]
+            by_phase.setdefault(state, []).append(ms)
             if not states or states[-1][0] != state:
                 states.append((state, len(latencies)))
             drain(sub, headers)
@@ -166,6 +169,7 @@ def scenario_identify(config: Path, work: Path) -> dict:
         sub.close(0)
         return {"job": s["job_result"]["state"], "model_loaded": s["job_result"].get("model_loaded"),
                 "status_ms": percentiles_ms(latencies), "phases": [{"state": a, "from_request": b} for a, b in states],
+                "status_ms_by_phase": {k: percentiles_ms(v) for k, v in by_phase.items()},
                 "telemetry": gaps(headers)}
     finally:
         d.stop()
@@ -236,37 +240,46 @@ print(json.dumps({"overruns": e.stats.overruns, "scheduler": rt["scheduler"], "j
 """
 
 
-def scenario_append(config: Path, work: Path, *, chunks: int = 40, chunk: int = 100_000) -> dict:
+def scenario_append(config: Path, work: Path, *, chunks: int = 40, chunk: int = 100_000, repeats: int = 5) -> dict:
+    """``repeats`` times: load one chunk, start, append ``chunks`` more while running; the
+    overruns of those windows, of as many quiet seconds of the same runs, and of a bare spin
+    as long (all summed: one window is a fraction of a second, and the floor is noisy)."""
     d = Daemon(config, work)
     d.start()
+    busy = quiet = 0
+    window = 0.0
+    ms = []
     try:
         c = d.client
         dt = c.status()["loop"]["dt"]
         t = np.arange(chunk) * dt
         piece = 25.0 + 10.0 * np.sin(2 * np.pi * 1.0 * t)  # whole periods: chunks join smoothly
-        c.load_setpoints(piece, dt)
-        c.start()
-        time.sleep(1.0)
-        t0, o0 = time.monotonic(), d.overruns()
-        ms = []
-        for _ in range(chunks):
-            took, _ = d.timed(c.load_setpoints, piece, dt, append=True)
-            ms.append(took)
-        t1, o1 = time.monotonic(), d.overruns()
-        window = t1 - t0
-        time.sleep(max(0.5, window))  # then a quiet window as long as the busy one
-        o2a = d.overruns()
-        time.sleep(window)
-        o2b = d.overruns()
-        samples = c.status()["reference"]["samples"]
-        c.stop()
+        for _ in range(repeats):
+            c.load_setpoints(piece, dt)
+            c.start()
+            time.sleep(1.0)
+            t0, o0 = time.monotonic(), d.overruns()
+            for _ in range(chunks):
+                took, _ = d.timed(c.load_setpoints, piece, dt, append=True)
+                ms.append(took)
+            t1, o1 = time.monotonic(), d.overruns()
+            samples = c.status()["reference"]["samples"]
+            time.sleep(0.5)  # then a quiet window as long as the busy one
+            o2a = d.overruns()
+            time.sleep(t1 - t0)
+            o2b = d.overruns()
+            busy, quiet, window = busy + o1 - o0, quiet + o2b - o2a, window + t1 - t0
+            c.stop()
+            while c.status()["state"] != "idle":
+                time.sleep(0.05)
     finally:
         d.stop()
     bare = json.loads(subprocess.run([sys.executable, "-c", BARE_SPIN, str(d.config), str(window)], capture_output=True,
                                      text=True, check=True, cwd=ROOT).stdout)
-    return {"chunks": chunks, "chunk_samples": chunk, "samples_loaded": samples, "append_ms": percentiles_ms(ms),
-            "window_s": window, "overruns_while_appending": o1 - o0, "overruns_same_run_no_appends": o2b - o2a,
-            "overruns_bare_spin_same_length": bare["overruns"], "bare_spin_scheduler": bare["scheduler"]}
+    return {"repeats": repeats, "chunks": chunks, "chunk_samples": chunk, "samples_loaded": samples,
+            "append_ms": percentiles_ms(ms), "window_s": window, "overruns_while_appending": busy,
+            "overruns_same_runs_no_appends": quiet, "overruns_bare_spin_same_length": bare["overruns"],
+            "bare_spin_scheduler": bare["scheduler"]}
 
 
 def scenario_second_daemon(config: Path, work: Path) -> dict:
@@ -348,6 +361,9 @@ def main() -> int:
     ap.add_argument("--only", nargs="*", choices=list(SCENARIOS))
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="stagehil-bench-daemon-"))
+    cpu = load_config(args.config).loop.cpu
+    if cpu is not None and len(os.sched_getaffinity(0)) > 1:  # a client keeps off the loop's CPU, as the service does
+        os.sched_setaffinity(0, os.sched_getaffinity(0) - {cpu})
     results = {}
     for name in args.only or SCENARIOS:
         print(f"{name} ...", file=sys.stderr, flush=True)

@@ -188,10 +188,10 @@ class LoopThread:
     the calls the service posts in its mailbox, as ``loop_main`` does between cycles.
     ``hold`` stops it answering (a stalled loop); events reach the service as through its pipe."""
 
-    def __init__(self, st: LoopState, calls, replies):
+    def __init__(self, st: LoopState, calls, replies, snapshot):
         import threading
 
-        self.st, self.calls, self.replies = st, calls, replies
+        self.st, self.calls, self.replies, self.snapshot = st, calls, replies, snapshot
         self.events = deque()
         st.send_event = self.events.append
         self.hold = False
@@ -208,9 +208,12 @@ class LoopThread:
             with self._lock:
                 if not self.hold:
                     run(self.st, 5)
+                    self.snapshot.write(self.st)
                 if not self.hold and self.calls.seq not in (0, last):
-                        last, call = self.calls.take()
-                        self.replies.post(call.id, self.st.dispatch(call))
+                    last, call = self.calls.take()
+                    reply = self.st.dispatch(call)
+                    self.snapshot.write(self.st)
+                    self.replies.post(call.id, reply)
             time.sleep(0.0002)
 
     def stop(self):
@@ -232,7 +235,8 @@ def svc(cfg):
     st = LoopState(cfg, service.ring, service.trajectory.array)
     service.fields = list(st.fields)
     service.loop = st
-    service.conn = service.link = LoopThread(st, service.calls, service.replies)
+    service.controller_info = st._controller_info
+    service.conn = service.link = LoopThread(st, service.calls, service.replies, service.snapshot)
     yield service
     service.link.stop()
     st.close()
@@ -342,6 +346,7 @@ def test_status_takes_the_percentiles_from_the_shared_histograms(svc):
         stats.record(1000 + i, 5000, False)
     with svc.link._lock:
         svc.loop.stats = stats
+        svc.snapshot.write(svc.loop)  # as the loop does after a command and every 100 cycles
     loop = request(svc, "status")["result"]["loop"]
     assert loop["cycles"] == 1000
     assert loop["jitter_us"]["max"] == pytest.approx(1.999) and 1.0 <= loop["jitter_us"]["p50"] <= 1.6

@@ -5,9 +5,9 @@ shared memory, the fit runs in a worker process, the new model goes back to the 
       -> fitting (a worker process fits, validates and writes the model)
       -> done | failed | aborted
 
-The fit takes seconds of CPU. It runs in its own process, niced and kept off the loop's
-CPU, so the service process goes on answering requests and draining telemetry, and the loop
-is never disturbed by it. The worker dies with the service (``PR_SET_PDEATHSIG``).
+The fit takes seconds of CPU. It runs in its own process, under ``SCHED_IDLE`` (it runs only
+when no other process wants the CPU) and kept off the loop's CPU, so the service process goes
+on answering requests and draining telemetry, and the loop is never disturbed by it. The worker dies with the service (``PR_SET_PDEATHSIG``).
 
 Every path frees what the job made: :meth:`IdentifyJob.close` ends the worker and unlinks
 the shared memory, and it is called whatever the job's end (done, failed, aborted, refused
@@ -26,7 +26,7 @@ import numpy as np
 from stagehil.config import Config
 from stagehil.daemon.startup import die_with_parent
 
-FIT_NICE = 10  # the worker yields the CPU to the service process
+FIT_NICE = 19  # where SCHED_IDLE is refused: the worker yields the CPU to the service process
 
 
 class IdentifyJob:
@@ -132,8 +132,14 @@ def fit_main(cfg: Config, shm_name: str, n: int, n_train: int, precondition: int
     job's shared memory, fit, validate and write the model, send ``{"ok", "result" | "error"}``."""
     if not die_with_parent(parent_pid, signal.SIGKILL):
         return
+    try:  # the fit takes the CPU only when nothing else wants it: the service answers first
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        try:
+            os.nice(FIT_NICE)
+        except OSError:
+            pass
     try:
-        os.nice(FIT_NICE)
         if cfg.loop.cpu is not None and hasattr(os, "sched_setaffinity"):
             others = set(os.sched_getaffinity(0)) - {cfg.loop.cpu}
             if others:

@@ -46,7 +46,8 @@ MAX_FIELDS = 24  # ring width: the base fields plus any controller's own
 WARMUP_STEPS = 200  # steps of every controller before the loop is ready: compiled code loaded
 
 # What the loop accepts while it plays an identification excitation.
-_JOB_BUSY_OK = frozenset({"status", "estop", Internal.PEEK.value, Internal.JOB_END.value, Internal.SHUTDOWN.value})
+_JOB_BUSY_OK = frozenset({"estop", Internal.PEEK.value, Internal.CONTROLLER.value, Internal.JOB_END.value,
+                          Internal.SHUTDOWN.value})
 # Internal commands that stand for a protocol command in the state table.
 _AS_PROTOCOL = {Internal.LOAD.value: "load_reference", Internal.JOB_BEGIN.value: "identify"}
 
@@ -72,6 +73,47 @@ class LoopJob:
             self.shm.close()
         except BufferError:
             pass
+
+
+class LoopSnapshot:
+    """The loop's counters and state, in shared memory, for ``status`` without a call.
+
+    The loop writes them after every command and every :data:`SNAPSHOT_EVERY` cycles (a dozen
+    int64 stores); the service builds ``status`` from them, the shared histograms and the
+    newest telemetry row, so ``status`` never waits for the loop (which the kernel's RT
+    throttling stops for 50 ms a second). Each slot is one aligned store: a reader may see
+    one slot a few cycles newer than another, never a torn value.
+    """
+
+    SLOTS = ("k", "cycles", "overruns", "overruns_late_start", "max_consecutive_overruns", "jitter_max_ns",
+             "compute_max_ns", "state", "job_i", "controller_rev", "ref_j", "ref_n")
+    NBYTES = 8 * len(SLOTS)
+    _STATE = {s: i for i, s in enumerate(protocol.STATES)}
+
+    def __init__(self, buf):
+        self._v = memoryview(buf)[: self.NBYTES].cast("q")
+
+    def write(self, st: "LoopState") -> None:
+        v, stats = self._v, st.stats
+        v[0] = st.k_now
+        if stats is not None:
+            v[1], v[2], v[3] = stats.cycles, stats.overruns, stats.overruns_late_start
+            v[4], v[5], v[6] = stats.max_consecutive_overruns, stats.jitter_max_ns, stats.compute_max_ns
+        v[7] = self._STATE[st.state]
+        v[8] = -1 if st.job is None else st.job.i
+        v[9] = st.controller_rev
+        v[10], v[11] = st.playback.j, st.playback.n
+
+    def read(self) -> dict:
+        out = dict(zip(self.SLOTS, self._v.tolist()))
+        out["state"] = protocol.STATES[out["state"]]
+        return out
+
+    def release(self) -> None:
+        self._v.release()
+
+
+SNAPSHOT_EVERY = 100  # cycles between snapshots while no command comes (10 ms at 10 kHz)
 
 
 class LoopState:
@@ -148,7 +190,7 @@ class LoopState:
         ctl = self.controller
         self._controller_info = {"name": self.controller_name, "params": ctl.params.model_dump(),
                                  "fields": list(ctl.fields), "safe_keys": sorted(ctl.safe_keys),
-                                 "rev": self.controller_rev, "layout": list(self.fields)}
+                                 "rev": self.controller_rev, "layout": list(self.fields), "from_k": self.fields_from_k}
 
     def warm_up(self) -> None:
         """Step every controller this loop could be switched to, on copies, before the loop is
@@ -246,8 +288,6 @@ class LoopState:
 
     def handle(self, cmd: str, args: dict) -> Any:
         """Carry out one command; returns its result, raises ``ProtocolError`` to refuse it."""
-        if cmd == "status":
-            return self.status()
         if cmd == Internal.PEEK:
             return {"state": self.state, "samples": self.playback.n, "job": None if self.job is None else self.job.info()}
         if cmd == Internal.CONTROLLER:
@@ -353,30 +393,6 @@ class LoopState:
             self.job.close()
             self.job = None
 
-    def status(self) -> dict:
-        """The loop's part of ``status`` (docs/protocol.md); the service adds the controller's
-        description (which it keeps, by ``controller_rev``), the timing percentiles (from the
-        shared histograms), ``telemetry``, ``limits`` and ``job_result``. Small on purpose: it
-        is built and sent between two cycles."""
-        stats = self.stats
-        timing = {"cycles": 0, "overruns": 0, "overruns_late_start": 0, "max_consecutive_overruns": 0,
-                  "jitter_max_ns": 0, "compute_max_ns": 0}
-        if stats is not None:
-            timing = {"cycles": stats.cycles, "overruns": stats.overruns, "overruns_late_start": stats.overruns_late_start,
-                      "max_consecutive_overruns": stats.max_consecutive_overruns,
-                      "jitter_max_ns": stats.jitter_max_ns, "compute_max_ns": stats.compute_max_ns}
-        return {
-            "state": self.state,
-            "controller_rev": self.controller_rev,  # the description itself: Internal.CONTROLLER
-            "values": self.controller.telemetry(),
-            "reference": self.playback.info(playing=self.state == "running"),
-            "fault": self.fault,
-            "job": None if self.job is None else self.job.info(),
-            "loop": timing,
-            "fields_from_k": self.fields_from_k,
-            "k": self.k_now,
-        }
-
     def close(self) -> None:
         """Outputs ramped to the safe value (not a step: the stage would ring), through the
         same hold cycle and limits as a stop, then the driver closed. Always closes."""
@@ -406,7 +422,8 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     """Entry point of the loop process (spawned by the service).
 
     ``names``: the shared-memory blocks (``ring``, ``ring_capacity``, ``trajectory``,
-    ``trajectory_capacity``, ``stats``, and the ``calls`` and ``replies`` mailboxes). Sends
+    ``trajectory_capacity``, ``stats``, the ``calls`` and ``replies`` mailboxes, the
+    ``snapshot``). Sends
     one hello over ``conn`` (``{"ready": True, ...}`` or the reason it cannot run), then
     serves calls between cycles until told to stop; ``conn`` then carries only events.
     """
@@ -427,8 +444,9 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     ring = TelemetryRing.attach(names["ring"], capacity=names["ring_capacity"], n_fields=MAX_FIELDS)
     traj = TrajectoryBuffer.attach(names["trajectory"], names["trajectory_capacity"])
     stats_shm = shared_memory.SharedMemory(name=names["stats"])
-    box_shm = [shared_memory.SharedMemory(name=names[key]) for key in ("calls", "replies")]
-    calls, replies = (Mailbox(b.buf) for b in box_shm)
+    box_shm = [shared_memory.SharedMemory(name=names[key]) for key in ("calls", "replies", "snapshot")]
+    calls, replies = (Mailbox(b.buf) for b in box_shm[:2])
+    snapshot = LoopSnapshot(box_shm[2].buf)
     st = None
     try:
         st = LoopState(cfg, ring, traj.array, send_event=conn.send)
@@ -442,13 +460,14 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
         conn.send({"ready": False, "error": f"{type(exc).__name__}: {exc}", "restart_cannot_fix": restart_cannot_fix(exc)})
         if st is not None:
             st.close()
-        for box in (calls, replies):
+        for box in (calls, replies, snapshot):
             box.release()
         for block in (ring, traj, *box_shm):
             block.close()
         stats_shm.close()
         return
-    conn.send({"ready": True, "realtime": rt, "status": st.status(), "controller": st._controller_info})
+    snapshot.write(st)
+    conn.send({"ready": True, "realtime": rt, "controller": st._controller_info})
 
     every = max(1, int(round(1.0 / (COMMAND_POLL_HZ * st.dt))))
     cycle = st.cycle_fn
@@ -458,13 +477,19 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
 
     def cycle_fn(j: int) -> None:
         k = j + base[0]
+        cycle(k)
+        # A command is handled after this cycle's output is written, in what is left of the
+        # period (typically 15-30 us of Python: the read and write of the next cycle stay on time).
         if k % every == 0 and pending[0] != last[0] and pending[0] != 0:
             seq, call = calls.take()
             last[0] = seq
-            replies.post(call.id, st.dispatch(call))
+            reply = st.dispatch(call)
+            snapshot.write(st)  # before the reply: a status right after it sees what the command did
+            replies.post(call.id, reply)
             if call.cmd == Internal.SHUTDOWN:
                 stop[0] = True
-        cycle(k)
+        elif k % SNAPSHOT_EVERY == 0:
+            snapshot.write(st)
 
     engine = LoopEngine(cycle_fn, period_s=st.dt, clock=MonotonicClock(), stats=stats,
                         overrun_fault_after=cfg.loop.max_consecutive_overruns)
@@ -484,7 +509,7 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
         finally:
             ring.finish()
             stats.jitter_hist = stats.compute_hist = stats._jmv = stats._cmv = None
-            for box in (calls, replies):
+            for box in (calls, replies, snapshot):
                 box.release()
             for block in (ring, traj, *box_shm):
                 block.close()

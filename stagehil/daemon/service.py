@@ -11,7 +11,9 @@ whatever a request contains and whatever the loop is doing:
   telemetry while it waits; a late reply is recognised by its id and dropped (calls and
   replies go through shared-memory mailboxes, events through the pipe: ``messages``);
 - trajectories are written into shared memory here, so the loop is told only their length;
-- ``status`` timing percentiles are read from the loop's shared histograms;
+- ``status`` is built here from what the loop keeps in shared memory (a snapshot of its
+  state and counters, its timing histograms, the telemetry ring): it never waits for the
+  loop, which the kernel's RT throttling can stop for 50 ms;
 - the identification fit runs in a worker process (``jobs``).
 
 The process ends when asked to (SIGTERM, SIGINT) or when the loop process has died, which
@@ -32,7 +34,7 @@ from stagehil import log, protocol, systemd
 from stagehil.errors import ConfigError, StagehilError, UnavailableError
 
 from stagehil.daemon.jobs import IdentifyJob
-from stagehil.daemon.loopproc import MAX_FIELDS, loop_main
+from stagehil.daemon.loopproc import MAX_FIELDS, LoopSnapshot, loop_main
 from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
 from stagehil.daemon.startup import CheckedConfig
 from stagehil.daemon.trajectory import TrajectoryBuffer
@@ -79,7 +81,7 @@ class Service:
         self.proc = None
         self.conn = None
         self.ring = self.trajectory = self.stats = self._stats_shm = None
-        self.calls = self.replies = None
+        self.calls = self.replies = self.snapshot = None
         self._box_shm: list = []
         self._reply_seen = 0
         self._next_id = 0
@@ -91,6 +93,8 @@ class Service:
         self.dropped = 0
         self.last_state = "idle"
         self.controller_info: dict = {}  # the loop's controller description (by revision)
+        self.fault_text: str | None = None  # what latched the fault, from the loop's replies and events
+        self.reference_name: str | None = None
         self._n_src: int | None = 0  # samples the loop holds, as its replies said (None: ask it)
         self.job: IdentifyJob | None = None
         self.job_result: dict | None = None
@@ -129,11 +133,13 @@ class Service:
         self.trajectory = TrajectoryBuffer.create(max_samples)
         self._stats_shm = shared_memory.SharedMemory(create=True, size=self._TimingStats(self.dt).nbytes)
         self.stats = self._TimingStats(self.dt, buffer=self._stats_shm.buf)  # a reader of the loop's histograms
-        self._box_shm = [shared_memory.SharedMemory(create=True, size=Mailbox.SIZE) for _ in range(2)]
-        self.calls, self.replies = (Mailbox(b.buf) for b in self._box_shm)
+        self._box_shm = [shared_memory.SharedMemory(create=True, size=size)
+                         for size in (Mailbox.SIZE, Mailbox.SIZE, LoopSnapshot.NBYTES)]
+        self.calls, self.replies = (Mailbox(b.buf) for b in self._box_shm[:2])
+        self.snapshot = LoopSnapshot(self._box_shm[2].buf)
         return {"ring": self.ring.name, "ring_capacity": ring_capacity, "trajectory": self.trajectory.name,
                 "trajectory_capacity": self.trajectory.capacity, "stats": self._stats_shm.name,
-                "calls": self._box_shm[0].name, "replies": self._box_shm[1].name}
+                "calls": self._box_shm[0].name, "replies": self._box_shm[1].name, "snapshot": self._box_shm[2].name}
 
     def start_loop(self) -> dict | None:
         """Create the shared memory, spawn the loop process and wait for its hello.
@@ -163,12 +169,27 @@ class Service:
         if not hello["ready"]:
             raise (UnavailableError if hello["restart_cannot_fix"] else LoopProcessError)(
                 f"the loop cannot run: {hello['error']}")
-        status = hello["status"]
+        self._keep_off(set(hello["realtime"]["cpu_affinity"]))
         self.controller_info = hello["controller"]
         self.fields = list(self.controller_info["layout"])
-        self.last_state = status["state"]
+        self.last_state = self.snapshot.read()["state"]
         self.read_count = self.ring.rows_written
         return hello
+
+    def _keep_off(self, loop_cpus: set[int]) -> None:
+        """Move every thread of this process (ZeroMQ's I/O threads too) off the loop's CPUs,
+        when the loop is pinned and other CPUs are left. Measured: a service sharing the loop's
+        CPU in the slices RT throttling leaves it doubles the loop's overruns while it works."""
+        try:
+            allowed = os.sched_getaffinity(0)
+            others = allowed - loop_cpus
+            if not others or loop_cpus >= allowed:
+                return
+            for tid in os.listdir("/proc/self/task"):
+                os.sched_setaffinity(int(tid), others)
+            self.log.info("daemon.cpus", service=sorted(others), loop=sorted(loop_cpus))
+        except (AttributeError, OSError, ValueError) as exc:
+            self.log.warning("daemon.cpus", error=str(exc))
 
     # -- talking to the loop ---------------------------------------------------------------
 
@@ -212,6 +233,9 @@ class Service:
             self.controller_info = result["controller"]
         if "reference" in result:
             self._n_src = (result["reference"] or {}).get("samples", 0)
+            self.reference_name = (result["reference"] or {}).get("name")
+        if "fault" in result:
+            self.fault_text = result["fault"]
         if "fields_from_k" in result and "fields" in result and \
                 list(result["fields"]) != (self._layouts[-1][1] if self._layouts else self.fields):
             self._layouts.append((result["fields_from_k"], list(result["fields"])))
@@ -223,6 +247,7 @@ class Service:
 
     def _on_event(self, event: Event) -> None:
         if event.kind == "fault":
+            self.fault_text = event.message
             self.log.warning("loop.fault", fault=event.message)
             systemd.status(f"fault: {event.message}")
         elif event.kind == "done":
@@ -278,33 +303,61 @@ class Service:
         return {k: info[k] for k in ("name", "params", "fields", "safe_keys")}
 
     def status(self) -> dict:
-        """The ``status`` result: the loop's part, timing percentiles from the shared histograms,
-        and what the service owns (``job_result``, ``telemetry``, ``limits``)."""
-        r = self._forward("status")
-        loop = r["loop"]
-        jmax, cmax = loop.pop("jitter_max_ns"), loop.pop("compute_max_ns")
-        stats = self.stats
-        loop.update(
-            rate_hz=self.cfg.loop.rate_hz, dt=self.dt,
-            jitter_us=stats.summary("jitter", max_ns=jmax) if loop["cycles"] else dict(_EMPTY_TIMING),
-            compute_us=stats.summary("compute", max_ns=cmax) if loop["cycles"] else dict(_EMPTY_TIMING),
-        )
-        if r.pop("controller_rev") != self.controller_info.get("rev"):  # changed behind a timed-out call
+        """The ``status`` result, built here without a call to the loop: its state and counters
+        from the shared snapshot, the percentiles from the shared histograms, the controller's
+        values from the newest telemetry row, and what the service keeps itself (the
+        controller's description, the fault's text, the job, ``telemetry``, ``limits``)."""
+        self._drain_events()
+        snap = self.snapshot.read()
+        if snap["controller_rev"] != self.controller_info.get("rev"):  # changed behind a timed-out call
             self.controller_info = self._forward(Internal.CONTROLLER)
-        r["controller"] = {**self._public_controller(self.controller_info), "values": r.pop("values")}
-        fields = list(self.controller_info["layout"])
-        r.pop("fields_from_k")
-        r.pop("k")
+        info, state = self.controller_info, snap["state"]
+        n, j = snap["ref_n"], snap["ref_j"]
+        reference = None
+        if n:
+            reference = {"name": self.reference_name, "samples": n, "dt": self.dt, "duration_s": n * self.dt,
+                         "remaining": max(0, n - 1 - j) if state == "running" else 0}
+        job = None
+        if self.job is not None and snap["job_i"] >= 0:
+            i = snap["job_i"]
+            job = {"name": "identify", "progress": i / self.job.n, "done": i >= self.job.n or self.job.aborted,
+                   "aborted": self.job.aborted}
+        stats = self.stats
+        cycles = snap["cycles"]
+        loop = {"rate_hz": self.cfg.loop.rate_hz, "dt": self.dt, "cycles": cycles, "overruns": snap["overruns"],
+                "overruns_late_start": snap["overruns_late_start"],
+                "max_consecutive_overruns": snap["max_consecutive_overruns"],
+                "jitter_us": stats.summary("jitter", max_ns=snap["jitter_max_ns"]) if cycles else dict(_EMPTY_TIMING),
+                "compute_us": stats.summary("compute", max_ns=snap["compute_max_ns"]) if cycles else dict(_EMPTY_TIMING)}
         if self.job is not None:
-            r["job_result"] = {**self.job.result, "progress": (r["job"] or {}).get("progress", 1.0)}
+            job_result = {**self.job.result, "progress": job["progress"] if job else 1.0}
         else:
-            r["job_result"] = self.job_result
+            job_result = self.job_result
         t, s = self.cfg.telemetry, self.cfg.safety
-        r["telemetry"] = {"pub": t.pub, "fields": fields, "seq": self.seq, "batch_hz": t.batch_hz,
-                          "json_hz": t.json_hz, "dropped": self.dropped}
-        r["limits"] = {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "u_min_v": s.u_min_v, "u_max_v": s.u_max_v,
-                       "max_bytes": protocol.DEFAULT_MAX_BYTES, "max_samples": self.trajectory.capacity}
-        return r
+        return {
+            "state": state,
+            "controller": {**self._public_controller(info), "values": self._controller_values(info)},
+            "reference": reference,
+            "fault": self.fault_text if state == "fault" else None,
+            "job": job,
+            "job_result": job_result,
+            "loop": loop,
+            "telemetry": {"pub": t.pub, "fields": list(info["layout"]), "seq": self.seq, "batch_hz": t.batch_hz,
+                          "json_hz": t.json_hz, "dropped": self.dropped},
+            "limits": {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "u_min_v": s.u_min_v, "u_max_v": s.u_max_v,
+                       "max_bytes": protocol.DEFAULT_MAX_BYTES, "max_samples": self.trajectory.capacity},
+        }
+
+    def _controller_values(self, info: dict) -> dict:
+        """The controller's own telemetry values in the newest row of the ring (zeros while
+        the newest row still predates the controller)."""
+        names = info["fields"]
+        k = self.ring.rows_written - 1
+        if k < info["from_k"] or not names:
+            return {name: 0.0 for name in names}
+        row = self.ring.array[k % self.ring.capacity]
+        first = len(info["layout"]) - len(names)
+        return dict(zip(names, row[first : first + len(names)].tolist()))
 
     def _load_reference(self, req: protocol.Request, args: dict) -> dict:
         """Check the trajectory, check the loop can take it, write it to shared memory, tell
@@ -499,7 +552,7 @@ class Service:
             self.pub.close(0)
             self.zctx.term()
             self.stats = None
-            for box in (self.calls, self.replies):
+            for box in (self.calls, self.replies, self.snapshot):
                 if box is not None:
                     box.release()
             for block in self._box_shm:
