@@ -34,7 +34,7 @@ REPLY_TIMEOUT_S = 20.0
 START_TIMEOUT_S = 240.0
 
 
-def daemon_config(base_config, directory, *, cmd_port: int, pub_port: int, seed: int = 0) -> "Path":
+def daemon_config(base_config, directory, *, cmd_port: int, pub_port: int, seed: int = 0):
     """A copy of the session's config on the given ports, realtime off, a short identification.
 
     ``seed`` is the simulated stage's: another seed is another stage (another device lock).

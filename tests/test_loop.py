@@ -31,7 +31,6 @@ from stagehil.loop import (
     LoopEngine,
     LoopOverrunFault,
     MonotonicClock,
-    RealtimeError,
     TelemetryRing,
     TimingStats,
     realtime_restore,
