@@ -54,6 +54,7 @@ def run_daemon(config_path: Path) -> int:
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
+        hello = None
         try:
             service.bind()
             hello = service.start_loop()
@@ -64,5 +65,6 @@ def run_daemon(config_path: Path) -> int:
                 service.serve()
         finally:
             service.shutdown()
-            logger.info("daemon.stopped")
+            if hello is not None:  # a start that failed says why in one line, and nothing else
+                logger.info("daemon.stopped")
     return 0
