@@ -53,8 +53,8 @@ def test_relative_model_path_is_relative_to_the_config_file(config_file, tmp_pat
     assert cfg.model_path == (tmp_path / "models" / "x.json").resolve()
 
 
-def test_config_check_command(config_file):
-    ok = run_cli("config", "check", str(SIM_CONFIG))
+def test_config_check_command(config_file, kp_config):
+    ok = run_cli("config", "check", str(kp_config[1]))  # the shipped config, with an identified model
     assert ok.returncode == 0 and "ok" in ok.stdout
     bad = run_cli("config", "check", str(config_file("[driver.options]\nhysteresis = 'magic'\n")))
     assert bad.returncode == 2
