@@ -5,9 +5,10 @@ shared memory, the fit runs in a worker process, the new model goes back to the 
       -> fitting (a worker process fits, validates and writes the model)
       -> done | failed | aborted
 
-The fit takes seconds of CPU. It runs in its own process, under ``SCHED_IDLE`` (it runs only
-when no other process wants the CPU) and kept off the loop's CPU, so the service process goes
-on answering requests and draining telemetry, and the loop is never disturbed by it. The worker dies with the service (``PR_SET_PDEATHSIG``).
+The fit takes seconds of CPU. It runs in its own process, under ``SCHED_BATCH`` at nice 10
+and kept off the loop's CPU, so the service process goes on answering requests and draining
+telemetry (``status`` does not wait for the fit or the loop), and the loop is never
+disturbed by it. The worker dies with the service (``PR_SET_PDEATHSIG``).
 
 Every path frees what the job made: :meth:`IdentifyJob.close` ends the worker and unlinks
 the shared memory, and it is called whatever the job's end (done, failed, aborted, refused
@@ -24,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from stagehil.config import Config
-from stagehil.daemon.startup import die_with_parent
+from stagehil.daemon.startup import die_with_parent, keep_off_cpus
 
-FIT_NICE = 19  # where SCHED_IDLE is refused: the worker yields the CPU to the service process
+FIT_NICE = 10
 
 
 class IdentifyJob:
@@ -132,20 +133,21 @@ def fit_main(cfg: Config, shm_name: str, n: int, n_train: int, precondition: int
     job's shared memory, fit, validate and write the model, send ``{"ok", "result" | "error"}``."""
     if not die_with_parent(parent_pid, signal.SIGKILL):
         return
-    try:  # the fit takes the CPU only when nothing else wants it: the service answers first
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
+    # Yield to the service, but keep making progress on a busy machine: SCHED_BATCH (no
+    # wake-up preemption of others) at nice 10 (a tenth of a normal process's share when they
+    # compete; SCHED_IDLE would starve the fit whenever anything else runs), on every thread
+    # (BLAS starts its own), all of them off the loop's CPU.
+    for tid in (int(t) for t in os.listdir("/proc/self/task")):
         try:
-            os.nice(FIT_NICE)
+            os.sched_setscheduler(tid, os.SCHED_BATCH, os.sched_param(0))
+        except (AttributeError, OSError):
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, FIT_NICE)  # per thread on Linux
         except OSError:
             pass
-    try:
-        if cfg.loop.cpu is not None and hasattr(os, "sched_setaffinity"):
-            others = set(os.sched_getaffinity(0)) - {cfg.loop.cpu}
-            if others:
-                os.sched_setaffinity(0, others)
-    except OSError:
-        pass
+    if cfg.loop.cpu is not None:
+        keep_off_cpus({cfg.loop.cpu})
     try:
         from stagehil.identify import IdentificationSignal, fit_identification
 

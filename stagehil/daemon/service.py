@@ -36,7 +36,7 @@ from stagehil.errors import ConfigError, StagehilError, UnavailableError
 from stagehil.daemon.jobs import IdentifyJob
 from stagehil.daemon.loopproc import MAX_FIELDS, LoopSnapshot, loop_main
 from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
-from stagehil.daemon.startup import CheckedConfig
+from stagehil.daemon.startup import CheckedConfig, keep_off_cpus
 from stagehil.daemon.trajectory import TrajectoryBuffer
 
 CALL_TIMEOUT_S = 2.0  # a healthy loop answers within a millisecond or two
@@ -177,19 +177,12 @@ class Service:
         return hello
 
     def _keep_off(self, loop_cpus: set[int]) -> None:
-        """Move every thread of this process (ZeroMQ's I/O threads too) off the loop's CPUs,
-        when the loop is pinned and other CPUs are left. Measured: a service sharing the loop's
-        CPU in the slices RT throttling leaves it doubles the loop's overruns while it works."""
-        try:
-            allowed = os.sched_getaffinity(0)
-            others = allowed - loop_cpus
-            if not others or loop_cpus >= allowed:
-                return
-            for tid in os.listdir("/proc/self/task"):
-                os.sched_setaffinity(int(tid), others)
-            self.log.info("daemon.cpus", service=sorted(others), loop=sorted(loop_cpus))
-        except (AttributeError, OSError, ValueError) as exc:
-            self.log.warning("daemon.cpus", error=str(exc))
+        """Every thread of this process off the loop's CPUs (``startup.keep_off_cpus``). Measured:
+        a service sharing the loop's CPU in the slices RT throttling leaves it doubled the loop's
+        overruns while it worked."""
+        cpus = keep_off_cpus(loop_cpus)
+        if cpus is not None:
+            self.log.info("daemon.cpus", service=sorted(cpus), loop=sorted(loop_cpus))
 
     # -- talking to the loop ---------------------------------------------------------------
 

@@ -155,3 +155,21 @@ def die_with_parent(parent_pid: int, signum: int) -> bool:
         libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
     libc.prctl(PR_SET_PDEATHSIG, int(signum), 0, 0, 0)
     return os.getppid() == parent_pid  # the parent may have died before the call
+
+
+def keep_off_cpus(cpus: set[int]) -> set[int] | None:
+    """Move every thread of this process (those that libraries started too: ZeroMQ's I/O
+    threads, OpenBLAS's workers) off ``cpus``, the loop's, when other CPUs are allowed.
+    Affinity is a per-thread setting, and a thread a library started earlier does not follow
+    the main thread's. Returns the CPUs the process now uses, None when it left them as they
+    were (no other CPU, or the OS refused)."""
+    try:
+        allowed = os.sched_getaffinity(0)
+        others = allowed - set(cpus)
+        if not others or not cpus or set(cpus) >= allowed:
+            return None
+        for tid in os.listdir("/proc/self/task"):
+            os.sched_setaffinity(int(tid), others)
+        return others
+    except (AttributeError, OSError, ValueError):
+        return None
