@@ -12,8 +12,9 @@ would:
   telemetry a subscriber receives (rows missing by ``k0``, batches missing by ``seq``) while
   an identification job collects, fits and reloads the model;
 - ``cold_cache``: an empty ``NUMBA_CACHE_DIR``: time until the daemon answers, the latency
-  of load, start, status and set_controller, and the loop's overruns in each second of a
-  10 s run (second 1 against second 10: nothing compiles inside the loop);
+  of load, start, status and set_controller, the loop's overruns in each second of a 10 s
+  run (second 1 against second 10) and its longest cycle in the first second; then the same
+  on the warm cache, as the baseline of what a run's first seconds look like;
 - ``refused_identify``: identify after an estop: the error code, and the shared-memory
   blocks and the job before and after;
 - ``append``: 4 M samples appended in 100 k chunks while running, five times: the loop's
@@ -174,32 +175,47 @@ def scenario_identify(config: Path, work: Path) -> dict:
         d.stop()
 
 
+def _first_seconds(d: "Daemon", seconds: int = 10) -> dict:
+    """Load paper-triangle, start, and read the overruns in each second of the run, and the
+    longest cycle of the first second (a compile inside the loop would be 100s of ms)."""
+    c = d.client
+    out = {"ms": {}}
+    out["ms"]["load_reference"], _ = d.timed(c.load_builtin, "paper-triangle", duration_s=seconds + 2.0)
+    out["ms"]["start"], _ = d.timed(c.start)
+    out["ms"]["status"], s = d.timed(c.status)
+    marks, longest = [s["loop"]["overruns"]], []
+    t_next = time.monotonic() + 1.0
+    for _ in range(seconds):
+        time.sleep(max(0.0, t_next - time.monotonic()))
+        loop = c.status()["loop"]
+        marks.append(loop["overruns"])
+        longest.append(loop["compute_us"]["max"])
+        t_next += 1.0
+    out["overruns_per_second"] = [b - a for a, b in zip(marks, marks[1:])]
+    out["longest_cycle_us_by_second_1"] = longest[0]
+    c.stop()
+    while c.status()["state"] != "idle":
+        time.sleep(0.05)
+    return out
+
+
 def scenario_cold_cache(config: Path, work: Path) -> dict:
+    """The same run twice: on an empty numba cache, then on the cache the first one filled
+    (the baseline: what the first seconds of a run look like when nothing compiles)."""
     cache = Path(tempfile.mkdtemp(prefix="numba-cache-", dir=work))
-    d = Daemon(config, work, env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
-    up_s = d.start()
-    try:
-        c = d.client
-        out = {"up_s": up_s, "ms": {}}
-        out["ms"]["load_reference"], _ = d.timed(c.load_builtin, "paper-triangle", duration_s=12.0)
-        out["ms"]["start"], _ = d.timed(c.start)
-        out["ms"]["status"], s = d.timed(c.status)
-        marks = [s["loop"]["overruns"]]
-        t_next = time.monotonic() + 1.0
-        for _ in range(10):
-            time.sleep(max(0.0, t_next - time.monotonic()))
-            marks.append(d.overruns())
-            t_next += 1.0
-        out["overruns_per_second"] = [b - a for a, b in zip(marks, marks[1:])]
-        c.stop()
-        while c.status()["state"] != "idle":
-            time.sleep(0.05)
-        for name in ("smc", "pid", "adaptive-kp", "adaptive-kp-inverse"):
-            out["ms"][f"set_controller {name}"], _ = d.timed(c.set_controller, name)
-        out["compiled_files"] = len(list(cache.rglob("*.nbi")))
-        return out
-    finally:
-        d.stop()
+    out = {}
+    for name in ("cold", "warm"):
+        d = Daemon(config, work, env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
+        up_s = d.start()
+        try:
+            run = {"up_s": up_s, **_first_seconds(d)}
+            for ctl in ("smc", "pid", "adaptive-kp", "adaptive-kp-inverse"):
+                run["ms"][f"set_controller {ctl}"], _ = d.timed(d.client.set_controller, ctl)
+            run["compiled_files"] = len(list(cache.rglob("*.nbi")))
+            out[name] = run
+        finally:
+            d.stop()
+    return out
 
 
 def shm_blocks() -> list[str]:
