@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -57,9 +58,12 @@ def daemon_config(base_config, directory, *, cmd_port: int, pub_port: int, seed:
 
 def start_daemon(config, cmd_port: int, pub_port: int, env: dict | None = None) -> dict:
     """`stagehil run` in a subprocess; returns once it answers status."""
+    # The daemon's log goes to a file, not a pipe nobody drains (a full pipe would block the
+    # daemon's writes); stop_daemon prints its tail, which pytest shows when a test fails.
+    log = Path(config).with_suffix(".log")
     proc = subprocess.Popen(
         [sys.executable, "-m", "stagehil.cli", "run", "--config", str(config)],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log.open("w"), text=True, env=env,
     )
     client = Client(f"tcp://127.0.0.1:{cmd_port}", f"tcp://127.0.0.1:{pub_port}", timeout_s=REPLY_TIMEOUT_S)
     deadline = time.monotonic() + START_TIMEOUT_S
@@ -74,9 +78,10 @@ def start_daemon(config, cmd_port: int, pub_port: int, env: dict | None = None) 
         except Exception:
             if proc.poll() is not None or time.monotonic() > deadline:
                 proc.kill()
-                raise RuntimeError(f"daemon did not come up: {proc.stderr.read()}")
+                raise RuntimeError(f"daemon did not come up: {log.read_text()}")
             time.sleep(0.5)
-    return {"proc": proc, "client": client, "config": config, "cmd": client.command_addr, "pub": client.telemetry_addr}
+    return {"proc": proc, "client": client, "config": config, "log": log, "cmd": client.command_addr,
+            "pub": client.telemetry_addr}
 
 
 def stop_daemon(d: dict) -> None:
@@ -84,6 +89,7 @@ def stop_daemon(d: dict) -> None:
     if d["proc"].poll() is None:
         d["proc"].kill()
         d["proc"].wait(10)
+    print(f"--- the daemon's log ({d['log']}), last 4000 characters:\n{d['log'].read_text()[-4000:]}")
 
 
 @pytest.fixture(scope="module")
@@ -377,7 +383,7 @@ def test_sigterm_ends_the_daemon_cleanly(daemon):
     assert proc.wait(timeout=20) == 0
     took = time.monotonic() - t0  # reported, not asserted (a shared machine)
     print(f"SIGTERM to exit: {took:.2f} s")
-    assert "daemon.stopped" in proc.stderr.read()
+    assert "daemon.stopped" in daemon["log"].read_text()
 
 
 def test_a_driver_from_another_package_is_found(tmp_path):

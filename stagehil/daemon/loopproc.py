@@ -22,6 +22,7 @@ its pipe closes, or on SIGTERM, which the kernel also sends when the service pro
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import signal
@@ -451,6 +452,11 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     try:
         st = LoopState(cfg, ring, traj.array, send_event=conn.send)
         st.warm_up()
+        # Compiling leaves a large heap behind; collect it now and move what survives out of
+        # the collector's reach, so no collection inside the loop walks it (realtime "auto"
+        # also disables the collector; with "off" it stays on for what the loop allocates).
+        gc.collect()
+        gc.freeze()
         stats = TimingStats(st.dt, buffer=stats_shm.buf)
         st.stats = stats
         rt = realtime_setup(cfg.loop.realtime, cfg.loop.cpu, cfg.loop.priority)
