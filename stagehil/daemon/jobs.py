@@ -58,7 +58,6 @@ class IdentifyJob:
         buf[1] = np.nan
         del buf  # no view of the block outlives close()
         self.state = "collecting"
-        self.progress = 0.0
         self.collected = False  # the loop said the excitation is over
         self.aborted = False
         self.worker = None

@@ -22,11 +22,10 @@ from stagehil.errors import ConfigError, ParameterError, UnavailableError
 
 @dataclass(frozen=True)
 class CheckedConfig:
-    """What :func:`check_config` found: the driver's capabilities, the stage lock's name, the model."""
+    """What :func:`check_config` found: the stage lock's name, the model file, the controller."""
 
     cfg: Config
     device: str
-    capabilities: object
     model_path: str | None
     controller: str
 
@@ -67,7 +66,7 @@ def check_config(cfg: Config) -> CheckedConfig:
         if model is None and "needs a KP model" in str(exc):
             hint = f" (there is no file at {cfg.model_path})"
         raise ConfigError(f"{where}controller: {exc}{hint}") from None
-    return CheckedConfig(cfg=cfg, device=device, capabilities=caps,
+    return CheckedConfig(cfg=cfg, device=device,
                          model_path=str(cfg.model_path) if model is not None else None, controller=cfg.controller.name)
 
 
