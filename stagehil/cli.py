@@ -41,6 +41,20 @@ def _print_identify(result: dict) -> None:
         r = result[part]
         print(f"  {part:<10} {r['signal']:<26} max {r['max_error_pct']:6.3f} %  rms {r['rms_error_pct']:6.3f} %"
               f"  ({r['max_error_um']:.3f} um max of {r['output_range_um']:.1f} um)")
+    d = result["dynamics"]
+    lo, hi = result["travel_um"]
+    print(f"stage: travel {lo:.1f}..{hi:.1f} um, gain {d['dc_gain_um_per_v']:.3f} um/V, hysteresis "
+          f"{result['hysteresis_width_pct']:.1f} % wide, noise floor {d['noise_floor_nm_rms']:.1f} nm RMS")
+    modes = ", ".join(f"{m['resonance_hz']:.1f} Hz (damping {m['damping_ratio']:.3f})" for m in d["modes"])
+    print(f"  dynamics: {modes}, delay {d['delay_samples']} samples, fit {d['fit_pct']:.1f} % "
+          f"({d['band_hz'][0]:.0f}..{d['band_hz'][1]:.0f} Hz); Bode figure {result['bode_figure']}")
+    print("  controllers with their default parameters (run `stagehil tune` to design them for this stage):")
+    for c in result["controllers"]:
+        m = c["margins"]
+        gm = "-" if m["gain_margin_db"] is None else f"{m['gain_margin_db']:.1f} dB"
+        pm = "-" if m["phase_margin_deg"] is None else f"{m['phase_margin_deg']:.0f} deg"
+        state = "refused" if c["refused"] else "ok"
+        print(f"    {c['controller']:<24} GM {gm:>8}  PM {pm:>7}  {state}")
     print(f"  written to {result['model_path']}")
 
 
@@ -78,11 +92,30 @@ def _cmd_report(args) -> dict:
     return {"figures": [str(p) for p in paths]}
 
 
-def _cmd_tune(args) -> dict:
-    from stagehil.tune import tune
+def _cmd_tune(args):
+    from stagehil.control import controller_class
+    from stagehil.tune import tune_all
 
     cfg = load_config(args.config)
-    return tune(cfg, args.controller, log=lambda line: print(line, file=sys.stderr, flush=True))
+    if args.controller is not None:
+        controller_class(args.controller)  # an unknown name is a usage error before any work
+    results = tune_all(cfg, None if args.controller is None else [args.controller],
+                       progress=lambda line: print(line, file=sys.stderr, flush=True))
+    return results[0] if args.controller is not None else results
+
+
+def _print_tune(result) -> None:
+    for r in result if isinstance(result, list) else [result]:
+        m = r["margins"]
+        if r["refused"]:
+            print(f"{r['controller']:<24} refused: {r['refused']}")
+            continue
+        gm = "-" if m["gain_margin_db"] is None else f"{m['gain_margin_db']:.1f} dB"
+        pm = "-" if m["phase_margin_deg"] is None else f"{m['phase_margin_deg']:.0f} deg"
+        rms = "-" if r.get("rms_error_um") is None else f"{r['rms_error_um'] * 1e3:.1f} nm"
+        print(f"{r['controller']:<24} GM {gm:>8}  PM {pm:>7}  |S| peak {m['sensitivity_peak_db']:.1f} dB  "
+              f"model rms {rms}")
+    print("saved with the stage model; simulate and the daemon use these parameters by default")
 
 
 def _cmd_reproduce(args) -> dict:
@@ -215,11 +248,13 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--json", action="store_true")
     rep.set_defaults(func=_cmd_report, show=lambda r: print("\n".join(r["figures"])))
 
-    tun = sub.add_parser("tune", help="tune a controller's parameters (the documented procedure)")
+    tun = sub.add_parser(
+        "tune", help="design the controllers' parameters for the identified stage, with stability margins; saved with the stage model"
+    )
     tun.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
-    tun.add_argument("--controller", required=True)
-    tun.add_argument("--json", action="store_true")
-    tun.set_defaults(func=_cmd_tune, show=lambda r: print(json.dumps(r, indent=1)))
+    tun.add_argument("--controller", help="tune only this one (default: every controller)")
+    tun.add_argument("--json", action="store_true", help="one JSON object (a list without --controller) on stdout")
+    tun.set_defaults(func=_cmd_tune, show=_print_tune)
 
     rp = sub.add_parser("reproduce", help="the paper's experiments in simulation: tables and figures")
     rp.add_argument("--config", type=Path, default=DEFAULT_CONFIG)

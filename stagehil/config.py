@@ -49,7 +49,10 @@ class IoConfig(_Section):
 
 
 class ModelConfig(_Section):
-    path: Path = Field(Path("../models/sim-kp.json"), description="KP model file")
+    path: Path = Field(
+        Path("../models/sim-kp.json"),
+        description="the stage-model file `stagehil identify` writes (KP weights, dynamics, tuned parameters)",
+    )
 
 
 class IdentifyConfig(_Section):
@@ -63,6 +66,11 @@ class IdentifyConfig(_Section):
     slew_v_per_s: float = Field(200.0, gt=0, le=10_000, description="excitation slew rate, V/s")
     reversals: int = Field(120, ge=0, le=10_000, description="random reversals in the excitation")
     validation_s: float = Field(3.0, gt=0, le=600, description="length of the held-out complex wave, s")
+    dynamics_levels: int = Field(3, ge=1, le=9, description="operating points of the small-signal dynamics test, spread over the range")
+    dynamics_amplitude_pct: float = Field(
+        2.0, gt=0, le=20, description="amplitude of the binary small-signal excitation, % of the model input range"
+    )
+    dynamics_periods: int = Field(4, ge=2, le=50, description="measured periods (about 1.6 s each) per operating point")
     eta_g: float = Field(0.01, gt=0, le=1, description="LMS learning factor (paper eq 11)")
     epochs: int = Field(400, ge=1, le=10_000, description="LMS passes over the (thinned) training signal")
 
@@ -74,10 +82,12 @@ class IdentifyConfig(_Section):
 
 
 class PlantConfig(_Section):
-    """The nominal stage the controllers are initialised and tuned on (not the simulated truth)."""
+    """An override of the identified dynamics (the stage-model file's ``dynamics``): the
+    nominal stage the controllers are built on. Leave ``[plant]`` out to use what
+    `stagehil identify` measured."""
 
-    resonance_hz: float = Field(800.0, gt=0, description="first resonance, Hz")
-    damping_ratio: float = Field(0.1, ge=0, description="its damping ratio")
+    resonance_hz: float = Field(gt=0, description="first resonance, Hz")
+    damping_ratio: float = Field(ge=0, description="its damping ratio")
     delay_samples: int = Field(1, ge=0, le=100, description="transport delay of the sensor path, loop periods")
 
 
@@ -142,7 +152,7 @@ class Config(_Section):
     io: IoConfig = IoConfig()
     model: ModelConfig = ModelConfig()
     identify: IdentifyConfig = IdentifyConfig()
-    plant: PlantConfig = PlantConfig()
+    plant: PlantConfig | None = None
     controller: ControllerConfig = ControllerConfig()
     safety: SafetyConfig = SafetyConfig()
     telemetry: TelemetryConfig = TelemetryConfig()

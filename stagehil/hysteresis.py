@@ -63,7 +63,7 @@ from stagehil.errors import ModelFileError, ParameterError
 from stagehil.validate import finite_array, finite_scalar
 
 MODEL_FORMAT = "stagehil.kp-model"
-MODEL_VERSION = 1
+MODEL_VERSION = 2  # 2: the stage model (dynamics, tuned controllers); 1 (KP only) still reads
 
 
 def kernel_count(levels: int) -> int:
@@ -429,7 +429,7 @@ class KPModel:
     def from_dict(cls, doc: Any, *, source: str = "model") -> "KPModel":
         if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
             raise ModelFileError(f"{source}: not a stagehil KP model (expected \"format\": \"{MODEL_FORMAT}\")")
-        if doc.get("version") != MODEL_VERSION:
+        if doc.get("version") not in (1, MODEL_VERSION):
             raise ModelFileError(f"{source}: model version {doc.get('version')!r} is not supported (expected {MODEL_VERSION})")
         try:
             mesh = doc["mesh"]

@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from stagehil import excitation
 from stagehil.config import Config, IoConfig
+from stagehil.dynamics import DynamicsPlan, dynamics_excitation, estimate_response, identify_dynamics
 from stagehil.daq import DaqDriver, create_driver
 from stagehil.hysteresis import KPOperator, fit_stats, identify_lms, identify_nnls
 
@@ -65,11 +67,14 @@ def best_lag(u: np.ndarray, y: np.ndarray, *, make_operator, fit_from: int, dt_s
 
 @dataclass(frozen=True)
 class IdentificationSignal:
-    """The piezo voltages to play: the excitation (training) then the held-out complex wave."""
+    """The piezo voltages to play: the KP excitation (training), the held-out complex wave
+    (validation), then the small-signal dynamics test from sample ``dynamics_from`` on."""
 
     u_v: np.ndarray
     n_train: int
     precondition: int
+    dynamics_from: int
+    dynamics: DynamicsPlan
 
 
 def identification_signal(cfg: Config) -> IdentificationSignal:
@@ -80,7 +85,12 @@ def identification_signal(cfg: Config) -> IdentificationSignal:
     )
     t_val = np.arange(int(round(idc.validation_s * rate))) / rate
     u_val = np.clip(excitation.paper_complex_voltage(t_val), idc.u_min_v, idc.u_max_v)
-    return IdentificationSignal(np.concatenate((exc.u, u_val)), exc.u.size, exc.precondition_samples)
+    u_dyn, plan = dynamics_excitation(
+        idc.u_min_v, idc.u_max_v, rate_hz=rate, start_v=float(u_val[-1]), levels=idc.dynamics_levels,
+        amplitude_pct=idc.dynamics_amplitude_pct, periods=idc.dynamics_periods, slew_v_per_s=idc.slew_v_per_s,
+    )
+    u = np.concatenate((exc.u, u_val, u_dyn))
+    return IdentificationSignal(u, exc.u.size, exc.precondition_samples, exc.u.size + u_val.size, plan)
 
 
 def run_identification(cfg: Config, *, method: str | None = None, out_path=None) -> dict[str, Any]:
@@ -110,9 +120,9 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
     def make_operator():
         return KPOperator(idc.u_min_v, idc.u_max_v, idc.levels)
 
-    n_train, pre = signal.n_train, signal.precondition
+    n_train, pre, n_kp = signal.n_train, signal.precondition, signal.dynamics_from
     lag = best_lag(u[:n_train], y[:n_train], make_operator=make_operator, fit_from=pre, dt_s=dt)
-    u_fit, y_fit = u[: u.size - lag], y[lag:]  # u_fit[k] produced y_fit[k]
+    u_fit, y_fit = u[: n_kp - lag], y[lag:n_kp]  # u_fit[k] produced y_fit[k]
     stride = max(1, (n_train - lag - pre) // FIT_ROWS)
     creep = {"creep_time_constants_s": CREEP_TIME_CONSTANTS_S, "dt_s": dt}
     t0 = time.perf_counter()
@@ -130,8 +140,10 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
     val = slice(n_train, u_fit.size)
     training = fit_stats("identification excitation", y_fit[pre:n_train], prediction[pre:n_train])
     validation = fit_stats("paper complex wave", y_fit[val], prediction[val])
+    dynamics = fit_dynamics(signal, y, model, rate)
     path = out_path or cfg.model_path
     model.info.update(
+        dynamics=dynamics.as_dict(),
         fit={"method": method, "fit_seconds": fit_seconds, "training": training.as_dict(), "validation": validation.as_dict()},
         fitted_on={
             "driver": cfg.driver.name,
@@ -143,7 +155,18 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
             "units": {"input": "piezo V", "output": "um"},
         },
     )
+    from stagehil.tune import evaluate_defaults
+
+    defaults = evaluate_defaults(cfg, model)
+    model.info["controllers"] = {
+        d["controller"]: {"params": d["params"], "margins": d["margins"], "refused": d["refused"], "source": "identify",
+                          "rate_hz": rate}
+        for d in defaults
+    }
     saved = model.save(path)
+    from stagehil.report import bode_figure
+
+    figure = bode_figure(model.info["dynamics"], Path(saved).with_suffix(".bode.png"))
     return {
         "method": method,
         "levels": idc.levels,
@@ -155,7 +178,39 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
         "creep_weights_um": model.creep.weights.tolist(),
         "training": _summary(training),
         "validation": _summary(validation),
+        "dynamics": dynamics.as_dict(),
+        "hysteresis_width_pct": hysteresis_width_pct(model),
+        "travel_um": list(model.output_range),
+        "bode_figure": str(figure),
+        "controllers": defaults,
     }
+
+
+def hysteresis_width_pct(model) -> float:
+    """The widest gap between the KP model's ascending and descending major-loop branches, %
+    of its output range (the simulator's ``hysteresis_pct``)."""
+    probe = model.copy()
+    op = probe.operator
+    grid = np.linspace(op.u_min, op.u_max, 201)
+    probe.run([op.u_min, op.u_max, op.u_min])
+    up = probe.run(grid)
+    down = probe.run(grid[::-1])[::-1]
+    return float(100.0 * np.max(np.abs(up - down)) / max(up.max() - up.min(), 1e-12))
+
+
+def fit_dynamics(signal: IdentificationSignal, y: np.ndarray, model, rate_hz: float):
+    """The stage's linear dynamics from the small-signal part of the measurement
+    (``stagehil.dynamics``). The binary test measures the hysteresis's chord slope at its
+    amplitude, which is far below the large-signal one on a stage whose minor loops are
+    flat; the DC gain reported is the large-signal one, the slope of the KP model's major
+    loop, and the small-signal ones stay under ``operating_points``."""
+    from dataclasses import replace
+
+    from stagehil.control._linear import major_loop_line
+
+    frf = estimate_response(y[signal.dynamics_from :], signal.dynamics)
+    dyn = identify_dynamics(frf, rate_hz)
+    return replace(dyn, dc_gain_um_per_v=float(major_loop_line(model)[0]))
 
 
 def _summary(stats) -> dict[str, Any]:

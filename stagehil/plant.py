@@ -82,11 +82,33 @@ def resonance_state_space(resonance_hz: float, damping_ratio: float, dt_s: float
 
 
 def discretize_resonance(resonance_hz: float, damping_ratio: float, dt_s: float) -> DiscreteSecondOrder:
-    """Difference-equation coefficients of the ZOH-sampled unit-gain resonance (exact)."""
-    ad, bd, c = resonance_state_space(resonance_hz, damping_ratio, dt_s)
-    # Transfer function C (zI - Ad)^-1 Bd = (b0 z + b1) / (z^2 + a1 z + a2).
-    a1 = -float(np.trace(ad))
-    a2 = float(np.linalg.det(ad))
-    b0 = float(c @ bd)
-    b1 = float(c @ (ad @ bd) + a1 * (c @ bd))
-    return DiscreteSecondOrder(a1, a2, b0, b1)
+    r"""Difference-equation coefficients of the ZOH-sampled unit-gain resonance (exact).
+
+    In closed form, from the step response :math:`s(t)` (a ZOH turns the input into steps):
+    the pulse response is :math:`s(jT) - s((j-1)T)`, so :math:`b_0 = s(T)`,
+    :math:`b_1 = s(2T) - s(T) + a_1 s(T)`, with
+    :math:`s(t) = 1 - e^{-\sigma t}(\cos\omega_d t + 	frac{\sigma}{\omega_d}\sin\omega_d t)`,
+    :math:`\sigma = \zeta\omega_n`, :math:`\omega_d = \omega_n\sqrt{1-\zeta^2}` (imaginary past
+    critical damping, where cos and sin become cosh and sinh; the limit at :math:`\zeta = 1`).
+    The identification evaluates this thousands of times, hence no matrix exponential.
+    """
+    fn = finite_scalar("resonance_hz", resonance_hz)
+    zeta = finite_scalar("damping_ratio", damping_ratio)
+    dt = finite_scalar("dt_s", dt_s)
+    if fn <= 0 or dt <= 0 or zeta < 0:
+        raise ParameterError(f"need resonance_hz > 0, dt_s > 0 and damping_ratio >= 0; got {fn}, {dt}, {zeta}")
+    if fn >= 0.5 / dt:
+        raise ParameterError(f"resonance_hz={fn} is at or above the Nyquist frequency {0.5 / dt} Hz of the loop")
+    wn = 2.0 * np.pi * fn
+    sigma = zeta * wn
+    wd = wn * np.sqrt(complex(1.0 - zeta * zeta))
+
+    def step(t: float) -> float:
+        if abs(wd) * t < 1e-9:  # critical damping (or as good as)
+            return 1.0 - np.exp(-sigma * t) * (1.0 + sigma * t)
+        return float((1.0 - np.exp(-sigma * t) * (np.cos(wd * t) + sigma / wd * np.sin(wd * t))).real)
+
+    a1 = float((-2.0 * np.exp(-sigma * dt) * np.cos(wd * dt)).real)
+    a2 = float(np.exp(-2.0 * sigma * dt))
+    s1, s2 = step(dt), step(2.0 * dt)
+    return DiscreteSecondOrder(a1, a2, s1, s2 - s1 + a1 * s1)

@@ -317,3 +317,41 @@ def make_report(
     ax.grid(True, alpha=0.4)
     written.append(_save(fig, out / "hysteresis.png"))
     return written
+
+
+def bode_figure(dynamics: dict[str, Any], path: Path, *, margins: dict[str, dict] | None = None) -> Path:
+    """The identified stage's Bode plot: the measured response (each operating point's gain
+    divided out) beside the fitted model, with the resonance, damping and delay in the title."""
+    from stagehil.dynamics import StageDynamics
+
+    dyn = StageDynamics.from_dict(dynamics)
+    meas = dynamics.get("measured") or {}
+    f = np.asarray(meas.get("f_hz", []), dtype=float)
+    g = np.asarray(meas.get("re", []), dtype=float) + 1j * np.asarray(meas.get("im", []), dtype=float)
+    dt = 1.0 / dyn.rate_hz
+    f_model = np.geomspace(max(1.0, f[0] if f.size else 1.0), 0.499 * dyn.rate_hz, 2000)
+    model = dyn.response(f_model, dt, gain=1.0)
+    fig = _new_figure(6.5)
+    ax_mag, ax_ph = fig.subplots(2, 1, sharex=True)
+    if f.size:
+        ax_mag.semilogx(f, 20 * np.log10(np.abs(g)), ".", ms=2, color="0.5", label="measured")
+        ax_ph.semilogx(f, np.degrees(np.unwrap(np.angle(g))), ".", ms=2, color="0.5")
+    ax_mag.semilogx(f_model, 20 * np.log10(np.abs(model)), color="C0", label="model")
+    ax_ph.semilogx(f_model, np.degrees(np.unwrap(np.angle(model))), color="C0")
+    for m in dyn.modes:
+        for ax in (ax_mag, ax_ph):
+            ax.axvline(m.resonance_hz, color="C3", lw=0.8, ls=":")
+    ax_mag.set_ylabel("|y/h| (dB, unit DC gain)")
+    ax_ph.set_ylabel("phase (deg)")
+    ax_ph.set_xlabel("frequency (Hz)")
+    ax_mag.legend(loc="lower left")
+    ax_mag.set_title(
+        f"stage dynamics: {dyn.resonance_hz:.1f} Hz, damping {dyn.damping_ratio:.3f}, delay {dyn.delay_samples} "
+        f"samples, fit {dyn.fit_pct:.1f} %", fontsize=9,
+    )
+    for ax in (ax_mag, ax_ph):
+        ax.grid(True, which="both", alpha=0.3)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig).print_png(str(path))
+    return path

@@ -1,110 +1,299 @@
-"""`stagehil tune`: the one tuning procedure every controller's defaults come from.
+"""`stagehil tune`: design every controller's parameters for the identified stage.
 
-Coordinate search over a grid: starting from the controller's defaults, each tunable
-parameter in turn is set to every value of its grid (``TUNING_GRIDS``) with the others
-held, and the value with the lowest RMS tracking error is kept; two passes. The objective
-is measured on a tuning reference that no result quotes (``multisine``: five tones from
-0.5 to 10 Hz over 5..45 um), on the same simulated stage, for every controller alike. A
-run that faults, saturates into a safety limit or raises counts as infinitely bad.
+The stage is the one the config's stage-model file describes: its KP hysteresis and the
+dynamics `stagehil identify` measured. Every candidate is judged twice, on that model only
+(never on the simulator's truth, which a lab does not have):
+
+1. **Margins** (``stagehil.margins``): the controller's response is measured with adaptation
+   off and joined to the identified response; a candidate must have a gain margin of at
+   least ``MIN_GAIN_MARGIN_DB`` and a phase margin of at least ``MIN_PHASE_MARGIN_DEG`` at
+   every crossing. Checked first: it is cheap, and a candidate that misses is not simulated.
+2. **Tracking**: the RMS error of a closed-loop simulation on the ``model`` driver (the
+   identified model as a stage: hysteresis, creep, modes, delay, the identified noise, the
+   configured converters) over a reference no result quotes (``multisine``: five tones from
+   0.5 to 10 Hz over 5..45 um). A run that faults or raises counts as infinitely bad.
+
+The search, the same shape for every controller: the parameter that sets the loop's
+bandwidth (``surface_hz``, or ``ki_per_s`` for the PIDs, with and without a notch at the
+identified resonance) over a geometric grid, the best candidate that meets the margins kept;
+then one pass over the other parameters, one at a time, each value again held to the margins.
+A controller none of whose bandwidths meets the margins is refused, with the reason; the
+daemon and `simulate` then refuse it on this stage unless parameters are given explicitly.
+Controllers without feedback (``open-loop``, ``inverse-feedforward``) have no loop to
+destabilise: only their setpoint lead is chosen.
+
+The result is saved in the stage-model file under ``controllers`` (with the loop rate it is
+valid for), where `simulate`, the daemon and `reproduce` take their defaults from.
 """
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import math
-from typing import Any
+import time
+from typing import Any, Callable
 
-from stagehil.config import Config
-from stagehil.control import controller_class
-from stagehil.errors import StagehilError
-from stagehil.hysteresis import load_model_if_any
-from stagehil.simulate import run_simulation
+import numpy as np
+
+from stagehil.config import Config, DriverConfig
+from stagehil.control import ControllerContext, controller_class, controller_names, create_controller
+from stagehil.control._linear import major_loop_line
+from stagehil.dynamics import dynamics_of
+from stagehil.errors import ParameterError, StagehilError
+from stagehil.hysteresis import KPModel
+from stagehil.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, Margins, controller_response, loop_margins
 
 TUNING_REFERENCE = "multisine"
 TUNING_DURATION_S = 3.0
 TUNING_SETTLE_S = 1.0
+FEEDFORWARD = ("open-loop", "inverse-feedforward")
 
-PID_GRID = {  # the same for the PID in volts and the PID on the linearised stage
-    "ki_per_s": [100.0, 200.0, 400.0, 700.0, 1000.0, 1500.0],
-    "kp": [0.0, 0.05, 0.1, 0.2, 0.4],
-    "kd_s": [0.0, 2e-5, 5e-5, 1e-4],
-    "lead_samples": [0, 1, 2],
-}
-
-# Grids of similar resolution for every controller (about half an octave to an octave).
-TUNING_GRIDS: dict[str, dict[str, list[Any]]] = {
-    "open-loop": {"lead_samples": [0, 1, 2]},
-    "inverse-feedforward": {"lead_samples": [0, 1, 2]},
-    "pid": PID_GRID,
-    "inverse-feedforward+pid": PID_GRID,
-    "smc": {
-        "surface_hz": [300.0, 500.0, 700.0, 1000.0, 1500.0],
-        "ki_per_s": [0.0, 300.0, 600.0, 1000.0, 1500.0, 2500.0],
-        "q_per_s": [0.0, 500.0, 1000.0, 2000.0],
-        "eps_um_per_s": [0.0, 100.0, 300.0, 1000.0],
-        "phi_um": [0.05, 0.2, 0.5, 2.0],
+# The other parameters, one pass, each value held to the margins. Not the estimators' gains
+# (gamma, leakage, dead zone): they are there for the model's error, which a simulation of the
+# model does not have, so on it they would be tuned to whatever the error-free case likes;
+# they keep their defaults, chosen on the simulator's stages (docs/control.md).
+SECONDARY: dict[str, dict[str, list[Any]]] = {
+    "adaptive-kp-inverse": {
+        "observer_gain": [1.0, 0.3, 0.1, 0.04],
+        "kappa": [0.0, 0.3, 0.6],
     },
     "adaptive-kp": {
-        "surface_hz": [300.0, 500.0, 700.0, 1000.0, 1500.0],
-        "eta_v_per_um": [1.0, 2.0, 4.0, 6.0, 8.0, 12.0],
-        "kappa": [0.0, 0.2, 0.4, 0.6],
-        "gamma": [0.05, 0.1, 0.2, 0.5],
-        "dead_zone_um": [0.01, 0.02, 0.05, 0.1],
+        "eta_v_per_um": [2.0, 4.0, 8.0],
+        "observer_gain": [1.0, 0.3, 0.1],
+        "kappa": [0.0, 0.3, 0.6],
     },
-    "adaptive-kp-inverse": {
-        "surface_hz": [300.0, 500.0, 700.0, 1000.0, 1500.0],
-        "bias_gain": [0.0, 0.1, 0.2, 0.3, 0.5],
-        "kappa": [0.0, 0.2, 0.4, 0.6],
-        "gamma": [0.05, 0.1, 0.2, 0.5],
-        "dead_zone_um": [0.01, 0.02, 0.05, 0.1],
-        # the options beyond the paper are tuned like any other parameter
-        "zoh_tap": [True, False],
-        "decorrelate": [True, False],
-        "leakage": [0.0, 1e-4, 1e-3],
-        "observer_gain": [1.0, 0.5, 0.3, 0.15, 0.08, 0.04],
-        "observer_offset_gain": [0.01, 0.05, 0.2],
+    "smc": {
+        "ki_per_s": [0.0, 300.0, 600.0, 1500.0],
+        "q_per_s": [500.0, 2000.0],
+        "eps_um_per_s": [100.0, 1000.0],
+        "phi_um": [0.2, 0.5, 2.0],
     },
+    "pid": {"kp": [0.0, 0.02, 0.05], "kd_s": [0.0, 2e-5, 5e-5], "lead_samples": [0, 1, 2]},
+    "inverse-feedforward+pid": {"kp": [0.0, 0.05, 0.1, 0.2], "kd_s": [0.0, 2e-5, 5e-5], "lead_samples": [0, 1, 2]},
+    "open-loop": {"lead_samples": [0, 1, 2]},
+    "inverse-feedforward": {"lead_samples": [0, 1, 2]},
 }
 
 
-def objective(cfg: Config, controller: str, params: dict[str, Any], model, *, reference: str) -> float:
-    try:
-        result, _, _ = run_simulation(
-            cfg, controller=controller, reference=reference, duration_s=TUNING_DURATION_S,
-            settle_s=TUNING_SETTLE_S, params=params, model=model,
-        )
-    except StagehilError:
-        return math.inf
-    rms = result["rms_error_um"]
-    return rms if math.isfinite(rms) else math.inf
+class Stage:
+    """What a tuning needs, loaded once: the config, the stage model, its dynamics, the
+    config that runs the model as a stage, and the nominal actuator gain."""
+
+    def __init__(self, cfg: Config, model: KPModel | None = None):
+        from stagehil.daq import create_driver
+        from stagehil.hysteresis import load_model_if_any
+
+        self.cfg = cfg
+        self.model = model if model is not None else load_model_if_any(cfg.model_path)
+        if self.model is None:
+            raise ParameterError(f"no stage model at {cfg.model_path}: run `stagehil identify --config {cfg.source or 'FILE'}` first")
+        self.dynamics = dynamics_of(self.model)
+        if self.dynamics is None:
+            raise ParameterError(
+                f"{cfg.model_path} has no identified dynamics (a model from before they were measured): "
+                "run `stagehil identify` again"
+            )
+        caps = create_driver(cfg.driver.name, cfg.driver.options).capabilities()
+        options = {
+            "path": str(cfg.model_path),
+            "sensor_um_per_v": cfg.io.sensor_um_per_v,
+            "amplifier_gain": cfg.io.amplifier_gain,
+            "adc_bits": caps.ai_bits,
+            "dac_bits": caps.ao_bits,
+        }
+        self.model_cfg = cfg.model_copy(update={"driver": DriverConfig(name="model", options=options)})
+        self.caps = caps
+        self.h_per_v = float(major_loop_line(self.model)[0])
+        lo, hi = self.model.output_range
+        self.y0_um = 0.5 * (lo + hi)
+
+    def margins(self, name: str, params: dict[str, Any]) -> Margins:
+        """The margins of ``name`` with ``params`` on the identified response."""
+        cls = controller_class(name)
+        probe = dict(params)
+        if "adapt" in cls.Params.model_fields:
+            probe["adapt"] = False
+        ctx = dataclasses.replace(ControllerContext.from_config(self.cfg, self.model, self.caps), u_step_v=0.0)
+        ctl = create_controller(name, probe, ctx)
+        f, c = controller_response(ctl, y0_um=self.y0_um, dt_s=self.cfg.period_s, h_per_v=self.h_per_v)
+        return loop_margins(f, c * self.dynamics.response(f, self.cfg.period_s, gain=1.0))
+
+    def tracking(self, name: str, params: dict[str, Any], *, reference: str = TUNING_REFERENCE) -> float:
+        """RMS tracking error (um) on the model stage; inf if the run faults or fails."""
+        from stagehil.simulate import run_simulation
+
+        try:
+            result, _, _ = run_simulation(
+                self.model_cfg, controller=name, reference=reference, duration_s=TUNING_DURATION_S,
+                settle_s=TUNING_SETTLE_S, params=params, model=self.model,
+            )
+        except StagehilError:
+            return math.inf
+        if result.get("fault"):
+            return math.inf
+        rms = result["rms_error_um"]
+        return rms if math.isfinite(rms) else math.inf
 
 
-def tune(cfg: Config, controller: str, *, reference: str = TUNING_REFERENCE, passes: int = 2, log=None) -> dict[str, Any]:
-    """Run the coordinate search; returns the best parameters, their objective and the trail."""
+def primary_candidates(name: str, stage: Stage) -> list[dict[str, Any]]:
+    """The bandwidth grid of ``name`` (module docstring)."""
+    rate = stage.cfg.loop.rate_hz
+    if name in FEEDFORWARD:
+        return [{}]
+    if name in ("pid", "inverse-feedforward+pid"):
+        kis = np.geomspace(20.0, 5000.0, 13).round(1).tolist()
+        fn = stage.dynamics.resonance_hz
+        notch = {"notch_hz": fn, "notch_zero_damping": float(min(max(stage.dynamics.damping_ratio, 0.005), 1.0))}
+        base = {"kp": 0.0, "kd_s": 0.0}
+        return [{**base, "ki_per_s": ki} for ki in kis] + [{**base, "ki_per_s": ki, **notch} for ki in kis]
+    top = min(3000.0, 0.3 * rate)
+    return [{"surface_hz": float(f)} for f in np.geomspace(40.0, top, 13).round(1)]
+
+
+def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Design ``controller`` for the identified stage; returns the `tune --json` object (not saved)."""
+    t0 = time.perf_counter()
+    stage = stage or Stage(cfg)
     cls = controller_class(controller)
-    grid = TUNING_GRIDS.get(controller, {})
-    model = load_model_if_any(cfg.model_path)
-    best = cls.Params().model_dump()
-    best_obj = objective(cfg, controller, best, model, reference=reference)
-    trail = [{"params": dict(best), "rms_error_um": best_obj}]
-    for _ in range(passes):
-        for name, values in grid.items():
-            for value in values:
-                if value == best[name]:
-                    continue
-                trial = {**best, name: value}
-                obj = objective(cfg, controller, trial, model, reference=reference)
-                trail.append({"params": {name: value}, "rms_error_um": obj})
-                if log:
-                    log(json.dumps({"controller": controller, name: value, "rms_error_um": obj}))
-                if obj < best_obj:
-                    best, best_obj = trial, obj
+    defaults = cls.Params().model_dump()
+    say = progress or (lambda line: None)
+    evaluations = 0
+    best: tuple[float, dict[str, Any], Margins | None] | None = None
+    closest: tuple[float, dict[str, Any], Margins] | None = None  # the candidate nearest the margins
+    candidates = primary_candidates(controller, stage)
+    for i, change in enumerate(candidates, 1):
+        params = {**defaults, **change}
+        verdict = judge(stage, controller, params)
+        evaluations += 1
+        margins, rms = verdict
+        say(f"tune {controller}: {i}/{len(candidates)} {_brief(change)} -> {_verdict(margins, rms)}")
+        if margins is not None and not margins.meets():
+            score = _margin_score(margins)
+            if closest is None or score > closest[0]:
+                closest = (score, params, margins)
+            continue
+        if best is None or rms < best[0]:
+            best = (rms, params, margins)
+    if best is None or not math.isfinite(best[0]):
+        reason = _refusal(controller, stage, closest)
+        say(f"tune {controller}: refused: {reason}")
+        return _result(controller, defaults, closest[2] if closest else None, reason, math.inf, evaluations, t0, stage)
+    rms, params, margins = best
+    for key, values in SECONDARY.get(controller, {}).items():
+        for value in values:
+            if params.get(key) == value:
+                continue
+            trial = {**params, key: value}
+            m, r = judge(stage, controller, trial)
+            evaluations += 1
+            ok = m is None or m.meets()
+            say(f"tune {controller}: {key}={value} -> {_verdict(m, r)}")
+            if ok and r < rms:
+                rms, params, margins = r, trial, m
+    say(f"tune {controller}: done, rms {rms * 1e3:.1f} nm on the model ({evaluations} candidates, {time.perf_counter() - t0:.0f} s)")
+    return _result(controller, params, margins, None, rms, evaluations, t0, stage)
+
+
+def judge(stage: Stage, name: str, params: dict[str, Any]) -> tuple[Margins | None, float]:
+    """``(margins, rms)``; the tracking run only when the margins are met (else rms inf)."""
+    try:
+        margins = None if name in FEEDFORWARD else stage.margins(name, params)
+    except StagehilError:
+        return None, math.inf
+    if margins is not None and not margins.meets():
+        return margins, math.inf
+    return margins, stage.tracking(name, params)
+
+
+def tune_all(cfg: Config, controllers: list[str] | None = None, *, progress=None, save: bool = True) -> list[dict[str, Any]]:
+    """Tune every controller (or those named), save them with the stage model, return the results."""
+    stage = Stage(cfg)
+    results = [tune(cfg, name, stage=stage, progress=progress) for name in (controllers or controller_names())]
+    if save:
+        save_results(stage, results, source="tune")
+    return results
+
+
+def evaluate_defaults(cfg: Config, model: KPModel) -> list[dict[str, Any]]:
+    """Every controller's default parameters judged on the identified stage (margins only):
+    what `stagehil identify` saves, so that a controller whose defaults would be unstable
+    here is refused until `stagehil tune` has run."""
+    stage = Stage(cfg, model)
+    out = []
+    for name in controller_names():
+        params = controller_class(name).Params().model_dump()
+        try:
+            margins = None if name in FEEDFORWARD else stage.margins(name, params)
+        except StagehilError as exc:
+            out.append(_entry(name, params, None, f"cannot be built on this stage: {exc}"))
+            continue
+        refused = None
+        if margins is not None and not margins.meets():
+            refused = f"its default parameters miss the stability margins here ({margins.shortfall()}); run `stagehil tune`"
+        out.append(_entry(name, params, margins, refused))
+    return out
+
+
+def save_results(stage: Stage, results: list[dict[str, Any]], *, source: str) -> None:
+    model = stage.model
+    saved = dict(model.info.get("controllers") or {})
+    for r in results:
+        saved[r["controller"]] = {
+            "params": r["params"], "margins": r["margins"], "refused": r["refused"], "source": source,
+            "rate_hz": stage.cfg.loop.rate_hz,
+        }
+    model.info["controllers"] = saved
+    model.save(stage.cfg.model_path)
+
+
+def _entry(name, params, margins, refused) -> dict[str, Any]:
+    return {"controller": name, "params": params, "margins": _margins_dict(margins), "refused": refused}
+
+
+def _result(name, params, margins, refused, rms, evaluations, t0, stage) -> dict[str, Any]:
     return {
-        "controller": controller,
-        "reference": reference,
-        "duration_s": TUNING_DURATION_S,
-        "settle_s": TUNING_SETTLE_S,
-        "rms_error_um": best_obj,
-        "params": best,
-        "evaluations": len(trail),
+        **_entry(name, params, margins, refused),
+        "rms_error_um": rms if math.isfinite(rms) else None,
+        "reference": TUNING_REFERENCE,
+        "evaluations": evaluations,
+        "seconds": time.perf_counter() - t0,
+        "stage": {"resonance_hz": stage.dynamics.resonance_hz, "damping_ratio": stage.dynamics.damping_ratio,
+                  "delay_samples": stage.dynamics.delay_samples},
     }
+
+
+def _margins_dict(m: Margins | None) -> dict[str, Any]:
+    if m is None:  # no feedback
+        return {"gain_margin_db": None, "phase_margin_deg": None, "sensitivity_peak_db": 0.0}
+    return m.as_dict()
+
+
+def _margin_score(m: Margins) -> float:
+    gm = m.gain_margin_db if m.gain_margin_db is not None else 99.0
+    pm = m.phase_margin_deg if m.phase_margin_deg is not None else 180.0
+    return min(gm / MIN_GAIN_MARGIN_DB, pm / MIN_PHASE_MARGIN_DEG)
+
+
+def _refusal(name: str, stage: Stage, closest) -> str:
+    d = stage.dynamics
+    where = f"the identified stage ({d.resonance_hz:.0f} Hz, damping {d.damping_ratio:.3f}, delay {d.delay_samples})"
+    if closest is None:
+        return f"no candidate could be built or run on {where}"
+    _, params, m = closest
+    key = "surface_hz" if "surface_hz" in params else "ki_per_s"
+    return (f"no {key} in its grid meets gain margin >= {MIN_GAIN_MARGIN_DB:g} dB and phase margin >= "
+            f"{MIN_PHASE_MARGIN_DEG:g} deg on {where}; the closest, {key} = {params.get(key)}, has {m.shortfall()}")
+
+
+def _brief(change: dict[str, Any]) -> str:
+    return " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in change.items()) or "defaults"
+
+
+def _verdict(m: Margins | None, rms: float) -> str:
+    parts = []
+    if m is not None:
+        gm = "inf" if m.gain_margin_db is None else f"{m.gain_margin_db:.1f}"
+        pm = "inf" if m.phase_margin_deg is None else f"{m.phase_margin_deg:.0f}"
+        parts.append(f"GM {gm} dB PM {pm} deg")
+    parts.append("rms -" if not math.isfinite(rms) else f"rms {rms * 1e3:.1f} nm")
+    return ", ".join(parts)

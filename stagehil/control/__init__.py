@@ -39,16 +39,18 @@ from stagehil.plant import DiscreteSecondOrder
 class ControllerContext:
     """What every controller is told about the loop it runs in.
 
-    ``plant`` is the nominal discrete plant (unit DC gain, from ``[plant]``) that gains
-    are initialised and tuned on; ``delay_samples`` the samples from a written output to
-    the first sample of the measurement it moves (read-then-write cycle plus the stage's
-    transport delay); ``model`` the identified KP model, piezo V -> um, or None.
+    ``plant`` is the nominal discrete plant (unit DC gain) that gains are initialised and
+    tuned on: the dynamics `stagehil identify` measured (the stage model's ``dynamics``), or
+    ``[plant]`` where the config overrides them; None when neither is known (a controller
+    that needs it says so, ``require_plant``). ``delay_samples`` the samples from a written
+    output to the first sample of the measurement it moves (read-then-write cycle plus the
+    stage's transport delay); ``model`` the identified stage model, piezo V -> um, or None.
     """
 
     dt_s: float
     u_min_v: float
     u_max_v: float
-    plant: DiscreteSecondOrder
+    plant: DiscreteSecondOrder | None
     delay_samples: int = 2
     model: KPModel | None = None
     u_step_v: float = 0.0  # the output's resolution in piezo volts (DAC step x amplifier gain), 0: none
@@ -56,23 +58,43 @@ class ControllerContext:
     @classmethod
     def from_config(cls, cfg, model: KPModel | None, caps=None) -> "ControllerContext":
         """The context for a loop configured by ``cfg`` (a ``stagehil.config.Config``): the rate,
-        the actuator range of ``[safety]``, the nominal plant of ``[plant]``, the KP model, and
-        (from the driver's ``Capabilities``) the output's resolution in piezo volts."""
+        the actuator range of ``[safety]``, the nominal plant (``[plant]`` if the config has
+        one, else the model's identified dynamics), the model, and (from the driver's
+        ``Capabilities``) the output's resolution in piezo volts."""
+        from stagehil.dynamics import dynamics_of
         from stagehil.plant import discretize_resonance
 
         dt = cfg.period_s
         u_step = 0.0
         if caps is not None and caps.ao_bits:
             u_step = (caps.ao_range_v[1] - caps.ao_range_v[0]) / 2**caps.ao_bits * cfg.io.amplifier_gain
+        nominal = cfg.plant if cfg.plant is not None else dynamics_of(model)
+        plant, delay = None, 1
+        if nominal is not None:
+            try:
+                plant = discretize_resonance(nominal.resonance_hz, nominal.damping_ratio, dt)
+            except ParameterError as exc:
+                where = "[plant]" if cfg.plant is not None else "the stage model's dynamics"
+                raise ParameterError(f"{where}: {exc}") from None
+            delay = nominal.delay_samples
         return cls(
             dt_s=dt,
             u_min_v=cfg.safety.u_min_v,
             u_max_v=cfg.safety.u_max_v,
-            plant=discretize_resonance(cfg.plant.resonance_hz, cfg.plant.damping_ratio, dt),
-            delay_samples=1 + cfg.plant.delay_samples,
+            plant=plant,
+            delay_samples=1 + delay,
             model=model,
             u_step_v=u_step,
         )
+
+    def require_plant(self, controller: str) -> DiscreteSecondOrder:
+        """The nominal plant, or an error that says how to get one."""
+        if self.plant is None:
+            raise ParameterError(
+                f"controller {controller!r} is built on the stage's dynamics, which are unknown: run "
+                "`stagehil identify` (it measures them into the [model] path), or give [plant] in the config"
+            )
+        return self.plant
 
     def require_model(self, controller: str, *, invertible: bool = False) -> KPModel:
         """A private copy of the KP model (a controller's memory is its own); ``invertible``:
@@ -221,9 +243,53 @@ def validate_params(name: str, params: dict[str, Any] | None, *, where: str = "c
         raise ParameterError(format_validation_error(exc, where=where)) from None
 
 
+class ControllerRefused(ParameterError):
+    """`stagehil tune` found no parameters of this controller that meet the stability margins
+    on this stage, and none were given explicitly."""
+
+
+def stage_settings(model: KPModel | None, name: str) -> dict[str, Any] | None:
+    """What the stage model says about controller ``name``: ``{"params", "margins", "refused",
+    "source", "rate_hz"}`` as `stagehil tune` (or `stagehil identify`, for the defaults)
+    saved it, or None."""
+    if model is None:
+        return None
+    entry = (model.info.get("controllers") or {}).get(name)
+    return entry if isinstance(entry, dict) else None
+
+
+def resolve_params(name: str, params: dict[str, Any] | None, ctx: ControllerContext) -> dict[str, Any]:
+    """The parameters controller ``name`` runs with: ``params`` (explicit, e.g.
+    ``[controller.params]``) over the ones saved for this stage by `stagehil tune`.
+
+    Raises ``ControllerRefused`` when the stage model says the controller cannot meet the
+    stability margins here and no parameters were given; ``ParameterError`` when the saved
+    parameters are for another loop rate.
+    """
+    explicit = dict(params or {})
+    entry = stage_settings(ctx.model, name)
+    if entry is None:
+        return explicit
+    rate = entry.get("rate_hz")
+    if rate is not None and abs(float(rate) * ctx.dt_s - 1.0) > 1e-9:
+        if explicit:
+            return explicit
+        raise ParameterError(
+            f"controller {name!r}: the stage model's parameters were designed for a {float(rate):g} Hz loop, "
+            f"this one runs at {1.0 / ctx.dt_s:g} Hz; run `stagehil tune` for this config"
+        )
+    if entry.get("refused") and not explicit:
+        raise ControllerRefused(
+            f"controller {name!r} is refused on this stage: {entry['refused']}. Choose another controller "
+            "(`stagehil tune` lists those that meet the margins), or give [controller.params] explicitly"
+        )
+    return {**dict(entry.get("params") or {}), **explicit}
+
+
 def create_controller(name: str, params: dict[str, Any] | None, ctx: ControllerContext) -> ControllerBase:
-    """Build the controller ``name`` with validated ``params`` for the loop ``ctx``."""
-    return controller_class(name)(validate_params(name, params), ctx)
+    """Build the controller ``name`` for the loop ``ctx``, with ``params`` over the ones tuned
+    for this stage (``resolve_params``), validated."""
+    return controller_class(name)(validate_params(name, resolve_params(name, params, ctx)), ctx)
 
 
 class Params(pydantic.BaseModel):

@@ -58,8 +58,9 @@ class AdaptiveSurfaceBase(ControllerBase):
 
     def __init__(self, params: SurfaceParams, ctx: ControllerContext):
         self.model = ctx.require_model(self.name, invertible=self.invertible)
+        plant = ctx.require_plant(self.name)
         c1, c2 = ctx.surface(params.surface_hz)
-        theta0 = nominal_theta(ctx.plant, c1, c2)
+        theta0 = nominal_theta(plant, c1, c2)
         g0 = theta0[2]
         self.law = SurfaceLaw(
             c1=c1,
@@ -75,10 +76,10 @@ class AdaptiveSurfaceBase(ControllerBase):
             decorrelate=params.decorrelate,
             leakage=params.leakage,
             bias_gain=params.bias_gain,
-            zoh_beta=ctx.plant.b1 / (ctx.plant.b0 + ctx.plant.b1) if params.zoh_tap else 0.0,
+            zoh_beta=plant.b1 / (plant.b0 + plant.b1) if params.zoh_tap else 0.0,
             observer_gain=params.observer_gain,
             observer_offset_gain=params.observer_offset_gain,
-            plant=(ctx.plant.a1, ctx.plant.a2, ctx.plant.b0 + ctx.plant.b1),
+            plant=(plant.a1, plant.a2, plant.b0 + plant.b1),
         )
         super().__init__(params, ctx)
         # What the compiled step is handed, looked up once (each lookup costs at 10 kHz).

@@ -15,6 +15,9 @@ class PIDGains(Params):
     kd_s: float = Field(0.0, ge=0.0, description="derivative gain (output units s per um)")
     d_filter_hz: float = Field(500.0, gt=0.0, description="first-order filter on the derivative, Hz")
     lead_samples: int = Field(2, ge=0, le=2, description="setpoint preview: use yd(k + lead) (the loop delay is 2)")
+    notch_hz: float = Field(0.0, ge=0.0, le=50_000.0, description="notch on the output at this frequency, Hz (0: none)")
+    notch_zero_damping: float = Field(0.05, ge=0.0, le=1.0, description="damping of the notch's zeros (its depth: the stage's)")
+    notch_pole_damping: float = Field(0.7, gt=0.0, le=2.0, description="damping of the notch's poles (its width)")
 
 
 class PIDCore:
@@ -30,12 +33,22 @@ class PIDCore:
 
     Anti-windup by conditional integration: the integrator does not grow in the direction
     in which the actuator is saturated (``saturated`` is -1, 0 or +1 from the last sample).
+
+    Notch (``notch_hz`` > 0), on the output, unit gain at DC and far from it:
+
+    .. math::  N(s) = \frac{s^2 + 2\zeta_z\omega_n s + \omega_n^2}{s^2 + 2\zeta_p\omega_n s + \omega_n^2}
+
+    by the bilinear transform prewarped at :math:`\omega_n`; with :math:`\zeta_z` the stage's
+    damping its zeros cancel the resonance's peak, :math:`\zeta_p` sets how wide the dip is
+    (and how much phase it costs below the resonance). `stagehil tune` puts it at the
+    identified resonance where that buys margin.
     """
 
     def __init__(self, gains: PIDGains, dt_s: float):
         self.g = gains
         self.dt = dt_s
         self.a = math.exp(-2.0 * math.pi * gains.d_filter_hz * dt_s)
+        self.notch = notch_coefficients(gains.notch_hz, gains.notch_zero_damping, gains.notch_pole_damping, dt_s)
         self.reset(0.0)
 
     def reset(self, integrator: float) -> None:
@@ -43,6 +56,7 @@ class PIDCore:
         self.d = 0.0
         self.e_last = 0.0
         self.primed = False
+        self.n1 = self.n2 = None  # the notch's state (transposed direct form II), set on first use
 
     def update(self, e: float, saturated: int) -> float:
         g = self.g
@@ -54,4 +68,27 @@ class PIDCore:
             self.i += di
         self.d = self.a * self.d + (1.0 - self.a) * g.kd_s * (e - self.e_last) / self.dt
         self.e_last = e
-        return g.kp * e + self.i + self.d
+        v = g.kp * e + self.i + self.d
+        if self.notch is None:
+            return v
+        b0, b1, b2, a1, a2 = self.notch
+        if self.n1 is None:  # start at rest at the present output (unit DC gain)
+            self.n1, self.n2 = v * (1.0 - b0), v * (b2 - a2)
+        out = b0 * v + self.n1
+        self.n1 = b1 * v - a1 * out + self.n2
+        self.n2 = b2 * v - a2 * out
+        return out
+
+
+def notch_coefficients(f_hz: float, zeta_zero: float, zeta_pole: float, dt_s: float):
+    """``(b0, b1, b2, a1, a2)`` of the notch (``PIDCore``), or None for ``f_hz`` = 0 or at or
+    past the Nyquist frequency."""
+    if not 0.0 < f_hz < 0.5 / dt_s:
+        return None
+    w = 2.0 * math.pi * f_hz
+    k = w / math.tan(w * dt_s / 2.0)  # prewarped: the notch sits exactly at f_hz
+    def quad(zeta):
+        return k * k + 2.0 * zeta * w * k + w * w, 2.0 * (w * w - k * k), k * k - 2.0 * zeta * w * k + w * w
+    n0, n1, n2 = quad(zeta_zero)
+    d0, d1, d2 = quad(zeta_pole)
+    return n0 / d0, n1 / d0, n2 / d0, d1 / d0, d2 / d0

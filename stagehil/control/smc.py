@@ -49,7 +49,7 @@ class SMC(ControllerBase):
 
     def __init__(self, params: SMCParams, ctx: ControllerContext):
         c1, c2 = ctx.surface(params.surface_hz)
-        theta = nominal_theta(ctx.plant, c1, c2)
+        theta = nominal_theta(ctx.require_plant(self.name), c1, c2)
         self.law = SurfaceLaw(
             c1=c1, c2=c2, theta0=theta, kappa=0.0, gamma=1.0, mu=1.0, dead_zone=0.0,
             g0_bounds=(theta[2], theta[2]), adapt=False,

@@ -1,0 +1,156 @@
+r"""Stability margins of a controller on an identified stage (numeric core, no I/O).
+
+The loop is broken at the actuator, in the units of the hysteresis output ``h`` (um): the
+stage is :math:`h \to y`, the identified linear dynamics with unit DC gain
+(``StageDynamics.response``), and the controller is :math:`y \to h`, measured rather than
+derived, so one procedure serves every controller, nonlinear ones included:
+
+1. the controller is built with adaptation off (its nominal linearisation) and no DAC
+   rounding, and held at an operating point ``y = y_d = y0`` until it is still;
+2. a small binary sequence :math:`\delta` (a maximum-length sequence, flat spectrum) is added
+   to the position it reads, the setpoint held;
+3. its output in ``h`` is recorded: the ``h_um`` it publishes where it inverts the KP model
+   (so the inverse's local slope is the model's own), else the voltage times the slope of the
+   model's major loop (the nominal gain of a controller that does not invert);
+4. :math:`C(f) = -H(f)/\Delta(f)` over the periods after the first.
+
+Then :math:`L(f) = C(f)\,G(f)` and, for negative feedback: the phase margin is the angle
+between :math:`L` and -1 where :math:`|L|` crosses 1, :math:`180^\circ - |\angle L|` (the
+smallest over all crossings; a lightly damped resonance can add crossings of its own), the gain margin :math:`-20\log_{10}|L|` where :math:`L` crosses the negative real
+axis inside the unit circle (the smallest, i.e. how much more gain the loop takes), and the
+sensitivity peak :math:`\max_f 20\log_{10}|1/(1 + L)|`. A controller with no feedback has no
+crossing and no margins to lose (None, None, 0 dB).
+
+Why not python-control: its margins work on the same sampled response; the few lines here
+avoid a dependency and let the crossings of a measured (not rational) response be
+interpolated the way this module documents.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+MIN_GAIN_MARGIN_DB = 6.0
+MIN_PHASE_MARGIN_DEG = 40.0
+PROBE_BITS = 13  # 8191-sample binary probe (0.8 s at 10 kHz)
+PROBE_PERIODS = 3  # the first is dropped
+PROBE_UM = 0.05  # probe amplitude, um: inside any boundary layer, well above round-off
+SETTLE_SAMPLES = 2000
+NO_FEEDBACK = 1e-6  # |L| below this everywhere: a feedforward controller, nothing to lose
+
+
+@dataclass(frozen=True)
+class Margins:
+    gain_margin_db: float | None  # None: the loop never crosses the negative real axis inside |L| = 1
+    phase_margin_deg: float | None  # None: |L| never crosses 1 (no feedback to speak of)
+    sensitivity_peak_db: float
+    crossover_hz: float | None = None
+    phase_crossover_hz: float | None = None
+    encirclements: int = 0  # of -1, clockwise (Nyquist): the closed loop's unstable poles
+
+    def meets(self, gm_db: float = MIN_GAIN_MARGIN_DB, pm_deg: float = MIN_PHASE_MARGIN_DEG) -> bool:
+        return self.encirclements == 0 and (self.gain_margin_db is None or self.gain_margin_db >= gm_db) and (
+            self.phase_margin_deg is None or self.phase_margin_deg >= pm_deg
+        )
+
+    def shortfall(self, gm_db: float = MIN_GAIN_MARGIN_DB, pm_deg: float = MIN_PHASE_MARGIN_DEG) -> str:
+        """What misses, in words ('' if nothing)."""
+        out = []
+        if self.encirclements:
+            out.append(f"the loop encircles -1 {self.encirclements} time(s): unstable")
+        if self.gain_margin_db is not None and self.gain_margin_db < gm_db:
+            out.append(f"gain margin {self.gain_margin_db:.1f} dB < {gm_db:g} dB")
+        if self.phase_margin_deg is not None and self.phase_margin_deg < pm_deg:
+            out.append(f"phase margin {self.phase_margin_deg:.1f} deg < {pm_deg:g} deg")
+        return ", ".join(out)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "gain_margin_db": self.gain_margin_db,
+            "phase_margin_deg": self.phase_margin_deg,
+            "sensitivity_peak_db": self.sensitivity_peak_db,
+            "crossover_hz": self.crossover_hz,
+            "phase_crossover_hz": self.phase_crossover_hz,
+            "encirclements": self.encirclements,
+        }
+
+
+def loop_margins(f_hz: np.ndarray, loop: np.ndarray) -> Margins:
+    """Margins of the negative-feedback loop with open-loop response ``loop`` at ``f_hz``
+    (ascending), crossings linearly interpolated between samples."""
+    f = np.asarray(f_hz, dtype=np.float64)
+    L = np.asarray(loop, dtype=complex)
+    if not np.max(np.abs(L)) > NO_FEEDBACK:
+        return Margins(None, None, 0.0)
+    mag_db = 20.0 * np.log10(np.maximum(np.abs(L), 1e-300))
+    sens_db = float(np.max(-20.0 * np.log10(np.maximum(np.abs(1.0 + L), 1e-300))))
+    pm, f_c = None, None
+    for i in np.nonzero(np.diff(np.sign(mag_db)) != 0)[0]:
+        t = mag_db[i] / (mag_db[i] - mag_db[i + 1])
+        z = L[i] + t * (L[i + 1] - L[i])
+        margin = 180.0 - abs(math.degrees(math.atan2(z.imag, z.real)))  # the angle from -1 on the unit circle
+        if pm is None or margin < pm:
+            pm, f_c = margin, float(f[i] + t * (f[i + 1] - f[i]))
+    gm, f_p = None, None
+    im = L.imag
+    for i in np.nonzero(np.diff(np.sign(im)) != 0)[0]:
+        t = im[i] / (im[i] - im[i + 1])
+        z = L[i] + t * (L[i + 1] - L[i])
+        if z.real < 0 and abs(z.real) < 1.0:
+            g = -20.0 * math.log10(max(abs(z.real), 1e-300))
+            if gm is None or g < gm:
+                gm, f_p = g, float(f[i] + t * (f[i + 1] - f[i]))
+    return Margins(gm, pm, sens_db, f_c, f_p, encirclements(L))
+
+
+def encirclements(L: np.ndarray) -> int:
+    """Clockwise encirclements of -1 by the Nyquist contour of ``L`` (sampled densely from
+    near DC to near the Nyquist frequency, open loop stable but for integrators).
+
+    The contour is the samples, their mirror image (negative frequencies) and the two closing
+    pieces: through DC (or round an integrator's pole, clockwise at infinity) and through the
+    Nyquist frequency, where ``1 + L`` is real. Each closing piece turns ``arg(1 + L)`` the
+    short way between a sample and its mirror image, so the whole contour's turning is
+    ``2 * 2 pi k``, ``k`` being the whole turns the unwrapped ``arg(1 + L)`` makes beyond the
+    wrapped difference of its ends; a stable closed loop has none (Nyquist, P = 0)."""
+    phase = np.unwrap(np.angle(1.0 + L))
+    total = phase[-1] - phase[0]
+    wrapped = math.remainder(total, 2.0 * math.pi)
+    k = int(round((total - wrapped) / (2.0 * math.pi)))
+    return -2 * k
+
+
+def probe_sequence(nbits: int = PROBE_BITS) -> np.ndarray:
+    from scipy.signal import max_len_seq
+
+    return 2.0 * max_len_seq(nbits)[0].astype(np.float64) - 1.0
+
+
+def controller_response(controller, *, y0_um: float, dt_s: float, h_per_v: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(f_hz, C)``: the controller's response from position to actuator output in um
+    (module docstring, steps 1-4). ``controller`` is a freshly built ``ControllerBase``
+    (adaptation off, no DAC rounding); ``h_per_v`` the nominal um per volt for a controller
+    that publishes no ``h_um``."""
+    probe = probe_sequence()
+    n = probe.size
+    fields = tuple(controller.fields)
+    h_index = fields.index("h_um") if "h_um" in fields else None
+    window = np.full(3, y0_um)
+    controller.reset()
+    step, tel = controller.step, controller.tel
+    for _ in range(SETTLE_SAMPLES):
+        step(y0_um, window)
+    out = np.empty(n * PROBE_PERIODS)
+    for k in range(out.size):
+        u = step(y0_um + PROBE_UM * probe[k % n], window)
+        out[k] = tel[h_index] if h_index is not None else u * h_per_v
+    seg = out[n:].reshape(PROBE_PERIODS - 1, n).mean(axis=0)
+    spec_h = np.fft.rfft(seg)[1:]
+    spec_d = np.fft.rfft(PROBE_UM * probe)[1:]
+    f = np.arange(1, spec_h.size + 1) / (n * dt_s)
+    keep = f < 0.4999 / dt_s
+    return f[keep], -(spec_h / spec_d)[keep]
