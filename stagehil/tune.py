@@ -14,8 +14,9 @@ dynamics `stagehil identify` measured. Every candidate is judged twice, on that 
    0.5 to 10 Hz over 5..45 um). A run that faults or raises counts as infinitely bad.
 
 The search, the same shape for every controller: the parameter that sets the loop's
-bandwidth (``surface_hz``, or ``ki_per_s`` for the PIDs, with and without a notch at the
-identified resonance) over a geometric grid, the best candidate that meets the margins kept;
+bandwidth (``surface_hz``, with the position observer's gain where the law has one, or
+``ki_per_s`` for the PIDs, with and without a notch at the identified resonance) over a
+geometric grid, the best candidate that meets the margins kept;
 then one pass over the other parameters, one at a time, each value again held to the margins.
 A controller none of whose bandwidths meets the margins is refused, with the reason; the
 daemon and `simulate` then refuse it on this stage unless parameters are given explicitly.
@@ -47,21 +48,15 @@ TUNING_REFERENCE = "multisine"
 TUNING_DURATION_S = 3.0
 TUNING_SETTLE_S = 1.0
 FEEDFORWARD = ("open-loop", "inverse-feedforward")
+OBSERVER_GAINS = (1.0, 0.3, 0.1, 0.04)
 
 # The other parameters, one pass, each value held to the margins. Not the estimators' gains
 # (gamma, leakage, dead zone): they are there for the model's error, which a simulation of the
 # model does not have, so on it they would be tuned to whatever the error-free case likes;
 # they keep their defaults, chosen on the simulator's stages (docs/control.md).
 SECONDARY: dict[str, dict[str, list[Any]]] = {
-    "adaptive-kp-inverse": {
-        "observer_gain": [1.0, 0.3, 0.1, 0.04],
-        "kappa": [0.0, 0.3, 0.6],
-    },
-    "adaptive-kp": {
-        "eta_v_per_um": [2.0, 4.0, 8.0],
-        "observer_gain": [1.0, 0.3, 0.1],
-        "kappa": [0.0, 0.3, 0.6],
-    },
+    "adaptive-kp-inverse": {"kappa": [0.0, 0.3, 0.6]},
+    "adaptive-kp": {"eta_v_per_um": [2.0, 4.0, 8.0], "kappa": [0.0, 0.3, 0.6]},
     "smc": {
         "ki_per_s": [0.0, 300.0, 600.0, 1500.0],
         "q_per_s": [500.0, 2000.0],
@@ -147,7 +142,11 @@ def primary_candidates(name: str, stage: Stage) -> list[dict[str, Any]]:
         base = {"kp": 0.0, "kd_s": 0.0}
         return [{**base, "ki_per_s": ki} for ki in kis] + [{**base, "ki_per_s": ki, **notch} for ki in kis]
     top = min(3000.0, 0.3 * rate)
-    return [{"surface_hz": float(f)} for f in np.geomspace(40.0, top, 13).round(1)]
+    surfaces = np.geomspace(40.0, top, 13).round(1).tolist()
+    if "observer_gain" in controller_class(name).Params.model_fields:
+        # the position observer shapes the loop as much as the surface does: searched together
+        return [{"surface_hz": f, "observer_gain": g} for g in OBSERVER_GAINS for f in surfaces]
+    return [{"surface_hz": f} for f in surfaces]
 
 
 def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
