@@ -17,6 +17,7 @@ from stagehil.config import DEFAULT_CONFIG, load_config
 from stagehil.errors import ParameterError, StagehilError, restart_cannot_fix
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+EXIT_FAULT = 3  # the command ran and reports a safety fault (its output says which)
 
 
 def _cmd_identify(args) -> dict:
@@ -58,11 +59,18 @@ def _cmd_simulate(args) -> dict:
         settle_s=args.settle,
         record=args.record,
         base_dir=Path.cwd(),
+        on_fault="report",
     )
     return result
 
 
 def _print_simulate(r: dict) -> None:
+    if r.get("fault"):
+        f = r["fault"]
+        print(f"{r['controller']} on {r['reference']}: FAULT ({f['cause']}) at t = {f['t_s']:.4f} s: {f['message']}")
+        if r["rms_error_um"] is None:
+            return
+        print("  before the fault:", end=" ")
     print(
         f"{r['controller']} on {r['reference']}: rms {r['rms_error_um'] * 1e3:.1f} nm, mean |e| "
         f"{r['mean_abs_error_um'] * 1e3:.1f} nm, max {r['max_abs_error_um'] * 1e3:.1f} nm "
@@ -207,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--settle", type=float, default=0.0, help="seconds excluded from the error figures")
     sim.add_argument("--record", type=Path, help="write the run's signals to this HDF5 file")
     sim.add_argument("--json", action="store_true")
-    sim.set_defaults(func=_cmd_simulate, show=_print_simulate)
+    sim.set_defaults(func=_cmd_simulate, show=_print_simulate, exit_on_fault=True)
 
     rep = sub.add_parser("report", help="PNG figures from a recording")
     rep.add_argument("file", type=Path)
@@ -268,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.write("\n")
     else:
         args.show(result)
+    if getattr(args, "exit_on_fault", False) and result.get("fault"):
+        return EXIT_FAULT
     return EXIT_OK
 
 

@@ -92,6 +92,26 @@ class SafetyConfig(_Section):
     slew_v_per_s: float = Field(1.0e6, gt=0, description="largest piezo voltage rate")
     y_min_um: float = Field(-5.0, description="position below which the loop faults")
     y_max_um: float = Field(105.0, description="position above which the loop faults")
+    # The supervisor of a tracking loop (stagehil/safety.py, docs/safety.md): oscillation,
+    # following error, sensor at the converter's rails.
+    oscillation_v_rms: float | None = Field(
+        None, gt=0, description="fault when the RMS of the piezo voltage in the oscillation band exceeds this (V); "
+        "default 5 % of u_max_v - u_min_v")
+    oscillation_um_rms: float | None = Field(
+        None, gt=0, description="fault when the RMS of the tracking error in the oscillation band exceeds this (um); "
+        "default 1 % of y_max_um - y_min_um")
+    oscillation_hz: float | None = Field(
+        None, gt=0, description="lower edge of the oscillation band (Hz); default half the [plant] resonance, "
+        "at least 50 Hz; the band's upper edge is 4x this (none above 0.4x the loop rate)")
+    following_error_um: float = Field(
+        20.0, gt=0, description="fault when |tracking error| stays above this (um) for following_error_s")
+    following_error_s: float = Field(0.1, gt=0, le=60.0, description="how long the following error may last (s)")
+    rail_samples: int = Field(
+        10, ge=1, le=1_000_000, description="fault after this many samples in a row at the sensor ADC's "
+        "full-scale codes while the setpoint is inside the sensor's range")
+    fault_ramp_s: float = Field(
+        0.01, ge=0, le=1.0, description="after an oscillation, following-error or sensor-rail fault, the output "
+        "ramps to the safe value over this time (s), the controller out of the loop; 0: at once")
 
     @model_validator(mode="after")
     def _ranges(self):
@@ -100,6 +120,13 @@ class SafetyConfig(_Section):
         if not self.y_min_um < self.y_max_um:
             raise ValueError(f"y_min_um ({self.y_min_um}) must be below y_max_um ({self.y_max_um})")
         return self
+
+    @property
+    def oscillation_limits(self) -> tuple[float, float]:
+        """``(oscillation_v_rms, oscillation_um_rms)`` with their defaults resolved."""
+        v = self.oscillation_v_rms if self.oscillation_v_rms is not None else 0.05 * (self.u_max_v - self.u_min_v)
+        um = self.oscillation_um_rms if self.oscillation_um_rms is not None else 0.01 * (self.y_max_um - self.y_min_um)
+        return v, um
 
 
 _TCP = re.compile(r"tcp://(\*|\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.:-]*[A-Za-z0-9_.-]):(\d+)\Z")
@@ -153,6 +180,14 @@ class Config(_Section):
     def _distinct_endpoints(self):
         if self.telemetry.pub == self.command.bind:
             raise ValueError(f"telemetry.pub and command.bind are both {self.command.bind!r}: give each its own address")
+        return self
+
+    @model_validator(mode="after")
+    def _oscillation_band(self):
+        f, nyquist = self.safety.oscillation_hz, 0.5 * self.loop.rate_hz
+        if f is not None and not f < 0.8 * nyquist:
+            raise ValueError(f"safety.oscillation_hz ({f:g} Hz) must be below 0.8x the Nyquist frequency "
+                             f"({0.8 * nyquist:g} Hz) of loop.rate_hz = {self.loop.rate_hz:g}")
         return self
 
     @property

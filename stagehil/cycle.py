@@ -3,6 +3,10 @@
     driver.read -> scale to um -> controller.step(y, lookahead) -> safety -> scale to DAQ
     volts -> driver.write -> one telemetry row
 
+A tracking cycle (:meth:`Cycle.step`) also runs the safety supervisor (oscillation, following
+error, sensor at the rails) on what it is about to write; a trip raises a ``SafetyFault``
+subclass before the write (see its ``ramp_from_v`` for what the caller must do next).
+
 The cycle is a method over explicit state; it does not know the time. Whoever calls it
 owns the clock (the loop engine paces it to deadlines, the simulator runs it flat out).
 """
@@ -14,9 +18,11 @@ import numpy as np
 from stagehil.config import IoConfig
 from stagehil.control import ControllerBase
 from stagehil.daq import DaqDriver
-from stagehil.safety import SafetyFault, SafetyLimits
+from stagehil.safety import PositionFault, SafetyLimits
 
-BASE_FIELDS = ("t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v")
+BASE_FIELDS = ("t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code")
+"""The columns every row starts with; ``fault_code`` is 0, or the latched fault's code
+(``stagehil.safety.FAULT_CAUSES``) in every row from the one of the tripping cycle on."""
 
 
 class Cycle:
@@ -28,7 +34,7 @@ class Cycle:
         self.safety = safety
         self.dt_s = dt_s
         self.fields = BASE_FIELDS + tuple(controller.fields)
-        self._ai = np.zeros(1)
+        self._ai = safety.ai_buffer  # the supervisor reads the raw input from there
         self._ao = np.zeros(1)
         self._scale, self._offset = io.sensor_um_per_v, io.sensor_offset_um
         self._inv_gain = 1.0 / io.amplifier_gain
@@ -37,11 +43,17 @@ class Cycle:
         self._read, self._write = driver.read, driver.write
         self._control, self._limit, self._tel = controller.step, safety.limit, controller.tel
         self._y_min, self._y_max = safety.y_min, safety.y_max
+        self._supervise, self._sv = safety._kernel, safety.state
+        self.fault_code = 0.0  # written into every row; the loop sets it while a fault is latched
 
     @classmethod
     def from_config(cls, cfg, *, driver: DaqDriver, controller: ControllerBase) -> "Cycle":
         """The cycle of a loop configured by ``cfg``: its ``[io]`` scaling and ``[safety]`` limits."""
-        return cls(driver=driver, controller=controller, io=cfg.io, safety=SafetyLimits(cfg.safety, cfg.period_s), dt_s=cfg.period_s)
+        caps = driver.capabilities()
+        safety = SafetyLimits(cfg.safety, cfg.period_s, resonance_hz=cfg.plant.resonance_hz, ai_range_v=caps.ai_range_v,
+                              ai_bits=caps.ai_bits, sensor_um_per_v=cfg.io.sensor_um_per_v,
+                              sensor_offset_um=cfg.io.sensor_offset_um)
+        return cls(driver=driver, controller=controller, io=cfg.io, safety=safety, dt_s=cfg.period_s)
 
     def read_position(self) -> float:
         """One read outside the loop (e.g. where the stage is before a ramp-in)."""
@@ -49,26 +61,41 @@ class Cycle:
         return self._ai[0] * self._scale + self._offset
 
     def _read_checked(self, k: int) -> float:
-        """Read the position (um); outside the safety range: outputs safe, SafetyFault."""
+        """Read the position (um); outside the safety range: outputs safe, PositionFault."""
         ai = self._ai
         self._read(ai)
         y = ai.item(0) * self._scale + self._offset
         if not self._y_min <= y <= self._y_max:  # also catches NaN
             self.driver.safe_state()
-            raise SafetyFault(
+            raise PositionFault(
                 f"position {y:.3f} um left the safety range [{self.safety.y_min}, {self.safety.y_max}] um "
-                f"at cycle {k}; outputs set to the safe state"
+                f"at cycle {k}; outputs set to the safe state", k=k
             )
         return y
+
+    def _trip(self, code: int, k: int, y: float, yd: float) -> None:
+        """The supervisor tripped at cycle ``k`` (nothing written this cycle): the controller is
+        out; with ``[safety] fault_ramp_s`` the output still holds the last value written, which
+        the caller ramps to the safe value (``hold``); without, the outputs go safe at once."""
+        safety = self.safety
+        u_out = safety.state_u_written()
+        safety.u_last = u_out  # what the driver holds: a ramp's slew limit starts there
+        ramp = u_out if safety.fault_ramp_n > 0 else None
+        if ramp is None:
+            self.driver.safe_state()
+        raise safety.fault(code, k=k, ai_v=self._ai.item(0), y_um=y, yd_um=yd, ramp_from_v=ramp)
 
     def step(self, k: int, window: np.ndarray, row: np.ndarray) -> None:
         """Cycle k with setpoints ``window = (yd(k), yd(k+1), yd(k+2))`` (float64); fills ``row``."""
         y = self._read_checked(k)
         u = self._limit(self._control(y, window))
+        yd = window.item(0)
+        code = self._supervise(self._sv, y, yd, u)
+        if code:
+            self._trip(code, k, y, yd)
         ao = self._ao
         v = ao[0] = u * self._inv_gain
         self._write(ao)
-        yd = window.item(0)
         row[0] = k * self.dt_s
         row[1] = k
         row[2] = yd
@@ -76,6 +103,7 @@ class Cycle:
         row[4] = y - yd
         row[5] = u
         row[6] = v
+        row[7] = self.fault_code
         row[self._n_base :] = self._tel
 
     def hold(self, k: int, u_v: float, row: np.ndarray) -> float:
@@ -96,5 +124,6 @@ class Cycle:
         row[4] = 0.0
         row[5] = u
         row[6] = v
+        row[7] = self.fault_code
         row[self._n_base :] = self._tel
         return y

@@ -2,13 +2,19 @@
 
 The same ``Cycle`` as the daemon's, driven without a clock: the simulated driver advances
 its physics one period per read, so a run takes as long as the CPU needs.
+
+A safety fault (the position range, an oscillation, a following error, the sensor at its
+rails) ends the run as it would end the daemon's tracking: the output goes to the safe value
+(ramped over ``[safety] fault_ramp_s`` with the controller out of the loop where the fault
+asks for it), the telemetry stops with those cycles, and the error metrics are those of the
+samples before the tripping cycle (from ``settle_s`` on). The result says so in ``fault``.
 """
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -20,6 +26,7 @@ from stagehil.errors import ConfigError, ParameterError
 from stagehil.hysteresis import KPModel, load_model_if_any
 from stagehil.metrics import measurement_floor_um, tracking_metrics
 from stagehil.reference import parse_reference, with_ramp_in
+from stagehil.safety import FAULT_CAUSES, SafetyFault
 
 
 def run_simulation(
@@ -33,12 +40,23 @@ def run_simulation(
     model: KPModel | None = None,
     record: Path | None = None,
     base_dir: Path | None = None,
+    on_fault: Literal["raise", "report"] = "raise",
 ) -> tuple[dict[str, Any], np.ndarray, tuple[str, ...]]:
     """Run one closed-loop case; returns (the `simulate --json` result, telemetry rows, fields).
 
     ``params`` default to ``[controller.params]`` when ``controller`` is the configured one.
     Everything is validated before the driver is opened or a file is written.
+
+    A safety fault stops the run with the output safe. ``on_fault="raise"`` (the default, so
+    that a caller comparing results can never take a faulted run for a good one) then raises
+    the ``SafetyFault``, with ``.result`` the result it would have reported. ``"report"``
+    returns the result with ``fault`` = ``{"cause", "message", "t_s", "k"}`` (null when the
+    run completed) and the metrics of the samples before the tripping cycle (null when there
+    were none after ``settle_s``); the rows end with the tripping cycle (NaN but ``t``, ``k``
+    and ``fault_code``) and the ramp to the safe value.
     """
+    if on_fault not in ("raise", "report"):
+        raise ParameterError(f"on_fault must be 'raise' or 'report', got {on_fault!r}")
     dt = cfg.period_s
     if not (0 < duration_s < 1e6 and 0 <= settle_s < duration_s):
         raise ParameterError(
@@ -70,18 +88,31 @@ def run_simulation(
             yd = np.concatenate((yd, np.full(n + 2 - yd.size, yd[-1])))
         rows = np.zeros((n, len(cycle.fields)))
         step = cycle.step
+        k = 0
+        trip: SafetyFault | None = None
         t0 = time.perf_counter()
-        for k in range(n):
-            step(k, yd[k : k + 3], rows[k])
+        try:
+            for k in range(n):
+                step(k, yd[k : k + 3], rows[k])
+        except SafetyFault as exc:
+            trip = exc
         wall = time.perf_counter() - t0
+        if trip is not None:
+            rows = after_fault(cycle, rows, k, trip, u_safe=cfg.safety.u_min_v)
         driver.safe_state()
     finally:
         driver.close()
 
     first = int(round(settle_s / dt))
     fields = cycle.fields
-    e, ydm = rows[first:, fields.index("e_um")], rows[first:, fields.index("yd_um")]
+    end = n if trip is None else k  # the metrics: samples before the tripping cycle
+    e, ydm = rows[first:end, fields.index("e_um")], rows[first:end, fields.index("yd_um")]
     lsb = (caps.ai_range_v[1] - caps.ai_range_v[0]) / 2**caps.ai_bits
+    if e.size:
+        metrics = tracking_metrics(e, ydm)
+    else:
+        metrics = dict.fromkeys(("mean_abs_error_um", "rms_error_um", "max_abs_error_um", "reference_range_um",
+                                 "rms_error_pct"), None)
     result = {
         "controller": controller,
         "reference": reference,
@@ -89,15 +120,41 @@ def run_simulation(
         "duration_s": duration_s,
         "settle_s": settle_s,
         "samples": int(e.size),
-        **tracking_metrics(e, ydm),
+        **metrics,
         "floor_rms_um": measurement_floor_um(noise_v_rms=caps.ai_noise_v_rms, lsb_v=lsb, um_per_v=cfg.io.sensor_um_per_v),
         "realtime_factor": duration_s / wall,
         "params": ctl.params.model_dump(),
         "final": ctl.telemetry(),
+        "fault": None if trip is None else {"cause": trip.cause, "message": str(trip), "t_s": k * dt, "k": k},
     }
     if record is not None:
         from stagehil.record import Recorder
 
         with Recorder(record, fields, meta={"kind": "simulate", **{k: v for k, v in result.items()}}) as rec:
             rec.append(rows)
+    if trip is not None and on_fault == "raise":
+        trip.result = result
+        raise trip
     return result, rows, fields
+
+
+def after_fault(cycle: Cycle, rows: np.ndarray, k: int, trip: SafetyFault, *, u_safe: float) -> np.ndarray:
+    """The rows up to the tripping cycle ``k`` (NaN there but ``t``, ``k``, ``fault_code``), then
+    the ramp to ``u_safe`` the fault asks for (``ramp_from_v``), controller out: hold cycles."""
+    code = float(FAULT_CAUSES[trip.cause])
+    cycle.fault_code = code
+    rows[k] = np.nan
+    rows[k, 0], rows[k, 1], rows[k, 7] = k * cycle.dt_s, k, code
+    if trip.ramp_from_v is None:
+        return rows[: k + 1]
+    n_ramp = max(1, cycle.safety.fault_ramp_n)
+    ramp = np.zeros((n_ramp, rows.shape[1]))
+    u0 = trip.ramp_from_v
+    done = 0
+    try:
+        for j in range(1, n_ramp + 1):
+            cycle.hold(k + j, u0 + (u_safe - u0) * j / n_ramp, ramp[j - 1])
+            done = j
+    except SafetyFault:  # e.g. the position left its range meanwhile: the driver is already safe
+        pass
+    return np.concatenate((rows[: k + 1], ramp[:done]))

@@ -133,7 +133,7 @@ def test_set_controller_switches_fields_from_the_next_cycle(loop):
     run(loop, 3)
     result = call(loop, "set_controller", {"name": "pid", "params": {"ki_per_s": 900.0}})
     assert result["controller"]["name"] == "pid" and result["controller"]["params"]["ki_per_s"] == 900.0
-    assert result["fields"][7:] == ["p_i_v"] and result["fields_from_k"] == loop.k_now + 1
+    assert result["fields"][8:] == ["p_i_v"] and result["fields_from_k"] == loop.k_now + 1
     result = call(loop, "set_params", {"params": {"ki_per_s": 1100.0}})  # idle: any key, rebuilt
     assert result["controller"]["params"]["ki_per_s"] == 1100.0
     run(loop, 3)

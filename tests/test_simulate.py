@@ -107,7 +107,7 @@ def test_the_recording_holds_every_cycle_and_reproduces_the_result(runs, control
     result, rec = runs[controller]
     data, meta = read_recording(rec)
     expected = list(BASE_FIELDS) + list(controller_class(controller).fields)
-    assert list(BASE_FIELDS) == ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v"]
+    assert list(BASE_FIELDS) == ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code"]
     assert list(data.dtype.names) == expected
     assert meta["fields"] == expected
     assert meta["controller"] == controller
@@ -119,6 +119,7 @@ def test_the_recording_holds_every_cycle_and_reproduces_the_result(runs, control
     np.testing.assert_allclose(data["e_um"], data["y_um"] - data["yd_um"], rtol=0, atol=1e-12)
     assert np.all((data["u_v"] >= 0.0) & (data["u_v"] <= 100.0))  # [safety] of sim.toml
     np.testing.assert_allclose(data["ao_v"], data["u_v"] / 10.0, rtol=1e-12)  # [io] amplifier_gain
+    assert np.all(data["fault_code"] == 0.0) and result["fault"] is None
     after = data["e_um"][round(0.5 * RATE_HZ) :]
     assert after.size == result["samples"]
     # The same formula in another process over a strided column of the file: numpy may sum

@@ -35,7 +35,7 @@ import numpy as np
 from stagehil import protocol
 from stagehil.config import Config
 from stagehil.errors import StagehilError
-from stagehil.safety import SafetyFault
+from stagehil.safety import FAULT_CAUSES, SafetyFault
 
 from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
 from stagehil.daemon.startup import die_with_parent
@@ -149,6 +149,8 @@ class LoopState:
         self.playback = Playback(trajectory, self.dt)
         self.state = "idle"
         self.fault: str | None = None
+        self.fault_cause: str | None = None  # FAULT_CAUSES' key of the latched fault
+        self.fault_ramp: tuple[int, int, float] | None = None  # (k_start, n, u_from) while a fault ramps out
         self.hold_u = self.u_safe
         self.ramp: tuple[int, int, float] | None = None  # (k_start, n, u_from) while stopping
         self.k_now = -1  # the cycle index, continuous over the daemon's life
@@ -178,6 +180,7 @@ class LoopState:
             raise StagehilError(f"controller {self.controller_name!r} has more than {MAX_FIELDS} telemetry fields")
         if hasattr(self, "cycle"):
             cycle.safety.reset(self.cycle.safety.u_last)  # the slew limit goes on from the output as it is
+            cycle.fault_code = self.cycle.fault_code
         self.controller, self.cycle = controller, cycle
         self.fields = cycle.fields
         self.n_fields = len(cycle.fields)
@@ -224,11 +227,18 @@ class LoopState:
         row = self.ring.row(k)[: self.n_fields]
         try:
             self._cycle(k, row)
-        except Exception as exc:  # a safety trip, a driver error, a bug: outputs safe, fault latched
-            self.enter_fault(f"{type(exc).__name__}: {exc}" if not isinstance(exc, SafetyFault) else str(exc))
-            row[:] = np.nan
-            row[0], row[1] = k * self.dt, k
+        except SafetyFault as exc:  # a trip: outputs safe (at once, or ramped with the controller out)
+            self.enter_fault(str(exc), cause=exc.cause, ramp_from_v=exc.ramp_from_v)
+            self._nan_row(k, row)
+        except Exception as exc:  # a driver error, a bug: outputs safe, fault latched
+            self.enter_fault(f"{type(exc).__name__}: {exc}", cause="error")
+            self._nan_row(k, row)
         self.ring.commit(k)
+
+    def _nan_row(self, k: int, row: np.ndarray) -> None:
+        """The row of a cycle that failed: NaN but ``t``, ``k`` and ``fault_code``."""
+        row[:] = np.nan
+        row[0], row[1], row[7] = k * self.dt, k, self.cycle.fault_code
 
     def _cycle(self, k: int, row: np.ndarray) -> None:
         if self.state == "running":
@@ -247,7 +257,16 @@ class LoopState:
                 self.send_event(Event("job_done", state=self.state))
             return
         u = self.hold_u
-        if self.state == "stopping":
+        if self.fault_ramp is not None:  # a fault's ramp to the safe value, the controller out
+            k0, n, u_from = self.fault_ramp
+            x = (k - k0 + 1) / n
+            if x >= 1.0:
+                self.fault_ramp = None
+                self.cycle.hold(k, self.u_safe, row)
+                self.driver.safe_state()
+                return
+            u = u_from + (self.u_safe - u_from) * x
+        elif self.state == "stopping":
             k0, n, u_from = self.ramp
             x = (k - k0) / n
             if x >= 1.0:
@@ -258,20 +277,29 @@ class LoopState:
                 u = u_from + (self.u_safe - u_from) * x
         self.y_last = self.cycle.hold(k, u, row)
 
-    def enter_fault(self, why: str) -> None:
+    def enter_fault(self, why: str, *, cause: str = "error", ramp_from_v: float | None = None) -> None:
         """Outputs to the safe state and the fault latched (once: a fault already latched stays
-        the first cause)."""
-        try:
-            self.driver.safe_state()
-        except Exception as exc:  # the driver cannot even do that: say so in the fault
-            why = f"{why}; safe_state failed too ({type(exc).__name__}: {exc})"
+        the first cause). ``cause`` is a key of ``FAULT_CAUSES``. With ``ramp_from_v`` (a first
+        fault that asks for it, e.g. an oscillation) the output, still at ``ramp_from_v``, ramps
+        to the safe value over ``[safety] fault_ramp_s`` in the following hold cycles, the
+        controller out of the loop; anything else, a later fault included, cuts at once."""
+        ramp = ramp_from_v is not None and self.state != "fault"
+        if ramp:
+            self.fault_ramp = (self.k_now + 1, max(1, self.cycle.safety.fault_ramp_n), ramp_from_v)
+        else:
+            self.fault_ramp = None
+            try:
+                self.driver.safe_state()
+            except Exception as exc:  # the driver cannot even do that: say so in the fault
+                why = f"{why}; safe_state failed too ({type(exc).__name__}: {exc})"
         self.hold_u = self.u_safe
         if self.job is not None and not self.job.done:
             self.job.done = self.job.aborted = True
             self.send_event(Event("job_done", message="aborted", state="fault"))
         if self.state != "fault":
-            self.state, self.fault = protocol.after_event(self.state, "fault"), why
-            self.send_event(Event("fault", message=why, state="fault"))
+            self.state, self.fault, self.fault_cause = protocol.after_event(self.state, "fault"), why, cause
+            self.cycle.fault_code = float(FAULT_CAUSES.get(cause, FAULT_CAUSES["error"]))
+            self.send_event(Event("fault", message=why, state="fault", cause=cause))
 
     # -- commands --------------------------------------------------------------------------
 
@@ -322,9 +350,13 @@ class LoopState:
             if self.state == "running":  # a second stop waits for the same ramp
                 self.ramp = (self.k_now + 1, max(1, int(STOP_RAMP_S / self.dt)), self.hold_u)
         elif cmd == "estop":
-            self.enter_fault("estop: outputs in the safe state; send reset_fault to clear")
+            self.enter_fault("estop: outputs in the safe state; send reset_fault to clear", cause="estop")
         elif cmd == "reset_fault":
-            self.fault = None
+            if self.fault_ramp is not None:  # cleared before the ramp ended: the rest of it at once
+                self.fault_ramp = None
+                self.driver.safe_state()
+            self.fault = self.fault_cause = None
+            self.cycle.fault_code = 0.0
         elif cmd == "set_params" and self.state == "running":  # next_state let through safe keys only
             self._set_live_params(args["params"])
             result = {"controller": self._controller_info}
@@ -338,7 +370,7 @@ class LoopState:
                 raise protocol.ProtocolError("bad_state", "an identification job is already running")
             self.job = LoopJob(args["shm"], int(args["samples"]))
         self.state = after
-        return {"state": self.state, "fault": self.fault,
+        return {"state": self.state, "fault": self.fault, "fault_cause": self.fault_cause,
                 "reference": self.playback.info(playing=self.state == "running"), **result}
 
     def _load(self, args: dict, append: bool) -> None:
@@ -505,7 +537,7 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
                 engine.run(until=lambda: stop[0], first_k=0)
             except LoopOverrunFault as exc:  # latch the fault, keep cycling with the outputs safe
                 base[0] += engine.cycles
-                st.enter_fault(f"overrun: {exc}")
+                st.enter_fault(f"overrun: {exc}", cause="overrun")
             else:
                 base[0] += engine.cycles
     finally:

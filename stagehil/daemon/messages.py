@@ -59,11 +59,12 @@ class Reply(NamedTuple):
 
 
 class Event(NamedTuple):
-    """Something the loop did by itself: ``kind`` is ``fault``, ``done`` or ``job_done``."""
+    """Something the loop did by itself: ``kind`` is ``fault`` (with its ``cause``), ``done`` or ``job_done``."""
 
     kind: str
     message: str = ""
     state: str = ""
+    cause: str = ""  # a fault's cause (``stagehil.safety.FAULT_CAUSES``)
 
 
 class Mailbox:

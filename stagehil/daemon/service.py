@@ -94,6 +94,7 @@ class Service:
         self.last_state = "idle"
         self.controller_info: dict = {}  # the loop's controller description (by revision)
         self.fault_text: str | None = None  # what latched the fault, from the loop's replies and events
+        self.fault_cause: str | None = None  # and its cause (stagehil.safety.FAULT_CAUSES)
         self.reference_name: str | None = None
         self._n_src: int | None = 0  # samples the loop holds, as its replies said (None: ask it)
         self.job: IdentifyJob | None = None
@@ -229,6 +230,7 @@ class Service:
             self.reference_name = (result["reference"] or {}).get("name")
         if "fault" in result:
             self.fault_text = result["fault"]
+            self.fault_cause = result.get("fault_cause")
         if "fields_from_k" in result and "fields" in result and \
                 list(result["fields"]) != (self._layouts[-1][1] if self._layouts else self.fields):
             self._layouts.append((result["fields_from_k"], list(result["fields"])))
@@ -240,8 +242,8 @@ class Service:
 
     def _on_event(self, event: Event) -> None:
         if event.kind == "fault":
-            self.fault_text = event.message
-            self.log.warning("loop.fault", fault=event.message)
+            self.fault_text, self.fault_cause = event.message, event.cause or "error"
+            self.log.warning("loop.fault", fault=event.message, cause=self.fault_cause)
             systemd.status(f"fault: {event.message}")
         elif event.kind == "done":
             self.log.info("loop.stopped")
@@ -332,6 +334,7 @@ class Service:
             "controller": {**self._public_controller(info), "values": self._controller_values(info)},
             "reference": reference,
             "fault": self.fault_text if state == "fault" else None,
+            "fault_cause": self.fault_cause if state == "fault" else None,
             "job": job,
             "job_result": job_result,
             "loop": loop,
