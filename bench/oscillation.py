@@ -199,6 +199,14 @@ def supervisor_ns(cfg: Config) -> float:
     return statistics.median(timeit.timeit(one, number=n) / n * 1e9 for _ in range(9))
 
 
+def _shown(path: Path) -> str:
+    """A path as the results show it: relative to the repository when inside it."""
+    try:
+        return str(path.relative_to(ROOT))
+    except ValueError:
+        return path.name
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", type=Path, default=ROOT / "config" / "sim.toml")
@@ -237,7 +245,7 @@ def main() -> int:
                        "piezo_v_after": max((r["piezo_v_after"] for r in tripped), default=None),
                        "last_row_u_v": max((r["last_row_u_v"] for r in tripped), default=None)})
     doc = {"benchmark": "oscillation", "rate_hz": base.loop.rate_hz, "kp_ladder": list(KP_LADDER),
-           "fault_ramp_s": base.safety.fault_ramp_s, "model": str(base.model_path) if model is not None else None,
+           "fault_ramp_s": base.safety.fault_ramp_s, "model": _shown(base.model_path) if model is not None else None,
            "supervisor_ns": supervisor_ns(base), "destabilise": destab,
            "false_trips": false_trips(base, model, args.duration)}
     emit(doc, args.out)
