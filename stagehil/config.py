@@ -111,7 +111,7 @@ class SafetyConfig(_Section):
         None, gt=0, description="fault when the RMS of the tracking error in the oscillation band exceeds this (um); "
         "default 1 % of y_max_um - y_min_um")
     oscillation_hz: float | None = Field(
-        None, gt=0, description="lower edge of the oscillation band (Hz); default half the [plant] resonance, "
+        None, gt=0, description="lower edge of the oscillation band (Hz); default half the stage's resonance ([plant] or identified), "
         "at least 50 Hz; the band's upper edge is 4x this (none above 0.4x the loop rate)")
     following_error_um: float = Field(
         20.0, gt=0, description="fault when |tracking error| stays above this (um) for following_error_s")

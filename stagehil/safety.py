@@ -212,7 +212,7 @@ class SafetyLimits:
     dt_s : float
         Loop period (s).
     resonance_hz : float, optional
-        The stage's first resonance (the nominal ``[plant]``): where the oscillation band sits.
+        The stage's first resonance (``[plant]``, else the identified one): where the oscillation band sits.
     ai_range_v, ai_bits : optional
         The position sensor's ADC (the driver's ``Capabilities``): its rails. Without them the
         rail check is off.
@@ -311,7 +311,7 @@ class SafetyLimits:
                 f"oscillation at cycle {k} (t = {t:.4f} s): in the band {band} the control voltage has "
                 f"{math.sqrt(s[_PU]):.3g} V RMS (limit {self.osc_v_rms:.3g}) and the error {math.sqrt(s[_PE]):.3g} um RMS "
                 f"(limit {self.osc_um_rms:.3g}); the loop is unstable, {after}. Lower the controller's gains or "
-                "re-run `stagehil tune` (and check [plant] resonance_hz against the stage)", k=k, ramp_from_v=ramp_from_v)
+                "re-run `stagehil tune` (and `stagehil identify` again if the stage changed)", k=k, ramp_from_v=ramp_from_v)
         if code == _FOLLOWING:
             return FollowingErrorFault(
                 f"following error at cycle {k} (t = {t:.4f} s): |y - yd| = {abs(y_um - yd_um):.3g} um stayed above "
