@@ -15,7 +15,7 @@ then, from that config alone and in this order:
 
 It checks the identified resonance (within 5 %) and damping (within 30 %) against the
 simulator's settings, that every controller was refused or stable (no fault, and its maximum
-error below 10 % of the reference's range), adaptive-kp-inverse's RMS error on paper-triangle
+error below 10 % of the reference's range, for the controllers with feedback), adaptive-kp-inverse's RMS error on paper-triangle
 against the measurement floor (3x at 250 Hz and above, 10x at 150 Hz), and its mean absolute
 error on paper-complex against smc's where the stage can reach that reference. The same
 functions as the command line, called in-process, ``--jobs`` stages at a time.
@@ -106,7 +106,7 @@ def run_stage(name: str, scratch: str) -> dict:
         runs[ctl] = {}
         for ref in REFERENCES:
             try:
-                r, _, _ = run_simulation(cfg, controller=ctl, reference=ref, duration_s=3.0, settle_s=1.0)
+                r, _, _ = run_simulation(cfg, controller=ctl, reference=ref, duration_s=3.0, settle_s=1.0, on_fault="report")
             except ControllerRefused as exc:
                 runs[ctl][ref] = {"refused": str(exc)}
                 continue
@@ -134,19 +134,21 @@ def judge(result: dict) -> dict:
         for ref, r in refs.items():
             if "refused" in r:
                 continue
-            bad = r.get("fault") or not (r["max_abs_error_um"] < 0.1 * r["reference_range_um"])
+            # a feedforward controller cannot oscillate: only a fault would count against it
+            loose = ctl in ("open-loop", "inverse-feedforward")
+            bad = r.get("fault") or (not loose and not ((r["max_abs_error_um"] or math.inf) < 0.1 * r["reference_range_um"]))
             if bad:
                 unstable.append(f"{ctl} on {ref}")
     aki = result["runs"]["adaptive-kp-inverse"]
     tri = aki["paper-triangle"]
-    floor_ratio = None if "refused" in tri else tri["rms_error_um"] / tri["floor_rms_um"]
+    floor_ratio = None if "refused" in tri or tri.get("fault") else tri["rms_error_um"] / tri["floor_rms_um"]
     limit = 10.0 if opts["resonance_hz"] < 250 else 3.0
     gain = opts.get("gain_um_per_v", 0.75)
     reachable = 2.0 + gain * 75.0 <= 0.95 * 100.0  # the sensor's full scale is 100 um
     cpx, smc = aki["paper-complex"], result["runs"]["smc"]["paper-complex"]
     beats_smc = None
-    if reachable and "refused" not in cpx:
-        beats_smc = "refused" in smc or cpx["mean_abs_error_um"] < smc["mean_abs_error_um"]
+    if reachable and "refused" not in cpx and not cpx.get("fault"):
+        beats_smc = "refused" in smc or bool(smc.get("fault")) or cpx["mean_abs_error_um"] < smc["mean_abs_error_um"]
     return {
         "resonance_error_pct": 100 * f_err, "damping_error_pct": 100 * z_err,
         "resonance_ok": f_err <= 0.05, "damping_ok": z_err <= 0.30,
@@ -158,7 +160,6 @@ def judge(result: dict) -> dict:
 
 
 def table(results: list[dict]) -> str:
-    ctl_names = list(results[0]["runs"]) if results else []
     head = ("| stage | identified f (Hz) / damping | adaptive-kp-inverse triangle rms (nm), x floor | "
             "complex mean abs (nm): aki / smc | refused | identify + tune default (s) |")
     rows = [head, "|" + "---|" * 6]
@@ -166,15 +167,18 @@ def table(results: list[dict]) -> str:
         j, idf = r["judge"], r["identified"]
         aki, smc = r["runs"]["adaptive-kp-inverse"], r["runs"]["smc"]
         tri = aki["paper-triangle"]
-        tri_s = "refused" if "refused" in tri else f"{tri['rms_error_um'] * 1e3:.1f}, {j['aki_triangle_floor_ratio']:.1f}x"
+
         def mae(x):
-            return "refused" if "refused" in x else f"{x['mean_abs_error_um'] * 1e3:.0f}"
+            if "refused" in x or x.get("fault"):
+                return "refused" if "refused" in x else f"fault ({x['fault']['cause']})"
+            return f"{x['mean_abs_error_um'] * 1e3:.0f}"
+
+        tri_s = mae(tri) if ("refused" in tri or tri.get("fault")) else f"{tri['rms_error_um'] * 1e3:.1f}, {j['aki_triangle_floor_ratio']:.1f}x"
         cpx = f"{mae(aki['paper-complex'])} / {mae(smc['paper-complex'])}" + ("" if j["complex_reachable"] else " (unreachable)")
         refused = ", ".join(k for k, v in r["tune"].items() if v["refused"]) or "-"
         secs = r["seconds"]["identify"] + r["seconds"]["tune_default"]
         rows.append(f"| {r['stage']} | {idf['resonance_hz']:.1f} / {idf['damping_ratio']:.4f} "
                     f"({j['resonance_error_pct']:.2f} %, {j['damping_error_pct']:.1f} %) | {tri_s} | {cpx} | {refused} | {secs:.0f} |")
-    del ctl_names
     return "\n".join(rows) + "\n"
 
 

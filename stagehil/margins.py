@@ -1,20 +1,23 @@
 r"""Stability margins of a controller on an identified stage (numeric core, no I/O).
 
 The loop is broken at the actuator, in the units of the hysteresis output ``h`` (um): the
-stage is :math:`h \to y`, the identified linear dynamics with unit DC gain
-(``StageDynamics.response``), and the controller is :math:`y \to h`, measured rather than
-derived, so one procedure serves every controller, nonlinear ones included:
+stage is :math:`h \to y`, the identified linear dynamics with unit DC gain (its modes and
+delay, ``StageDynamics``), and the controller is :math:`y \to h`. The loop gain is measured
+rather than derived, so one procedure serves every controller, nonlinear ones included, and
+measured in closed loop, so a controller that is unstable on its own (a model-based law on a
+resonance near the Nyquist frequency is) is measured as well as any:
 
 1. the controller is built with adaptation off (its nominal linearisation) and no DAC
-   rounding, and held at an operating point ``y = y_d = y0`` until it is still;
-2. a small binary sequence :math:`\delta` (a maximum-length sequence, flat spectrum) is added
-   to the position it reads, the setpoint held;
-3. its output in ``h`` is recorded: the ``h_um`` it publishes where it inverts the KP model
-   (so the inverse's local slope is the model's own), else the voltage times the slope of the
+   rounding, and closed around the identified stage at rest at ``y = y_d = y0``;
+2. a small binary sequence :math:`d` (a maximum-length sequence, flat spectrum) is added to
+   what it applies, :math:`h_a = h_c + d`, the setpoint held;
+3. its own output :math:`h_c` is the ``h_um`` it publishes where it inverts the KP model (so
+   the inverse's local slope is the model's own), else the voltage times the slope of the
    model's major loop (the nominal gain of a controller that does not invert);
-4. :math:`C(f) = -H(f)/\Delta(f)` over the periods after the first.
+4. since :math:`h_c = -L\,h_a`, :math:`L(f) = -H_c(f)/H_a(f)` over the periods after the
+   first. A loop that runs away is unstable on the identified stage and has no margins.
 
-Then :math:`L(f) = C(f)\,G(f)` and, for negative feedback: the phase margin is the angle
+Then, for negative feedback: the phase margin is the angle
 between :math:`L` and -1 where :math:`|L|` crosses 1, :math:`180^\circ - |\angle L|` (the
 smallest over all crossings; a lightly damped resonance can add crossings of its own), the gain margin :math:`-20\log_{10}|L|` where :math:`L` crosses the negative real
 axis inside the unit circle (the smallest, i.e. how much more gain the loop takes), and the
@@ -33,6 +36,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from stagehil.errors import ParameterError
 
 MIN_GAIN_MARGIN_DB = 6.0
 MIN_PHASE_MARGIN_DEG = 40.0
@@ -53,15 +58,16 @@ class Margins:
     encirclements: int = 0  # of -1, clockwise (Nyquist): the closed loop's unstable poles
 
     def meets(self, gm_db: float = MIN_GAIN_MARGIN_DB, pm_deg: float = MIN_PHASE_MARGIN_DEG) -> bool:
-        return self.encirclements == 0 and (self.gain_margin_db is None or self.gain_margin_db >= gm_db) and (
+        """The margins are met (the closed loop's stability is the measurement's: a loop that
+        runs away has no margins; ``encirclements`` is the Nyquist count of an open-loop
+        stable ``L``, reported, decisive only for such a loop)."""
+        return (self.gain_margin_db is None or self.gain_margin_db >= gm_db) and (
             self.phase_margin_deg is None or self.phase_margin_deg >= pm_deg
         )
 
     def shortfall(self, gm_db: float = MIN_GAIN_MARGIN_DB, pm_deg: float = MIN_PHASE_MARGIN_DEG) -> str:
         """What misses, in words ('' if nothing)."""
         out = []
-        if self.encirclements:
-            out.append(f"the loop encircles -1 {self.encirclements} time(s): unstable")
         if self.gain_margin_db is not None and self.gain_margin_db < gm_db:
             out.append(f"gain margin {self.gain_margin_db:.1f} dB < {gm_db:g} dB")
         if self.phase_margin_deg is not None and self.phase_margin_deg < pm_deg:
@@ -130,27 +136,58 @@ def probe_sequence(nbits: int = PROBE_BITS) -> np.ndarray:
     return 2.0 * max_len_seq(nbits)[0].astype(np.float64) - 1.0
 
 
-def controller_response(controller, *, y0_um: float, dt_s: float, h_per_v: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(f_hz, C)``: the controller's response from position to actuator output in um
-    (module docstring, steps 1-4). ``controller`` is a freshly built ``ControllerBase``
-    (adaptation off, no DAC rounding); ``h_per_v`` the nominal um per volt for a controller
-    that publishes no ``h_um``."""
+def loop_response(controller, dynamics, *, y0_um: float, dt_s: float, h_per_v: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(f_hz, L)``: the loop gain broken at the actuator, measured in closed loop on the
+    identified dynamics (module docstring). ``controller`` is a freshly built
+    ``ControllerBase`` (adaptation off, no DAC rounding); ``dynamics`` a ``StageDynamics``;
+    ``h_per_v`` the nominal um per volt for a controller that publishes no ``h_um``.
+
+    Raises ``ParameterError`` when the closed loop runs away (to the actuator's limits, or
+    growing from period to period): it is unstable on the identified stage."""
+    from stagehil.plant import discretize_resonance
+
     probe = probe_sequence()
     n = probe.size
     fields = tuple(controller.fields)
     h_index = fields.index("h_um") if "h_um" in fields else None
+    modes = [(m.weight, discretize_resonance(m.resonance_hz, m.damping_ratio, dt_s)) for m in dynamics.modes]
+    d = dynamics.delay_samples
+    # the identified stage in h (um) -> y (um), at rest at y0: y_i(k) = -a1 y_i(k-1) - a2 y_i(k-2) + b0 x(k-1) + b1 x(k-2)
+    ys = [[y0_um, y0_um] for _ in modes]
+    x1 = x2 = y0_um
+    delay = [y0_um] * (d + 1)
     window = np.full(3, y0_um)
     controller.reset()
     step, tel = controller.step, controller.tel
-    for _ in range(SETTLE_SAMPLES):
-        step(y0_um, window)
-    out = np.empty(n * PROBE_PERIODS)
-    for k in range(out.size):
-        u = step(y0_um + PROBE_UM * probe[k % n], window)
-        out[k] = tel[h_index] if h_index is not None else u * h_per_v
-    seg = out[n:].reshape(PROBE_PERIODS - 1, n).mean(axis=0)
-    spec_h = np.fft.rfft(seg)[1:]
-    spec_d = np.fft.rfft(PROBE_UM * probe)[1:]
-    f = np.arange(1, spec_h.size + 1) / (n * dt_s)
+    u_lo, u_hi = controller.ctx.u_min_v, controller.ctx.u_max_v
+    total = SETTLE_SAMPLES + n * PROBE_PERIODS
+    h_c = np.empty(total)
+    h_a = np.empty(total)
+    railed = 0
+    for k in range(total):
+        y = delay[k % (d + 1)]  # the oldest entry: d periods old
+        u = step(y, window)
+        railed += k >= SETTLE_SAMPLES and (u <= u_lo or u >= u_hi)  # the start may touch them
+        hc = tel[h_index] if h_index is not None else u * h_per_v
+        ha = hc + (PROBE_UM * probe[(k - SETTLE_SAMPLES) % n] if k >= SETTLE_SAMPLES else 0.0)
+        h_c[k], h_a[k] = hc, ha
+        # one period of the stage with ha held: the next reading
+        y_new = 0.0
+        for (w, p), yi in zip(modes, ys):
+            v = -p.a1 * yi[0] - p.a2 * yi[1] + p.b0 * ha + p.b1 * x1
+            yi[1], yi[0] = yi[0], v
+            y_new += w * v
+        x2, x1 = x1, ha
+        delay[k % (d + 1)] = y_new
+    seg_c = h_c[SETTLE_SAMPLES + n :].reshape(PROBE_PERIODS - 1, n)
+    seg_a = h_a[SETTLE_SAMPLES + n :].reshape(PROBE_PERIODS - 1, n)
+    if railed or not (np.isfinite(seg_c).all() and np.isfinite(seg_a).all()):
+        raise ParameterError(f"{controller.name}: unstable on the identified stage (its output ran to the actuator's limits)")
+    spread = [float(np.std(seg_c[i])) for i in range(seg_c.shape[0])]
+    if spread[-1] > 2.0 * spread[0] + PROBE_UM:
+        raise ParameterError(f"{controller.name}: unstable on the identified stage (the response grows period by period)")
+    spec_c = np.fft.rfft(seg_c.mean(axis=0))[1:]
+    spec_a = np.fft.rfft(seg_a.mean(axis=0))[1:]
+    f = np.arange(1, spec_c.size + 1) / (n * dt_s)
     keep = f < 0.4999 / dt_s
-    return f[keep], -(spec_h / spec_d)[keep]
+    return f[keep], -(spec_c / spec_a)[keep]

@@ -42,7 +42,7 @@ from stagehil.control._linear import major_loop_line
 from stagehil.dynamics import dynamics_of
 from stagehil.errors import ParameterError, StagehilError
 from stagehil.hysteresis import KPModel
-from stagehil.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, Margins, controller_response, loop_margins
+from stagehil.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, Margins, loop_margins, loop_response
 
 TUNING_REFERENCE = "multisine"
 TUNING_DURATION_S = 3.0
@@ -110,8 +110,8 @@ class Stage:
             probe["adapt"] = False
         ctx = dataclasses.replace(ControllerContext.from_config(self.cfg, self.model, self.caps), u_step_v=0.0)
         ctl = create_controller(name, probe, ctx)
-        f, c = controller_response(ctl, y0_um=self.y0_um, dt_s=self.cfg.period_s, h_per_v=self.h_per_v)
-        return loop_margins(f, c * self.dynamics.response(f, self.cfg.period_s, gain=1.0))
+        f, loop = loop_response(ctl, self.dynamics, y0_um=self.y0_um, dt_s=self.cfg.period_s, h_per_v=self.h_per_v)
+        return loop_margins(f, loop)
 
     def tracking(self, name: str, params: dict[str, Any], *, reference: str = TUNING_REFERENCE) -> float:
         """RMS tracking error (um) on the model stage; inf if the run faults or fails."""
@@ -141,8 +141,8 @@ def primary_candidates(name: str, stage: Stage) -> list[dict[str, Any]]:
         notch = {"notch_hz": fn, "notch_zero_damping": float(min(max(stage.dynamics.damping_ratio, 0.005), 1.0))}
         base = {"kp": 0.0, "kd_s": 0.0}
         return [{**base, "ki_per_s": ki} for ki in kis] + [{**base, "ki_per_s": ki, **notch} for ki in kis]
-    top = min(3000.0, 0.3 * rate)
-    surfaces = np.geomspace(40.0, top, 13).round(1).tolist()
+    top = min(5000.0, 0.45 * rate)
+    surfaces = np.geomspace(40.0, top, 14).round(1).tolist()
     if "observer_gain" in controller_class(name).Params.model_fields:
         # the position observer shapes the loop as much as the surface does: searched together
         return [{"surface_hz": f, "observer_gain": g} for g in OBSERVER_GAINS for f in surfaces]

@@ -53,7 +53,8 @@ def config_file(tmp_path):
 
 @pytest.fixture(scope="session")
 def kp_config(tmp_path_factory):
-    """One KP model (the real `stagehil identify`) and a copy of sim.toml pointing at it, per session.
+    """One stage model (the real `stagehil identify`, then `stagehil tune`) and a copy of sim.toml
+    pointing at it, per session.
 
     Returns ``(model_path, config_path)``.
     """
@@ -66,6 +67,7 @@ def kp_config(tmp_path_factory):
         line = 'path = "../models/sim-kp.json"'
         assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update this fixture"
         config_path.write_text(text.replace(line, f'path = "{model_path}"'))
+        run_cli_json("tune", "--config", str(config_path))  # a stage as a user has it: identified, then tuned
     return model_path, config_path
 
 

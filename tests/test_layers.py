@@ -35,6 +35,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "stagehil.hysteresis",
         "stagehil._kpjit",
         "stagehil.plant",
+        "stagehil.dynamics",  # the identified linear dynamics
+        "stagehil.margins",  # stability margins on them
         "stagehil.excitation",
         "stagehil.reference",
         "stagehil.metrics",
