@@ -17,9 +17,11 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 MODEL  := models/sim-kp.json
 
-# The KP model the default controller inverts; identified once on the simulated stage.
+# The stage model (KP hysteresis, dynamics, tuned controllers): identified and tuned once on
+# the simulated stage. pyproject.toml is a prerequisite of the install, not of the model.
 $(MODEL): | $(STAMP)
 	$(BIN)/stagehil identify --config $(CONFIG)
+	$(BIN)/stagehil tune --config $(CONFIG)
 
 # The daemon on the simulated stage, in the foreground (Ctrl-C or SIGTERM ends it).
 run: $(STAMP) $(MODEL)

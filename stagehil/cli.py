@@ -26,7 +26,8 @@ def _cmd_identify(args) -> dict:
     cfg = load_config(args.config)
     logger = log.get_logger("identify")
     logger.info("identify.start", config=str(args.config), driver=cfg.driver.name, method=args.method or cfg.identify.method)
-    result = run_identification(cfg, method=args.method, out_path=args.out)
+    result = run_identification(cfg, method=args.method, out_path=args.out,
+                                progress=lambda line: print(line, file=sys.stderr, flush=True))
     logger.info(
         "identify.done",
         model=result["model_path"],

@@ -70,7 +70,7 @@ class IdentifyConfig(_Section):
     dynamics_amplitude_pct: float = Field(
         2.0, gt=0, le=20, description="amplitude of the binary small-signal excitation, % of the model input range"
     )
-    dynamics_periods: int = Field(4, ge=2, le=50, description="measured periods (about 1.6 s each) per operating point")
+    dynamics_periods: int = Field(3, ge=2, le=50, description="measured periods (about 1.6 s each) per operating point")
     eta_g: float = Field(0.01, gt=0, le=1, description="LMS learning factor (paper eq 11)")
     epochs: int = Field(400, ge=1, le=10_000, description="LMS passes over the (thinned) training signal")
 

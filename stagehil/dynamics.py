@@ -104,7 +104,7 @@ def dynamics_excitation(
     start_v: float,
     levels: int = 3,
     amplitude_pct: float = 2.0,
-    periods: int = 4,
+    periods: int = 3,
     slew_v_per_s: float = 200.0,
     hold_s: float = 0.3,
 ) -> tuple[np.ndarray, DynamicsPlan]:

@@ -31,20 +31,25 @@ MAX_LAG = 10  # samples of measurement lag searched (loop, transport delay, mode
 CREEP_TIME_CONSTANTS_S = (0.1, 1.0, 10.0)  # one creep term per decade the excitation spans
 
 
-def drive_open_loop(driver: DaqDriver, io: IoConfig, u_v: np.ndarray) -> np.ndarray:
+def drive_open_loop(driver: DaqDriver, io: IoConfig, u_v: np.ndarray, *, progress=None) -> np.ndarray:
     """Apply piezo voltages ``u_v`` one per period; return the measured positions (um).
 
-    ``y[k]`` is read at the start of cycle k, before ``u_v[k]`` is written.
+    ``y[k]`` is read at the start of cycle k, before ``u_v[k]`` is written. ``progress``, if
+    given, is called with the fraction done every tenth of the signal.
     """
     ao = np.zeros(1)
     ai = np.zeros(1)
     y = np.empty(u_v.size)
     scale, offset, gain = io.sensor_um_per_v, io.sensor_offset_um, io.amplifier_gain
-    for k, u in enumerate(u_v.tolist()):
-        driver.read(ai)
-        y[k] = ai[0] * scale + offset
-        ao[0] = u / gain
-        driver.write(ao)
+    tenth = max(1, u_v.size // 10)
+    for start in range(0, u_v.size, tenth):
+        for k, u in enumerate(u_v[start : start + tenth].tolist(), start):
+            driver.read(ai)
+            y[k] = ai[0] * scale + offset
+            ao[0] = u / gain
+            driver.write(ao)
+        if progress is not None:
+            progress(min(1.0, (start + tenth) / u_v.size))
     return y
 
 
@@ -93,28 +98,35 @@ def identification_signal(cfg: Config) -> IdentificationSignal:
     return IdentificationSignal(u, exc.u.size, exc.precondition_samples, exc.u.size + u_val.size, plan)
 
 
-def run_identification(cfg: Config, *, method: str | None = None, out_path=None) -> dict[str, Any]:
-    """Identify the configured stage; returns the `identify --json` result (design page)."""
+def run_identification(cfg: Config, *, method: str | None = None, out_path=None, progress=None) -> dict[str, Any]:
+    """Identify the configured stage; returns the `identify --json` result (design page).
+    ``progress``, if given, is called with a line of text at each step."""
+    say = progress or (lambda line: None)
     signal = identification_signal(cfg)
+    say(f"identify: playing {signal.u_v.size} samples ({signal.u_v.size * cfg.period_s:.0f} s of the stage's time): "
+        "the KP excitation, the held-out wave, the dynamics test")
     driver = create_driver(cfg.driver.name, cfg.driver.options)
     try:
         driver.open(cfg.period_s, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        y = drive_open_loop(driver, cfg.io, signal.u_v)
+        y = drive_open_loop(driver, cfg.io, signal.u_v, progress=lambda f: say(f"identify: played {100 * f:.0f} %"))
         driver.safe_state()
     finally:
         driver.close()
-    return fit_identification(cfg, signal, y, method=method, out_path=out_path)
+    return fit_identification(cfg, signal, y, method=method, out_path=out_path, progress=progress)
 
 
-def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray, *, method: str | None = None, out_path=None) -> dict[str, Any]:
+def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray, *, method: str | None = None, out_path=None,
+                       progress=None) -> dict[str, Any]:
     """Fit, validate and save the model from the measured response ``y`` to ``signal``.
 
     ``y[k]`` is the position read at the start of cycle k, before ``u_v[k]`` was written (the
     daemon's job and `drive_open_loop` both measure it so).
     """
+    say = progress or (lambda line: None)
     idc = cfg.identify
     method = method or idc.method
     rate, dt = cfg.loop.rate_hz, cfg.period_s
+    say(f"identify: fitting the KP model ({method}, L = {idc.levels})")
     u = signal.u_v
 
     def make_operator():
@@ -140,6 +152,7 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
     val = slice(n_train, u_fit.size)
     training = fit_stats("identification excitation", y_fit[pre:n_train], prediction[pre:n_train])
     validation = fit_stats("paper complex wave", y_fit[val], prediction[val])
+    say("identify: fitting the dynamics")
     dynamics = fit_dynamics(signal, y, model, rate)
     path = out_path or cfg.model_path
     model.info.update(
@@ -157,6 +170,7 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
     )
     from stagehil.tune import evaluate_defaults
 
+    say("identify: judging every controller's default parameters on the identified stage")
     defaults = evaluate_defaults(cfg, model)
     model.info["controllers"] = {
         d["controller"]: {"params": d["params"], "margins": d["margins"], "refused": d["refused"], "source": "identify",

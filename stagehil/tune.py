@@ -167,7 +167,7 @@ def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: 
         margins, rms = verdict
         say(f"tune {controller}: {i}/{len(candidates)} {_brief(change)} -> {_verdict(margins, rms)}")
         if margins is not None and not margins.meets():
-            score = _margin_score(margins)
+            score = -1.0 if isinstance(margins, Unstable) else _margin_score(margins)
             if closest is None or score > closest[0]:
                 closest = (score, params, margins)
             continue
@@ -193,12 +193,27 @@ def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: 
     return _result(controller, params, margins, None, rms, evaluations, t0, stage)
 
 
+class Unstable(Margins):
+    """No margins: the candidate runs away on the identified stage (or cannot be built); ``why``."""
+
+    def __init__(self, why: str):
+        super().__init__(None, None, math.inf)
+        object.__setattr__(self, "why", why)
+
+    def meets(self, *args) -> bool:
+        return False
+
+    def shortfall(self, *args) -> str:
+        return self.why
+
+
 def judge(stage: Stage, name: str, params: dict[str, Any]) -> tuple[Margins | None, float]:
-    """``(margins, rms)``; the tracking run only when the margins are met (else rms inf)."""
+    """``(margins, rms)``; the tracking run only when the margins are met (else rms inf).
+    ``margins`` is None for a controller without feedback, ``Unstable`` for one that runs away."""
     try:
         margins = None if name in FEEDFORWARD else stage.margins(name, params)
-    except StagehilError:
-        return None, math.inf
+    except StagehilError as exc:
+        return Unstable(str(exc)), math.inf
     if margins is not None and not margins.meets():
         return margins, math.inf
     return margins, stage.tracking(name, params)
@@ -264,6 +279,8 @@ def _result(name, params, margins, refused, rms, evaluations, t0, stage) -> dict
 def _margins_dict(m: Margins | None) -> dict[str, Any]:
     if m is None:  # no feedback
         return {"gain_margin_db": None, "phase_margin_deg": None, "sensitivity_peak_db": 0.0}
+    if isinstance(m, Unstable):
+        return {"gain_margin_db": None, "phase_margin_deg": None, "sensitivity_peak_db": None, "unstable": m.why}
     return m.as_dict()
 
 
@@ -278,8 +295,10 @@ def _refusal(name: str, stage: Stage, closest) -> str:
     where = f"the identified stage ({d.resonance_hz:.0f} Hz, damping {d.damping_ratio:.3f}, delay {d.delay_samples})"
     if closest is None:
         return f"no candidate could be built or run on {where}"
-    _, params, m = closest
+    score, params, m = closest
     key = "surface_hz" if "surface_hz" in params else "ki_per_s"
+    if score < 0:  # not one candidate was even stable
+        return f"every {key} in its grid is unstable on {where} (e.g. {key} = {params.get(key)}: {m.shortfall()})"
     return (f"no {key} in its grid meets gain margin >= {MIN_GAIN_MARGIN_DB:g} dB and phase margin >= "
             f"{MIN_PHASE_MARGIN_DEG:g} deg on {where}; the closest, {key} = {params.get(key)}, has {m.shortfall()}")
 
@@ -290,7 +309,9 @@ def _brief(change: dict[str, Any]) -> str:
 
 def _verdict(m: Margins | None, rms: float) -> str:
     parts = []
-    if m is not None:
+    if isinstance(m, Unstable):
+        parts.append("unstable")
+    elif m is not None:
         gm = "inf" if m.gain_margin_db is None else f"{m.gain_margin_db:.1f}"
         pm = "inf" if m.phase_margin_deg is None else f"{m.phase_margin_deg:.0f}"
         parts.append(f"GM {gm} dB PM {pm} deg")

@@ -7,6 +7,8 @@ real ``stagehil identify`` writes once per session.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import re
 import warnings
@@ -69,7 +71,9 @@ def make_ctx(cfg, model_doc):
     """A fresh context with its own copy of the model (controllers advance the model's memory)."""
 
     def make(with_model: bool = True):
-        return ControllerContext.from_config(cfg, KPModel.from_dict(model_doc) if with_model else None)
+        ctx = ControllerContext.from_config(cfg, KPModel.from_dict(model_doc))
+        # without the KP model, the plant is still the identified one (as with a [plant] override)
+        return ctx if with_model else dataclasses.replace(ctx, model=None)
 
     return make
 

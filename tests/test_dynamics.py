@@ -121,7 +121,7 @@ def test_tune_refuses_a_controller_that_cannot_meet_the_margins(kp_config, tmp_p
     result = tune(load_config(cfg_path), "smc")
     assert set(result) >= {"controller", "params", "margins", "refused"}
     assert set(result["margins"]) >= {"gain_margin_db", "phase_margin_deg", "sensitivity_peak_db"}
-    assert result["refused"] and "margin" in result["refused"] and "60" in result["refused"]
+    assert result["refused"] and "unstable on the identified stage" in result["refused"] and "delay 60" in result["refused"]
 
 
 def test_tune_json_contract_for_one_controller(kp_config, tmp_path):

@@ -36,8 +36,10 @@ def with_safety(cfg: Config, **changes) -> Config:
 
 
 @pytest.fixture(scope="module")
-def sim_cfg() -> Config:
-    return load_config(SIM_CONFIG)
+def sim_cfg(kp_config) -> Config:
+    """config/sim.toml on the session's stage model (identified and tuned), never on whatever
+    models/sim-kp.json a checkout happens to hold."""
+    return load_config(kp_config[1])
 
 
 # -- config --------------------------------------------------------------------------------
@@ -97,7 +99,7 @@ def test_a_faulted_run_raises_by_default_with_the_result_attached(sim_cfg):
 def test_simulate_json_reports_the_fault_and_exits_3(config_file):
     text = SIM_CONFIG.read_text().replace('path = "../models/sim-kp.json"', f'path = "{SIM_CONFIG.parent}/../models/none.json"')
     text = text.replace('[controller]\nname = "adaptive-kp-inverse"',
-                        '[controller]\nname = "pid"\n[controller.params]\nkp = 20.0\nki_per_s = 1500.0')
+                        '[controller]\nname = "pid"\n[controller.params]\nkp = 20.0\nki_per_s = 1500.0\nnotch_hz = 0.0')
     path = config_file(text)
     proc = run_cli("simulate", "--config", str(path), "--controller", "pid", "--reference", "paper-triangle",
                    "--duration", "0.3", "--json")
@@ -171,7 +173,7 @@ def test_a_position_fault_is_typed_and_cuts_at_once(sim_cfg):
 def test_the_daemon_latches_the_cause_and_ramps_the_output_out(kp_config, tmp_path):
     text = kp_config[1].read_text().replace('realtime = "auto"', 'realtime = "off"')
     text = text.replace('[controller]\nname = "adaptive-kp-inverse"',
-                        '[controller]\nname = "pid"\n[controller.params]\nkp = 20.0\nki_per_s = 1500.0')
+                        '[controller]\nname = "pid"\n[controller.params]\nkp = 20.0\nki_per_s = 1500.0\nnotch_hz = 0.0')
     (tmp_path / "osc.toml").write_text(text)
     cfg = load_config(tmp_path / "osc.toml")
     ring, traj = TelemetryRing(4096, MAX_FIELDS), np.zeros(10_000 + PAD)

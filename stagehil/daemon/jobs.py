@@ -148,7 +148,9 @@ def fit_main(cfg: Config, shm_name: str, n: int, n_train: int, precondition: int
     if cfg.loop.cpu is not None:
         keep_off_cpus({cfg.loop.cpu})
     try:
-        from stagehil.identify import IdentificationSignal, fit_identification
+        from dataclasses import replace
+
+        from stagehil.identify import fit_identification, identification_signal
 
         shm = shared_memory.SharedMemory(name=shm_name)
         try:
@@ -157,7 +159,11 @@ def fit_main(cfg: Config, shm_name: str, n: int, n_train: int, precondition: int
             del buf
         finally:
             shm.close()
-        signal_ = IdentificationSignal(u_v=u, n_train=n_train, precondition=precondition)
+        # the signal's layout (where the KP part ends, the dynamics test's plan) is a function
+        # of the config alone; the samples played are the ones shared
+        signal_ = replace(identification_signal(cfg), u_v=u)
+        if (signal_.n_train, signal_.precondition) != (n_train, precondition):
+            raise RuntimeError("the identification signal of this config differs from the one played")
         result = fit_identification(cfg, signal_, y, method=method, out_path=Path(out_path))
         conn.send({"ok": True, "result": result})
     except Exception as exc:  # reported in status.job_result
