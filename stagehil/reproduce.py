@@ -10,8 +10,10 @@
 4. Every controller on both paper references, and the robustness cases.
 
 Writes ``results.md`` (the tables), ``results.json`` and PNG figures into DIR. The stage is
-``config/sim.toml`` unless ``--config`` says otherwise; the controllers run with their
-tuned defaults (docs/tuning/).
+``config/sim.toml`` unless ``--config`` says otherwise; it is identified into DIR and the
+controllers run with the parameters `stagehil tune` designs for it (it refuses none on the
+default stage; a refusal would stop reproduce with tune's reason). The robustness cases run the nominal stage's design on
+perturbed stages, which is what they test.
 """
 
 from __future__ import annotations
@@ -116,6 +118,11 @@ def reproduce(cfg: Config, out: Path, *, log=print) -> dict[str, Any]:
     t_start = time.perf_counter()
     log("identification (NNLS on the excitation, and the paper's LMS protocol)")
     ident = run_identification(cfg, out_path=out / "sim-kp.json")
+    log("tuning every controller for the identified stage (stagehil tune)")
+    from stagehil.config import ModelConfig
+    from stagehil.tune import tune_all
+
+    tune_all(cfg.model_copy(update={"model": ModelConfig(path=(out / "sim-kp.json").resolve())}))
     model = KPModel.load(out / "sim-kp.json")
     paper_ident = paper_identification(cfg)
 

@@ -11,12 +11,18 @@ dynamics `stagehil identify` measured. Every candidate is judged twice, on that 
 2. **Tracking**: the RMS error of a closed-loop simulation on the ``model`` driver (the
    identified model as a stage: hysteresis, creep, modes, delay, the identified noise, the
    configured converters) over a reference no result quotes (``multisine``: five tones from
-   0.5 to 10 Hz over 5..45 um). A run that faults or raises counts as infinitely bad.
+   0.5 to 10 Hz over 5..45 um), with the voltage's sample-to-sample noise charged as
+   position: ``hypot(rms_error, small_signal_gain * rms(diff(u)))``. Why: sensor noise that a
+   controller passes to the voltage dithers the piezo in minor loops far below the KP mesh,
+   where the model (and so its inverse's memory) is least like the stage; the model stage
+   cannot show what that costs, the stage does (on the simulator's stages, choosing by the
+   bare error took observer_gain = 1 and left 3-5x the measurement floor where a filtered
+   position gave 1.5-2x). A run that faults or raises counts as infinitely bad.
 
 The search, the same shape for every controller: the parameter that sets the loop's
-bandwidth (``surface_hz``, with the position observer's gain where the law has one, or
-``ki_per_s`` for the PIDs, with and without a notch at the identified resonance) over a
-geometric grid, the best candidate that meets the margins kept;
+bandwidth (``surface_hz``, with the position observer's gain where the law has one and the
+integral gain of the SMC's surface; or ``ki_per_s`` for the PIDs, with and without a notch at
+the identified resonance) over a geometric grid, the best candidate that meets the margins kept;
 then one pass over the other parameters, one at a time, each value again held to the margins.
 A controller none of whose bandwidths meets the margins is refused, with the reason; the
 daemon and `simulate` then refuse it on this stage unless parameters are given explicitly.
@@ -49,16 +55,18 @@ TUNING_DURATION_S = 3.0
 TUNING_SETTLE_S = 1.0
 FEEDFORWARD = ("open-loop", "inverse-feedforward")
 OBSERVER_GAINS = (1.0, 0.3, 0.1, 0.04)
+SMC_INTEGRAL_PER_S = (0.0, 100.0, 300.0, 600.0, 1500.0)
 
 # The other parameters, one pass, each value held to the margins. Not the estimators' gains
 # (gamma, leakage, dead zone): they are there for the model's error, which a simulation of the
 # model does not have, so on it they would be tuned to whatever the error-free case likes;
 # they keep their defaults, chosen on the simulator's stages (docs/control.md).
 SECONDARY: dict[str, dict[str, list[Any]]] = {
-    "adaptive-kp-inverse": {"kappa": [0.0, 0.3, 0.6]},
-    "adaptive-kp": {"eta_v_per_um": [2.0, 4.0, 8.0], "kappa": [0.0, 0.3, 0.6]},
+    # bias_gain: the disturbance observer's bandwidth, up to ~80 Hz (0.05 per sample at 10 kHz):
+    # ten times the references' band is as much as the hysteresis model's error needs
+    "adaptive-kp-inverse": {"kappa": [0.0, 0.3, 0.6], "bias_gain": [0.0, 0.02, 0.05]},
+    "adaptive-kp": {"eta_v_per_um": [2.0, 4.0, 8.0], "kappa": [0.0, 0.3, 0.6], "bias_gain": [0.0, 0.02, 0.05]},
     "smc": {
-        "ki_per_s": [0.0, 300.0, 600.0, 1500.0],
         "q_per_s": [500.0, 2000.0],
         "eps_um_per_s": [100.0, 1000.0],
         "phi_um": [0.2, 0.5, 2.0],
@@ -99,6 +107,9 @@ class Stage:
         self.model_cfg = cfg.model_copy(update={"driver": DriverConfig(name="model", options=options)})
         self.caps = caps
         self.h_per_v = float(major_loop_line(self.model)[0])
+        small = [p.get("small_signal_gain_um_per_v") for p in self.dynamics.operating_points]
+        small = [g for g in small if isinstance(g, (int, float)) and g > 0]
+        self.small_signal_um_per_v = float(np.mean(small)) if small else self.h_per_v
         lo, hi = self.model.output_range
         self.y0_um = 0.5 * (lo + hi)
 
@@ -114,20 +125,23 @@ class Stage:
         return loop_margins(f, loop)
 
     def tracking(self, name: str, params: dict[str, Any], *, reference: str = TUNING_REFERENCE) -> float:
-        """RMS tracking error (um) on the model stage; inf if the run faults or fails."""
+        """The tracking cost (um) on the model stage: the RMS error with the voltage's noise
+        charged as position (module docstring); inf if the run faults or fails."""
         from stagehil.simulate import run_simulation
 
         try:
-            result, _, _ = run_simulation(
+            result, rows, fields = run_simulation(
                 self.model_cfg, controller=name, reference=reference, duration_s=TUNING_DURATION_S,
                 settle_s=TUNING_SETTLE_S, params=params, model=self.model,
             )
         except StagehilError:
             return math.inf
-        if result.get("fault"):
-            return math.inf
         rms = result["rms_error_um"]
-        return rms if math.isfinite(rms) else math.inf
+        if result.get("fault") or rms is None or not math.isfinite(rms):
+            return math.inf
+        u = rows[int(round(TUNING_SETTLE_S / self.cfg.period_s)) :, fields.index("u_v")]
+        dither_um = self.small_signal_um_per_v * float(np.sqrt(np.mean(np.diff(u) ** 2)))
+        return math.hypot(rms, dither_um)
 
 
 def primary_candidates(name: str, stage: Stage) -> list[dict[str, Any]]:
@@ -143,9 +157,12 @@ def primary_candidates(name: str, stage: Stage) -> list[dict[str, Any]]:
         return [{**base, "ki_per_s": ki} for ki in kis] + [{**base, "ki_per_s": ki, **notch} for ki in kis]
     top = min(5000.0, 0.45 * rate)
     surfaces = np.geomspace(40.0, top, 14).round(1).tolist()
-    if "observer_gain" in controller_class(name).Params.model_fields:
+    fields = controller_class(name).Params.model_fields
+    if "observer_gain" in fields:
         # the position observer shapes the loop as much as the surface does: searched together
         return [{"surface_hz": f, "observer_gain": g} for g in OBSERVER_GAINS for f in surfaces]
+    if "ki_per_s" in fields:  # the SMC's integral surface, likewise
+        return [{"surface_hz": f, "ki_per_s": ki} for ki in SMC_INTEGRAL_PER_S for f in surfaces]
     return [{"surface_hz": f} for f in surfaces]
 
 
