@@ -203,12 +203,9 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
 def hysteresis_width_pct(model) -> float:
     """The widest gap between the KP model's ascending and descending major-loop branches, %
     of its output range (the simulator's ``hysteresis_pct``)."""
-    probe = model.copy()
-    op = probe.operator
-    grid = np.linspace(op.u_min, op.u_max, 201)
-    probe.run([op.u_min, op.u_max, op.u_min])
-    up = probe.run(grid)
-    down = probe.run(grid[::-1])[::-1]
+    from stagehil.control._linear import major_loop
+
+    _, up, down = major_loop(model, 201)
     return float(100.0 * np.max(np.abs(up - down)) / max(up.max() - up.min(), 1e-12))
 
 

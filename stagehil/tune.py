@@ -11,13 +11,7 @@ dynamics `stagehil identify` measured. Every candidate is judged twice, on that 
 2. **Tracking**: the RMS error of a closed-loop simulation on the ``model`` driver (the
    identified model as a stage: hysteresis, creep, modes, delay, the identified noise, the
    configured converters) over a reference no result quotes (``multisine``: five tones from
-   0.5 to 10 Hz over 5..45 um), with the voltage's sample-to-sample noise charged as
-   position: ``hypot(rms_error, small_signal_gain * rms(diff(u)))``. Why: sensor noise that a
-   controller passes to the voltage dithers the piezo in minor loops far below the KP mesh,
-   where the model (and so its inverse's memory) is least like the stage; the model stage
-   cannot show what that costs, the stage does (on the simulator's stages, choosing by the
-   bare error took observer_gain = 1 and left 3-5x the measurement floor where a filtered
-   position gave 1.5-2x). A run that faults or raises counts as infinitely bad.
+   0.5 to 10 Hz over 5..45 um). A run that faults or raises counts as infinitely bad.
 
 The search, the same shape for every controller: the parameter that sets the loop's
 bandwidth (``surface_hz``, with the position observer's gain where the law has one and the
@@ -107,9 +101,6 @@ class Stage:
         self.model_cfg = cfg.model_copy(update={"driver": DriverConfig(name="model", options=options)})
         self.caps = caps
         self.h_per_v = float(major_loop_line(self.model)[0])
-        small = [p.get("small_signal_gain_um_per_v") for p in self.dynamics.operating_points]
-        small = [g for g in small if isinstance(g, (int, float)) and g > 0]
-        self.small_signal_um_per_v = float(np.mean(small)) if small else self.h_per_v
         lo, hi = self.model.output_range
         self.y0_um = 0.5 * (lo + hi)
 
@@ -125,12 +116,11 @@ class Stage:
         return loop_margins(f, loop)
 
     def tracking(self, name: str, params: dict[str, Any], *, reference: str = TUNING_REFERENCE) -> float:
-        """The tracking cost (um) on the model stage: the RMS error with the voltage's noise
-        charged as position (module docstring); inf if the run faults or fails."""
+        """RMS tracking error (um) on the model stage; inf if the run faults or fails."""
         from stagehil.simulate import run_simulation
 
         try:
-            result, rows, fields = run_simulation(
+            result, _, _ = run_simulation(
                 self.model_cfg, controller=name, reference=reference, duration_s=TUNING_DURATION_S,
                 settle_s=TUNING_SETTLE_S, params=params, model=self.model,
             )
@@ -139,9 +129,7 @@ class Stage:
         rms = result["rms_error_um"]
         if result.get("fault") or rms is None or not math.isfinite(rms):
             return math.inf
-        u = rows[int(round(TUNING_SETTLE_S / self.cfg.period_s)) :, fields.index("u_v")]
-        dither_um = self.small_signal_um_per_v * float(np.sqrt(np.mean(np.diff(u) ** 2)))
-        return math.hypot(rms, dither_um)
+        return rms
 
 
 def primary_candidates(name: str, stage: Stage) -> list[dict[str, Any]]:
