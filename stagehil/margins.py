@@ -154,7 +154,7 @@ def loop_response(controller, dynamics, *, y0_um: float, dt_s: float, h_per_v: f
     d = dynamics.delay_samples
     # the identified stage in h (um) -> y (um), at rest at y0: y_i(k) = -a1 y_i(k-1) - a2 y_i(k-2) + b0 x(k-1) + b1 x(k-2)
     ys = [[y0_um, y0_um] for _ in modes]
-    x1 = x2 = y0_um
+    x1 = y0_um  # the input held over the previous period
     delay = [y0_um] * (d + 1)
     window = np.full(3, y0_um)
     controller.reset()
@@ -177,7 +177,7 @@ def loop_response(controller, dynamics, *, y0_um: float, dt_s: float, h_per_v: f
             v = -p.a1 * yi[0] - p.a2 * yi[1] + p.b0 * ha + p.b1 * x1
             yi[1], yi[0] = yi[0], v
             y_new += w * v
-        x2, x1 = x1, ha
+        x1 = ha
         delay[k % (d + 1)] = y_new
     seg_c = h_c[SETTLE_SAMPLES + n :].reshape(PROBE_PERIODS - 1, n)
     seg_a = h_a[SETTLE_SAMPLES + n :].reshape(PROBE_PERIODS - 1, n)
