@@ -126,11 +126,11 @@ def reproduce(cfg: Config, out: Path, *, log=print) -> dict[str, Any]:
     model = KPModel.load(out / "sim-kp.json")
     paper_ident = paper_identification(cfg)
 
-    def sim(controller, reference, *, stage=cfg, record=None):
+    def sim(controller, reference, *, stage=cfg, record=None, on_fault="raise"):
         # each controller takes its own copy of the model (ControllerContext.require_model)
         return run_simulation(
             stage, controller=controller, reference=reference, duration_s=DURATION_S, settle_s=SETTLE_S,
-            model=model, record=record,
+            model=model, record=record, on_fault=on_fault,
         )
 
     log("every controller on both paper references")
@@ -170,7 +170,10 @@ def reproduce(cfg: Config, out: Path, *, log=print) -> dict[str, Any]:
     }
     for label, opts in cases.items():
         stage = _with_options(cfg, **opts)
-        robust[label] = {ref: sim("adaptive-kp-inverse", ref, stage=stage)[0] for ref in (*REFERENCES, REACHABLE)}
+        # a design for one stage may well be unstable on another: the supervisor stops it, and
+        # that is the result (re-identify and re-tune when the stage changes)
+        robust[label] = {ref: sim("adaptive-kp-inverse", ref, stage=stage, on_fault="report")[0]
+                         for ref in (*REFERENCES, REACHABLE)}
 
     kp_c = table["adaptive-kp"]["paper-complex"]["mean_abs_error_um"]
     smc_c = table["smc"]["paper-complex"]["mean_abs_error_um"]
@@ -244,19 +247,24 @@ def render_markdown(s: dict[str, Any]) -> str:
         f"| stage | triangle RMS | triangle max | complex RMS | complex max | `{REACHABLE}` RMS | max |",
         "|---|---|---|---|---|---|---|",
     ]
+    def cells(r):
+        if r.get("fault"):
+            return [f"fault: {r['fault']['cause']} at {r['fault']['t_s']:.3f} s", "-"]
+        return [_nm(r["rms_error_um"]), _nm(r["max_abs_error_um"])]
+
     for label, by_ref in s["robustness"].items():
-        a, b, c = by_ref["paper-triangle"], by_ref["paper-complex"], by_ref[REACHABLE]
-        lines.append(
-            f"| {label} | {_nm(a['rms_error_um'])} | {_nm(a['max_abs_error_um'])} | {_nm(b['rms_error_um'])} | "
-            f"{_nm(b['max_abs_error_um'])} | {_nm(c['rms_error_um'])} | {_nm(c['max_abs_error_um'])} |"
-        )
+        row = [c for ref in ("paper-triangle", "paper-complex", REACHABLE) for c in cells(by_ref[ref])]
+        lines.append(f"| {label} | " + " | ".join(row) + " |")
     lines += [
         "",
         "The stages with the gain 30 % low and with Bouc-Wen hysteresis cannot reach all of the paper",
         "references. The -30 % gain stage makes about 52 um at 100 V, while paper-complex asks for",
         "58 um; the Bouc-Wen stage rests about 8 um up at 0 V, while both references go down to 2 um.",
         "Their large maxima are those unreachable stretches, with the actuator at its limit. The",
-        "last two columns use a triangle that every stage can reach.",
+        "last two columns use a triangle that every stage can reach. A `fault` is the safety",
+        "supervisor stopping a loop that the stage change made unstable: the design cancels the",
+        "nominal resonance, so a stage whose resonance moved needs `stagehil identify` and",
+        "`stagehil tune` again (docs/stages.md).",
     ]
     lines += [
         "",
