@@ -198,9 +198,9 @@ def test_the_model_driver_runs_the_identified_stage_in_closed_loop(kp_config):
                                   duration_s=1.5, settle_s=0.5)
     assert result["fault"] is None
     assert result["rms_error_um"] < 10 * result["floor_rms_um"]
-    with pytest.raises(ControllerRefused):
-        doc = json.loads(model_path.read_text())
-        doc["controllers"]["pid"]["refused"] = "test"
-        ctx = ControllerContext.from_config(stage.cfg, KPModel.from_dict(doc))
+    doc = json.loads(model_path.read_text())
+    doc["controllers"]["pid"]["refused"] = "test"
+    ctx = ControllerContext.from_config(stage.cfg, KPModel.from_dict(doc))
+    with pytest.raises(ControllerRefused, match="refused on this stage: test"):
         create_controller("pid", None, ctx)
     assert math.isfinite(stage.h_per_v) and stage.h_per_v > 0

@@ -58,21 +58,29 @@ def quantize(v, per_lsb, lsb_v, top_code):
  D_DAC_PER_LSB, D_DAC_LSB, D_DAC_TOP, D_GAIN, D_U_MAX, D_DELAY_I, D_DELAY_N, D_NOISE_I, D_HEAD) = range(18)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def delay_push(s, head, n_slot, i_slot, y):
+    """The sensor's transport delay: ``y`` into the ring ``s[head : head + s[n_slot]]`` at the
+    cursor ``s[i_slot]``; returns the oldest entry (delay_samples periods old), the one read now."""
+    n = int(s[n_slot])
+    i = int(s[i_slot])
+    s[head + i] = y
+    i += 1
+    if i == n:
+        i = 0
+    s[i_slot] = i
+    return s[head + i]
+
+
 @njit(cache=True, nogil=True)
 def _read(ds, st, hs, table):
     """One period of the stage with the held output, then the sensor through delay, noise and ADC."""
     y_um = physics_step(st, hs, table, ds[D_U_PIEZO])
     ds[D_TRUE_Y] = y_um
-    n = int(ds[D_DELAY_N])
-    i = int(ds[D_DELAY_I])
-    ds[D_HEAD + i] = y_um
-    i += 1
-    if i == n:
-        i = 0
-    ds[D_DELAY_I] = i  # the oldest entry, delay_samples periods old, is the one read now
+    delayed = delay_push(ds, D_HEAD, D_DELAY_N, D_DELAY_I, y_um)
     k = int(ds[D_NOISE_I])
     ds[D_NOISE_I] = k + 1
-    sensor_v = ds[D_HEAD + i] * ds[D_V_PER_UM] + ds[D_HEAD + n + k]
+    sensor_v = delayed * ds[D_V_PER_UM] + ds[D_HEAD + int(ds[D_DELAY_N]) + k]
     return quantize(sensor_v, ds[D_ADC_PER_LSB], ds[D_ADC_LSB], ds[D_ADC_TOP])
 
 

@@ -31,7 +31,7 @@ from stagehil.errors import ConfigError, DriverStateError, ParameterError
 from stagehil.hysteresis import KPModel
 from stagehil.plant import discretize_resonance
 
-from stagehil_sim.driver import quantize
+from stagehil_sim.driver import delay_push, quantize
 
 RANGE_V = (0.0, 10.0)
 NOISE_BLOCK = 256
@@ -84,17 +84,10 @@ def _model_read(ms, fb, noise):
         y += ms[j] * yi
     ms[M_X1] = x
     ms[M_TRUE_Y] = y
-    d0 = c0 + CREEP_SLOTS * nc
-    n = int(ms[M_DELAY_N])
-    i = int(ms[M_DELAY_I])
-    ms[d0 + i] = y
-    i += 1
-    if i == n:
-        i = 0
-    ms[M_DELAY_I] = i
+    delayed = delay_push(ms, c0 + CREEP_SLOTS * nc, M_DELAY_N, M_DELAY_I, y)
     k = int(ms[M_NOISE_I])
     ms[M_NOISE_I] = k + 1
-    return quantize(ms[d0 + i] * ms[M_V_PER_UM] + noise[k], ms[M_ADC_PER_LSB], ms[M_ADC_LSB], ms[M_ADC_TOP])
+    return quantize(delayed * ms[M_V_PER_UM] + noise[k], ms[M_ADC_PER_LSB], ms[M_ADC_LSB], ms[M_ADC_TOP])
 
 
 class ModelStageDriver:
