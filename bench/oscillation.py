@@ -18,7 +18,10 @@ normal tracking ever trips it.
    Also the latency from the first sample whose band-limited |e| exceeds the peak of a sine at
    ``oscillation_um_rms`` (``latency_from_limit_ms``: the detector's own lag; the time from the
    onset to there is the oscillation growing, slow just past the margin of a lightly damped
-   stage).
+   stage). ``growth_per_s`` is that growth (the slope of the log of the band-limited |e|'s
+   peaks per resonance period); and the same is reported, under ``fast``, with the gain
+   raised ``FAST_FACTOR`` times further, well past the margin, where the oscillation grows
+   in a few periods and the latency is the detector's own.
 2. False trips: every controller with its current defaults (and the KP model of `[model]`;
    controllers that need one are skipped without it) tracks paper-triangle and paper-complex
    for 3 s on the same stages. A trip counts as true when the same run without the supervisor
@@ -57,6 +60,7 @@ from stagehil.simulate import after_fault, run_simulation
 ROOT = Path(__file__).resolve().parents[1]
 STAGES = [(150.0, 0.02), (150.0, 0.1), (800.0, 0.02), (800.0, 0.1), (4000.0, 0.02), (4000.0, 0.1)]
 KP_LADDER = (3.0, 10.0, 30.0, 100.0, 300.0)
+FAST_FACTOR = 3.0  # "well past the margin": this times the smallest factor that oscillates
 T_CHANGE_S = 0.6
 T_AFTER_S = 0.5
 REFERENCES = ("paper-triangle", "paper-complex")
@@ -67,7 +71,7 @@ def stage_config(base: Config, res: float, zeta: float, *, seed: int = 0, safety
     d = base.model_dump()
     d.pop("source", None)
     d["driver"]["options"].update(resonance_hz=res, damping_ratio=zeta, seed=seed)
-    d["plant"].update(resonance_hz=res, damping_ratio=zeta)
+    d["plant"] = {**(d.get("plant") or {}), "resonance_hz": res, "damping_ratio": zeta}  # the stage's, as [plant]
     d["safety"].update(safety or {})
     d["model"]["path"] = str(base.model_path)
     return Config.model_validate(d)
@@ -117,12 +121,27 @@ def destabilise(cfg: Config, kp_factor: float) -> dict:
            "tripped": trip is not None, "cause": None if trip is None else trip.cause}
     if trip is not None:
         k_onset = n_change + int(above[0]) if above.size else None
+        out["growth_per_s"] = growth_rate(eb[n_change:k], dt, res)
         out.update(latency_from_change_ms=(k - n_change) * dt * 1e3,
                    latency_from_onset_ms=None if k_onset is None else (k - k_onset) * dt * 1e3,
                    latency_from_limit_ms=None if not at_limit.size else (k - n_change - int(at_limit[0])) * dt * 1e3,
                    safe_after_change_ms=(k - n_change + cycle.safety.fault_ramp_n) * dt * 1e3,
                    piezo_v_after=piezo_after, last_row_u_v=float(rows[-1, cycle.fields.index("u_v")]))
     return out
+
+
+def growth_rate(eb: np.ndarray, dt: float, resonance_hz: float) -> float | None:
+    """The oscillation's growth rate (1/s): a straight line through the log of the band-limited
+    |e|'s peak in each resonance period, over the last half of the periods before the trip
+    (by then the oscillation stands well above the tracking error)."""
+    n = max(int(round(1.0 / (resonance_hz * dt))), 1)
+    m = eb.size // n
+    if m < 4:
+        return None
+    peaks = np.abs(eb[: m * n]).reshape(m, n).max(axis=1)
+    half = peaks[m // 2 :]
+    t = (np.arange(m // 2, m) + 0.5) * n * dt
+    return float(np.polyfit(t, np.log(np.maximum(half, 1e-12)), 1)[0])
 
 
 def band(x: np.ndarray, cfg: Config) -> np.ndarray:
@@ -184,7 +203,8 @@ def false_trips(base: Config, model, duration_s: float) -> dict:
 
 
 def supervisor_ns(cfg: Config) -> float:
-    sl = SafetyLimits(cfg.safety, cfg.period_s, resonance_hz=cfg.plant.resonance_hz, ai_range_v=(0.0, 10.0), ai_bits=12)
+    # the band at the default stage's resonance: the kernel's cost does not depend on where it is
+    sl = SafetyLimits(cfg.safety, cfg.period_s, resonance_hz=800.0, ai_range_v=(0.0, 10.0), ai_bits=12)
     kernel, s, row = sl._kernel, sl.state, np.zeros(16)
     sl.ai_buffer[0] = 3.0
 
@@ -228,9 +248,12 @@ def main() -> int:
             continue
         per_seed = [destabilise(stage_config(base, res, zeta, seed=s), factor) for s in range(args.seeds)]
         tripped = [r for r in per_seed if r["tripped"]]
+        # the same well past the margin: the oscillation grows fast, so what is left is the detector
+        fast = [destabilise(stage_config(base, res, zeta, seed=s), FAST_FACTOR * factor) for s in range(args.seeds)]
+        fast_tripped = [r for r in fast if r["tripped"]]
 
-        def med(key: str):
-            vals = [r[key] for r in tripped if r.get(key) is not None]
+        def med(key: str, runs=None):
+            vals = [r[key] for r in (tripped if runs is None else runs) if r.get(key) is not None]
             return statistics.median(vals) if vals else None
 
         destab.append({"resonance_hz": res, "damping_ratio": zeta, "kp_factor": factor, "seeds": args.seeds,
@@ -242,6 +265,13 @@ def main() -> int:
                        "latency_from_onset_ms": med("latency_from_onset_ms"),
                        "latency_from_limit_ms": med("latency_from_limit_ms"),
                        "safe_after_change_ms": med("safe_after_change_ms"),
+                       "growth_per_s": med("growth_per_s"),
+                       "fast": {"kp_factor": FAST_FACTOR * factor, "tripped": len(fast_tripped),
+                                "latency_from_change_ms": med("latency_from_change_ms", fast_tripped),
+                                "latency_from_onset_ms": med("latency_from_onset_ms", fast_tripped),
+                                "growth_per_s": med("growth_per_s", fast_tripped),
+                                "safe_after_change_ms": med("safe_after_change_ms", fast_tripped),
+                                "piezo_v_after": max((r["piezo_v_after"] for r in fast_tripped), default=None)},
                        "piezo_v_after": max((r["piezo_v_after"] for r in tripped), default=None),
                        "last_row_u_v": max((r["last_row_u_v"] for r in tripped), default=None)})
     doc = {"benchmark": "oscillation", "rate_hz": base.loop.rate_hz, "kp_ladder": list(KP_LADDER),

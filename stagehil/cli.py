@@ -47,6 +47,9 @@ def _print_identify(result: dict) -> None:
     lo, hi = result["travel_um"]
     print(f"stage: travel {lo:.1f}..{hi:.1f} um, gain {d['dc_gain_um_per_v']:.3f} um/V, hysteresis "
           f"{result['hysteresis_width_pct']:.1f} % wide, noise floor {d['noise_floor_nm_rms']:.1f} nm RMS")
+    if result.get("sensor_rail_pct", 0.0) >= 0.05:  # a stage at rest at the bottom of its stroke reads the rail, briefly
+        print(f"  the sensor read at its rails for {result['sensor_rail_pct']:.1f} % of the excitation (the stroke "
+              "exceeds its range there): those samples were left out of the fit, and the loop cannot go there")
     modes = ", ".join(f"{m['resonance_hz']:.1f} Hz (damping {m['damping_ratio']:.3f})" for m in d["modes"])
     print(f"  dynamics: {modes}, delay {d['delay_samples']} samples, fit {d['fit_pct']:.1f} % "
           f"({d['band_hz'][0]:.0f}..{d['band_hz'][1]:.0f} Hz); Bode figure {result['bode_figure']}")

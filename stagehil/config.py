@@ -59,7 +59,10 @@ class IdentifyConfig(_Section):
     """How `stagehil identify` excites the stage and fits the model."""
 
     method: Literal["nnls", "lms"] = "nnls"
-    levels: int = Field(17, ge=1, le=200, description="L; N = (L+1)(L+2)/2 kernels")
+    levels: int = Field(
+        40, ge=1, le=200,
+        description="L; N = (L+1)(L+2)/2 kernels (the paper: 17; a finer mesh models small reversals, docs/identification.md)",
+    )
     u_min_v: float = Field(0.0, description="model input range, piezo volts")
     u_max_v: float = Field(100.0, description="model input range, piezo volts")
     seed: int = Field(1, ge=0, description="seed of the random reversals in the excitation")
@@ -71,7 +74,10 @@ class IdentifyConfig(_Section):
         2.0, gt=0, le=20, description="amplitude of the binary small-signal excitation, % of the model input range"
     )
     dynamics_periods: int = Field(3, ge=2, le=50, description="measured periods (about 1.6 s each) per operating point")
-    eta_g: float = Field(0.01, gt=0, le=1, description="LMS learning factor (paper eq 11)")
+    eta_g: float = Field(
+        0.002, gt=0, le=1,
+        description="LMS learning factor (paper eq 11: 0.01 at L = 17; stable below 2 / (1 + |k|^2), so lower for more kernels)",
+    )
     epochs: int = Field(400, ge=1, le=10_000, description="LMS passes over the (thinned) training signal")
 
     @model_validator(mode="after")

@@ -51,6 +51,19 @@ class Capabilities:
     ai_noise_v_rms: float = 0.0  # input-referred noise of the analog inputs (datasheet or simulation)
     simulated: bool = False
 
+    def ai_rails_v(self) -> tuple[float, float]:
+        """``ai_rails_v`` of this driver's inputs."""
+        return ai_rails_v(self.ai_range_v, self.ai_bits)
+
+
+def ai_rails_v(ai_range_v: tuple[float, float], ai_bits: int) -> tuple[float, float]:
+    """An input at or below the first, or at or above the second, reads an ADC end code: the
+    signal is there or beyond it (the bottom code's centre plus half an LSB, the top code's
+    centre minus one)."""
+    lo, hi = ai_range_v
+    lsb = (hi - lo) / 2**ai_bits
+    return lo + 0.5 * lsb, hi - 1.5 * lsb
+
 
 @runtime_checkable
 class DaqDriver(Protocol):

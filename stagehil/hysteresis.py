@@ -588,16 +588,33 @@ def _creep_columns(u: np.ndarray, operator: KPOperator, creep_time_constants_s, 
     return CreepModel.regressors(u, taus, dt_s=dt_s, span=operator.u_max - operator.u_min)
 
 
-def _design_blocks(operator: KPOperator, u: np.ndarray, creep_cols: np.ndarray, fit_from: int, stride: int):
-    """Run a reset operator over ``u``; yield ``(first, stop, rows)`` of the regressor matrix
-    ``[K | Z]`` for the samples ``fit_from::stride`` (``rows`` covers ``first:stop:stride``)."""
+def _design_blocks(operator: KPOperator, u: np.ndarray, creep_cols: np.ndarray, fit_from: int, stride: int,
+                   usable: np.ndarray | None = None):
+    """Run a reset operator over ``u``; yield ``(index, rows)``: the sample indices
+    ``fit_from::stride`` (those ``usable`` is true at, if given) of one block and their rows
+    of the regressor matrix ``[K | Z]``."""
     operator.reset()
     for t0, t1, block in operator.blocks(u):
         first = max(t0, fit_from)
         first += (-(first - fit_from)) % stride  # next index on the stride grid
         if first < t1:
-            yield first, t1, np.hstack((block[first - t0 :: stride], creep_cols[first:t1:stride]))
+            index = np.arange(first, t1, stride)
+            rows = np.hstack((block[first - t0 :: stride], creep_cols[first:t1:stride]))
+            if usable is not None:
+                keep = usable[index]
+                index, rows = index[keep], rows[keep]
+            if index.size:
+                yield index, rows
     operator.reset()
+
+
+def _check_usable(usable, n: int) -> np.ndarray | None:
+    if usable is None:
+        return None
+    usable = np.asarray(usable, dtype=bool)
+    if usable.shape != (n,):
+        raise ParameterError(f"usable must be a boolean array of the {n} samples, got shape {usable.shape}")
+    return usable
 
 
 def _check_rows(u: np.ndarray, fit_from: int, stride: int) -> None:
@@ -623,6 +640,7 @@ def identify_nnls(
     ridge: float = 1e-6,
     creep_time_constants_s=(),
     dt_s: float | None = None,
+    usable=None,
 ) -> KPModel:
     r"""Batch fit of non-negative weights and a free offset: the step beyond the paper.
 
@@ -652,8 +670,12 @@ def identify_nnls(
         Relative Tikhonov weight; 0 is plain NNLS (up to a 1e-12 floor).
     creep_time_constants_s, dt_s :
         Time constants of the creep terms to fit beside the kernels, and the sample period.
+    usable : bool array like ``u``, optional
+        Only these samples enter the fit (the operator still runs over all of them): e.g. not
+        those the position sensor read at its rails.
     """
     u, y = _check_pair(u, y)
+    usable = _check_usable(usable, u.size)
     if not ridge >= 0.0:
         raise ParameterError(f"ridge must be >= 0, got {ridge}")
     _check_rows(u, fit_from, stride)
@@ -665,22 +687,97 @@ def identify_nnls(
     xy = np.zeros(m)
     y_sum = 0.0
     rows = 0
-    for first, stop, x in _design_blocks(operator, u, creep_cols, fit_from, stride):
-        yb = y[first:stop:stride]
+    for index, x in _design_blocks(operator, u, creep_cols, fit_from, stride, usable):
+        yb = y[index]
         gram += x.T @ x
         x_sum += x.sum(axis=0)
         xy += x.T @ yb
         y_sum += float(yb.sum())
         rows += yb.size
+    if rows < 2:
+        raise ParameterError("fewer than two usable samples to fit (all at the sensor's rails?)")
     x_mean, y_mean = x_sum / rows, y_sum / rows
-    gram -= rows * np.outer(x_mean, x_mean)
-    b = xy - rows * x_mean * y_mean
-    # A floor of 1e-12 keeps G positive definite when kernels never moved (zero columns).
-    gram[np.diag_indices(m)] += max(ridge, 1e-12) * max(float(np.trace(gram)) / m, np.finfo(float).tiny)
-    chol = np.linalg.cholesky(gram)
-    weights, _ = nnls(chol.T, np.linalg.solve(chol, b), maxiter=50 * m)
+    chol = _ridged_cholesky(gram - rows * np.outer(x_mean, x_mean), ridge)
+    weights, _ = nnls(chol.T, np.linalg.solve(chol, xy - rows * x_mean * y_mean), maxiter=50 * m)
     offset = y_mean - float(x_mean @ weights)
     return _assemble(operator, weights, offset, taus, dt_s)
+
+
+def _ridged_cholesky(gram: np.ndarray, ridge: float) -> np.ndarray:
+    """Cholesky factor of the centred Gram matrix plus the relative ridge (``identify_nnls``)."""
+    m = gram.shape[0]
+    gram = gram.copy()
+    # A floor of 1e-12 keeps G positive definite when kernels never moved (zero columns).
+    gram[np.diag_indices(m)] += max(ridge, 1e-12) * max(float(np.trace(gram)) / m, np.finfo(float).tiny)
+    return np.linalg.cholesky(gram)
+
+
+def nnls_lag_residuals(
+    operator: KPOperator,
+    u,
+    y,
+    *,
+    max_lag: int,
+    fit_from: int = 0,
+    stride: int = 1,
+    ridge: float = 1e-6,
+    creep_time_constants_s=(),
+    dt_s: float | None = None,
+    usable=None,
+    nonnegative: bool = True,
+) -> np.ndarray:
+    r"""Mean squared residual of the ``identify_nnls`` fit of ``y[k + lag]`` on the regressors
+    of ``u[k]``, for every lag 0..``max_lag``, over the same rows (``k`` up to
+    ``len(u) - max_lag``).
+
+    The regressors do not depend on the lag, only the target does: the operator runs once,
+    the Gram matrix is built once, and each lag costs one NNLS solve. The residual is read off
+    the normal equations, :math:`\|X_c w - y_c\|^2 = w^T G w - 2 w^T b + y_c^T y_c` (without
+    the ridge), so nothing is predicted again. ``usable`` as in ``identify_nnls``, for the
+    targets: a row enters only if ``y[k + lag]`` is usable for every lag. ``nonnegative``
+    False: the ridge fit without the sign constraint, two triangular solves per lag instead
+    of an NNLS (a few hundred ms each for 861 kernels).
+    """
+    u, y = _check_pair(u, y)
+    usable = _check_usable(usable, u.size)
+    if not 0 <= max_lag < u.size - 2:
+        raise ParameterError(f"max_lag must lie in [0, {u.size - 2}), got {max_lag}")
+    n = u.size - max_lag
+    _check_rows(u[:n], fit_from, stride)
+    taus = tuple(creep_time_constants_s)
+    creep_cols = _creep_columns(u[:n], operator, taus, dt_s)
+    m = operator.size + creep_cols.shape[1]
+    gram, x_sum = np.zeros((m, m)), np.zeros(m)
+    xy, y_sum, yy = np.zeros((max_lag + 1, m)), np.zeros(max_lag + 1), np.zeros(max_lag + 1)
+    rows = 0
+    every_lag = None
+    if usable is not None:  # usable at every lag: a sliding minimum over max_lag + 1 samples
+        every_lag = np.lib.stride_tricks.sliding_window_view(usable, max_lag + 1).all(axis=1)[:n]
+    for idx, x in _design_blocks(operator, u[:n], creep_cols, fit_from, stride, every_lag):
+        yb = y[idx[None, :] + np.arange(max_lag + 1)[:, None]]  # (lags, rows)
+        gram += x.T @ x
+        x_sum += x.sum(axis=0)
+        xy += yb @ x
+        y_sum += yb.sum(axis=1)
+        yy += (yb * yb).sum(axis=1)
+        rows += idx.size
+    if rows < 2:
+        raise ParameterError("fewer than two usable samples to fit (all at the sensor's rails?)")
+    x_mean = x_sum / rows
+    gram_c = gram - rows * np.outer(x_mean, x_mean)
+    chol = _ridged_cholesky(gram_c, ridge)
+    out = np.empty(max_lag + 1)
+    for lag in range(max_lag + 1):
+        y_mean = y_sum[lag] / rows
+        b = xy[lag] - rows * x_mean * y_mean
+        z = np.linalg.solve(chol, b)
+        if nonnegative:
+            w, _ = nnls(chol.T, z, maxiter=50 * m)
+        else:  # the ridge fit without the sign constraint: two triangular solves
+            w = np.linalg.solve(chol.T, z)
+        sse = float(w @ gram_c @ w - 2.0 * w @ b + (yy[lag] - rows * y_mean * y_mean))
+        out[lag] = max(sse, 0.0) / rows
+    return out
 
 
 def identify_lms(
@@ -695,6 +792,7 @@ def identify_lms(
     stride: int = 1,
     creep_time_constants_s=(),
     dt_s: float | None = None,
+    usable=None,
 ) -> KPModel:
     r"""The paper's online gradient descent, sample by sample (eqs 9-12, sign of eq 11 fixed).
 
@@ -708,11 +806,13 @@ def identify_lms(
     when ``creep_time_constants_s`` is given. ``nonnegative`` projects each update onto
     :math:`\hat p \ge 0` (keeps the model invertible; the paper has no such constraint).
     Each epoch replays the signal from a reset memory, carrying the weights over; updates
-    are made at the samples ``fit_from::stride`` (as for ``identify_nnls``). Stable
+    are made at the samples ``fit_from::stride`` (those ``usable`` is true at, as for
+    ``identify_nnls``). Stable
     for :math:`0 < \eta_g (1 + \|k\|^2) < 2`; with L = 17 and a few dozen kernels at 1
     the paper's :math:`\eta_g = 0.01` is inside that.
     """
     u, y = _check_pair(u, y)
+    usable = _check_usable(usable, u.size)
     eta = finite_scalar("eta_g", eta_g)
     if eta <= 0 or epochs < 1:
         raise ParameterError(f"need eta_g > 0 and epochs >= 1, got {eta}, {epochs}")
@@ -720,8 +820,11 @@ def identify_lms(
     taus = tuple(creep_time_constants_s)
     creep_cols = _creep_columns(u, operator, taus, dt_s)
     # The regressors do not depend on the weights, so they are computed once for all epochs.
-    regressors = np.vstack([x for _, _, x in _design_blocks(operator, u, creep_cols, fit_from, stride)])
-    y = y[fit_from::stride]
+    blocks = list(_design_blocks(operator, u, creep_cols, fit_from, stride, usable))
+    if not blocks:
+        raise ParameterError("no usable samples to fit (all at the sensor's rails?)")
+    regressors = np.vstack([x for _, x in blocks])
+    y = y[np.concatenate([index for index, _ in blocks])]
     # Each update shrinks the error along x by eta (1 + |x|^2); beyond 2 it grows instead.
     gain = eta * (1.0 + float(np.max(np.einsum("ij,ij->i", regressors, regressors))))
     if gain >= 2.0:

@@ -23,7 +23,8 @@ from stagehil import excitation
 from stagehil.config import Config, IoConfig
 from stagehil.dynamics import DynamicsPlan, dynamics_excitation, estimate_response, identify_dynamics
 from stagehil.daq import DaqDriver, create_driver
-from stagehil.hysteresis import KPOperator, fit_stats, identify_lms, identify_nnls
+from stagehil.errors import ParameterError
+from stagehil.hysteresis import KPOperator, fit_stats, identify_lms, identify_nnls, nnls_lag_residuals
 
 FIT_ROWS = 60_000  # rows the NNLS fit keeps after thinning (KP is rate independent)
 LMS_ROWS = 2_000  # rows per LMS epoch: many short epochs converge faster than a few long ones
@@ -53,20 +54,31 @@ def drive_open_loop(driver: DaqDriver, io: IoConfig, u_v: np.ndarray, *, progres
     return y
 
 
-def best_lag(u: np.ndarray, y: np.ndarray, *, make_operator, fit_from: int, dt_s: float) -> int:
+def sensor_reads(cfg: Config, y_um: np.ndarray) -> np.ndarray:
+    """True where the position sensor read inside its range (not at its ADC's end codes,
+    ``Capabilities.ai_rails_v``, in the ``[io]`` scaling): where the stage's stroke exceeds
+    the sensor's, the readings at the rail are not the position."""
+    lo_v, hi_v = create_driver(cfg.driver.name, cfg.driver.options).capabilities().ai_rails_v()
+    io = cfg.io
+    lo, hi = sorted((lo_v * io.sensor_um_per_v + io.sensor_offset_um, hi_v * io.sensor_um_per_v + io.sensor_offset_um))
+    return (y_um > lo) & (y_um < hi)
+
+
+def best_lag(u: np.ndarray, y: np.ndarray, *, make_operator, fit_from: int, dt_s: float, usable=None) -> int:
     """The measurement lag (samples) whose quick fit leaves the smallest training residual.
 
-    Identifiable because the excitation varies its slew rate (see ``excitation``).
+    Identifiable because the excitation varies its slew rate (see ``excitation``). On the
+    model's own mesh: a coarser one trades its resolution for lag (the paper's L = 17 picks 5
+    samples on the simulator's stage, whose loop and transport delay are 2; L = 40 picks 2).
+    Judged by the ridge fit without the sign constraint, a triangular solve per lag: it picks
+    the lag the NNLS fit picks (measured on the simulated stages with transport delays 0, 1
+    and 3 and on a saturating one) at a fraction of the cost.
     """
     stride = max(1, (u.size - fit_from) // 10_000)
-    residuals = []
-    for lag in range(MAX_LAG + 1):
-        uu, yy = u[: u.size - lag], y[lag:]
-        model = identify_nnls(
-            make_operator(), uu, yy, fit_from=fit_from, stride=stride, creep_time_constants_s=CREEP_TIME_CONSTANTS_S, dt_s=dt_s
-        )
-        err = model.predict(uu)[fit_from::stride] - yy[fit_from::stride]
-        residuals.append(float(np.mean(err * err)))
+    residuals = nnls_lag_residuals(
+        make_operator(), u, y, max_lag=MAX_LAG, fit_from=fit_from, stride=stride,
+        creep_time_constants_s=CREEP_TIME_CONSTANTS_S, dt_s=dt_s, usable=usable, nonnegative=False,
+    )
     return int(np.argmin(residuals))
 
 
@@ -133,10 +145,11 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
         return KPOperator(idc.u_min_v, idc.u_max_v, idc.levels)
 
     n_train, pre, n_kp = signal.n_train, signal.precondition, signal.dynamics_from
-    lag = best_lag(u[:n_train], y[:n_train], make_operator=make_operator, fit_from=pre, dt_s=dt)
-    u_fit, y_fit = u[: n_kp - lag], y[lag:n_kp]  # u_fit[k] produced y_fit[k]
+    reads = sensor_reads(cfg, y)  # a reading at the sensor's rail says only "there or beyond"
+    lag = best_lag(u[:n_train], y[:n_train], make_operator=make_operator, fit_from=pre, dt_s=dt, usable=reads[:n_train])
+    u_fit, y_fit, ok = u[: n_kp - lag], y[lag:n_kp], reads[lag:n_kp]  # u_fit[k] produced y_fit[k]
     stride = max(1, (n_train - lag - pre) // FIT_ROWS)
-    creep = {"creep_time_constants_s": CREEP_TIME_CONSTANTS_S, "dt_s": dt}
+    creep = {"creep_time_constants_s": CREEP_TIME_CONSTANTS_S, "dt_s": dt, "usable": ok[:n_train]}
     t0 = time.perf_counter()
     if method == "nnls":
         model = identify_nnls(make_operator(), u_fit[:n_train], y_fit[:n_train], fit_from=pre, stride=stride, **creep)
@@ -149,9 +162,15 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
 
     prediction = model.predict(u_fit)
     model.reset()
-    val = slice(n_train, u_fit.size)
-    training = fit_stats("identification excitation", y_fit[pre:n_train], prediction[pre:n_train])
+    train = np.arange(pre, n_train)[ok[pre:n_train]]
+    val = np.arange(n_train, u_fit.size)[ok[n_train:]]
+    if train.size < 2 or val.size < 2:
+        raise ParameterError("the position sensor read at its rails throughout the excitation: check [io] and the sensor")
+    training = fit_stats("identification excitation", y_fit[train], prediction[train])
     validation = fit_stats("paper complex wave", y_fit[val], prediction[val])
+    rail_pct = 100.0 * float(np.mean(~reads[:n_kp]))
+    if rail_pct > 0.0:
+        say(f"identify: the sensor read at its rails for {rail_pct:.1f} % of the excitation: left out of the fit")
     say("identify: fitting the dynamics")
     dynamics = fit_dynamics(signal, y, model, rate)
     path = out_path or cfg.model_path
@@ -164,6 +183,7 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
             "rate_hz": rate,
             "samples": int(u.size),
             "lag_samples": lag,
+            "sensor_rail_pct": rail_pct,
             "excitation": {"seed": idc.seed, "reversals": idc.reversals, "slew_v_per_s": idc.slew_v_per_s},
             "units": {"input": "piezo V", "output": "um"},
         },
@@ -187,6 +207,7 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
         "kernels": model.operator.size,
         "samples": int(u.size),
         "fit_seconds": fit_seconds,
+        "sensor_rail_pct": rail_pct,
         "model_path": str(saved),
         "lag_samples": lag,
         "creep_weights_um": model.creep.weights.tolist(),

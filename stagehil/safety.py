@@ -13,6 +13,7 @@ import numpy as np
 from numba import njit
 
 from stagehil.config import SafetyConfig
+from stagehil.daq import ai_rails_v
 from stagehil.errors import StagehilError
 
 
@@ -248,8 +249,7 @@ class SafetyLimits:
         self.rail_v: tuple[float, float] | None = None
         if ai_range_v is not None and ai_bits:
             lo, hi = ai_range_v
-            lsb = (hi - lo) / 2**ai_bits
-            s[_RAIL_LO_V], s[_RAIL_HI_V] = lo + 0.5 * lsb, hi - 1.5 * lsb  # the end codes
+            s[_RAIL_LO_V], s[_RAIL_HI_V] = ai_rails_v(ai_range_v, ai_bits)  # the end codes
             self.rail_v = (lo, hi)
             ya, yb = sorted((lo * sensor_um_per_v + sensor_offset_um, hi * sensor_um_per_v + sensor_offset_um))
             margin = 0.1 * (yb - ya)  # closer to a rail, a stage at rest or slow to start reads at it legitimately

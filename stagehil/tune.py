@@ -16,7 +16,10 @@ dynamics `stagehil identify` measured. Every candidate is judged twice, on that 
 The search, the same shape for every controller: the parameter that sets the loop's
 bandwidth (``surface_hz``, with the position observer's gain where the law has one and the
 integral gain of the SMC's surface; or ``ki_per_s`` for the PIDs, with and without a notch at
-the identified resonance) over a geometric grid, the best candidate that meets the margins kept;
+the identified resonance) over a geometric grid, the best candidate that meets the margins kept
+(the adaptive laws' notch only where none meets them without it, ``NOTCH_DAMPING``; the
+adaptive laws are designed for ``DESIGN_GAIN_MARGIN_DB``, above the minimum, where some
+candidate meets it);
 then one pass over the other parameters, one at a time, each value again held to the margins.
 A controller none of whose bandwidths meets the margins is refused, with the reason; the
 daemon and `simulate` then refuse it on this stage unless parameters are given explicitly.
@@ -49,6 +52,28 @@ TUNING_DURATION_S = 3.0
 TUNING_SETTLE_S = 1.0
 FEEDFORWARD = ("open-loop", "inverse-feedforward")
 OBSERVER_GAINS = (1.0, 0.3, 0.1, 0.04)
+# The gain margin tune designs for, above the minimum every result must meet, because the
+# model errs at the small reversals feedback makes (docs/identification.md) and the model
+# stage cannot show it: the candidate with the best tracking on the model sits at the edge of
+# the gain margin, and on the simulated stage it is the one the model flatters most. Measured
+# (docs/stages.md): on a 500 Hz / 0.04 stage with 5 % hysteresis, surface 732 Hz (GM 6.7 dB)
+# tracks 14.6 nm on the model and 26.4 nm on the stage; surface 509 Hz (GM 9.2 dB) 16.5 and
+# 19.3 nm. A phase margin above the minimum bought nothing: on a 2 kHz / 0.02 stage it took
+# the observer from 0.3 (PM 44 deg, 23 nm) to 0.1 (PM 55 deg, 39 nm). Only where no candidate
+# meets this does tune settle for the minimum.
+# For the laws built on the KP model's local slope (the adaptive laws): the SMC designed to
+# 9 dB instead went unstable on four stages where 6 dB had it stable, so the others keep the
+# minimum.
+DESIGN_GAIN_MARGIN_DB = 9.0
+DESIGNED_WITH_MARGIN = ("adaptive-kp-inverse", "adaptive-kp")
+# The surface laws' notch (``notch_damping``) is searched only where no bandwidth meets the
+# margins without it: it buys margin by leaving the resonance to its own damping, and the
+# hysteresis model's error (an input disturbance the model stage does not have) then rings
+# it. Measured on the simulated stages (docs/stages.md): on a 500 Hz / 0.04 stage every
+# notched candidate tracks 1.2-2.5x worse than the best plain one, although the model stage
+# ranks them better; on the 4 kHz / 0.02 stage, where nothing plain meets the margins, the
+# notch gives 2.7x the floor instead of a refusal.
+NOTCH_DAMPING = 0.5
 SMC_INTEGRAL_PER_S = (0.0, 100.0, 300.0, 600.0, 1500.0)
 
 # The other parameters, one pass, each value held to the margins. Not the estimators' gains
@@ -162,35 +187,51 @@ def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: 
     defaults = cls.Params().model_dump()
     say = progress or (lambda line: None)
     evaluations = 0
-    best: tuple[float, dict[str, Any], Margins | None] | None = None
+    best: tuple[float, dict[str, Any], Margins | None] | None = None  # meets the design margins
+    fallback: tuple[float, dict[str, Any], Margins | None] | None = None  # meets only the minimum
     closest: tuple[float, dict[str, Any], Margins] | None = None  # the candidate nearest the margins
+    design_gm = DESIGN_GAIN_MARGIN_DB if controller in DESIGNED_WITH_MARGIN else MIN_GAIN_MARGIN_DB
     candidates = primary_candidates(controller, stage)
-    for i, change in enumerate(candidates, 1):
-        params = {**defaults, **change}
-        verdict = judge(stage, controller, params)
-        evaluations += 1
-        margins, rms = verdict
-        say(f"tune {controller}: {i}/{len(candidates)} {_brief(change)} -> {_verdict(margins, rms)}")
-        if margins is not None and not margins.meets():
-            score = -1.0 if isinstance(margins, Unstable) else _margin_score(margins)
-            if closest is None or score > closest[0]:
-                closest = (score, params, margins)
-            continue
-        if best is None or rms < best[0]:
-            best = (rms, params, margins)
+    passes = [candidates]
+    if "notch_damping" in cls.Params.model_fields:  # only if nothing meets the margins without it
+        passes.append([{**c, "notch_damping": NOTCH_DAMPING} for c in candidates])
+    for grid in passes:
+        if any(c is not None and math.isfinite(c[0]) for c in (best, fallback)):
+            break  # the notch's pass: only if nothing met even the minimum margins without it
+        for i, change in enumerate(grid, 1):
+            params = {**defaults, **change}
+            verdict = judge(stage, controller, params)
+            evaluations += 1
+            margins, rms = verdict
+            say(f"tune {controller}: {i}/{len(grid)} {_brief(change)} -> {_verdict(margins, rms)}")
+            if margins is not None and not margins.meets():
+                score = -1.0 if isinstance(margins, Unstable) else _margin_score(margins)
+                if closest is None or score > closest[0]:
+                    closest = (score, params, margins)
+                continue
+            if margins is not None and not margins.meets(design_gm):
+                if fallback is None or rms < fallback[0]:
+                    fallback = (rms, params, margins)
+            elif best is None or rms < best[0]:
+                best = (rms, params, margins)
+    if best is None or not math.isfinite(best[0]):
+        best, design_gm = fallback, MIN_GAIN_MARGIN_DB
     if best is None or not math.isfinite(best[0]):
         reason = _refusal(controller, stage, closest)
         say(f"tune {controller}: refused: {reason}")
         return _result(controller, defaults, closest[2] if closest else None, reason, math.inf, evaluations, t0, stage)
     rms, params, margins = best
-    for key, values in SECONDARY.get(controller, {}).items():
+    secondary = dict(SECONDARY.get(controller, {}))
+    if params.get("notch_damping"):
+        secondary["notch_damping"] = [0.3, 0.7]
+    for key, values in secondary.items():
         for value in values:
             if params.get(key) == value:
                 continue
             trial = {**params, key: value}
             m, r = judge(stage, controller, trial)
             evaluations += 1
-            ok = m is None or m.meets()
+            ok = m is None or m.meets(design_gm)
             say(f"tune {controller}: {key}={value} -> {_verdict(m, r)}")
             if ok and r < rms:
                 rms, params, margins = r, trial, m
@@ -304,7 +345,8 @@ def _refusal(name: str, stage: Stage, closest) -> str:
     key = "surface_hz" if "surface_hz" in params else "ki_per_s"
     if score < 0:  # not one candidate was even stable
         return f"every {key} in its grid is unstable on {where} (e.g. {key} = {params.get(key)}: {m.shortfall()})"
-    return (f"no {key} in its grid meets gain margin >= {MIN_GAIN_MARGIN_DB:g} dB and phase margin >= "
+    notch = " (with its notch or without)" if "notch_damping" in params else ""
+    return (f"no {key} in its grid{notch} meets gain margin >= {MIN_GAIN_MARGIN_DB:g} dB and phase margin >= "
             f"{MIN_PHASE_MARGIN_DEG:g} deg on {where}; the closest, {key} = {params.get(key)}, has {m.shortfall()}")
 
 

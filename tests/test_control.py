@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from stagehil.config import load_config
 from stagehil.control import ControllerContext, controller_names, create_controller
-from stagehil.control._surface import SurfaceLaw, diophantine, surface_polynomial
+from stagehil.control._surface import SurfaceLaw, diophantine, nominal_theta, resonance_notch, surface_polynomial
 from stagehil.errors import ParameterError
 from stagehil.hysteresis import KPModel
 from stagehil.plant import discretize_resonance
@@ -418,3 +418,99 @@ def test_the_estimator_converges_on_its_own_model(paper_plant, decorrelate):
     assert np.max(np.abs(eps[:1000])) > 1e-3 * scale  # it did start off
     assert np.max(np.abs(eps[-1000:])) < 1e-6 * scale
     np.testing.assert_allclose([law.f0, law.f1, law.g0, law.g1], true, rtol=1e-3)
+
+
+def _z_response(num, den, f_hz):
+    """Frequency response of num(z^-1) / den(z^-1) at ``f_hz`` (coefficients of z^0, z^-1, ...)."""
+    zi = np.exp(-2j * np.pi * np.asarray(f_hz) * DT)
+    return np.polyval(num[::-1], zi) / np.polyval(den[::-1], zi)
+
+
+@pytest.mark.parametrize(("resonance_hz", "damping", "target"), [(500.0, 0.04, 0.5), (4000.0, 0.02, 0.3), (150.0, 0.2, 0.7)])
+def test_the_notch_moves_the_resonance_to_the_requested_damping_at_unit_dc_gain(resonance_hz, damping, target):
+    plant = discretize_resonance(resonance_hz, damping, DT)
+    (a1, a2, d1, d2, k), shaped = resonance_notch(plant, target, DT)
+    assert (a1, a2) == (plant.a1, plant.a2)
+    # the shaped plant's poles are the same frequency's at the target damping
+    s = np.log(np.roots([1.0, shaped.a1, shaped.a2])) / DT
+    assert abs(s[0]) / (2 * np.pi) == pytest.approx(resonance_hz, rel=1e-9)
+    assert -s[0].real / abs(s[0]) == pytest.approx(target, rel=1e-9)
+    assert shaped.dc_gain == pytest.approx(plant.dc_gain, rel=1e-12)
+    # N(z) P(z) is the shaped plant at every frequency (pole-zero cancellation, exactly)
+    f = np.geomspace(1.0, 4900.0, 200)
+    notch = _z_response(k * np.array([1.0, a1, a2]), np.array([1.0, d1, d2]), f)
+    p = _z_response(np.array([0.0, plant.b0, plant.b1]), np.array([1.0, plant.a1, plant.a2]), f)
+    ps = _z_response(np.array([0.0, shaped.b0, shaped.b1]), np.array([1.0, shaped.a1, shaped.a2]), f)
+    # both sides are a few products of O(1) coefficients; near the resonance |P| ~ 1/(2 zeta)
+    np.testing.assert_allclose(notch * p, ps, rtol=1e-9, atol=1e-12)
+
+
+def test_a_notch_on_a_stage_without_a_resonance_is_refused_with_the_fix():
+    overdamped = discretize_resonance(500.0, 1.5, DT)
+    with pytest.raises(ParameterError, match="no resonance to notch.*set it to 0"):
+        resonance_notch(overdamped, 0.5, DT)
+
+
+def _notched_law(target=0.5):
+    plant = discretize_resonance(500.0, 0.04, DT)
+    notch, shaped = resonance_notch(plant, target, DT)
+    c1, c2 = surface_polynomial(300.0, DT)
+    theta0 = nominal_theta(shaped, c1, c2)
+    law = SurfaceLaw(c1=c1, c2=c2, theta0=theta0, kappa=0.0, gamma=0.2, mu=1.0, dead_zone=0.0,
+                     g0_bounds=(0.25 * theta0[2], 4 * theta0[2]), notch=notch)
+    law.prime(10.0, 10.0, 10.0)
+    return law, notch
+
+
+def test_the_law_records_the_request_the_stage_saw_through_the_notch():
+    """Unclipped, the h the notch asks for is committed back as the request itself; clipped,
+    the recorded v is the one that N maps onto the h actually applied."""
+    law, (a1, a2, d1, d2, k) = _notched_law()
+    rng = np.random.default_rng(3)
+    v_hist, h_hist = [10.0, 10.0], [10.0, 10.0]
+    for i in range(400):
+        v = 10.0 + float(rng.normal(0.0, 2.0))
+        h = law.realize(v)
+        clipped = i % 7 == 0
+        applied = min(h, 10.5) if clipped else h
+        law.commit(applied)
+        # the notch's own difference equation: h(k) + d1 h(k-1) + d2 h(k-2) = k (v + a1 v(k-1) + a2 v(k-2))
+        recorded = law.h1
+        lhs = applied + d1 * h_hist[-1] + d2 * h_hist[-2]
+        rhs = k * (recorded + a1 * v_hist[-1] + a2 * v_hist[-2])
+        assert lhs == pytest.approx(rhs, rel=1e-9, abs=1e-9)
+        if not clipped or applied == h:
+            assert recorded == pytest.approx(v, rel=1e-9, abs=1e-9)
+        v_hist.append(recorded)
+        h_hist.append(applied)
+
+
+def test_the_notch_lets_a_lightly_damped_stage_take_a_surface_it_otherwise_cannot(kp_config, tmp_path):
+    """On the identified default stage, re-labelled 4 kHz / 0.02 (a lightly damped resonance
+    near the Nyquist frequency), the plain law has no phase margin at a fast surface and the
+    notched one has plenty (measured by `stagehil.tune`'s margins: plain GM ~2 dB / PM ~8 deg,
+    notched GM > 15 dB at surface 3 kHz)."""
+    from stagehil.dynamics import dynamics_of
+    from stagehil.tune import Stage
+
+    model = KPModel.load(kp_config[0])
+    doc = model.to_dict()
+    doc.pop("controllers", None)  # the default stage's tuning is not this stage's
+    doc["dynamics"] = {**doc["dynamics"], "resonance_hz": 4000.0, "damping_ratio": 0.02,
+                       "modes": [{"resonance_hz": 4000.0, "damping_ratio": 0.02, "weight": 1.0}]}
+    path = tmp_path / "light.json"
+    KPModel.from_dict(doc).save(path)
+    cfg = load_config(kp_config[1])
+    cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"path": path})})
+    stage = Stage(cfg)
+    assert dynamics_of(stage.model).damping_ratio == 0.02
+    base = {"surface_hz": 3000.0, "observer_gain": 1.0, "bias_gain": 0.0}
+    try:
+        plain = stage.margins("adaptive-kp-inverse", base)
+        assert not plain.meets()
+    except ParameterError as exc:  # or it runs away outright
+        assert "unstable on the identified stage" in str(exc)
+    notched = stage.margins("adaptive-kp-inverse", {**base, "notch_damping": 0.5})
+    assert notched.meets()
+    assert notched.gain_margin_db > 10.0
+    assert notched.phase_margin_deg is None or notched.phase_margin_deg > 60.0  # None: |L| < 1 throughout

@@ -15,7 +15,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 from stagehil import _kpjit
 from stagehil.errors import ModelFileError, ParameterError
 from stagehil.excitation import identification_turning_points, through_points, triangle
-from stagehil.hysteresis import CreepModel, KPModel, KPOperator, identify_lms, identify_nnls, kernel_count
+from stagehil.hysteresis import CreepModel, KPModel, KPOperator, identify_lms, identify_nnls, kernel_count, nnls_lag_residuals
 
 U_MIN, U_MAX, LEVELS = 0.0, 100.0, 17
 
@@ -287,6 +287,40 @@ def test_nnls_keeps_weights_non_negative_on_noisy_data():
     h = model.run(u)
     assert np.sqrt(np.mean((h - y) ** 2)) == pytest.approx(0.5, rel=0.05)  # fits the model, not the noise
     assert np.sqrt(np.mean((h - truth)[100:] ** 2)) < 0.1
+
+
+def test_the_lag_search_finds_the_lag_and_its_residuals_are_the_fits_own():
+    u = through_points(identification_turning_points(U_MIN, U_MAX, reversals=60, seed=4), slew_per_s=400.0, rate_hz=2000.0)
+    h = random_model(13, offset=1.0).run(u)
+    lag = 3
+    y = np.concatenate((np.full(lag, h[0]), h[:-lag])) + np.random.default_rng(1).normal(0.0, 0.05, u.size)
+    res = nnls_lag_residuals(KPOperator(U_MIN, U_MAX, LEVELS), u, y, max_lag=6, fit_from=50, stride=2)
+    ridge = nnls_lag_residuals(KPOperator(U_MIN, U_MAX, LEVELS), u, y, max_lag=6, fit_from=50, stride=2, nonnegative=False)
+    assert int(np.argmin(ridge)) == lag  # the unconstrained ridge fit ranks the lags the same
+    assert int(np.argmin(res)) == lag
+    assert res[lag] == pytest.approx(0.05**2, rel=0.1)  # what is left is the noise
+    assert res[0] > 4 * res[lag]
+    # the same as fitting that lag on its own rows and measuring the residual directly
+    n = u.size - 6
+    model = identify_nnls(KPOperator(U_MIN, U_MAX, LEVELS), u[:n], y[lag : n + lag], fit_from=50, stride=2)
+    direct = np.mean((model.run(u[:n]) - y[lag : n + lag])[50::2] ** 2)
+    assert res[lag] == pytest.approx(direct, rel=1e-6)
+
+
+def test_samples_the_sensor_read_at_its_rail_are_left_out_of_the_fit():
+    u = through_points(identification_turning_points(U_MIN, U_MAX, reversals=60, seed=5), slew_per_s=400.0, rate_hz=2000.0)
+    truth = random_model(14, offset=0.0).run(u)
+    rail = np.quantile(truth, 0.8)  # the top fifth of the stroke beyond the sensor's range
+    y = np.minimum(truth, rail)
+    inside = y < rail
+    masked = identify_nnls(KPOperator(U_MIN, U_MAX, LEVELS), u, y, usable=inside, ridge=1e-9)
+    naive = identify_nnls(KPOperator(U_MIN, U_MAX, LEVELS), u, y, ridge=1e-9)
+    err_masked = np.abs(masked.run(u) - truth)[inside].max()
+    err_naive = np.abs(naive.run(u) - truth)[inside].max()
+    assert err_masked < 1e-3 * np.ptp(truth)  # where the sensor reads, the model is the stage
+    assert err_naive > 10 * err_masked  # the clipped readings bend the fit everywhere
+    with pytest.raises(ParameterError, match="usable must be a boolean array"):
+        identify_nnls(KPOperator(U_MIN, U_MAX, LEVELS), u, y, usable=inside[:-1])
 
 
 @pytest.mark.parametrize(

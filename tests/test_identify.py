@@ -20,7 +20,7 @@ def nnls_result(tmp_path_factory):
 def test_nnls_identification_meets_the_validation_bound(nnls_result):
     result, out = nnls_result
     assert result["method"] == "nnls"
-    assert result["levels"] == 17 and result["kernels"] == 171
+    assert result["levels"] == 40 and result["kernels"] == 861
     assert result["samples"] > 100_000
     assert result["validation"]["signal"] == "paper complex wave"
     # The paper: 1.21 % on the complex wave on a real stage; the issue asks 0.8 % here.
@@ -33,7 +33,7 @@ def test_the_model_file_reproduces_the_stage(nnls_result):
     result, out = nnls_result
     model = KPModel.load(out)
     doc = json.loads(out.read_text())
-    assert doc["mesh"] == {"u_min": 0.0, "u_max": 100.0, "levels": 17, "kernels": 171}
+    assert doc["mesh"] == {"u_min": 0.0, "u_max": 100.0, "levels": 40, "kernels": 861}
     assert doc["fitted_on"]["driver"] == "sim"
     assert doc["fit"]["validation"]["max_error_pct"] == pytest.approx(result["validation"]["max_error_pct"])
     assert (model.weights >= 0).all()
@@ -68,3 +68,12 @@ def test_missing_config_is_a_clear_error(tmp_path):
     proc = run_cli("identify", "--config", str(tmp_path / "nope.toml"))
     assert proc.returncode == 2
     assert "no such config file" in proc.stderr
+
+
+def test_readings_at_the_sensors_end_codes_are_not_positions():
+    from stagehil.config import load_config
+    from stagehil.identify import sensor_reads
+
+    cfg = load_config(SIM_CONFIG)  # 12-bit ADC on 0..10 V, 10 um/V: end codes below 0.012 and above 99.96 um
+    y = np.array([-1.0, 0.0, 0.01, 0.05, 50.0, 99.9, 99.99, 100.0, 130.0])
+    assert sensor_reads(cfg, y).tolist() == [False, False, False, True, True, True, False, False, False]

@@ -7,7 +7,7 @@ from pydantic import Field, model_validator
 
 from stagehil._kpjit import model_current
 from stagehil.control import ControllerBase, ControllerContext, Params
-from stagehil.control._surface import PRIMED, SurfaceLaw, law_observe, law_prime, nominal_theta
+from stagehil.control._surface import PRIMED, SurfaceLaw, law_observe, law_prime, nominal_theta, resonance_notch
 
 
 class SurfaceParams(Params):
@@ -27,6 +27,7 @@ class SurfaceParams(Params):
     zoh_tap: bool = Field(False, description="model the hold's second b tap (estimate on H-bar, realise it by a lead)")
     observer_gain: float = Field(1.0, gt=0.0, le=1.0, description="1: the law uses y as measured; < 1: a position observer")
     observer_offset_gain: float = Field(0.05, gt=0.0, le=0.1, description="the observer's offset adaptation, per sample (0.2 diverges)")
+    notch_damping: float = Field(0.0, ge=0.0, le=1.0, description="0: none; > 0: a notch that gives the identified resonance this damping")
 
     @model_validator(mode="after")
     def _bounds(self):
@@ -59,6 +60,9 @@ class AdaptiveSurfaceBase(ControllerBase):
     def __init__(self, params: SurfaceParams, ctx: ControllerContext):
         self.model = ctx.require_model(self.name, invertible=self.invertible)
         plant = ctx.require_plant(self.name)
+        notch = None
+        if params.notch_damping > 0.0:  # the law then drives the shaped plant (_surface, notch_damping)
+            notch, plant = resonance_notch(plant, params.notch_damping, ctx.dt_s)
         c1, c2 = ctx.surface(params.surface_hz)
         theta0 = nominal_theta(plant, c1, c2)
         g0 = theta0[2]
@@ -80,6 +84,7 @@ class AdaptiveSurfaceBase(ControllerBase):
             observer_gain=params.observer_gain,
             observer_offset_gain=params.observer_offset_gain,
             plant=(plant.a1, plant.a2, plant.b0 + plant.b1),
+            notch=notch,
         )
         super().__init__(params, ctx)
         # What the compiled step is handed, looked up once (each lookup costs at 10 kHz).

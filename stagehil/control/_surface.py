@@ -77,6 +77,25 @@ bounded disturbances). Options beyond the paper, each measured in docs/control.m
   (:math:`L = 1` is the measurement itself, the paper). The estimator still learns from the
   measurement; the offset state gives the filter no steady-state bias under creep and
   model error.
+- ``notch_damping``: the law cancels the plant's poles (it solves for the input that puts
+  :math:`\sigma(k+2)` where it wants), and on a lightly damped stage that cancellation is
+  what costs the margin: the loop's gain near the resonance is the peak's. So the law may
+  work through a notch that moves the resonance's poles instead, exactly, in the hysteresis
+  output's (linear) domain:
+
+  .. math::  N(z) = k\,\frac{a(z^{-1})}{a_d(z^{-1})},\qquad h(k) = N(z)\,v(k),\qquad
+             k = a_d(1) / a(1)
+
+  with :math:`a` the identified resonance's discrete poles and :math:`a_d` the same
+  frequency's at damping :math:`\zeta_d`. The stage then responds to the law's request
+  :math:`v` as :math:`k\,b(z^{-1}) / a_d(z^{-1})`, a well-damped plant of the same DC gain
+  (the zeros of N sit on the poles of a; the identification puts them within 0.02 % in
+  frequency and 2 % in damping on the simulated stages, docs/stages.md), and the whole law
+  (estimator, observer, predictor) is built on that plant and works in :math:`v`. The KP inverse is then asked for
+  :math:`h = N v`; from the :math:`h` the output guard let through, the :math:`v` the stage
+  actually saw is recovered by running N backwards,
+  :math:`v(k) = (h(k) + d_1 h(k-1) + d_2 h(k-2))/k - a_1 v(k-1) - a_2 v(k-2)` (stable: its
+  poles are the stage's), so a clipped or rate-limited output leaves the law's model right.
 """
 
 from __future__ import annotations
@@ -104,6 +123,24 @@ def diophantine(a1: float, a2: float, b0: float, c1: float, c2: float) -> tuple[
     return c2 - a2 - a1 * e1, -a2 * e1, b0, b0 * e1
 
 
+def resonance_notch(plant: DiscreteSecondOrder, damping: float, dt_s: float):
+    r"""``(notch, shaped)``: the coefficients ``(a1, a2, d1, d2, k)`` of
+    :math:`N = k\,a / a_d` (``notch_damping`` above) that give ``plant``'s resonance the
+    damping ``damping``, and the plant the law then drives, :math:`k\,b / a_d`."""
+    poles = np.roots([1.0, plant.a1, plant.a2])
+    if abs(poles[0].imag) < 1e-12:
+        raise ParameterError("notch_damping: the stage's dynamics have no resonance to notch (real poles); set it to 0")
+    s_pole = np.log(poles[0]) / dt_s  # the continuous pole the discrete one samples
+    wn = abs(s_pole)
+    damped = np.exp(dt_s * wn * complex(-damping, math.sqrt(max(1.0 - damping * damping, 0.0))))
+    if damping >= 1.0:  # the critically damped double pole
+        damped = complex(math.exp(-wn * dt_s), 0.0)
+    d1, d2 = -2.0 * damped.real, abs(damped) ** 2
+    k = (1.0 + d1 + d2) / (1.0 + plant.a1 + plant.a2)
+    shaped = DiscreteSecondOrder(d1, d2, k * plant.b0, k * plant.b1)
+    return (plant.a1, plant.a2, d1, d2, k), shaped
+
+
 def nominal_theta(plant: DiscreteSecondOrder, c1: float, c2: float) -> tuple[float, float, float, float]:
     """Initial estimates from the nominal plant in the paper's form (one b tap, two delays)."""
     paper = plant.paper_form()
@@ -121,6 +158,7 @@ _SLOTS = (
     "adapt", "bias", "decorrelate", "leakage", "bias_gain", "zoh_beta",
     "observer_gain", "observer_offset_gain", "pa1", "pa2", "pb",
     "f0_nom", "f1_nom", "g0_nom", "g1_nom",
+    "notch", "na1", "na2", "nd1", "nd2", "nk",  # the notch: a(z), a_d(z) and its gain
     # estimates and histories
     "f0", "f1", "g0", "g1", "d",
     "y1", "y2", "y3",  # y(k-1), y(k-2), y(k-3)
@@ -130,13 +168,15 @@ _SLOTS = (
     "q1", "q2",  # the position the law uses, q(k-1), q(k-2) (y itself without the observer)
     "off",  # the observer's position offset
     "hbar_des", "primed",
+    "nv1", "nv2", "nh1", "nh2",  # the notch's past inputs v and outputs h
 )
 (C1, C2, KAPPA, GAMMA, MU, DEAD_ZONE, G0_MIN, G0_MAX, ADAPT, BIAS, DECORRELATE, LEAKAGE, BIAS_GAIN,
  ZOH_BETA, OBS_GAIN, OBS_OFF_GAIN, PA1, PA2, PB, F0_NOM, F1_NOM, G0_NOM, G1_NOM,
+ NOTCH, NA1, NA2, ND1, ND2, NK,
  F0, F1, G0, G1, D, Y1, Y2, Y3, H1, H2, H3, YD1, YD2, SIGMA, ERROR, H_RAW, Q1, Q2, OFF,
- HBAR_DES, PRIMED) = range(len(_SLOTS))
+ HBAR_DES, PRIMED, NV1, NV2, NH1, NH2) = range(len(_SLOTS))
 N_SLOTS = len(_SLOTS)
-_FLAGS = frozenset({"adapt", "bias", "decorrelate", "primed"})
+_FLAGS = frozenset({"adapt", "bias", "decorrelate", "notch", "primed"})
 
 
 @njit(cache=True, nogil=True)
@@ -155,6 +195,7 @@ def law_prime(s, y, h, yd):
     s[Q1] = s[Q2] = y
     s[OFF] = y - h
     s[H_RAW] = s[HBAR_DES] = h
+    s[NV1] = s[NV2] = s[NH1] = s[NH2] = h  # at rest v = h (N has unit DC gain)
     s[YD1] = s[YD2] = yd
     s[PRIMED] = 1.0
 
@@ -227,16 +268,31 @@ def law_psi(s, yd0, yd1, yd2):
 
 
 @njit(cache=True, nogil=True)
+def law_notch(s, v):
+    """h(k) = N(z) v(k) for the law's request v(k) (``notch_damping``); v itself without a notch.
+    The notch's state advances in ``law_commit``, with the h the guard let through."""
+    if s[NOTCH] == 0.0:
+        return v
+    return s[NK] * (v + s[NA1] * s[NV1] + s[NA2] * s[NV2]) - s[ND1] * s[NH1] - s[ND2] * s[NH2]
+
+
+@njit(cache=True, nogil=True)
 def law_realize(s, hbar_des):
-    """The H(k) to ask for so that the held input the stage sees is ``hbar_des`` (see ``zoh_beta``)."""
+    """The H(k) to ask for so that the held input the stage sees is ``hbar_des`` (see
+    ``zoh_beta``), through the notch where there is one."""
     h = hbar_des + s[ZOH_BETA] * (hbar_des - s[HBAR_DES])
     s[HBAR_DES] = hbar_des
-    return h
+    return law_notch(s, h)
 
 
 @njit(cache=True, nogil=True)
 def law_commit(s, h):
-    """Record H(k), the KP output of the input just chosen."""
+    """Record H(k), the KP output of the input just chosen (as the law's v, through the
+    notch run backwards, where there is one)."""
+    if s[NOTCH] != 0.0:
+        v = (h + s[ND1] * s[NH1] + s[ND2] * s[NH2]) / s[NK] - s[NA1] * s[NV1] - s[NA2] * s[NV2]
+        s[NV2], s[NV1], s[NH2], s[NH1] = s[NV1], v, s[NH1], h
+        h = v
     b = s[ZOH_BETA]
     hbar = (1.0 - b) * h + b * s[H_RAW] if b != 0.0 else h
     s[H_RAW] = h
@@ -296,6 +352,7 @@ class SurfaceLaw:
         observer_gain: float = 1.0,
         observer_offset_gain: float = 0.05,
         plant: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        notch: tuple[float, float, float, float, float] | None = None,
     ):
         g0_min, g0_max = g0_bounds
         if not 0 < g0_min <= theta0[2] <= g0_max:
@@ -312,6 +369,9 @@ class SurfaceLaw:
         self.bias_gain, self.zoh_beta = bias_gain, zoh_beta
         self.observer_gain, self.observer_offset_gain = observer_gain, observer_offset_gain
         self.pa1, self.pa2, self.pb = plant  # nominal a1, a2 and b (paper form) for the observer
+        if notch is not None:  # (a1, a2, d1, d2, k) of N = k a / a_d
+            self.notch = True
+            self.na1, self.na2, self.nd1, self.nd2, self.nk = notch
         self.reset()
 
     @property

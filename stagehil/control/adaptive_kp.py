@@ -20,12 +20,17 @@ from pydantic import Field
 from stagehil._kpjit import model_current, model_step
 from stagehil.control import guard_output
 from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams, observe_measurement
-from stagehil.control._surface import G0, law_commit, law_psi, law_publish
+from stagehil.control._surface import G0, NOTCH, law_commit, law_notch, law_psi, law_publish
 
 
 class AdaptiveKPParams(SurfaceParams):
-    # Defaults: `stagehil tune --controller adaptive-kp` (docs/tuning/).
+    # Defaults: `stagehil tune --controller adaptive-kp` (docs/tuning/). The estimator's dead zone
+    # and leakage are adaptive-kp-inverse's: without them its estimates drift on the model's
+    # error until the loop oscillates (a 250 Hz / 0.02 stage, docs/stages.md), which no
+    # simulation of the model shows to `stagehil tune`.
     eta_v_per_um: float = Field(2.0, gt=0.0, le=1000.0, description="gradient step of eq 23, V per um")
+    dead_zone_um: float = Field(0.01, ge=0.0, description="no estimator update while |estimation error| is below this")
+    leakage: float = Field(0.001, ge=0.0, lt=1.0, description="per-sample pull of the estimates toward nominal")
 
 
 class AdaptiveKP(AdaptiveSurfaceBase):
@@ -43,6 +48,8 @@ def _step(s, fb, tel, y, yd0, yd1, yd2, u_last, eta, u_step, u_min, u_max):
     """Eq 23: u(k) = u(k-1) + eta (psi(k) - g0_hat H[u(k-1)]), then the memory and histories advance."""
     observe_measurement(s, fb, y, yd0)
     psi = law_psi(s, yd0, yd1, yd2)
+    if s[NOTCH] != 0.0:  # chase the notched request instead (_surface, notch_damping)
+        psi = s[G0] * law_notch(s, psi / s[G0])
     u = guard_output(u_last + eta * (psi - s[G0] * model_current(fb)), u_last, u_step, u_min, u_max)
     h = model_step(fb, u)
     law_commit(s, h)
