@@ -698,7 +698,7 @@ def identify_nnls(
         raise ParameterError("fewer than two usable samples to fit (all at the sensor's rails?)")
     x_mean, y_mean = x_sum / rows, y_sum / rows
     chol = _ridged_cholesky(gram - rows * np.outer(x_mean, x_mean), ridge)
-    weights, _ = nnls(chol.T, np.linalg.solve(chol, xy - rows * x_mean * y_mean), maxiter=50 * m)
+    weights = _solve_ridged(chol, xy - rows * x_mean * y_mean, nonnegative=True)
     offset = y_mean - float(x_mean @ weights)
     return _assemble(operator, weights, offset, taus, dt_s)
 
@@ -710,6 +710,15 @@ def _ridged_cholesky(gram: np.ndarray, ridge: float) -> np.ndarray:
     # A floor of 1e-12 keeps G positive definite when kernels never moved (zero columns).
     gram[np.diag_indices(m)] += max(ridge, 1e-12) * max(float(np.trace(gram)) / m, np.finfo(float).tiny)
     return np.linalg.cholesky(gram)
+
+
+def _solve_ridged(chol: np.ndarray, b: np.ndarray, *, nonnegative: bool) -> np.ndarray:
+    """argmin |C^T x - C^-1 b|^2 with ``chol`` = C: the ridged normal equations, over x >= 0
+    (Lawson-Hanson NNLS) or unconstrained (two triangular solves)."""
+    z = np.linalg.solve(chol, b)
+    if nonnegative:
+        return nnls(chol.T, z, maxiter=50 * chol.shape[0])[0]
+    return np.linalg.solve(chol.T, z)
 
 
 def nnls_lag_residuals(
@@ -770,11 +779,7 @@ def nnls_lag_residuals(
     for lag in range(max_lag + 1):
         y_mean = y_sum[lag] / rows
         b = xy[lag] - rows * x_mean * y_mean
-        z = np.linalg.solve(chol, b)
-        if nonnegative:
-            w, _ = nnls(chol.T, z, maxiter=50 * m)
-        else:  # the ridge fit without the sign constraint: two triangular solves
-            w = np.linalg.solve(chol.T, z)
+        w = _solve_ridged(chol, b, nonnegative=nonnegative)
         sse = float(w @ gram_c @ w - 2.0 * w @ b + (yy[lag] - rows * y_mean * y_mean))
         out[lag] = max(sse, 0.0) / rows
     return out
