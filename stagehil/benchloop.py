@@ -463,6 +463,10 @@ def run_bench_loop(
         driver.safe_state()
         realtime_restore()
         rt_on = False
+        # A register-level driver also reports its accesses per cycle and the time of one A/D
+        # read + D/A write, measured now, outside the paced loop, with the outputs at 0 V.
+        io_report = getattr(driver, "io_report", None)
+        driver_io = io_report() if callable(io_report) else None
         tel = helpers.collect() if helpers is not None else None
     finally:
         if rt_on:
@@ -511,6 +515,7 @@ def run_bench_loop(
         "overrun_fault_after": overrun_fault_after,
         "overrun_faults": faults,
         "fault": fault,
+        "driver_io": driver_io,
     }
 
 
@@ -551,6 +556,12 @@ def _print_bench_loop(r: dict) -> None:
     t = r["telemetry"]
     print(f"  telemetry: {r['telemetry_dropped']} rows dropped, {t['subscribers']} subscriber(s)"
           + (f", {t['batches']} batches on {t['endpoint']}" if t.get("batches") is not None else ""))
+    io = r.get("driver_io")
+    if io:
+        ex = io["exchange_us"]
+        print(f"  driver ({io['backend']}): {io['accesses_per_cycle']} register accesses a cycle "
+              f"({io['status_polls_per_cycle']} of them status polls); one A/D read + D/A write "
+              f"p50 {ex['p50']:.1f} us, p99 {ex['p99']:.1f} us over {ex['n']}")
     if r["fault"]:
         print(f"  {r['overrun_faults']} overrun fault(s) (more than {r['overrun_fault_after']} consecutive overruns; "
               f"the daemon would have stopped), the first: {r['fault']}")

@@ -146,17 +146,91 @@ def _cmd_run(args) -> dict:
 
 
 def _cmd_safe_state(args) -> dict:
-    """Open the configured driver, put its outputs in the safe state, close (systemd's ExecStopPost)."""
+    """Open the configured driver, put its outputs in the safe state, close; then the
+    amplifier's setpoints to 0 V when the config has an [amplifier] (systemd's ExecStopPost)."""
+    from stagehil.amplifier import amplifier_safe_state
     from stagehil.daq import create_driver
 
     cfg = load_config(args.config)
     driver = create_driver(cfg.driver.name, cfg.driver.options)
+    daq_error = None
     try:
         driver.open(cfg.period_s, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
         driver.safe_state()
+    except StagehilError as exc:  # the amplifier is still put safe; this error is raised after
+        daq_error = exc
     finally:
         driver.close()
-    return {"ok": True, "driver": cfg.driver.name}
+    amplifier = amplifier_safe_state(cfg)  # None without [amplifier]; raises if it cannot be made safe
+    if daq_error is not None:
+        raise daq_error
+    return {"ok": True, "driver": cfg.driver.name, "amplifier": amplifier}
+
+
+def _print_safe_state(r: dict) -> None:
+    amp = r["amplifier"]
+    print(f"{r['driver']}: outputs in the safe state"
+          + (f"; amplifier {amp['name']} on {amp['port']}: setpoints at 0 V" if amp else ""))
+
+
+def _cmd_sim_amplifier(args) -> dict:
+    """A simulated amplifier on a pseudo-terminal: its /dev/pts/N on stdout, served until
+    Ctrl-C or SIGTERM (stagehil.amplifier.run_simulator)."""
+    from stagehil.amplifier import run_simulator
+
+    code = run_simulator(args.amplifier, ["--echo", args.echo, "--model", args.model])
+    if code:
+        raise SystemExit(code)
+    return {}
+
+
+def _parse_ao(text: str) -> tuple[int, float]:
+    channel, sep, volts = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return int(channel), float(volts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--ao takes CH=VOLTS, e.g. 0=2.5, got {text!r}") from None
+
+
+def _cmd_daq_trace(args) -> dict:
+    """One D/A write and/or one A/D read through the configured driver, its register accesses in order."""
+    import math
+
+    from stagehil.daq import create_driver, trace_registers
+
+    cfg = load_config(args.config)
+    if args.ai is None and args.ao is None:
+        raise ParameterError("give --ai CH, --ao CH=VOLTS, or both")
+    if args.ao is not None:
+        channel, volts = args.ao
+        piezo_v = volts * cfg.io.amplifier_gain
+        if channel == cfg.io.ao_channel and not (math.isfinite(volts) and cfg.safety.u_min_v <= piezo_v <= cfg.safety.u_max_v):
+            raise ParameterError(
+                f"--ao {channel}={volts:g}: AO {channel} drives the amplifier ([io] ao_channel), and {volts:g} V x "
+                f"{cfg.io.amplifier_gain:g} = {piezo_v:g} V is outside [safety] u_min_v..u_max_v "
+                f"({cfg.safety.u_min_v:g}..{cfg.safety.u_max_v:g} V)"
+            )
+    driver = create_driver(cfg.driver.name, cfg.driver.options)
+    result = trace_registers(driver, cfg.period_s, ai_channel=args.ai, ao=args.ao,
+                             open_ai=(cfg.io.ai_channel,), open_ao=(cfg.io.ao_channel,))
+    return {"driver": cfg.driver.name, **result}
+
+
+def _print_daq_trace(r: dict) -> None:
+    def show(title: str, accesses: list[dict]) -> None:
+        print(f"{title} ({len(accesses)} accesses):")
+        for a in accesses:
+            print(f"  {a['op']} {a['offset']:#04x} {8 * a['width']:>2}-bit {a['value']:#06x}")
+
+    show("open: reset and set-up", r["open"])
+    if "ao" in r:
+        print(f"D/A write: AO {r['ao']['channel']} = {r['ao']['volts']:g} V (code {r['ao']['code']})")
+    if "ai" in r:
+        print(f"A/D read: AI {r['ai']['channel']} = code {r['ai']['code']}, {r['ai']['volts']:.4f} V")
+    show("the write and the read", r["accesses"])
+    show("close: outputs back to 0 V", r["close"])
 
 
 def _cmd_config_check(args) -> dict:
@@ -286,7 +360,26 @@ def build_parser() -> argparse.ArgumentParser:
     safe = sub.add_parser("safe-state", help="put the configured driver's outputs in the safe state and exit")
     safe.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     safe.add_argument("--json", action="store_true")
-    safe.set_defaults(func=_cmd_safe_state, show=lambda r: print(f"{r['driver']}: outputs in the safe state"))
+    safe.set_defaults(func=_cmd_safe_state, show=_print_safe_state)
+
+    sim_amp = sub.add_parser("sim-amplifier", help="a simulated MDT69xB amplifier on a pseudo-terminal: prints its "
+                                                   "/dev/pts/N, serves until Ctrl-C or SIGTERM")
+    sim_amp.add_argument("--echo", choices=["on", "off"], default="on", help="echo at power-up (real units come up either way)")
+    sim_amp.add_argument("--model", choices=["693B", "694B"], default="693B")
+    sim_amp.add_argument("--amplifier", default="mdt69x", help="the amplifier driver whose simulator to run")
+    sim_amp.set_defaults(func=_cmd_sim_amplifier, show=lambda r: None)
+
+    daq = sub.add_parser("daq", help="the DAQ card itself")
+    daq_sub = daq.add_subparsers(dest="daq_command", required=True)
+    trace = daq_sub.add_parser(
+        "trace", help="one D/A write and/or one A/D read through the configured driver, printing every register access "
+                      "in order (register-level drivers); the outputs go back to 0 V at exit")
+    trace.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    trace.add_argument("--ai", type=int, metavar="CH", help="read this analog input once")
+    trace.add_argument("--ao", type=_parse_ao, metavar="CH=VOLTS",
+                       help="write this analog output once (checked against [safety] when it drives the amplifier)")
+    trace.add_argument("--json", action="store_true", help='print {"accesses": [...], ...} on stdout')
+    trace.set_defaults(func=_cmd_daq_trace, show=_print_daq_trace)
 
     cfg = sub.add_parser("config", help="configuration files")
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True)

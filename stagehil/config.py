@@ -3,7 +3,8 @@
 Every section is a frozen model with ``extra="forbid"``, so a typo is reported with its key
 path (``safety.u_max_v: ...``) before anything touches the hardware. Relative paths in a
 file are relative to that file. The driver's own options (``[driver.options]``) are
-validated by the driver's model when the driver is created (``stagehil.daq``).
+validated by the driver's model when the driver is created (``stagehil.daq``), and so are an
+amplifier's (``[amplifier.options]``, ``stagehil.amplifier``).
 """
 
 from __future__ import annotations
@@ -97,6 +98,16 @@ class PlantConfig(_Section):
     delay_samples: int = Field(1, ge=0, le=100, description="transport delay of the sensor path, loop periods")
 
 
+class AmplifierConfig(_Section):
+    """A serial piezo amplifier the daemon configures and forces safe (docs/amplifier.md).
+    Leave ``[amplifier]`` out when the amplifier has no serial link to the daemon."""
+
+    name: str = Field(description="an entry point in the stagehil.amplifiers group, e.g. \"mdt69x\"")
+    options: dict[str, Any] = Field(
+        default_factory=dict, description="the amplifier driver's own options, validated by it (stagehil.amplifier)"
+    )
+
+
 class ControllerConfig(_Section):
     name: str = "adaptive-kp-inverse"
     params: dict[str, Any] = Field(default_factory=dict)
@@ -182,6 +193,7 @@ class CommandConfig(_Section):
 class Config(_Section):
     loop: LoopConfig = LoopConfig()
     driver: DriverConfig = DriverConfig()
+    amplifier: AmplifierConfig | None = None
     io: IoConfig = IoConfig()
     model: ModelConfig = ModelConfig()
     identify: IdentifyConfig = IdentifyConfig()

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, ClassVar, Protocol, runtime_checkable
@@ -94,21 +95,43 @@ class DaqDriver(Protocol):
     def close(self) -> None: ...
 
 
+def registered(group: str) -> dict[str, metadata.EntryPoint]:
+    """What is registered in the entry-point ``group``, by name."""
+    return {ep.name: ep for ep in metadata.entry_points(group=group)}
+
+
+def load_registered(group: str, name: str, *, what: str, key: str) -> type:
+    """Load the class registered as ``name`` in ``group``, or ``DriverNotFoundError`` naming
+    what is registered and the config ``key`` that chose it (``what``: "DAQ driver", ...)."""
+    found = registered(group)
+    if name not in found:
+        known = ", ".join(sorted(found)) or "none"
+        raise DriverNotFoundError(
+            f"no {what} named {name!r} (registered: {known}); set {key} to one of "
+            f"them, or install the package that provides it (entry-point group {group!r})"
+        )
+    return found[name].load()
+
+
 def available_drivers() -> dict[str, metadata.EntryPoint]:
     """Registered drivers by name, from the ``stagehil.drivers`` entry-point group."""
-    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+    return registered(ENTRY_POINT_GROUP)
 
 
 def driver_class(name: str) -> type:
     """Load the driver class registered as ``name``."""
-    found = available_drivers()
-    if name not in found:
-        known = ", ".join(sorted(found)) or "none"
-        raise DriverNotFoundError(
-            f"no DAQ driver named {name!r} (registered: {known}); set [driver] name to one of "
-            f"them, or install the package that provides it (entry-point group {ENTRY_POINT_GROUP!r})"
-        )
-    return found[name].load()
+    return load_registered(ENTRY_POINT_GROUP, name, what="DAQ driver", key="[driver] name")
+
+
+def check_period(period_s: Any) -> float:
+    """A driver's ``open`` argument as a period in seconds, or ``ConfigError``."""
+    try:
+        period = float(period_s)
+    except (TypeError, ValueError):
+        period = math.nan
+    if not (math.isfinite(period) and period > 0.0):
+        raise ConfigError(f"the loop period must be a finite number of seconds > 0, got {period_s!r} (check loop.rate_hz)")
+    return period
 
 
 def validate_options(model: type[pydantic.BaseModel], options: dict[str, Any], *, where: str) -> pydantic.BaseModel:
@@ -144,3 +167,52 @@ def create_driver(name: str, options: dict[str, Any] | None = None) -> DaqDriver
     cls = driver_class(name)
     opts = validate_options(cls.Options, options or {}, where="driver.options")
     return cls(opts)
+
+
+@runtime_checkable
+class RegisterTracing(Protocol):
+    """Optional, for register-level drivers: what ``stagehil daq trace`` needs.
+
+    ``start_trace`` (before ``open``) records every register access from then on;
+    ``take_trace`` returns the ones since its last call as ``{"op": "r"|"w", "offset",
+    "width", "value"}`` dicts, in order; ``read_ai_once`` / ``write_ao_once`` make one A/D read
+    (``(code, volts)``) and one D/A write (returns the code) by the card's documented sequences.
+    """
+
+    def start_trace(self) -> None: ...
+
+    def take_trace(self) -> list[dict]: ...
+
+    def read_ai_once(self, channel: int) -> tuple[int, float]: ...
+
+    def write_ao_once(self, channel: int, volts: float) -> int: ...
+
+
+def trace_registers(driver: Any, period_s: float, *, ai_channel: int | None, ao: tuple[int, float] | None,
+                    open_ai: tuple[int, ...], open_ao: tuple[int, ...]) -> dict:
+    """Open ``driver`` traced, then one D/A write (``ao = (channel, volts)``) and/or one A/D read
+    of ``ai_channel``, in that order (so a loop-back wire shows the written value), and close.
+
+    Returns ``{"accesses": [...]}`` (those of the write and the read, in order) with
+    ``"open"`` and ``"close"`` (the accesses of the reset and set-up, and of the return to the
+    safe state at close) and the values. Raises ``ConfigError`` for a driver without
+    register access.
+    """
+    if not isinstance(driver, RegisterTracing):
+        raise ConfigError("this driver has no register-level access to trace (register-level drivers only, e.g. pci1710)")
+    driver.start_trace()
+    driver.open(period_s, open_ai, open_ao)
+    out: dict[str, Any] = {}
+    try:
+        out["open"] = driver.take_trace()
+        if ao is not None:
+            code = driver.write_ao_once(ao[0], ao[1])
+            out["ao"] = {"channel": ao[0], "volts": ao[1], "code": code}
+        if ai_channel is not None:
+            code, volts = driver.read_ai_once(ai_channel)
+            out["ai"] = {"channel": ai_channel, "code": code, "volts": volts}
+        out["accesses"] = driver.take_trace()
+    finally:
+        driver.close()
+    out["close"] = driver.take_trace() if "accesses" in out else []
+    return out

@@ -42,7 +42,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "stagehil.metrics",
         "stagehil.control",
     ),
-    "loop": ("stagehil.loop", "stagehil.cycle", "stagehil.safety", "stagehil.daq"),
+    "loop": ("stagehil.loop", "stagehil.cycle", "stagehil.safety", "stagehil.daq", "stagehil.amplifier"),
     "wire": ("stagehil.protocol", "stagehil.client"),
     "offline": (
         "stagehil.identify",
@@ -56,7 +56,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "daemon": ("stagehil.daemon",),  # a module now, a package (stagehil/daemon/) later: both
     "shell": ("stagehil.config", "stagehil.log", "stagehil.systemd"),
     "cli": ("stagehil.cli",),
-    "drivers": ("stagehil_sim",),  # each package under drivers/
+    "drivers": ("stagehil_sim", "stagehil_pci1710", "stagehil_mdt69x"),  # each package under drivers/
 }
 
 
@@ -112,7 +112,7 @@ RULES: tuple[Rule, ...] = (
         "a driver imports only stagehil.errors, stagehil.daq and the core (never the daemon, "
         "the cli or an offline tool)",
         applies_to=frozenset({"drivers"}),
-        allowed=frozenset({"core", "stagehil.daq", "drivers"}),
+        allowed=frozenset({"core", "stagehil.daq", "stagehil.amplifier", "drivers"}),
     ),
     Rule(
         "nothing but stagehil.cli imports stagehil.cli",

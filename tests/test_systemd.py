@@ -305,15 +305,18 @@ def test_systemd_analyze_verify(tmp_path, stub, unit, as_name):
     _verify(exe, dest)
 
 
-def test_systemd_analyze_verify_with_the_pci1710_drop_in(tmp_path, stub):
-    """verify reads drop-ins from NAME.service.d/ beside the unit file it is given."""
+@pytest.mark.parametrize("drop_ins", [("pci1710",), ("mdt69x",), ("pci1710", "mdt69x")])
+def test_systemd_analyze_verify_with_the_hardware_drop_ins(tmp_path, stub, drop_ins):
+    """verify reads drop-ins from NAME.service.d/ beside the unit file it is given; the card's
+    and the amplifier's combine."""
     exe = _analyze()
     units = tmp_path / "units"
-    _verifiable_copy(UNITS / "stagehil@.service", units / "stagehil@pci1710.service", stub)
-    drop_in = units / "stagehil@pci1710.service.d" / "pci1710.conf"
-    _verifiable_copy(UNITS / "pci1710.conf.example", drop_in, stub)
-    _verify(exe, units / "stagehil@pci1710.service")
-    # and the check has teeth: a bad line in the drop-in is reported
+    _verifiable_copy(UNITS / "stagehil@.service", units / "stagehil@lab.service", stub)
+    for name in drop_ins:
+        _verifiable_copy(UNITS / f"{name}.conf.example", units / "stagehil@lab.service.d" / f"{name}.conf", stub)
+    _verify(exe, units / "stagehil@lab.service")
+    # and the check has teeth: a bad line in a drop-in is reported
+    drop_in = units / "stagehil@lab.service.d" / f"{drop_ins[-1]}.conf"
     drop_in.write_text(drop_in.read_text() + "\nProtectKernelTunables=maybe\n")
-    with pytest.raises(AssertionError, match=r"pci1710.conf:\d+: Failed to parse boolean"):
-        _verify(exe, units / "stagehil@pci1710.service")
+    with pytest.raises(AssertionError, match=rf"{drop_ins[-1]}.conf:\d+: Failed to parse boolean"):
+        _verify(exe, units / "stagehil@lab.service")

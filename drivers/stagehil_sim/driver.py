@@ -26,7 +26,7 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
-from stagehil.daq import Capabilities
+from stagehil.daq import Capabilities, check_period
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
 
 from stagehil_sim.options import SimOptions
@@ -145,12 +145,7 @@ class SimDriver:
         if self._physics is not None:
             raise DriverStateError("the simulated stage is already open; close() it before opening it again")
         opts = self.options
-        try:
-            period = float(period_s)
-        except (TypeError, ValueError):
-            period = math.nan
-        if not (math.isfinite(period) and period > 0.0):
-            raise ConfigError(f"the loop period must be a finite number of seconds > 0, got {period_s!r} (check loop.rate_hz)")
+        period = check_period(period_s)
         nyquist_hz = 0.5 / period
         if opts.resonance_hz >= nyquist_hz:
             raise ConfigError(

@@ -14,12 +14,15 @@ module             owns
 ``trajectory``     the loaded trajectory in shared memory (``TrajectoryBuffer``) and the
                    loop's position in it (``Playback``: the ramp-in kept apart from the source)
 ``jobs``           the identification job (``IdentifyJob``) and its fit worker process
+``amplifier``      the serial amplifier of ``[amplifier]`` (``AmplifierSupervisor``): its
+                   one thread in the service process (connect, status, safe state)
 =================  ==========================================================================
 
 Start-up, in this order, so that a bad config or a stage already in use never reaches the
 driver: the stage is claimed (exit 2 naming the daemon that holds it), the config is checked
 whole (exit 2 and one line naming the problem), the sockets are bound (exit 2 naming the
-address that is taken), the loop process opens the
+address that is taken), the amplifier (if configured) is connected, checked against the
+config and put at 0 V offset with its clamp set, the loop process opens the
 driver, warms every controller's compiled code and starts cycling, and only then does the
 service tell systemd ``READY=1``. Exit codes say what systemd should do: 0 after SIGTERM or
 SIGINT, 2 when restarting cannot help (bad config, stage or address taken), 1 for a runtime

@@ -14,7 +14,10 @@ whatever a request contains and whatever the loop is doing:
 - ``status`` is built here from what the loop keeps in shared memory (a snapshot of its
   state and counters, its timing histograms, the telemetry ring): it never waits for the
   loop, which the kernel's RT throttling can stop for 50 ms;
-- the identification fit runs in a worker process (``jobs``).
+- the identification fit runs in a worker process (``jobs``);
+- a serial amplifier (``[amplifier]``) is talked to from its own thread (``amplifier``):
+  connected and checked before the loop starts, put safe on a loop fault, an estop, a
+  run's stop and at shutdown, its status polled; a silent one never delays a reply.
 
 The process ends when asked to (SIGTERM, SIGINT) or when the loop process has died, which
 is a runtime failure (exit 1, systemd restarts it).
@@ -106,6 +109,11 @@ class Service:
         self._wd = systemd.watchdog_interval_s()
         self._next_wd = time.monotonic()
         self._wd_rows = -1
+        self.amplifier = None
+        if cfg.amplifier is not None:
+            from stagehil.daemon.amplifier import AmplifierSupervisor
+
+            self.amplifier = AmplifierSupervisor(cfg, logger=self.log)
 
     # -- start-up --------------------------------------------------------------------------
 
@@ -143,15 +151,19 @@ class Service:
                 "calls": self._box_shm[0].name, "replies": self._box_shm[1].name, "snapshot": self._box_shm[2].name}
 
     def start_loop(self) -> dict | None:
-        """Create the shared memory, spawn the loop process and wait for its hello.
+        """Connect the amplifier if there is one, create the shared memory, spawn the loop
+        process and wait for its hello.
 
         Returns the hello, or None when a stop was requested meanwhile. Raises
         ``UnavailableError``/``ConfigError`` when the loop cannot run this config on this
-        machine (restarting cannot help) and :class:`LoopProcessError` otherwise.
+        machine (restarting cannot help), the amplifier driver's error when it cannot be
+        brought to its checked, safe state, and :class:`LoopProcessError` otherwise.
         """
         import multiprocessing as mp
 
         cfg = self.cfg
+        if self.amplifier is not None:  # before anything drives the DAQ output
+            self.amplifier.start()
         names = self.create_shared()
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
@@ -245,8 +257,12 @@ class Service:
             self.fault_text, self.fault_cause = event.message, event.cause or "error"
             self.log.warning("loop.fault", fault=event.message, cause=self.fault_cause)
             systemd.status(f"fault: {event.message}")
+            if self.amplifier is not None and self.fault_cause != "estop":  # an estop asked already
+                self.amplifier.request_safe_state(f"loop fault ({self.fault_cause})")
         elif event.kind == "done":
             self.log.info("loop.stopped")
+            if self.amplifier is not None:
+                self.amplifier.request_safe_state("run stopped")
         elif event.kind == "job_done" and self.job is not None:
             self.job.collected = True
             self.job.aborted = event.message == "aborted"
@@ -283,6 +299,8 @@ class Service:
             return self.status()
         if cmd == "load_reference":
             return self._load_reference(req, args)
+        if cmd == "estop" and self.amplifier is not None:  # first, whatever the loop answers
+            self.amplifier.request_safe_state("estop")
         if cmd == "identify":
             return self._identify(args)
         result = self._forward(cmd, args)
@@ -342,6 +360,7 @@ class Service:
                           "json_hz": t.json_hz, "dropped": self.dropped},
             "limits": {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "u_min_v": s.u_min_v, "u_max_v": s.u_max_v,
                        "max_bytes": protocol.DEFAULT_MAX_BYTES, "max_samples": self.trajectory.capacity},
+            "amplifier": None if self.amplifier is None else self.amplifier.snapshot(),
         }
 
     def _controller_values(self, info: dict) -> dict:
@@ -544,6 +563,8 @@ class Service:
                 if self.proc.is_alive():
                     self.proc.kill()
                     self.proc.join(1.0)
+            if self.amplifier is not None:  # after the loop's ramp: the whole output then at 0 V
+                self.amplifier.close("daemon shutdown")
             self.rep.close(0)
             self.pub.close(0)
             self.zctx.term()

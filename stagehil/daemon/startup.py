@@ -35,6 +35,8 @@ def check_config(cfg: Config) -> CheckedConfig:
 
     - ``[driver]``: the driver is registered and its options validate; the loop period is
       not shorter than the driver's ``min_period_s``;
+    - ``[amplifier]``, if any: the amplifier driver is registered, its options validate,
+      and they fit ``[safety]`` and ``[io]`` (``stagehil.amplifier.check_amplifier_config``);
     - ``[model]``: the model file, if there is one, loads (a defective file is an error);
     - ``[controller]``: the name is known, the parameters validate, and the controller can be
       built for this loop and model (one that inverts the model needs a model, and a
@@ -45,6 +47,7 @@ def check_config(cfg: Config) -> CheckedConfig:
     needs done before it says it is ready anyway. Raises :class:`ConfigError` (or the
     driver's ``DriverNotFoundError``) naming the key and how to fix it.
     """
+    from stagehil.amplifier import check_amplifier_config
     from stagehil.control import ControllerContext, create_controller
     from stagehil.daq import create_driver, device_key
     from stagehil.hysteresis import load_model_if_any
@@ -58,6 +61,7 @@ def check_config(cfg: Config) -> CheckedConfig:
             f"{where}loop.rate_hz: {cfg.loop.rate_hz:g} Hz is faster than driver {cfg.driver.name!r} can serve "
             f"(at most {1 / caps.min_period_s:g} Hz); lower [loop] rate_hz"
         )
+    check_amplifier_config(cfg)  # no I/O: the amplifier is connected when the daemon starts
     model = load_model_if_any(cfg.model_path)
     try:
         create_controller(cfg.controller.name, cfg.controller.params, ControllerContext.from_config(cfg, model, caps))

@@ -1,0 +1,201 @@
+"""The daemon with a serial amplifier: `stagehil run` in a subprocess, config/sim.toml plus an
+``[amplifier]`` on a simulated MDT693B served on a pty by this test process.
+
+The daemon's helpers are test_daemon's. The controller is ``open-loop``, which needs no
+stage model, so this module runs without the session's identification.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import pytest
+
+from conftest import SIM_CONFIG, run_cli
+from stagehil_mdt69x import SimulatedMdt69x
+from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
+
+AMP_TIMEOUT_S = 2.0
+CLAMP_V = 90.0  # below [safety] u_max_v = 100 V
+WAIT_S = 60.0  # bounds on "eventually"; a healthy daemon takes a fraction of a second
+
+
+def amplifier_config(directory, sim: SimulatedMdt69x, *, seed: int, **options):
+    """config/sim.toml (open-loop, realtime off, free ports, stage ``seed``) with ``[amplifier]``
+    on ``sim``'s pty. Returns ``(path, cmd_port, pub_port)``."""
+    base = directory / f"base-{seed}.toml"
+    text = SIM_CONFIG.read_text()
+    assert text.count('name = "adaptive-kp-inverse"') == 1
+    base.write_text(text.replace('name = "adaptive-kp-inverse"', 'name = "open-loop"'))
+    cmd_port, pub_port = free_port(), free_port()
+    path = daemon_config(base, directory, cmd_port=cmd_port, pub_port=pub_port, seed=seed)
+    opts = {"port": sim.port, "timeout_s": AMP_TIMEOUT_S, "status_hz": 5.0, "clamp_v": CLAMP_V, **options}
+    lines = "".join(f"{key} = {json.dumps(value)}\n" for key, value in opts.items())
+    path.write_text(path.read_text() + f'\n[amplifier]\nname = "mdt69x"\n\n[amplifier.options]\n{lines}')
+    return path, cmd_port, pub_port
+
+
+def until(predicate, what: str, timeout_s: float = WAIT_S):
+    """Poll ``predicate()`` until it returns something truthy; that value, or fail naming ``what``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"not within {timeout_s:g} s: {what}")
+
+
+def all_zero(sim) -> bool:
+    state = sim.snapshot()
+    return all(c["setpoint_v"] == 0.0 for c in state["channels"].values()) and not state["master_scan"]
+
+
+def unsafe(sim) -> None:
+    """Someone turns the knobs and master scan on behind the daemon's back."""
+    for ch in ("x", "y", "z"):
+        sim.set_setpoint_v(ch, 25.0)
+    sim.set_master_scan(True, 5.0)
+    assert not all_zero(sim)
+
+
+def log_events(d: dict, event: str) -> list[dict]:
+    out = []
+    for line in d["log"].read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if rec.get("event") == event:
+            out.append(rec)
+    return out
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    """A simulated MDT693B that powered up with 37.5 V restored, echo on and master scan on,
+    and a daemon wired to it."""
+    sim = SimulatedMdt69x(model="693B", limit_v=100.0, echo=True, offset_v=37.5, master_scan=True).start()
+    config, cmd_port, pub_port = amplifier_config(tmp_path_factory.mktemp("amp-daemon"), sim, seed=41)
+    d = start_daemon(config, cmd_port, pub_port)
+    yield sim, d
+    stop_daemon(d)
+    sim.stop()
+
+
+def test_at_start_the_offset_is_0_v_the_clamp_set_and_status_shows_it(bench):
+    sim, d = bench
+    state = sim.snapshot()
+    assert all_zero(sim) and state["echo"] is False
+    assert state["channels"]["x"]["max_v"] == CLAMP_V and state["channels"]["x"]["min_v"] == 0.0
+    amp = d["client"].status()["amplifier"]
+    assert amp["name"] == "mdt69x" and amp["port"] == sim.port and amp["state"] == "ok" and amp["error"] is None
+    st = amp["status"]
+    assert st["model"] == "MDT693B" and st["limit_v"] == 100.0 and st["clamp_v"] == CLAMP_V
+    assert st["echo_at_connect"] is True and st["master_scan"] is False
+    assert st["channels"]["x"]["max_v"] == CLAMP_V and abs(st["channels"]["x"]["output_v"]) < 0.5
+    (ready,) = log_events(d, "amplifier.ready")
+    assert ready["clamp_v"] == CLAMP_V and ready["echo_at_connect"] is True
+    polls = amp["polls"]
+    until(lambda: d["client"].status()["amplifier"]["polls"] > polls + 2, "the status poll goes on")
+
+
+def test_an_estop_puts_the_amplifier_safe(bench):
+    sim, d = bench
+    c = d["client"]
+    unsafe(sim)
+    c.estop()
+    until(lambda: all_zero(sim), "setpoints at 0 V and master scan off after the estop")
+    safe = until(lambda: c.status()["amplifier"]["safe_state"], "status.amplifier.safe_state")
+    assert safe["reason"] == "estop" and safe["ok"] is True
+    assert [e["reason"] for e in log_events(d, "amplifier.safe_state")] == ["estop"]  # once
+    c.reset_fault()
+    assert c.status()["state"] == "idle"
+
+
+def test_a_run_stop_puts_the_amplifier_safe(bench):
+    sim, d = bench
+    c = d["client"]
+    c.load_builtin("paper-triangle", duration_s=5.0)
+    c.start()
+    unsafe(sim)
+    c.stop()
+    wait_state(c, "idle")
+    until(lambda: all_zero(sim), "setpoints at 0 V after the run's stop")
+    until(lambda: c.status()["amplifier"]["safe_state"]["reason"] == "run stopped", "the safe state's reason")
+
+
+def test_a_silent_amplifier_shows_in_status_and_never_stalls_a_reply(bench):
+    sim, d = bench
+    c = d["client"]
+    sim.set_fault("silent")
+    try:
+        seen = len(sim.received)
+        until(lambda: len(sim.received) > seen, "the next status poll reaches the unit (and gets no reply)")
+        # The supervisor now waits AMP_TIMEOUT_S for a reply, and as long again to resync;
+        # a status reply that shows the call still in flight cannot have waited for it.
+        amp = c.status()["amplifier"]
+        assert amp["busy"] is not None and amp["busy"]["operation"] == "status", amp
+        assert c.load_builtin("paper-triangle", duration_s=1.0)["reference"]["samples"] > 0  # commands still go
+        lost = until(lambda: (a := c.status()["amplifier"])["state"] == "lost" and a, "status.amplifier.state lost")
+        assert "AmplifierTimeout" in lost["error"] and "no reply to" in lost["error"]
+        assert lost["errors"] >= 1
+        assert len(log_events(d, "amplifier.lost")) == 1
+        # An estop with the amplifier dead: the loop faults at once, the amplifier's safe state
+        # is attempted (and recorded as failed), the reply never waits for it.
+        unsafe(sim)
+        assert c.estop()["state"] == "fault"
+        failed = until(lambda: (f := c.status()["amplifier"]["safe_state"])["reason"] == "estop" and not f["ok"] and f,
+                       "the failed safe state recorded")
+        assert "AmplifierTimeout" in failed["error"]
+        assert log_events(d, "amplifier.safe_state_failed")[-1]["reason"] == "estop"
+    finally:
+        sim.set_fault(None)
+    back = until(lambda: (a := c.status()["amplifier"])["state"] == "ok" and a, "reconnected once the unit answers")
+    assert back["reconnects"] >= 1 and back["error"] is None and back["status"]["clamp_v"] == CLAMP_V
+    assert len(log_events(d, "amplifier.reconnected")) == 1
+    assert all_zero(sim)  # a reconnect is a safe state too: what the dead link could not do is done
+    c.reset_fault()
+
+
+def test_sigterm_leaves_the_amplifier_safe(bench):
+    sim, d = bench
+    unsafe(sim)
+    d["proc"].send_signal(signal.SIGTERM)
+    assert d["proc"].wait(timeout=60) == 0
+    assert all_zero(sim)
+    assert log_events(d, "amplifier.safe_state")[-1]["reason"] == "daemon shutdown"
+    assert log_events(d, "daemon.stopped")
+
+
+# -- start-up failures: one line, the right exit code, before the loop drives anything --------------
+
+
+@pytest.mark.parametrize(
+    "device, fault, code, expected",
+    [
+        ({}, "silent", 1, "AmplifierTimeout: no reply from"),  # off, or another port: systemd may retry
+        ({"limit_v": 150.0}, None, 2, "limit switch is at 150 V, so its EXT gain is 15 V/V, but [io] amplifier_gain = 10"),
+    ],
+)
+def test_an_amplifier_that_cannot_be_made_ready_is_a_clean_start_error(tmp_path, device, fault, code, expected):
+    with SimulatedMdt69x(**device) as sim:
+        if fault:
+            sim.set_fault(fault)
+        config, _, _ = amplifier_config(tmp_path, sim, seed=42, timeout_s=0.5)
+        proc = run_cli("run", "--config", str(config), timeout=240)
+        assert proc.returncode == code, proc.stderr
+        lines = [line for line in proc.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+        assert expected in lines[0]
+
+
+def test_config_check_names_a_bad_amplifier_option(tmp_path):
+    with SimulatedMdt69x() as sim:
+        config, _, _ = amplifier_config(tmp_path, sim, seed=43, clamp_v=120.0)
+        proc = run_cli("config", "check", str(config), timeout=120)
+        assert proc.returncode == 2
+        assert "amplifier.options.clamp_v = 120 V is above safety.u_max_v = 100 V" in proc.stderr
+        assert sim.received == []  # checked without a byte sent
