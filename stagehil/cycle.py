@@ -71,6 +71,10 @@ class Cycle:
         y = ai.item(0) * self._scale + self._offset
         if not self._y_min <= y <= self._y_max:  # also catches NaN
             self.driver.safe_state()
+            if y != y:
+                raise PositionFault(
+                    f"the sensor gave no reading at cycle {k} (NaN: a dropout or a lost sensor), so the position is "
+                    "unknown; outputs set to the safe state", k=k)
             raise PositionFault(
                 f"position {y:.3f} um left the safety range [{self.safety.y_min}, {self.safety.y_max}] um "
                 f"at cycle {k}; outputs set to the safe state", k=k

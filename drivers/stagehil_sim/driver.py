@@ -13,6 +13,9 @@ Channels (physical numbers; ``open`` maps the loop's channel lists onto them):
   (ADC-quantised, no noise, no delay).
 - 16 digital outputs, looped back to the 16 digital inputs (a loopback plug).
 
+Faults can be injected (read and write errors, timeouts, slow calls, dropouts, a stuck
+sensor: the ``fault_*`` options, ``stagehil_sim.faults``), all off by default.
+
 A converter of ``b`` bits over 0..10 V has an LSB of ``10 / 2**b`` V and codes
 ``0 .. 2**b - 1`` (like the PCI-1710: full scale reads 10 V minus one LSB); values are
 rounded to the nearest code and clipped. Before the first ``write`` the outputs are at 0 V.
@@ -29,6 +32,7 @@ from numba import njit
 from stagehil.daq import Capabilities, check_period
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
 
+from stagehil_sim.faults import SimFaults
 from stagehil_sim.options import SimOptions
 from stagehil_sim.physics import StagePhysics, physics_step
 
@@ -118,6 +122,7 @@ class SimDriver:
         self._ai_map: tuple[int, ...] = ()
         self._ao_map: tuple[int, ...] = ()
         self._do_bits = 0
+        self.faults: SimFaults | None = None  # the injected faults (options fault_*), built by open()
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -176,6 +181,7 @@ class SimDriver:
         self._sensor_only = ai_map == (0,)
         self._do_bits = 0
         self.safe_state()
+        self.faults = SimFaults(opts, period) if SimFaults.configured(opts) else None
         self._physics = physics
         self._kernel_args = (ds, physics.state, physics.hysteresis.state, physics.hysteresis.table)
 
@@ -204,6 +210,8 @@ class SimDriver:
         if ds[D_NOISE_I] == NOISE_BLOCK:
             self._draw_noise(ds)
         sensor_v = _read(*self._kernel_args)
+        if self.faults is not None:
+            sensor_v = self.faults.on_read(sensor_v)
         if self._sensor_only:
             ai_v[0] = sensor_v
         else:
@@ -225,6 +233,8 @@ class SimDriver:
                 raise ParameterError(
                     f"ao_v[{slot}] (AO {self._ao_map[slot]}) must be finite, got {v!r}; outputs left unchanged"
                 )
+        if self.faults is not None:
+            self.faults.on_write()
         ds = self._ds
         for channel, v in zip(self._ao_map, values):
             if channel == 0:

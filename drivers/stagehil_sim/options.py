@@ -58,3 +58,15 @@ class SimOptions(BaseModel):
     bw_beta: float = Field(2.0, ge=0.0, le=100.0, description="Bouc-Wen beta (1, normalised input)")
     bw_gamma: float = Field(1.0, ge=-100.0, le=100.0, description="Bouc-Wen gamma (1, normalised input); |gamma| <= beta is usual")
     bw_n: float = Field(1.0, ge=1.0, le=4.0, description="Bouc-Wen exponent n (1)")
+
+    # Fault injection (drivers/stagehil_sim/faults.py): all off by default.
+    fault_start_s: float = Field(0.0, ge=0.0, description="faults begin this long (stage time, s) after open")
+    fault_read_error_rate: float = Field(0.0, ge=0.0, le=1.0, description="probability per read of a read error (1)")
+    fault_write_error_rate: float = Field(0.0, ge=0.0, le=1.0, description="probability per write of a write error (1)")
+    fault_timeout_rate: float = Field(0.0, ge=0.0, le=1.0, description="probability per read of a timeout (1)")
+    fault_timeout_s: float = Field(0.005, ge=0.0, le=10.0, description="how long a timing-out read blocks before it fails (s)")
+    fault_slow_rate: float = Field(0.0, ge=0.0, le=1.0, description="probability per read of a slow read (1)")
+    fault_slow_us: float = Field(0.0, ge=0.0, le=1.0e6, description="how much longer a slow read takes (us)")
+    fault_dropout_rate: float = Field(0.0, ge=0.0, le=1.0, description="probability per read of a lost sample, read as NaN (1)")
+    fault_stuck_after_s: float | None = Field(None, ge=0.0, description="from this stage time (s) after open, the sensor reads the same for ever")
+

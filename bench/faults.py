@@ -1,0 +1,171 @@
+"""Faults survived, counted: the daemon on a simulated stage that misbehaves, fault after fault.
+
+    .venv/bin/python bench/faults.py [--repeat 5] [--model models/sim-kp.json] [--out bench/results/faults.json]
+
+For each scenario (the fault options of the simulated stage, as tests/test_faults.py uses
+them) one daemon (`stagehil run`, a real subprocess, realtime off) on config/sim.toml with
+those options, and ``--repeat`` times: load paper-triangle, start, wait for the fault, check
+that the rows after it (past the 10 ms ramp) hold the piezo at ``u_min_v`` and the DAQ
+output at 0 V, that ``status`` answers, then ``reset_fault``. A subscriber counts every
+telemetry row and every gap in ``seq``/``k0`` for the whole session. At the end SIGTERM, and
+the exit code. Reported per scenario: faults latched and their causes, outputs safe after
+each, status replies, rows received and lost, the exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zmq
+
+from _out import emit
+from stagehil import protocol
+from stagehil.client import Client
+from stagehil.protocol import CommandError
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = {
+    "read errors": ({"fault_read_error_rate": 1e-3}, "error"),
+    "write errors": ({"fault_write_error_rate": 1e-3}, "error"),
+    "read timeouts": ({"fault_timeout_rate": 5e-4, "fault_timeout_s": 0.005}, "error"),
+    "dropouts": ({"fault_dropout_rate": 1e-3}, "position_range"),
+    "a stuck sensor": ({"fault_stuck_after_s": 6.0}, "following_error"),
+    "slow calls (overruns)": ({"fault_slow_rate": 1.0, "fault_slow_us": 400.0, "fault_start_s": 6.0}, "overrun"),
+}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def config_text(model: Path, options: dict, cmd: int, pub: int, overruns: int) -> str:
+    text = (ROOT / "config" / "sim.toml").read_text()
+    for old, new in (('path = "../models/sim-kp.json"', f'path = "{model}"'),
+                     ('bind = "tcp://127.0.0.1:5556"', f'bind = "tcp://127.0.0.1:{cmd}"'),
+                     ('pub = "tcp://127.0.0.1:5555"', f'pub = "tcp://127.0.0.1:{pub}"'),
+                     ('realtime = "auto"', f'realtime = "off"\nmax_consecutive_overruns = {overruns}'),
+                     ("seed = 0\n", "seed = 0\n" + "".join(f"{k} = {v!r}\n" for k, v in options.items()))):
+        assert text.count(old) == 1, old
+        text = text.replace(old, new, 1)
+    return text
+
+
+class Counter(threading.Thread):
+    """Every telemetry row of the session: count, gaps, and the newest rows."""
+
+    def __init__(self, addr: str):
+        super().__init__(daemon=True)
+        self.addr, self.rows, self.missed, self.batches = addr, 0, 0, 0
+        self.last = None
+        self.fields: list[str] = []
+        self.stop = False
+
+    def run(self):
+        sub = zmq.Context.instance().socket(zmq.SUB)
+        sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)
+        sub.setsockopt(zmq.RCVTIMEO, 200)
+        sub.setsockopt(zmq.RCVHWM, 100_000)
+        sub.connect(self.addr)
+        prev = None
+        while not self.stop:
+            try:
+                frames = sub.recv_multipart()
+            except zmq.Again:
+                continue
+            if frames[0] != protocol.TOPIC_TEL:
+                continue
+            header, rows = protocol.decode_telemetry(frames)
+            if prev is not None:
+                self.missed += protocol.gap_between(prev, header)
+            prev = header
+            self.rows += rows.shape[0]
+            self.batches += 1
+            self.fields, self.last = header["fields"], rows
+        sub.close(0)
+
+
+def run_scenario(name: str, options: dict, cause: str, model: Path, repeat: int, scratch: Path) -> dict:
+    cmd, pub = free_port(), free_port()
+    cfg = scratch / f"{name.replace(' ', '-')}.toml"
+    cfg.write_text(config_text(model, options, cmd, pub, 50 if cause == "overrun" else 1_000_000))
+    log = cfg.with_suffix(".log")
+    proc = subprocess.Popen([sys.executable, "-m", "stagehil.cli", "run", "--config", str(cfg)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=log.open("w"))
+    c = Client(f"tcp://127.0.0.1:{cmd}", f"tcp://127.0.0.1:{pub}", timeout_s=20.0)
+    deadline = time.monotonic() + 240
+    while True:
+        try:
+            probe = Client(c.command_addr, c.telemetry_addr, timeout_s=1.0)
+            try:
+                probe.status()
+                break
+            finally:
+                probe.close()
+        except Exception:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(log.read_text()[-2000:])
+            time.sleep(0.5)
+    counter = Counter(c.telemetry_addr)
+    counter.start()
+    time.sleep(0.5)
+    faults, safe_after, replies = [], 0, 0
+    for _ in range(repeat):
+        try:
+            c.load_builtin("paper-triangle", duration_s=60.0)
+            c.start()
+        except CommandError:
+            pass  # latched meanwhile, while idle: that fault is the one counted
+        t0 = time.monotonic()
+        status = c.status()
+        while status["state"] != "fault" and time.monotonic() - t0 < 120:
+            time.sleep(0.05)
+            status = c.status()
+        faults.append(status["fault_cause"])
+        time.sleep(0.3)  # past the ramp, a few batches
+        rows, f = counter.last, counter.fields
+        later = rows[~np.isnan(rows[:, f.index("u_v")])]
+        if len(later) and np.all(later[:, f.index("u_v")] == status["limits"]["u_min_v"]) and np.all(later[:, f.index("ao_v")] == 0.0):
+            safe_after += 1
+        c.status()
+        replies += 2
+        c.reset_fault()
+    proc.send_signal(signal.SIGTERM)
+    code = proc.wait(30)
+    counter.stop = True
+    counter.join(5)
+    c.close()
+    return {"scenario": name, "options": options, "expected_cause": cause, "tried": repeat,
+            "faults": {k: faults.count(k) for k in sorted(set(map(str, faults)))},
+            "outputs_safe_after": safe_after, "status_replies": replies, "rows_received": counter.rows,
+            "rows_lost": counter.missed, "exit_code_after_sigterm": code}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--model", type=Path, default=ROOT / "models" / "sim-kp.json")
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    if not args.model.exists():
+        p.error(f"{args.model}: no stage model; run `stagehil identify` and `stagehil tune` on config/sim.toml first")
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    with tempfile.TemporaryDirectory() as scratch:
+        results = [run_scenario(n, o, c, args.model.resolve(), args.repeat, Path(scratch)) for n, (o, c) in SCENARIOS.items()]
+    emit({"benchmark": "faults", "repeat": args.repeat, "scenarios": results}, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
