@@ -381,6 +381,10 @@ def decode_request(frames: Sequence[Any], *, max_bytes: int = DEFAULT_MAX_BYTES)
         raise ProtocolError(
             "bad_json", f"frame 0 is not JSON ({exc.msg} at line {exc.lineno} column {exc.colno})"
         ) from None
+    except RecursionError:  # found by tests/test_fuzz.py: arrays nested ~1000 deep
+        raise ProtocolError("bad_json", "frame 0 is JSON nested too deep to read; a request is a flat object") from None
+    except ValueError as exc:  # e.g. an integer of more than 4300 digits (Python's limit)
+        raise ProtocolError("bad_json", f"frame 0 is not JSON this server reads: {str(exc)[:120]}") from None
     if not isinstance(doc, dict):
         raise ProtocolError(
             "bad_request", f'frame 0 must be a JSON object {{"cmd": ..., "args": {{...}}}}, got a {type(doc).__name__}'
