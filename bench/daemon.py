@@ -23,7 +23,14 @@ would:
   same real-time settings);
 - ``second_daemon``: a second `stagehil run` on the same config: its exit code, time to
   exit and message; the first daemon's overruns per second and jitter before and after;
-- ``kill_9``: SIGKILL to the main process: the time until none of its children is left.
+- ``kill_9``: SIGKILL to the main process: the time until none of its children is left;
+- ``load``: paper-triangle running, first 10 s alone (the baseline), then 10 s with 8
+  telemetry subscribers (each its own process, counting rows and gaps) and 50 clients
+  polling ``status`` at 100 Hz each (5 processes of 10 clients): the loop's overruns per
+  second and its jitter and compute percentiles in each window (from the daemon's own
+  histograms: the difference of the cumulative counts is not kept, so the percentiles are
+  those of the whole run at the end of each window), the status latency the pollers see
+  and the requests they got answered, and the rows each subscriber lost.
 
 Never asserted in tests; the numbers depend on the machine and its load.
 """
@@ -359,6 +366,104 @@ def scenario_kill_9(config: Path, work: Path) -> dict:
             "all_gone_s": max(gone.values()) if len(gone) == len(children) else None}
 
 
+def _poller_main(cmd_port: int, clients: int, rate_hz: float, seconds: float, conn) -> None:
+    """``clients`` REQ clients in one process, each sending ``status`` at ``rate_hz``; the
+    latencies of the answered requests and the count of unanswered ones go back on ``conn``."""
+    socks = []
+    ctx = zmq.Context()
+    for _ in range(clients):
+        s = ctx.socket(zmq.REQ)
+        s.setsockopt(zmq.LINGER, 0)
+        s.connect(f"tcp://127.0.0.1:{cmd_port}")
+        socks.append([s, 0.0, None])  # socket, next send time, send time of the request in flight
+    request = protocol.encode_request("status")
+    period = 1.0 / rate_hz
+    lat, sent = [], 0
+    end = time.monotonic() + seconds
+    poller = zmq.Poller()
+    for s, *_ in socks:
+        poller.register(s, zmq.POLLIN)
+    while time.monotonic() < end:
+        now = time.monotonic()
+        for entry in socks:
+            if entry[2] is None and now >= entry[1]:
+                entry[0].send_multipart(request)
+                entry[2], entry[1] = now, max(entry[1] + period, now)
+                sent += 1
+        wait_ms = min(((e[1] - time.monotonic()) * 1e3 for e in socks if e[2] is None), default=10.0)
+        for sock, _ in poller.poll(timeout=max(1, int(wait_ms))):  # sleeps until a reply or the next send
+            sock.recv()
+            for entry in socks:
+                if entry[0] is sock:
+                    lat.append((time.monotonic() - entry[2]) * 1e3)
+                    entry[2] = None
+    conn.send({"sent": sent, "answered": len(lat), "latency_ms": lat})
+    ctx.destroy(0)
+
+
+def _subscriber_main(pub_port: int, seconds: float, conn) -> None:
+    sub = subscriber(pub_port)
+    headers: list = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        drain(sub, headers)
+        time.sleep(0.005)
+    conn.send(gaps(headers))
+
+
+def scenario_load(config: Path, work: Path, *, seconds: float = 10.0, subscribers: int = 8,
+                  clients: int = 50, rate_hz: float = 100.0) -> dict:
+    import multiprocessing as mp
+
+    d = Daemon(config, work, seed=23)  # a stage of its own: another daemon on the default one does not block it
+    d.start()
+    try:
+        c = d.client
+        c.load_builtin("paper-triangle", duration_s=3 * seconds + 20)
+        c.start()
+        time.sleep(1.0)
+
+        def window(fn) -> dict:
+            a = c.status()["loop"]
+            extra = fn()
+            b = c.status()["loop"]
+            return {"overruns_per_s": (b["overruns"] - a["overruns"]) / seconds, "jitter_us": b["jitter_us"],
+                    "compute_us": b["compute_us"], **extra}
+
+        alone = window(lambda: time.sleep(seconds) or {})
+        ctx = mp.get_context("spawn")
+
+        def loaded() -> dict:
+            procs, pipes = [], []
+            for i in range(subscribers):
+                a, b = ctx.Pipe()
+                procs.append(ctx.Process(target=_subscriber_main, args=(d.pub_port, seconds, b)))
+                pipes.append(("sub", a))
+            per = clients // 5
+            for i in range(5):
+                a, b = ctx.Pipe()
+                procs.append(ctx.Process(target=_poller_main, args=(d.cmd_port, per, rate_hz, seconds, b)))
+                pipes.append(("poll", a))
+            for p in procs:
+                p.start()
+            got = [(kind, conn.recv()) for kind, conn in pipes]
+            for p in procs:
+                p.join(30)
+            polls = [g for kind, g in got if kind == "poll"]
+            lat = [x for g in polls for x in g["latency_ms"]]
+            return {"subscribers": [g for kind, g in got if kind == "sub"],
+                    "status_requests": {"sent": sum(g["sent"] for g in polls), "answered": sum(g["answered"] for g in polls),
+                                        "asked_per_s": clients * rate_hz, "answered_per_s": len(lat) / seconds},
+                    "status_ms": percentiles_ms(lat) if lat else None}
+
+        under_load = window(loaded)
+        after = window(lambda: time.sleep(seconds) or {})
+        c.stop()
+        return {"seconds": seconds, "alone": alone, "loaded": under_load, "after": after}
+    finally:
+        d.stop()
+
+
 SCENARIOS = {
     "identify": scenario_identify,
     "cold_cache": scenario_cold_cache,
@@ -366,6 +471,7 @@ SCENARIOS = {
     "append": scenario_append,
     "second_daemon": scenario_second_daemon,
     "kill_9": scenario_kill_9,
+    "load": scenario_load,
 }
 
 
@@ -383,7 +489,9 @@ def main() -> int:
     for name in args.only or SCENARIOS:
         print(f"{name} ...", file=sys.stderr, flush=True)
         results[name] = SCENARIOS[name](args.config.resolve(), work)
-    emit({"config": str(args.config), "cpus": os.cpu_count(), "load_avg": os.getloadavg(), **results}, args.out)
+    shown = args.config.resolve()
+    shown = shown.relative_to(ROOT) if shown.is_relative_to(ROOT) else shown
+    emit({"config": str(shown), "cpus": os.cpu_count(), "load_avg": os.getloadavg(), **results}, args.out)
     return 0
 
 

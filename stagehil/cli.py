@@ -250,6 +250,13 @@ def _add_client_parser(sub) -> None:
     p.add_argument("--command", default=protocol.COMMAND_ENDPOINT, help="the daemon's command endpoint")
     p.add_argument("--telemetry", default=protocol.TELEMETRY_ENDPOINT, help="the daemon's telemetry endpoint")
     p.add_argument("--timeout", type=float, default=5.0)
+    p.add_argument("--key", type=Path, metavar="FILE",
+                   help="this client's secret certificate (NAME.key_secret of `stagehil keys generate`), for a daemon "
+                        "with CURVE; with --server-key")
+    p.add_argument("--server-key", type=Path, metavar="FILE", help="the daemon's public certificate (its .key file)")
+    p.add_argument("--telemetry-curve", action="store_true", default=None,
+                   help="subscribe with CURVE too (default: as the daemon's status says; give it for a "
+                        "telemetry-only key)")
     p.add_argument("--json", action="store_true")
     verbs = p.add_subparsers(dest="verb", required=True)
     verbs.add_parser("status")
@@ -270,9 +277,16 @@ def _add_client_parser(sub) -> None:
 def _cmd_client(args) -> dict:
     import numpy as np
 
-    from stagehil.client import Client
+    from stagehil.client import Client, CurveKeys
 
-    with Client(args.command, args.telemetry, timeout_s=args.timeout) as c:
+    curve = None
+    if args.key is not None or args.server_key is not None:
+        if args.key is None or args.server_key is None:
+            raise ParameterError("--key and --server-key go together: this client's NAME.key_secret and the "
+                                 "daemon's public .key file")
+        curve = CurveKeys.load(args.key, args.server_key)
+    with Client(args.command, args.telemetry, timeout_s=args.timeout, curve=curve,
+                telemetry_curve=args.telemetry_curve) as c:
         verb = args.verb
         if verb == "status":
             return c.status()
@@ -304,6 +318,27 @@ def _cmd_client(args) -> dict:
 
 def _show_client(r: dict) -> None:
     print(json.dumps(r, indent=1, default=str))
+
+
+def _add_keys_parser(sub) -> None:
+    """``stagehil keys generate``: a CURVE key pair in the ZeroMQ certificate format (stagehil.auth)."""
+    keys = sub.add_parser("keys", help="CURVE keys for the daemon and its clients (docs/protocol.md, Authentication)")
+    keys_sub = keys.add_subparsers(dest="keys_command", required=True)
+    gen = keys_sub.add_parser("generate", help="write a new key pair: NAME.key (public, mode 644: give it out) and "
+                                               "NAME.key_secret (mode 600: keep it)")
+    gen.add_argument("--out", type=Path, required=True, help="the directory to write to (created, mode 700, if missing)")
+    gen.add_argument("--name", help="the files' name (default: this machine's host name); never overwritten")
+    gen.add_argument("--json", action="store_true")
+    gen.set_defaults(func=_cmd_keys_generate, show=lambda r: print(
+        f"public key {r['public_key']}\n  {r['public_file']}: the public certificate (give it out: into a daemon's "
+        f"curve_allowed_clients, or to its clients as --server-key)\n  {r['secret_file']}: the secret one (mode 600: "
+        "keep it; a daemon's [command] curve_secret_key, or a client's --key)"))
+
+
+def _cmd_keys_generate(args) -> dict:
+    from stagehil.auth import default_key_name, generate_keypair
+
+    return generate_keypair(args.out, args.name or default_key_name())
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -356,6 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_bench_parser(sub)
     _add_client_parser(sub)
+    _add_keys_parser(sub)
 
     safe = sub.add_parser("safe-state", help="put the configured driver's outputs in the safe state and exit")
     safe.add_argument("--config", type=Path, default=DEFAULT_CONFIG)

@@ -9,7 +9,14 @@ A REQ socket with a receive timeout: a daemon that does not answer is an error
 (``DaemonTimeout``), never a hang, and the socket is rebuilt so the next call works. The
 framing, the endpoints and the error a refused request raises
 (:class:`stagehil.protocol.CommandError`, with the protocol's error code) are the protocol
-module's; this module adds only the sockets. The `stagehil client` command is in
+module's; this module adds only the sockets. A daemon with CURVE (docs/protocol.md,
+Authentication) takes a client whose keys are allow-listed:
+
+    keys = CurveKeys.load("keys/lab-pc.key_secret", "keys/daemon.key")
+    with Client("tcp://stage-pc:5556", "tcp://stage-pc:5555", curve=keys) as c:
+        c.status()
+
+The `stagehil client` command is in
 ``stagehil.cli`` (its ``record`` verb writes with ``stagehil.record``, an offline tool the
 wire does not import).
 """
@@ -23,7 +30,10 @@ import numpy as np
 import zmq
 
 from stagehil import protocol
-from stagehil.errors import StagehilError
+from stagehil.auth import CurveKeys
+from stagehil.errors import ParameterError, StagehilError
+
+__all__ = ["Client", "CurveKeys", "DaemonTimeout"]
 
 
 class DaemonTimeout(StagehilError, TimeoutError):
@@ -41,6 +51,16 @@ class Client:
         ``[command] bind`` and ``[telemetry] pub`` in the daemon's config).
     timeout_s : float
         How long a request waits for its reply before :class:`DaemonTimeout` (s).
+    curve : CurveKeys, optional
+        This client's CURVE key pair and the daemon's public key, for a daemon with
+        ``[command] curve_secret_key``. A daemon refuses a client whose key is not in its
+        allow-list, or one without CURVE, at the handshake: its requests get no reply, so
+        they end in :class:`DaemonTimeout`.
+    telemetry_curve : bool, optional
+        Whether the telemetry socket uses CURVE (with the same keys). None (default): when
+        ``curve`` is given, as the daemon's ``status.telemetry.curve`` says (asked once, at
+        the first :meth:`telemetry`); without ``curve``, no. Give True for a client that may
+        only subscribe (its key in ``[telemetry] curve_allowed_clients``: no status for it).
 
     Every command method returns the reply's ``result`` and raises
     :class:`~stagehil.protocol.CommandError` (``code`` one of ``protocol.ERROR_CODES``) when
@@ -54,8 +74,13 @@ class Client:
         telemetry: str = protocol.TELEMETRY_ENDPOINT,
         *,
         timeout_s: float = 5.0,
+        curve: CurveKeys | None = None,
+        telemetry_curve: bool | None = None,
     ):
+        if telemetry_curve and curve is None:
+            raise ParameterError("telemetry_curve=True needs curve=CurveKeys(...): the keys to subscribe with")
         self.command_addr, self.telemetry_addr, self.timeout_s = command, telemetry, timeout_s
+        self.curve, self.telemetry_curve = curve, telemetry_curve
         self.ctx = zmq.Context()
         self._req = None
         self._connect()
@@ -66,6 +91,8 @@ class Client:
         self._req = self.ctx.socket(zmq.REQ)
         self._req.setsockopt(zmq.LINGER, 0)
         self._req.setsockopt(zmq.RCVTIMEO, int(self.timeout_s * 1000))
+        if self.curve is not None:
+            self.curve.apply(self._req)
         self._req.connect(self.command_addr)
 
     def close(self) -> None:
@@ -141,10 +168,14 @@ class Client:
         ``protocol.gap_between``; ``tel.json`` messages are skipped. If the fields change on
         the way (``set_controller``), the rows returned are those of the newest layout.
         """
+        if self.telemetry_curve is None:
+            self.telemetry_curve = self.curve is not None and bool(self.status()["telemetry"].get("curve"))
         sub = self.ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.LINGER, 0)
         sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)
         sub.setsockopt(zmq.RCVTIMEO, 1000)
+        if self.telemetry_curve:
+            self.curve.apply(sub)
         sub.connect(self.telemetry_addr)
         chunks, missed, fields, prev = [], 0, [], None
         t_end = time.monotonic() + seconds

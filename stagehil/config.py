@@ -180,14 +180,48 @@ class TelemetryConfig(_Section):
     pub: str = "tcp://127.0.0.1:5555"
     batch_hz: float = Field(100.0, gt=0, le=10_000)
     json_hz: float = Field(50.0, gt=0, le=1_000)
+    # ZeroMQ CURVE on the telemetry socket (stagehil.auth, docs/protocol.md#authentication):
+    # the server key is [command] curve_secret_key; a subscriber's key must be in this
+    # allow-list or in [command] curve_allowed_clients (commanding implies reading).
+    curve: bool = Field(False, description="encrypt the telemetry and accept only allow-listed subscribers")
+    curve_allowed_clients: Path | None = Field(
+        None, description="a directory of public .key files of clients that may only subscribe (none: "
+        "only those of [command] curve_allowed_clients)")
 
     _pub = field_validator("pub")(check_endpoint)
+
+    @model_validator(mode="after")
+    def _curve(self):
+        if self.curve_allowed_clients is not None and not self.curve:
+            raise ValueError("curve_allowed_clients is set but curve is not: set curve = true, or remove the allow-list")
+        return self
 
 
 class CommandConfig(_Section):
     bind: str = "tcp://127.0.0.1:5556"
+    # ZeroMQ CURVE on the command socket (stagehil.auth, docs/protocol.md#authentication);
+    # required when bind is not a loopback address. The files are read and their
+    # permissions checked by `stagehil config check` and at start, not when the config loads.
+    curve_secret_key: Path | None = Field(
+        None, description="the daemon's secret certificate (a .key_secret file of `stagehil keys generate`, mode 600)")
+    curve_allowed_clients: Path | None = Field(
+        None, description="a directory of the public .key files of the clients allowed to send commands")
 
     _bind = field_validator("bind")(check_endpoint)
+
+    @model_validator(mode="after")
+    def _curve(self):
+        if (self.curve_secret_key is None) != (self.curve_allowed_clients is None):
+            given, missing = (("curve_secret_key", "curve_allowed_clients") if self.curve_allowed_clients is None
+                              else ("curve_allowed_clients", "curve_secret_key"))
+            raise ValueError(f"{given} is set but {missing} is not: CURVE needs both the daemon's secret key and "
+                             "the allow-list of client keys (stagehil keys generate)")
+        return self
+
+    @property
+    def curve(self) -> bool:
+        """Whether the command socket uses CURVE."""
+        return self.curve_secret_key is not None
 
 
 class Config(_Section):
@@ -208,6 +242,13 @@ class Config(_Section):
     def _distinct_endpoints(self):
         if self.telemetry.pub == self.command.bind:
             raise ValueError(f"telemetry.pub and command.bind are both {self.command.bind!r}: give each its own address")
+        return self
+
+    @model_validator(mode="after")
+    def _telemetry_curve_needs_the_server_key(self):
+        if self.telemetry.curve and not self.command.curve:
+            raise ValueError("telemetry.curve = true needs the daemon's key: set [command] curve_secret_key and "
+                             "curve_allowed_clients (the telemetry uses the same server key)")
         return self
 
     @model_validator(mode="after")

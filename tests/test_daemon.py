@@ -56,8 +56,9 @@ def daemon_config(base_config, directory, *, cmd_port: int, pub_port: int, seed:
     return path
 
 
-def start_daemon(config, cmd_port: int, pub_port: int, env: dict | None = None) -> dict:
-    """`stagehil run` in a subprocess; returns once it answers status."""
+def start_daemon(config, cmd_port: int, pub_port: int, env: dict | None = None, *, curve=None) -> dict:
+    """`stagehil run` in a subprocess; returns once it answers status (``curve``: the
+    ``CurveKeys`` of an allowed client, for a daemon with CURVE)."""
     # The daemon's log goes to a file, not a pipe nobody drains (a full pipe would block the
     # daemon's writes); stop_daemon prints its tail, which pytest shows when a test fails.
     log = Path(config).with_suffix(".log")
@@ -65,11 +66,11 @@ def start_daemon(config, cmd_port: int, pub_port: int, env: dict | None = None) 
         [sys.executable, "-m", "stagehil.cli", "run", "--config", str(config)],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log.open("w"), text=True, env=env,
     )
-    client = Client(f"tcp://127.0.0.1:{cmd_port}", f"tcp://127.0.0.1:{pub_port}", timeout_s=REPLY_TIMEOUT_S)
+    client = Client(f"tcp://127.0.0.1:{cmd_port}", f"tcp://127.0.0.1:{pub_port}", timeout_s=REPLY_TIMEOUT_S, curve=curve)
     deadline = time.monotonic() + START_TIMEOUT_S
     while True:
         try:
-            probe = Client(client.command_addr, client.telemetry_addr, timeout_s=1.0)
+            probe = Client(client.command_addr, client.telemetry_addr, timeout_s=1.0, curve=curve)
             try:
                 probe.status()
                 break

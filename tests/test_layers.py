@@ -43,7 +43,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "stagehil.control",
     ),
     "loop": ("stagehil.loop", "stagehil.cycle", "stagehil.safety", "stagehil.daq", "stagehil.amplifier"),
-    "wire": ("stagehil.protocol", "stagehil.client"),
+    "wire": ("stagehil.protocol", "stagehil.client", "stagehil.auth"),  # auth: CURVE keys, allow-lists, ZAP
     "offline": (
         "stagehil.identify",
         "stagehil.simulate",
@@ -94,7 +94,7 @@ RULES: tuple[Rule, ...] = (
         allowed=frozenset({"core", "shell"}),
     ),
     Rule(
-        "the wire (protocol, client) imports no daemon, no offline tool and no cli",
+        "the wire (protocol, client, auth) imports no daemon, no offline tool and no cli",
         applies_to=frozenset({"wire"}),
         forbidden=frozenset({"daemon", "offline", "cli"}),
     ),

@@ -17,7 +17,11 @@ whatever a request contains and whatever the loop is doing:
 - the identification fit runs in a worker process (``jobs``);
 - a serial amplifier (``[amplifier]``) is talked to from its own thread (``amplifier``):
   connected and checked before the loop starts, put safe on a loop fault, an estop, a
-  run's stop and at shutdown, its status polled; a silent one never delays a reply.
+  run's stop and at shutdown, its status polled; a silent one never delays a reply;
+- with CURVE (``[command] curve_secret_key``), pyzmq's ZAP handler runs in a thread of this
+  process (``stagehil.auth.AuthServer``), started before the sockets bind: only allow-listed
+  client keys complete a handshake, so a refused client's request never reaches
+  :meth:`Service.handle_request`; refusals are logged once per key, rate-limited.
 
 The process ends when asked to (SIGTERM, SIGINT) or when the loop process has died, which
 is a runtime failure (exit 1, systemd restarts it).
@@ -114,12 +118,36 @@ class Service:
             from stagehil.daemon.amplifier import AmplifierSupervisor
 
             self.amplifier = AmplifierSupervisor(cfg, logger=self.log)
+        self.auth = None
+        if checked.curve is not None:
+            from stagehil.auth import AuthServer
+
+            self.auth = AuthServer(self.zctx, checked.curve, logger=self.log)
 
     # -- start-up --------------------------------------------------------------------------
 
     def bind(self) -> None:
-        """Bind the command and telemetry sockets; an address in use is an ``UnavailableError``."""
+        """Bind the command and telemetry sockets; an address in use is an ``UnavailableError``.
+
+        With CURVE, the ZAP handler starts first and the sockets are CURVE servers before they
+        bind; without it, a command socket on a non-loopback address is refused
+        (``ConfigError``, as ``check_config`` does), before anything binds."""
+        from stagehil import auth
+
         zmq = self.zmq
+        auth.check_exposure(self.cfg)
+        if self.cfg.command.curve and self.auth is None:
+            raise ConfigError("[command] curve_secret_key is set but its keys were not loaded (build the service "
+                              "from check_config)")
+        if self.auth is not None:
+            self.auth.start()
+            self.auth.secure(self.rep, auth.COMMAND_DOMAIN)
+            if self.cfg.telemetry.curve:
+                self.auth.secure(self.pub, auth.TELEMETRY_DOMAIN)
+        if auth.telemetry_exposed(self.cfg):
+            self.log.warning("telemetry.unauthenticated", pub=self.cfg.telemetry.pub,
+                             hint="not a loopback address and [telemetry] curve is off: anyone who can reach it can "
+                                  "read the telemetry (not send commands)")
         for sock, address, key in ((self.rep, self.cfg.command.bind, "command.bind"),
                                    (self.pub, self.cfg.telemetry.pub, "telemetry.pub")):
             try:
@@ -357,7 +385,8 @@ class Service:
             "job_result": job_result,
             "loop": loop,
             "telemetry": {"pub": t.pub, "fields": list(info["layout"]), "seq": self.seq, "batch_hz": t.batch_hz,
-                          "json_hz": t.json_hz, "dropped": self.dropped},
+                          "json_hz": t.json_hz, "dropped": self.dropped, "curve": t.curve},
+            "auth": {"curve": False} if self.auth is None else self.auth.snapshot(),
             "limits": {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "u_min_v": s.u_min_v, "u_max_v": s.u_max_v,
                        "max_bytes": protocol.DEFAULT_MAX_BYTES, "max_samples": self.trajectory.capacity},
             "amplifier": None if self.amplifier is None else self.amplifier.snapshot(),
@@ -519,10 +548,19 @@ class Service:
         zmq = self.zmq
         poller = zmq.Poller()
         poller.register(self.rep, zmq.POLLIN)
+        monitors = list(self.auth.monitors) if self.auth is not None else []
+        for mon in monitors:
+            poller.register(mon, zmq.POLLIN)
         while not self.stop_requested:
             wait_ms = max(0.0, min(self._next_batch - time.monotonic(), PUBLISH_SLICE_S) * 1000.0)
-            if poller.poll(timeout=wait_ms):
+            ready = dict(poller.poll(timeout=wait_ms))
+            if self.rep in ready:
                 self.rep.send_multipart(self.handle_request(self.rep.recv_multipart()))
+            if self.auth is not None:
+                for mon in monitors:
+                    if mon in ready:
+                        self.auth.drain(mon)
+                self.auth.check()
             self._publish_if_due()
             self._drain_events()
             now = time.monotonic()
@@ -565,6 +603,8 @@ class Service:
                     self.proc.join(1.0)
             if self.amplifier is not None:  # after the loop's ramp: the whole output then at 0 V
                 self.amplifier.close("daemon shutdown")
+            if self.auth is not None:  # its sockets, before the context is terminated
+                self.auth.stop()
             self.rep.close(0)
             self.pub.close(0)
             self.zctx.term()

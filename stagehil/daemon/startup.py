@@ -14,20 +14,26 @@ import hashlib
 import os
 import socket
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from stagehil.config import Config
 from stagehil.errors import ConfigError, ParameterError, UnavailableError
 
+if TYPE_CHECKING:
+    from stagehil.auth import ServerCurve
+
 
 @dataclass(frozen=True)
 class CheckedConfig:
-    """What :func:`check_config` found: the stage lock's name, the model file, the controller."""
+    """What :func:`check_config` found: the stage lock's name, the model file, the controller,
+    and the CURVE keys and allow-lists (None without ``[command] curve_secret_key``)."""
 
     cfg: Config
     device: str
     model_path: str | None
     controller: str
+    curve: "ServerCurve | None" = field(default=None, repr=False)
 
 
 def check_config(cfg: Config) -> CheckedConfig:
@@ -41,17 +47,23 @@ def check_config(cfg: Config) -> CheckedConfig:
     - ``[controller]``: the name is known, the parameters validate, and the controller can be
       built for this loop and model (one that inverts the model needs a model, and a
       monotone one);
-    - addresses (``[command] bind``, ``[telemetry] pub``) were checked when the config loaded.
+    - addresses (``[command] bind``, ``[telemetry] pub``) were checked when the config loaded;
+      here, first: a command socket on a non-loopback address needs CURVE, and the key files
+      of ``[command]`` and ``[telemetry]`` are read and their permissions checked
+      (``stagehil.auth``: a secret key others can read is refused).
 
     Imports every controller module (numba kernels loaded or compiled), which the daemon
     needs done before it says it is ready anyway. Raises :class:`ConfigError` (or the
     driver's ``DriverNotFoundError``) naming the key and how to fix it.
     """
     from stagehil.amplifier import check_amplifier_config
+    from stagehil.auth import check_exposure, load_server_curve
     from stagehil.control import ControllerContext, create_controller
     from stagehil.daq import create_driver, device_key
     from stagehil.hysteresis import load_model_if_any
 
+    check_exposure(cfg)
+    curve = load_server_curve(cfg)
     where = f"{cfg.source}: " if cfg.source else ""
     driver = create_driver(cfg.driver.name, cfg.driver.options)  # validates [driver.options]; no I/O
     device = device_key(cfg.driver.name, driver)
@@ -70,8 +82,8 @@ def check_config(cfg: Config) -> CheckedConfig:
         if model is None and "needs a KP model" in str(exc):
             hint = f" (there is no file at {cfg.model_path})"
         raise ConfigError(f"{where}controller: {exc}{hint}") from None
-    return CheckedConfig(cfg=cfg, device=device,
-                         model_path=str(cfg.model_path) if model is not None else None, controller=cfg.controller.name)
+    return CheckedConfig(cfg=cfg, device=device, model_path=str(cfg.model_path) if model is not None else None,
+                         controller=cfg.controller.name, curve=curve)
 
 
 def device_of(cfg: Config) -> str:
