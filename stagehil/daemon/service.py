@@ -51,6 +51,10 @@ HELLO_TIMEOUT_S = 120.0  # the loop process's start: imports, driver open, warm-
 RING_SECONDS = 5.0  # telemetry the ring holds: the publisher must drain it within this
 JOB_POLL_S = 0.1
 PUBLISH_SLICE_S = 0.005  # while waiting for the loop, publish at least this often
+# A status reply is reused for this long (s): 50 clients polling at 100 Hz then cost one status
+# build a millisecond, not 5000 a second (bench/daemon.py, scenario load). Any other command
+# drops it, so a client always sees the effect of its own command.
+STATUS_REUSE_S = 0.001
 REPLY_POLL_S = 0.0001  # how often a waiting call looks in the reply mailbox
 _EMPTY_TIMING = {"p50": None, "p99": None, "p999": None, "max": None}
 
@@ -110,6 +114,7 @@ class Service:
         self._json_every = max(1, int(round(cfg.loop.rate_hz / cfg.telemetry.json_hz)))
         self._batch_s = 1.0 / cfg.telemetry.batch_hz
         self._next_batch = self._next_job = time.monotonic()
+        self._status_reply: tuple[float, list[bytes]] | None = None  # (when built, the encoded reply)
         self._wd = systemd.watchdog_interval_s()
         self._next_wd = time.monotonic()
         self._wd_rows = -1
@@ -306,7 +311,14 @@ class Service:
         try:
             req = protocol.decode_request(frames)
             cmd = req.cmd
-            return protocol.encode_reply_ok(self._dispatch(req))
+            if cmd != "status":
+                self._status_reply = None
+            elif self._status_reply is not None and time.monotonic() - self._status_reply[0] < STATUS_REUSE_S:
+                return self._status_reply[1]
+            reply = protocol.encode_reply_ok(self._dispatch(req))
+            if cmd == "status":
+                self._status_reply = (time.monotonic(), reply)
+            return reply
         except protocol.ProtocolError as exc:
             return protocol.encode_reply_error(exc.code, exc.message)
         except LoopTimeout as exc:
