@@ -424,3 +424,36 @@ def test_a_driver_from_another_package_is_found(tmp_path):
         capture_output=True, text=True, timeout=60,
     )
     assert bad.returncode == 0, bad.stderr
+
+
+def test_a_subscriber_that_never_reads_stalls_neither_the_loop_nor_the_others(daemon):
+    """PUB drops for a subscriber whose queue is full (its high-water mark) and goes on: the
+    reading subscriber receives every row, the loop's overruns do not grow out of line."""
+    ctx = zmq.Context.instance()
+    stuck = []
+    for _ in range(3):  # subscribed, never read, small queues
+        s = ctx.socket(zmq.SUB)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.RCVHWM, 10)
+        s.setsockopt(zmq.RCVBUF, 4096)
+        s.setsockopt(zmq.SUBSCRIBE, b"")
+        s.connect(daemon["pub"])
+        stuck.append(s)
+    c = daemon["client"]
+    before = c.status()["loop"]["cycles"]
+    fields, rows, missed = c.telemetry(seconds=120.0, until_k=before + 40_000)  # 4 s of loop time
+    assert missed == 0 and rows.shape[0] >= 30_000
+    assert c.status()["telemetry"]["dropped"] == 0  # the publisher kept up with the loop's ring
+    for s in stuck:
+        s.close(0)
+
+
+def test_a_client_that_leaves_mid_request_does_not_wedge_the_command_socket(daemon):
+    ctx = zmq.Context.instance()
+    for _ in range(5):
+        gone = ctx.socket(zmq.REQ)
+        gone.setsockopt(zmq.LINGER, 0)
+        gone.connect(daemon["cmd"])
+        gone.send_multipart(protocol.encode_request("status"))
+        gone.close(0)  # before the reply: the daemon's reply has nowhere to go
+    assert daemon["client"].status()["state"] in ("idle", "running", "fault")  # the next client is served
