@@ -268,9 +268,12 @@ def _add_client_parser(sub) -> None:
         verbs.add_parser(verb)
     stream = verbs.add_parser("stream", help="print telemetry to the terminal")
     stream.add_argument("--seconds", type=float, default=5.0)
-    rec = verbs.add_parser("record", help="record telemetry to an HDF5 file (the recording format)")
+    rec = verbs.add_parser("record", help="record telemetry to an HDF5 file as it arrives (the recording format; "
+                                          "flushed 4 times a second, complete on Ctrl-C)")
     rec.add_argument("file", type=Path)
-    rec.add_argument("--seconds", type=float, default=5.0)
+    rec.add_argument("--seconds", type=float, default=5.0, help="how long to record, s (default 5)")
+    rec.add_argument("--forever", dest="seconds", action="store_const", const=None, help="record until Ctrl-C")
+    rec.add_argument("--wait", type=float, default=5.0, help="give up when no telemetry comes within this, s")
     p.set_defaults(func=_cmd_client, show=_show_client)
 
 
@@ -301,19 +304,82 @@ def _cmd_client(args) -> dict:
             return getattr(c, verb)()
         if verb == "reset-fault":
             return c.reset_fault()
-        fields, rows, missed = c.telemetry(seconds=args.seconds)
         if verb == "record":
-            from stagehil.record import Recorder
-
-            with Recorder(args.file, fields, meta={"kind": "daemon", "command": args.command}) as r:
-                if rows.size:
-                    r.append(rows)
-            return {"file": str(args.file), "rows": int(rows.shape[0]), "missed_rows": missed}
+            return _record(c, args)
+        fields, rows, missed = c.telemetry(seconds=args.seconds)
         summary = {"rows": int(rows.shape[0]), "missed_rows": missed, "fields": fields}
         if rows.size and "e_um" in fields:
             e = rows[:, fields.index("e_um")]
             summary |= {"rms_error_um": float(np.sqrt(np.mean(e * e))), "max_abs_error_um": float(np.max(np.abs(e)))}
         return summary
+
+
+RECORD_FLUSH_S = 0.25  # rows reach the file (and a reader, and a crash) at least this often
+
+
+def _record(c, args) -> dict:
+    """``client record``: telemetry into the recording format as it arrives, flushed every
+    ``RECORD_FLUSH_S``, complete on Ctrl-C, gaps written into ``/gaps`` (stagehil.record).
+    The file is created with the first batch; none arrives within ``--wait`` s: an error
+    asking whether the daemon runs, and no file."""
+    import time
+
+    import numpy as np
+
+    from stagehil.protocol import ProtocolError
+    from stagehil.record import Recorder
+
+    rec, buf, written, missed, ended = None, [], 0, 0, "the time given (--seconds)"
+    t_first = time.monotonic()
+    last_flush = t_first
+
+    def flush():
+        nonlocal buf, written, last_flush
+        if buf:
+            rows = np.vstack(buf)
+            rec.append(rows)
+            written += rows.shape[0]
+            buf = []
+        last_flush = time.monotonic()
+
+    try:
+        for header, rows, gap in c.batches(seconds=None if args.seconds is None else args.seconds + args.wait):
+            now = time.monotonic()
+            if header is None:
+                if rec is None and now - t_first > args.wait:
+                    raise ParameterError(f"no telemetry from {c.telemetry_addr} within {args.wait:g} s: is the daemon "
+                                         "running, and is that its [telemetry] pub address? (no file written)")
+                if rec is not None:
+                    flush()
+                continue
+            if rec is None:
+                rec = Recorder(args.file, header["fields"], meta={
+                    "kind": "daemon", "command": c.command_addr, "telemetry": c.telemetry_addr, "dt": header["dt"],
+                    "k_first": header["k0"]})
+                t_first = now
+            elif header["fields"] != rec.fields:
+                ended = "the daemon's telemetry fields changed (set_controller): record again for the new ones"
+                break
+            if gap:
+                flush()
+                rec.add_gap(int(header["k0"]) - gap, gap)
+                missed += gap
+            buf.append(rows)
+            if now - last_flush >= RECORD_FLUSH_S:
+                flush()
+            if args.seconds is not None and now - t_first >= args.seconds:
+                break
+    except KeyboardInterrupt:
+        ended = "Ctrl-C"
+    except ProtocolError as exc:  # k0 went back: the daemon restarted; what came before is kept
+        ended = f"the telemetry stream restarted ({exc.message})"
+    finally:
+        if rec is not None:
+            try:
+                flush()
+            finally:
+                rec.close()
+    return {"file": str(args.file), "rows": written, "missed_rows": missed, "ended_by": ended}
 
 
 def _show_client(r: dict) -> None:

@@ -160,43 +160,59 @@ class Client:
         """Change some parameters of the current controller (while running: its safe keys only)."""
         return self.request("set_params", {"params": params})
 
-    def telemetry(self, *, seconds: float, until_k: int | None = None) -> tuple[list[str], np.ndarray, int]:
-        """Subscribe for ``seconds`` (wall clock), or until a row of cycle ``until_k`` or later
-        has arrived if that comes first; returns (fields, rows, rows missed by k0 gaps).
-
-        Batches are decoded with ``protocol.decode_telemetry`` and gaps counted with
-        ``protocol.gap_between``; ``tel.json`` messages are skipped. If the fields change on
-        the way (``set_controller``), the rows returned are those of the newest layout.
+    def batches(self, *, seconds: float | None = None, until_k: int | None = None, idle_s: float = 1.0):
+        """Telemetry as it arrives: yields ``(header, rows, gap)`` per ``tel`` batch, ``gap`` the
+        rows missing between the previous batch and this one (``protocol.gap_between``),
+        for ``seconds`` of wall clock (None: until the caller stops), or until a row of cycle
+        ``until_k`` or later has arrived. ``tel.json`` messages are skipped. Every
+        ``idle_s`` without a batch it yields ``(None, None, 0)``, so that a caller can give up
+        or say so. A daemon that restarted (``k0`` going back) raises ``ProtocolError``
+        ``bad_telemetry``.
         """
         if self.telemetry_curve is None:
             self.telemetry_curve = self.curve is not None and bool(self.status()["telemetry"].get("curve"))
         sub = self.ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.LINGER, 0)
         sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)
-        sub.setsockopt(zmq.RCVTIMEO, 1000)
+        sub.setsockopt(zmq.RCVTIMEO, int(idle_s * 1000))
         if self.telemetry_curve:
             self.curve.apply(sub)
         sub.connect(self.telemetry_addr)
-        chunks, missed, fields, prev = [], 0, [], None
-        t_end = time.monotonic() + seconds
+        prev = None
+        t_end = None if seconds is None else time.monotonic() + seconds
         try:
-            while time.monotonic() < t_end:
+            while t_end is None or time.monotonic() < t_end:
                 try:
                     frames = sub.recv_multipart()
                 except zmq.Again:
+                    yield None, None, 0
                     continue
                 if frames[0] != protocol.TOPIC_TEL:  # the prefix subscription also brings tel.json
                     continue
                 header, rows = protocol.decode_telemetry(frames)
-                if prev is not None:
-                    missed += protocol.gap_between(prev, header)
-                if header["fields"] != fields:
-                    chunks = []
-                prev, fields = header, header["fields"]
-                chunks.append(rows)
+                gap = 0 if prev is None else protocol.gap_between(prev, header)
+                prev = header
+                yield header, rows, gap
                 if until_k is not None and header["k0"] + header["n"] > until_k:
-                    break
+                    return
         finally:
             sub.close(0)
+
+    def telemetry(self, *, seconds: float, until_k: int | None = None) -> tuple[list[str], np.ndarray, int]:
+        """Subscribe for ``seconds`` (wall clock), or until a row of cycle ``until_k`` or later
+        has arrived if that comes first; returns (fields, rows, rows missed by k0 gaps).
+
+        The batches of :meth:`batches`, stacked. If the fields change on the way
+        (``set_controller``), the rows returned are those of the newest layout.
+        """
+        chunks, missed, fields = [], 0, []
+        for header, rows, gap in self.batches(seconds=seconds, until_k=until_k):
+            if header is None:
+                continue
+            missed += gap
+            if header["fields"] != fields:
+                chunks = []
+            fields = header["fields"]
+            chunks.append(rows)
         rows = np.vstack(chunks) if chunks else np.empty((0, len(fields)))
         return fields, rows, missed

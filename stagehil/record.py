@@ -6,6 +6,10 @@ nothing. It needs only h5py to read, in any language that has an HDF5 library.
 
 File layout
 -----------
+``/gaps``
+    (n, 2) int64: ``(k, rows)`` for each stretch of cycles the recorder never received (a
+    telemetry gap: ``rows`` cycles from cycle ``k`` on are missing from ``/signals``). Empty
+    when nothing was lost. Older files have no ``/gaps``.
 ``/signals``
     1-D dataset, one element per loop cycle, with a compound dtype of float64 fields, one
     per signal name: ``t`` (s), ``k`` (cycle index), ``yd_um``, ``y_um``, ``e_um``, ``u_v``,
@@ -70,6 +74,7 @@ from stagehil.errors import StagehilError
 RECORDING_FORMAT = "stagehil.recording"
 RECORDING_VERSION = 1
 SIGNALS = "signals"
+GAPS = "gaps"
 # Names the file keeps as attributes of its own; ``read_recording`` adds them to meta.
 RESERVED_META_KEYS = frozenset({"format", "version", "fields", "created"})
 
@@ -198,6 +203,7 @@ class Recorder:
                 dtype=self.dtype,
                 fillvalue=fill,
             )
+            self._gaps = f.create_dataset(GAPS, shape=(0, 2), maxshape=(None, 2), chunks=(256, 2), dtype="<i8")
             f.attrs["format"] = RECORDING_FORMAT
             f.attrs["version"] = RECORDING_VERSION
             f.attrs["fields"] = self.fields
@@ -280,6 +286,18 @@ class Recorder:
         n0 = ds.shape[0]
         ds.resize((n0 + n,))
         ds[n0:] = arr.view(self.dtype).reshape(n)
+        ds.flush()
+        f.flush()
+
+    def add_gap(self, k: int, rows: int) -> None:
+        """Record that ``rows`` cycles from cycle ``k`` on never arrived (flushed now)."""
+        f = self._open_file()
+        if rows <= 0:
+            return
+        ds = self._gaps
+        n0 = ds.shape[0]
+        ds.resize((n0 + 1, 2))
+        ds[n0] = (int(k), int(rows))
         ds.flush()
         f.flush()
 
@@ -372,6 +390,7 @@ def recording_meta(f: h5py.File) -> dict[str, Any]:
     if not isinstance(meta, dict):
         raise RecordingError(f"{f.filename}: the meta attribute is not a JSON object; the file is damaged")
     meta["fields"] = list(f[SIGNALS].dtype.names)
+    meta["gaps"] = [[int(k), int(n)] for k, n in f[GAPS][:]] if GAPS in f else []
     meta["created"] = _attr_str(f.attrs.get("created"))
     meta["version"] = int(f.attrs["version"])
     return meta
@@ -386,7 +405,8 @@ def read_recording(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]
         One float64 field per signal, e.g. ``data["t"]``, ``data["y_um"]``.
     meta : dict
         The run metadata, plus ``fields`` (list of names in column order), ``created``
-        (ISO UTC) and ``version`` from the file's attributes.
+        (ISO UTC) and ``version`` from the file's attributes, and ``gaps`` (``[k, rows]``
+        for each stretch of cycles that never arrived).
 
     Raises
     ------
