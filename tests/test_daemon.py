@@ -457,3 +457,30 @@ def test_a_client_that_leaves_mid_request_does_not_wedge_the_command_socket(daem
         gone.send_multipart(protocol.encode_request("status"))
         gone.close(0)  # before the reply: the daemon's reply has nowhere to go
     assert daemon["client"].status()["state"] in ("idle", "running", "fault")  # the next client is served
+
+
+def test_every_state_change_is_logged_once_with_its_origin(daemon):
+    c = daemon["client"]
+    if c.status()["state"] == "fault":
+        c.reset_fault()
+    wait_state(c, "idle")
+    marker = f"marker-{time.monotonic_ns()}"
+    c.load_builtin("sine:amplitude=1,freq=2,center=20", duration_s=1.0)
+    c.estop()
+    c.reset_fault()
+    c.status()
+    try:
+        c.request("set_params", {"params": {marker: 1}})  # refused: not logged as a command
+    except Exception:
+        pass
+    deadline = time.monotonic() + REPLY_TIMEOUT_S
+    while time.monotonic() < deadline:
+        events = [json.loads(line) for line in daemon["log"].read_text().splitlines() if line.startswith("{")]
+        commands = [e for e in events if e.get("event") == "command"]
+        if commands and commands[-1]["cmd"] == "reset_fault":
+            break
+        time.sleep(0.1)
+    last = [e["cmd"] for e in commands[-3:]]
+    assert last == ["load_reference", "estop", "reset_fault"], last
+    assert all("127.0.0.1" in (e["origin"] or "") for e in commands[-3:])
+    assert not any(marker in json.dumps(e) for e in commands)

@@ -304,9 +304,11 @@ class Service:
 
     # -- requests --------------------------------------------------------------------------
 
-    def handle_request(self, frames: list) -> list[bytes]:
+    def handle_request(self, frames: list, *, origin: str | None = None) -> list[bytes]:
         """The reply frames for one request's frames. Never raises: whatever goes wrong is an
-        error reply with its code (``internal`` for a failure of the daemon, logged once)."""
+        error reply with its code (``internal`` for a failure of the daemon, logged once).
+        A command that changes the state is logged once when it succeeds, with ``origin``
+        (who sent it: the peer's address, and its CURVE key when the socket has CURVE)."""
         cmd = "?"
         try:
             req = protocol.decode_request(frames)
@@ -318,6 +320,9 @@ class Service:
             reply = protocol.encode_reply_ok(self._dispatch(req))
             if cmd == "status":
                 self._status_reply = (time.monotonic(), reply)
+            else:
+                extra = {} if req.setpoints is None else {"samples": int(req.setpoints.shape[0])}
+                self.log.info("command", cmd=cmd, origin=origin, args=req.args.model_dump(exclude_none=True), **extra)
             return reply
         except protocol.ProtocolError as exc:
             return protocol.encode_reply_error(exc.code, exc.message)
@@ -567,7 +572,8 @@ class Service:
             wait_ms = max(0.0, min(self._next_batch - time.monotonic(), PUBLISH_SLICE_S) * 1000.0)
             ready = dict(poller.poll(timeout=wait_ms))
             if self.rep in ready:
-                self.rep.send_multipart(self.handle_request(self.rep.recv_multipart()))
+                frames = self.rep.recv_multipart(copy=False)
+                self.rep.send_multipart(self.handle_request(frames, origin=_origin(frames[0])))
             if self.auth is not None:
                 for mon in monitors:
                     if mon in ready:
@@ -637,3 +643,18 @@ class Service:
                 except BufferError:
                     pass
                 self._stats_shm.unlink()
+
+
+def _origin(frame) -> str | None:
+    """Who sent a request frame, as libzmq knows it: ``key:<z85>`` when a CURVE handshake set the
+    user id, and the peer's address (``Peer-Address``: TCP and IPC peers)."""
+    parts = []
+    for prop, label in (("User-Id", "key:"), ("Peer-Address", "")):
+        try:
+            value = frame.get(prop)
+        except Exception:  # a property this transport or libzmq does not have
+            value = None
+        if value:
+            parts.append(f"{label}{value}")
+    return " ".join(parts) or None
+
