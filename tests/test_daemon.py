@@ -484,3 +484,17 @@ def test_every_state_change_is_logged_once_with_its_origin(daemon):
     assert last == ["load_reference", "estop", "reset_fault"], last
     assert all("127.0.0.1" in (e["origin"] or "") for e in commands[-3:])
     assert not any(marker in json.dumps(e) for e in commands)
+
+
+def test_a_frame_far_past_the_size_limit_is_dropped_by_the_socket_and_the_daemon_goes_on(daemon):
+    ctx = zmq.Context.instance()
+    big = ctx.socket(zmq.REQ)
+    big.setsockopt(zmq.LINGER, 0)
+    big.setsockopt(zmq.RCVTIMEO, 3000)
+    big.connect(daemon["cmd"])
+    big.send_multipart([json.dumps({"cmd": "load_reference", "args": {"dt": 1e-4}}).encode(),
+                        b"\0" * (protocol.DEFAULT_MAX_BYTES + 4 * 1024 * 1024)])
+    with pytest.raises(zmq.Again):
+        big.recv()  # no reply: libzmq dropped the peer before the frame was in memory whole
+    big.close(0)
+    assert daemon["client"].status()["state"] in ("idle", "running", "fault")  # and the next client is served

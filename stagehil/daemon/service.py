@@ -55,6 +55,7 @@ PUBLISH_SLICE_S = 0.005  # while waiting for the loop, publish at least this oft
 # build a millisecond, not 5000 a second (bench/daemon.py, scenario load). Any other command
 # drops it, so a client always sees the effect of its own command.
 STATUS_REUSE_S = 0.001
+MAXMSGSIZE_SLACK = 1 << 20  # bytes past the protocol's max_bytes at which libzmq drops the peer
 REPLY_POLL_S = 0.0001  # how often a waiting call looks in the reply mailbox
 _EMPTY_TIMING = {"p50": None, "p99": None, "p999": None, "max": None}
 
@@ -87,6 +88,9 @@ class Service:
         for s in (self.rep, self.pub):
             s.setsockopt(zmq.LINGER, 0)
         self.pub.setsockopt(zmq.SNDHWM, 10_000)
+        # libzmq itself refuses (and disconnects) a frame far past the protocol's limit, before
+        # it is in memory whole; one just past it is still read and answered with too_large.
+        self.rep.setsockopt(zmq.MAXMSGSIZE, protocol.DEFAULT_MAX_BYTES + MAXMSGSIZE_SLACK)
         self.dt = cfg.period_s
         self.stop_requested = False
         self.proc = None
