@@ -377,16 +377,6 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_sigterm_ends_the_daemon_cleanly(daemon):
-    proc = daemon["proc"]
-    t0 = time.monotonic()
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=20) == 0
-    took = time.monotonic() - t0  # reported, not asserted (a shared machine)
-    print(f"SIGTERM to exit: {took:.2f} s")
-    assert "daemon.stopped" in daemon["log"].read_text()
-
-
 def test_a_driver_from_another_package_is_found(tmp_path):
     """A third-party package that registers the entry point is a driver, without touching stagehil."""
     site = tmp_path / "site"
@@ -498,3 +488,17 @@ def test_a_frame_far_past_the_size_limit_is_dropped_by_the_socket_and_the_daemon
         big.recv()  # no reply: libzmq dropped the peer before the frame was in memory whole
     big.close(0)
     assert daemon["client"].status()["state"] in ("idle", "running", "fault")  # and the next client is served
+
+
+# Last: it ends the module's daemon.
+def test_sigterm_ends_the_daemon_cleanly(daemon):
+    proc = daemon["proc"]
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0
+    took = time.monotonic() - t0  # reported, not asserted (a shared machine)
+    print(f"SIGTERM to exit: {took:.2f} s")
+    log = daemon["log"].read_text()
+    assert "daemon.stopped" in log
+    safe = [json.loads(line) for line in log.splitlines() if '"daemon.safe_state"' in line]
+    assert len(safe) == 1 and safe[0]["outputs"] == "safe"  # the journal says where the outputs were left

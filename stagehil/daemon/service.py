@@ -623,6 +623,13 @@ class Service:
                 if self.proc.is_alive():
                     self.proc.kill()
                     self.proc.join(1.0)
+            if self.proc is not None:  # the journal says what the outputs were left at
+                code = self.proc.exitcode
+                if code == 0:  # the loop ramped (or was faulted, hence safe already) and wrote the safe state
+                    self.log.info("daemon.safe_state", outputs="safe", u_v=self.cfg.safety.u_min_v, ao_v=0.0)
+                else:
+                    self.log.error("daemon.safe_state", outputs="unknown", loop_exit_code=code,
+                                   fix="the unit's ExecStopPost=stagehil safe-state puts them safe; run it by hand otherwise")
             if self.amplifier is not None:  # after the loop's ramp: the whole output then at 0 V
                 self.amplifier.close("daemon shutdown")
             if self.auth is not None:  # its sockets, before the context is terminated
