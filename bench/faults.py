@@ -1,6 +1,6 @@
 """Faults survived, counted: the daemon on a simulated stage that misbehaves, fault after fault.
 
-    .venv/bin/python bench/faults.py [--repeat 5] [--model models/sim-kp.json] [--out bench/results/faults.json]
+    .venv/bin/python bench/faults.py [--repeat 5] [--out bench/results/faults.json]
 
 For each scenario (the fault options of the simulated stage, as tests/test_faults.py uses
 them) one daemon (`stagehil run`, a real subprocess, realtime off) on config/sim.toml with
@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -29,6 +27,7 @@ import numpy as np
 import zmq
 
 from _out import emit
+from daemon import Daemon
 from stagehil import protocol
 from stagehil.client import Client
 from stagehil.protocol import CommandError
@@ -44,22 +43,18 @@ SCENARIOS = {
 }
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def config_text(model: Path, options: dict, cmd: int, pub: int, overruns: int) -> str:
+def base_config(scratch: Path, name: str, options: dict, overruns: int) -> Path:
+    """config/sim.toml with the fault options, realtime off and the overrun limit, as the
+    base that ``daemon.Daemon`` puts on free ports (with the model path made absolute)."""
     text = (ROOT / "config" / "sim.toml").read_text()
-    for old, new in (('path = "../models/sim-kp.json"', f'path = "{model}"'),
-                     ('bind = "tcp://127.0.0.1:5556"', f'bind = "tcp://127.0.0.1:{cmd}"'),
-                     ('pub = "tcp://127.0.0.1:5555"', f'pub = "tcp://127.0.0.1:{pub}"'),
-                     ('realtime = "auto"', f'realtime = "off"\nmax_consecutive_overruns = {overruns}'),
+    for old, new in (('realtime = "auto"', f'realtime = "off"\nmax_consecutive_overruns = {overruns}'),
                      ("seed = 0\n", "seed = 0\n" + "".join(f"{k} = {v!r}\n" for k, v in options.items()))):
         assert text.count(old) == 1, old
         text = text.replace(old, new, 1)
-    return text
+    text = text.replace('path = "../models/sim-kp.json"', f'path = "{(ROOT / "models" / "sim-kp.json").resolve()}"')
+    path = scratch / f"{name.replace(' ', '-')}-base.toml"
+    path.write_text(text)
+    return path
 
 
 class Counter(threading.Thread):
@@ -96,27 +91,10 @@ class Counter(threading.Thread):
         sub.close(0)
 
 
-def run_scenario(name: str, options: dict, cause: str, model: Path, repeat: int, scratch: Path) -> dict:
-    cmd, pub = free_port(), free_port()
-    cfg = scratch / f"{name.replace(' ', '-')}.toml"
-    cfg.write_text(config_text(model, options, cmd, pub, 50 if cause == "overrun" else 1_000_000))
-    log = cfg.with_suffix(".log")
-    proc = subprocess.Popen([sys.executable, "-m", "stagehil.cli", "run", "--config", str(cfg)], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=log.open("w"))
-    c = Client(f"tcp://127.0.0.1:{cmd}", f"tcp://127.0.0.1:{pub}", timeout_s=20.0)
-    deadline = time.monotonic() + 240
-    while True:
-        try:
-            probe = Client(c.command_addr, c.telemetry_addr, timeout_s=1.0)
-            try:
-                probe.status()
-                break
-            finally:
-                probe.close()
-        except Exception:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(log.read_text()[-2000:])
-            time.sleep(0.5)
+def run_scenario(name: str, options: dict, cause: str, repeat: int, scratch: Path) -> dict:
+    d = Daemon(base_config(scratch, name, options, 50 if cause == "overrun" else 1_000_000), scratch)
+    d.start()
+    c = Client(d.client.command_addr, f"tcp://127.0.0.1:{d.pub_port}", timeout_s=20.0)
     counter = Counter(c.telemetry_addr)
     counter.start()
     time.sleep(0.5)
@@ -141,11 +119,12 @@ def run_scenario(name: str, options: dict, cause: str, model: Path, repeat: int,
         c.status()
         replies += 2
         c.reset_fault()
-    proc.send_signal(signal.SIGTERM)
-    code = proc.wait(30)
+    d.proc.send_signal(signal.SIGTERM)
+    code = d.proc.wait(30)
     counter.stop = True
     counter.join(5)
     c.close()
+    d.stop()
     return {"scenario": name, "options": options, "expected_cause": cause, "tried": repeat,
             "faults": {k: faults.count(k) for k in sorted(set(map(str, faults)))},
             "outputs_safe_after": safe_after, "status_replies": replies, "rows_received": counter.rows,
@@ -155,14 +134,13 @@ def run_scenario(name: str, options: dict, cause: str, model: Path, repeat: int,
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeat", type=int, default=5)
-    p.add_argument("--model", type=Path, default=ROOT / "models" / "sim-kp.json")
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
-    if not args.model.exists():
-        p.error(f"{args.model}: no stage model; run `stagehil identify` and `stagehil tune` on config/sim.toml first")
+    if not (ROOT / "models" / "sim-kp.json").exists():
+        p.error("models/sim-kp.json: no stage model; run `stagehil identify` and `stagehil tune` on config/sim.toml first")
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     with tempfile.TemporaryDirectory() as scratch:
-        results = [run_scenario(n, o, c, args.model.resolve(), args.repeat, Path(scratch)) for n, (o, c) in SCENARIOS.items()]
+        results = [run_scenario(n, o, c, args.repeat, Path(scratch)) for n, (o, c) in SCENARIOS.items()]
     emit({"benchmark": "faults", "repeat": args.repeat, "scenarios": results}, args.out)
     return 0
 

@@ -26,7 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from stagehil import protocol
-from test_daemon import REPLY_TIMEOUT_S, daemon_config, free_port, start_daemon, stop_daemon
+from test_daemon import REPLY_TIMEOUT_S, daemon_config, drain_headers, free_port, start_daemon, stop_daemon
 
 COMMANDS = sorted(protocol.COMMANDS)
 # Requests that would legitimately change the state are kept out of the valid ones drawn:
@@ -129,13 +129,7 @@ def test_ten_thousand_bad_requests_end_nothing_and_change_nothing(fuzz_daemon):
     headers: list[dict] = []
 
     def drain():
-        while True:
-            try:
-                msg = sub.recv_multipart(flags=zmq.NOBLOCK)
-            except zmq.Again:
-                return
-            if msg[0] == protocol.TOPIC_TEL:
-                headers.append(protocol.decode_telemetry(msg)[0])
+        drain_headers(sub, headers)
 
     @settings(max_examples=N_REQUESTS, database=None, suppress_health_check=list(HealthCheck))
     @given(requests())
