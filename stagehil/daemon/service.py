@@ -308,11 +308,11 @@ class Service:
 
     # -- requests --------------------------------------------------------------------------
 
-    def handle_request(self, frames: list, *, origin: str | None = None) -> list[bytes]:
+    def handle_request(self, frames: list) -> list[bytes]:
         """The reply frames for one request's frames. Never raises: whatever goes wrong is an
         error reply with its code (``internal`` for a failure of the daemon, logged once).
-        A command that changes the state is logged once when it succeeds, with ``origin``
-        (who sent it: the peer's address, and its CURVE key when the socket has CURVE)."""
+        A command that changes the state is logged once when it succeeds, with its origin
+        (``_origin``: read from the received frame then, not for every status poll)."""
         cmd = "?"
         try:
             req = protocol.decode_request(frames)
@@ -326,7 +326,8 @@ class Service:
                 self._status_reply = (time.monotonic(), reply)
             else:
                 extra = {} if req.setpoints is None else {"samples": int(req.setpoints.shape[0])}
-                self.log.info("command", cmd=cmd, origin=origin, args=req.args.model_dump(exclude_none=True), **extra)
+                self.log.info("command", cmd=cmd, origin=_origin(frames[0]), args=req.args.model_dump(exclude_none=True),
+                              **extra)
             return reply
         except protocol.ProtocolError as exc:
             return protocol.encode_reply_error(exc.code, exc.message)
@@ -576,8 +577,7 @@ class Service:
             wait_ms = max(0.0, min(self._next_batch - time.monotonic(), PUBLISH_SLICE_S) * 1000.0)
             ready = dict(poller.poll(timeout=wait_ms))
             if self.rep in ready:
-                frames = self.rep.recv_multipart(copy=False)
-                self.rep.send_multipart(self.handle_request(frames, origin=_origin(frames[0])))
+                self.rep.send_multipart(self.handle_request(self.rep.recv_multipart(copy=False)))
             if self.auth is not None:
                 for mon in monitors:
                     if mon in ready:
@@ -658,7 +658,7 @@ class Service:
 
 def _origin(frame) -> str | None:
     """Who sent a request frame, as libzmq knows it: ``key:<z85>`` when a CURVE handshake set the
-    user id, and the peer's address (``Peer-Address``: TCP and IPC peers)."""
+    user id, and the peer's address (``Peer-Address``: TCP and IPC peers); None for plain bytes."""
     parts = []
     for prop, label in (("User-Id", "key:"), ("Peer-Address", "")):
         try:
