@@ -72,9 +72,10 @@ class Pci1710Driver:
         fs = reg.ao_full_scale_v(reg.DAREF_NAMES[o.ao_reference], o.ao_external_ref_v)
         noise = o.ai_noise_v_rms
         simulated = o.backend == "emulated"
-        if simulated:
-            stage = o.emulator.stage
-            noise = stage.noise_nm_rms * 1e-3 * 10.0 / stage.travel_um
+        if simulated:  # the stage behind the pins knows its sensor noise (no I/O: it is only constructed)
+            from stagehil_sim import SimDriver
+
+            noise = SimDriver(o.emulator.stage).capabilities().ai_noise_v_rms
         return Capabilities(
             name=f"pci1710 ({o.backend})",
             ai_channels=reg.AI_CHANNELS_SINGLE_ENDED // (2 if o.ai_differential else 1),
