@@ -268,12 +268,14 @@ def _add_client_parser(sub) -> None:
         verbs.add_parser(verb)
     stream = verbs.add_parser("stream", help="print telemetry to the terminal")
     stream.add_argument("--seconds", type=float, default=5.0)
-    rec = verbs.add_parser("record", help="record telemetry to an HDF5 file as it arrives (the recording format; "
-                                          "flushed 4 times a second, complete on Ctrl-C)")
-    rec.add_argument("file", type=Path)
+    rec = verbs.add_parser("record", help="record telemetry to an HDF5 file as it arrives (the recording format, "
+                                          "with the run's controller, parameters, reference and model; flushed 4 "
+                                          "times a second, complete on Ctrl-C)")
+    rec.add_argument("file", type=Path, help="the recording to write (.h5)")
     rec.add_argument("--seconds", type=float, default=5.0, help="how long to record, s (default 5)")
     rec.add_argument("--forever", dest="seconds", action="store_const", const=None, help="record until Ctrl-C")
     rec.add_argument("--wait", type=float, default=5.0, help="give up when no telemetry comes within this, s")
+    rec.add_argument("--force", action="store_true", help="replace FILE if it exists (default: refuse)")
     p.set_defaults(func=_cmd_client, show=_show_client)
 
 
@@ -314,59 +316,61 @@ def _cmd_client(args) -> dict:
         return summary
 
 
-RECORD_FLUSH_S = 0.25  # rows reach the file (and a reader, and a crash) at least this often
+RECORD_STATUS_TIMEOUT_S = 1.0  # a recording does not wait longer for the run's metadata
 
 
 def _record(c, args) -> dict:
-    """``client record``: telemetry into the recording format as it arrives, flushed every
-    ``RECORD_FLUSH_S``, complete on Ctrl-C, gaps written into ``/gaps`` (stagehil.record).
+    """``client record``: telemetry into the recording format as it arrives
+    (``stagehil.record.StreamRecorder``: flushed at least every ``STREAM_FLUSH_S``, complete on
+    Ctrl-C, gaps written into ``/gaps``), with the run's metadata from the daemon's status.
     The file is created with the first batch; none arrives within ``--wait`` s: an error
     asking whether the daemon runs, and no file."""
     import time
 
-    import numpy as np
+    from tqdm import tqdm
 
-    from stagehil.protocol import ProtocolError
-    from stagehil.record import Recorder
+    from stagehil.client import Client, DaemonTimeout
+    from stagehil.protocol import CommandError, ProtocolError, run_meta
+    from stagehil.record import StreamRecorder
 
-    rec, buf, written, missed, ended = None, [], 0, 0, "the time given (--seconds)"
+    if not args.force and args.file.exists():
+        raise ParameterError(f"{args.file} exists; give another file name, or --force to replace it")
+    # What ran, from the daemon's status; a recording is made without it (said in its meta)
+    # when the command socket is not ours to ask (a telemetry-only key) or does not answer.
+    status, no_status = {}, None
+    if args.telemetry_curve:
+        no_status = "recorded with a telemetry-only key, which may not ask for status"
+    else:
+        try:
+            with Client(c.command_addr, c.telemetry_addr, timeout_s=RECORD_STATUS_TIMEOUT_S, curve=c.curve) as probe:
+                status = probe.status()
+        except (DaemonTimeout, CommandError) as exc:
+            no_status = f"the daemon did not answer status: {exc}"
+    meta = {**run_meta(status), "command": c.command_addr, "telemetry": c.telemetry_addr}
+    if no_status:
+        meta["run_meta_missing"] = no_status
+    stream = StreamRecorder(args.file, meta, overwrite=args.force)
+    ended = "the time given (--seconds)"
     t_first = time.monotonic()
-    last_flush = t_first
-
-    def flush():
-        nonlocal buf, written, last_flush
-        if buf:
-            rows = np.vstack(buf)
-            rec.append(rows)
-            written += rows.shape[0]
-            buf = []
-        last_flush = time.monotonic()
-
+    bar = tqdm(total=args.seconds, unit="s", desc=f"recording {args.file.name}", leave=False,
+               bar_format="{desc}: {n:.1f}/{total_fmt} s {postfix}" if args.seconds else "{desc}: {n:.1f} s {postfix}")
     try:
         for header, rows, gap in c.batches(seconds=None if args.seconds is None else args.seconds + args.wait):
             now = time.monotonic()
             if header is None:
-                if rec is None and now - t_first > args.wait:
+                if not stream.started and now - t_first > args.wait:
                     raise ParameterError(f"no telemetry from {c.telemetry_addr} within {args.wait:g} s: is the daemon "
                                          "running, and is that its [telemetry] pub address? (no file written)")
-                if rec is not None:
-                    flush()
+                stream.tick()
                 continue
-            if rec is None:
-                rec = Recorder(args.file, header["fields"], meta={
-                    "kind": "daemon", "command": c.command_addr, "telemetry": c.telemetry_addr, "dt": header["dt"],
-                    "k_first": header["k0"]})
+            if not stream.started:
                 t_first = now
-            elif header["fields"] != rec.fields:
-                ended = "the daemon's telemetry fields changed (set_controller): record again for the new ones"
+            if not stream.add(header, rows, gap):
+                ended = "the daemon's telemetry fields changed (set-controller): record again for the new ones"
                 break
-            if gap:
-                flush()
-                rec.add_gap(int(header["k0"]) - gap, gap)
-                missed += gap
-            buf.append(rows)
-            if now - last_flush >= RECORD_FLUSH_S:
-                flush()
+            bar.update(now - t_first - bar.n)
+            bar.set_postfix_str(f"{stream.rows_received} rows, "
+                                f"{stream.missed_rows} missed", refresh=False)
             if args.seconds is not None and now - t_first >= args.seconds:
                 break
     except KeyboardInterrupt:
@@ -374,12 +378,9 @@ def _record(c, args) -> dict:
     except ProtocolError as exc:  # k0 went back: the daemon restarted; what came before is kept
         ended = f"the telemetry stream restarted ({exc.message})"
     finally:
-        if rec is not None:
-            try:
-                flush()
-            finally:
-                rec.close()
-    return {"file": str(args.file), "rows": written, "missed_rows": missed, "ended_by": ended}
+        bar.close()
+        summary = stream.close(ended_by=ended) if stream.started else None
+    return {"file": str(args.file), "rows": summary["rows"], "missed_rows": summary["missed_rows"], "ended_by": ended}
 
 
 def _show_client(r: dict) -> None:

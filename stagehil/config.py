@@ -224,6 +224,16 @@ class CommandConfig(_Section):
         return self.curve_secret_key is not None
 
 
+class RecorderConfig(_Section):
+    """The daemon's own recorder: every run (start to done, stop or fault) into a file of its
+    own, written by a process beside the service (stagehil.daemon.recorder)."""
+
+    dir: Path = Field(Path("../recordings"), description="where the run files go (relative to the config file); "
+                      "created if missing")
+    tail_s: float = Field(0.2, ge=0, le=10, description="how long after a run ends its file keeps recording the "
+                          "wind-down (the ramp to the safe value after a fault), s")
+
+
 class Config(_Section):
     loop: LoopConfig = LoopConfig()
     driver: DriverConfig = DriverConfig()
@@ -236,6 +246,8 @@ class Config(_Section):
     safety: SafetyConfig = SafetyConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     command: CommandConfig = CommandConfig()
+    recorder: RecorderConfig | None = Field(None, description="the daemon records every run itself (absent: "
+                                            "only clients record, `stagehil client record`)")
     source: Path | None = Field(None, exclude=True, description="the file this was read from")
 
     @model_validator(mode="after")
@@ -266,6 +278,11 @@ class Config(_Section):
     @property
     def model_path(self) -> Path:
         return self._resolve(self.model.path)
+
+    @property
+    def recorder_dir(self) -> Path | None:
+        """``[recorder] dir`` resolved against the config file (None without ``[recorder]``)."""
+        return None if self.recorder is None else self._resolve(self.recorder.dir)
 
     def _resolve(self, path: Path) -> Path:
         if path.is_absolute() or self.source is None:

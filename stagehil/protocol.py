@@ -994,3 +994,29 @@ def decode_telemetry_json(frames: Sequence[Any]) -> dict:
     if not isinstance(obj, dict) or "t" not in obj:
         raise ProtocolError("bad_telemetry", f'tel.json payload must be an object with "t", got {_short(obj)}')
     return obj
+
+
+def run_meta(status: Mapping[str, Any]) -> dict[str, Any]:
+    """The metadata of a daemon run, from the daemon's ``status`` result: what a reader of a
+    recording needs to know what was run (controller and its parameters, reference, model,
+    config, daemon version and start, loop rate). ``stagehil client record`` and the daemon's
+    recorder put it into their files. Missing parts are left out, never guessed."""
+    meta: dict[str, Any] = {"kind": "daemon"}
+    ctl = status.get("controller") or {}
+    if ctl:
+        meta["controller"] = ctl.get("name")
+        meta["params"] = dict(ctl.get("params") or {})
+    if status.get("reference"):
+        meta["reference"] = {k: status["reference"][k] for k in ("name", "samples", "dt", "duration_s")
+                             if k in status["reference"]}
+    loop = status.get("loop") or {}
+    if "rate_hz" in loop:
+        meta["rate_hz"] = loop["rate_hz"]
+    daemon = status.get("daemon") or {}
+    # "version" is the file format's own attribute: the daemon's is "stagehil_version"
+    names = {"version": "stagehil_version", "config": "config", "model": "model", "driver": "driver",
+             "started_utc": "daemon_started_utc"}
+    for key, name in names.items():
+        if daemon.get(key) is not None:
+            meta[name] = daemon[key]
+    return meta

@@ -1,8 +1,9 @@
 """Recordings of closed-loop runs: one HDF5 file per run, readable while it is being written.
 
-``stagehil simulate --record FILE`` writes this format, and so does ``stagehil client record
-FILE`` (the telemetry a client received from a running daemon); the daemon itself records
-nothing. It needs only h5py to read, in any language that has an HDF5 library.
+``stagehil simulate --record FILE`` writes this format, and so do ``stagehil client record
+FILE`` (the telemetry a client received from a running daemon) and the daemon's own recorder
+(``[recorder]``: one file per run), both through :class:`StreamRecorder`. It needs only h5py
+to read, in any language that has an HDF5 library.
 
 File layout
 -----------
@@ -83,6 +84,10 @@ class RecordingError(StagehilError, ValueError):
     """A recording cannot be written or read: bad rows, bad metadata, or not a recording file."""
 
 
+class RecordingExistsError(RecordingError, FileExistsError):
+    """The recording's file exists and was not to be replaced."""
+
+
 def _now_utc() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
 
@@ -150,8 +155,10 @@ class Recorder:
     Parameters
     ----------
     path : str or os.PathLike
-        The file to write (conventionally ``.h5``). Missing parent directories are created;
-        an existing file is replaced.
+        The file to write (conventionally ``.h5``). Missing parent directories are created.
+    overwrite : bool
+        Replace an existing file (default); False refuses it with a ``RecordingExistsError``
+        and leaves it as it was (what the command line does without ``--force``).
     fields : sequence of str
         Signal names, in the column order of the rows given to ``append``; unique.
     meta : dict, optional
@@ -175,6 +182,7 @@ class Recorder:
         *,
         meta: dict | None = None,
         chunk_rows: int = 4096,
+        overwrite: bool = True,
     ):
         self.fields = _check_fields(fields)
         if isinstance(chunk_rows, bool) or not isinstance(chunk_rows, (int, np.integer)) or chunk_rows < 1:
@@ -182,6 +190,8 @@ class Recorder:
         self._meta = _check_meta(meta or {})
         self.path = Path(path)
         self.dtype = np.dtype([(name, "<f8") for name in self.fields])
+        if not overwrite and self.path.exists():
+            raise RecordingExistsError(f"{self.path} exists; give another file name, or --force to replace it")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -417,3 +427,101 @@ def read_recording(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]
         meta = recording_meta(f)
         data = f[SIGNALS][:]
     return data, meta
+
+
+# -- telemetry as it arrives ---------------------------------------------------------------
+
+STREAM_FLUSH_S = 0.25  # rows reach the file (and a reader, and a crash) at least this often
+
+
+class StreamRecorder:
+    """Telemetry batches, as they arrive, into one recording: the one writer of
+    ``stagehil client record`` and of the daemon's own recorder (``[recorder]``).
+
+    The file is created at the first batch (its fields name the columns), with ``meta`` plus
+    ``dt``, ``k_first`` and ``started_utc``. Rows are buffered and appended at least every
+    ``flush_s`` (:meth:`tick` flushes a due buffer while no batch comes), so a reader, and a
+    file whose writer was killed, holds every row up to the last flush. A gap in ``k0``
+    flushes what came before it and is written into ``/gaps``: never skipped silently.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file.
+    meta : dict
+        Run metadata (``stagehil.protocol.run_meta`` of the daemon's status, plus what the caller knows).
+    overwrite : bool
+        Replace an existing file; False refuses it (``RecordingExistsError``) at the first batch.
+    flush_s : float
+        The longest a row waits in memory, s.
+    """
+
+    def __init__(self, path: str | os.PathLike, meta: Mapping[str, Any] | None = None, *, overwrite: bool = False,
+                 flush_s: float = STREAM_FLUSH_S):
+        import time
+
+        self.path = Path(path)
+        self.meta = dict(meta or {})
+        self.overwrite = overwrite
+        self.flush_s = float(flush_s)
+        self._clock = time.monotonic
+        self.recorder: Recorder | None = None
+        self.fields: list[str] | None = None
+        self.rows_received = 0  # taken by add(); rows_written of them are in the file
+        self.rows_written = 0
+        self.missed_rows = 0
+        self.k_next: int | None = None  # the cycle the next row should have
+        self._buf: list[np.ndarray] = []
+        self._last_flush = self._clock()
+
+    @property
+    def started(self) -> bool:
+        """Whether the file exists yet (a first batch came)."""
+        return self.recorder is not None
+
+    def add(self, header: Mapping[str, Any], rows: np.ndarray, gap: int = 0) -> bool:
+        """Take one batch (``protocol.decode_telemetry``'s header and rows; ``gap`` the rows
+        missing before it, ``protocol.gap_between``). Returns False, taking nothing, when its
+        fields differ from the file's (the controller changed: a new recording is needed)."""
+        if self.recorder is None:
+            self.fields = list(header["fields"])
+            self.recorder = Recorder(self.path, self.fields, overwrite=self.overwrite, meta={
+                **self.meta, "dt": header["dt"], "k_first": int(header["k0"]), "started_utc": _now_utc()})
+        elif list(header["fields"]) != self.fields:
+            return False
+        if gap > 0:
+            self.flush()
+            self.recorder.add_gap(int(header["k0"]) - gap, gap)
+            self.missed_rows += gap
+        self.rows_received += int(rows.shape[0])
+        if rows.shape[0]:
+            self._buf.append(np.array(rows, dtype="<f8", copy=True))  # the frame's buffer is not ours to keep
+        self.k_next = int(header["k0"]) + int(rows.shape[0])
+        self.tick()
+        return True
+
+    def tick(self) -> None:
+        """Flush if the oldest buffered row has waited ``flush_s``."""
+        if self._clock() - self._last_flush >= self.flush_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Append the buffered rows to the file now (flushed to disk by ``Recorder.append``)."""
+        if self._buf and self.recorder is not None:
+            rows = np.vstack(self._buf)
+            self.recorder.append(rows)
+            self.rows_written += rows.shape[0]
+            self._buf = []
+        self._last_flush = self._clock()
+
+    def close(self, **final_meta: Any) -> dict[str, Any]:
+        """Flush, add ``final_meta`` (and ``rows``, ``missed_rows``) to the metadata, close.
+        Returns ``{"file", "rows", "missed_rows"}`` (``file`` None when no batch ever came)."""
+        if self.recorder is not None:
+            try:
+                self.flush()
+                self.recorder.update_meta(rows=self.rows_written, missed_rows=self.missed_rows, **final_meta)
+            finally:
+                self.recorder.close()
+        return {"file": str(self.path) if self.recorder is not None else None, "rows": self.rows_written,
+                "missed_rows": self.missed_rows}

@@ -29,6 +29,7 @@ is a runtime failure (exit 1, systemd restarts it).
 
 from __future__ import annotations
 
+import datetime
 import os
 import time
 from multiprocessing import shared_memory
@@ -81,6 +82,13 @@ class Service:
         self._TimingStats = TimingStats
         self.cfg = cfg = checked.cfg
         self.log = log.get_logger("daemon")
+        from stagehil import __version__
+
+        # what a recording of this daemon says it came from (status.daemon)
+        self.identity = {"version": __version__, "pid": os.getpid(),
+                         "config": None if cfg.source is None else str(cfg.source),
+                         "model": checked.model_path, "driver": cfg.driver.name,
+                         "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
         self.zmq = zmq
         self.zctx = zmq.Context()
         self.rep = self.zctx.socket(zmq.REP)
@@ -127,6 +135,9 @@ class Service:
             from stagehil.daemon.amplifier import AmplifierSupervisor
 
             self.amplifier = AmplifierSupervisor(cfg, logger=self.log)
+        self.recorder = None  # the daemon's own recorder (stagehil.daemon.recorder), made in start_loop
+        self._runs_begun = self._runs_recorded = 0  # runs begun, and those whose recording began
+        self._run_k_start = 0  # the last run's first cycle
         self.auth = None
         if checked.curve is not None:
             from stagehil.auth import AuthServer
@@ -224,6 +235,15 @@ class Service:
         self.fields = list(self.controller_info["layout"])
         self.last_state = self.snapshot.read()["state"]
         self.read_count = self.ring.rows_written
+        if cfg.recorder is not None:  # after the loop: its outputs are safe before anything else starts
+            from stagehil.daemon.recorder import RecorderLink
+
+            self.recorder = RecorderLink(self.zctx, cfg, self.log)
+            try:
+                self.recorder.start()
+            except OSError as exc:
+                raise ConfigError(f"[recorder] dir = {cfg.recorder.dir}: the daemon's recorder cannot start ({exc}); "
+                                  "give a directory this service may write, or remove [recorder]") from None
         return hello
 
     def _keep_off(self, loop_cpus: set[int]) -> None:
@@ -285,6 +305,9 @@ class Service:
             self._layouts.append((result["fields_from_k"], list(result["fields"])))
         state = result.get("state")
         if state is not None and state != self.last_state:
+            if state == "running" and self.last_state not in ("running", "stopping"):
+                self._runs_begun += 1
+                self._run_k_start = int(result.get("k_start", self.read_count))
             self.last_state = state
             ctl = (result.get("controller") or {}).get("name")
             systemd.status(f"{state}: controller {ctl}" if ctl else state)
@@ -412,6 +435,8 @@ class Service:
             "limits": {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "u_min_v": s.u_min_v, "u_max_v": s.u_max_v,
                        "max_bytes": protocol.DEFAULT_MAX_BYTES, "max_samples": self.trajectory.capacity},
             "amplifier": None if self.amplifier is None else self.amplifier.snapshot(),
+            "daemon": self.identity,
+            "recorder": None if self.recorder is None else self.recorder.snapshot(),
         }
 
     def _controller_values(self, info: dict) -> dict:
@@ -546,7 +571,14 @@ class Service:
 
     def publish(self) -> None:
         """Drain the ring: one ``tel`` batch per telemetry layout (a controller switch changes
-        the fields from a known cycle on), and the decimated ``tel.json`` rows."""
+        the fields from a known cycle on), and the decimated ``tel.json`` rows. The daemon's
+        recorder, if any, gets the same batches, between a run's begin and end."""
+        rec = self.recorder
+        if rec is not None:
+            rec.poll()
+        if rec is not None and self._runs_begun != self._runs_recorded:
+            self._runs_recorded = self._runs_begun
+            rec.run_started(protocol.run_meta(self.status()), k_start=self._run_k_start)
         got = self.ring.read_since(self.read_count)
         self.dropped += got.dropped
         rows, k0 = got.rows, got.start
@@ -558,9 +590,13 @@ class Service:
             part = rows[:cut, : len(self.fields)]
             for msg in protocol.encode_batch(self.seq, k0, self.dt, self.fields, part, json_decimate=self._json_every):
                 self.pub.send_multipart(msg, copy=False)
+                if rec is not None and msg[0] == protocol.TOPIC_TEL:
+                    rec.batch(msg)
             self.seq += 1
             rows, k0 = rows[cut:], k0 + cut
         self.read_count = got.start + got.rows.shape[0]
+        if rec is not None and rec.recording and self.last_state not in ("running", "stopping"):
+            rec.run_ended(self.last_state, self.read_count, self.fault_text, self.fault_cause)
 
     # -- the service loop ------------------------------------------------------------------
 
@@ -632,6 +668,8 @@ class Service:
                                    fix="the unit's ExecStopPost=stagehil safe-state puts them safe; run it by hand otherwise")
             if self.amplifier is not None:  # after the loop's ramp: the whole output then at 0 V
                 self.amplifier.close("daemon shutdown")
+            if self.recorder is not None:  # after the last publish: the run's file has its end
+                self.recorder.close()
             if self.auth is not None:  # its sockets, before the context is terminated
                 self.auth.stop()
             self.rep.close(0)
