@@ -56,3 +56,28 @@ def _numba_cache_dir() -> None:
 
 
 _numba_cache_dir()
+
+
+class kernel_cache_lock:
+    """Hold the compiled-kernel cache (``$NUMBA_CACHE_DIR``) for compiling into it: a
+    ``with`` block that waits for any other process holding it.
+
+    numba's cache is not safe against two processes compiling the same kernels into it at
+    once: a kernel's index and its machine code are two files, written apart, and a process
+    that loads one with the other's older version crashes (numba issues 4807 and 10128;
+    seen here: a loop process killed by SIGSEGV while another daemon compiled beside it). Two
+    daemons starting together on a fresh cache (instances at boot after an upgrade) therefore
+    warm up one after the other: the second loads what the first compiled.
+    """
+
+    def __enter__(self) -> "kernel_cache_lock":
+        import fcntl
+
+        cache_dir = _os.environ["NUMBA_CACHE_DIR"]
+        _os.makedirs(cache_dir, exist_ok=True)
+        self._file = open(_os.path.join(cache_dir, ".compile.lock"), "a")
+        fcntl.flock(self._file, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self._file.close()  # closing the file releases the lock

@@ -271,6 +271,17 @@ class CurveKeys:
         public, secret = load_secret_certificate(key, key="--key")
         return cls(public_key=public, secret_key=secret, server_key=load_public_certificate(server_key, key="--server-key"))
 
+    @classmethod
+    def from_options(cls, key: str | Path | None, server_key: str | Path | None) -> "CurveKeys | None":
+        """The keys of the command line's ``--key``/``--server-key`` (None without either;
+        ``ParameterError`` with one alone)."""
+        if key is None and server_key is None:
+            return None
+        if key is None or server_key is None:
+            raise ParameterError("--key and --server-key go together: this client's NAME.key_secret and the "
+                                 "daemon's public .key file")
+        return cls.load(key, server_key)
+
     def apply(self, sock) -> None:
         """Make ``sock`` (not yet connected) a CURVE client of the daemon."""
         import zmq

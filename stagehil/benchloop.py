@@ -575,7 +575,8 @@ def add_bench_parser(sub):
     bench = sub.add_parser("bench", help="benchmarks (JSON out with --json; never asserted in tests)")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True)
     lp = bench_sub.add_parser("loop", help="the real-time loop with telemetry streaming, and its timing statistics")
-    lp.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    lp.add_argument("--config", type=Path, default=DEFAULT_CONFIG, metavar="PATH",
+                    help=f"the config file (TOML, docs/config.md; default {DEFAULT_CONFIG})")
     lp.add_argument("--rate", type=float, help="loop rate, Hz (default: [loop] rate_hz)")
     lp.add_argument("--duration", type=float, default=10.0, help="seconds, for the baseline and for the loop (default 10)")
     lp.add_argument("--subscribers", type=int, default=1, help="telemetry SUB clients (default 1; 0: no publisher)")

@@ -33,11 +33,27 @@ from stagehil import protocol
 from stagehil.auth import CurveKeys
 from stagehil.errors import ParameterError, StagehilError
 
-__all__ = ["Client", "CurveKeys", "DaemonTimeout"]
+__all__ = ["Client", "CurveKeys", "DaemonTimeout", "JobError"]
 
 
 class DaemonTimeout(StagehilError, TimeoutError):
-    """No answer from the daemon in time (is `stagehil run` running, on this address?)."""
+    """No answer from the daemon in time (is `stagehil run` running, on this address?).
+
+    ``endpoint`` is the address that stayed silent (the command or the telemetry socket),
+    ``timeout_s`` how long it was given.
+    """
+
+    def __init__(self, message: str, *, endpoint: str = "", timeout_s: float | None = None):
+        super().__init__(message)
+        self.endpoint, self.timeout_s = endpoint, timeout_s
+
+
+class JobError(StagehilError, RuntimeError):
+    """A job of the daemon (the identification) failed or was aborted; the message says why."""
+
+
+JOB_ENDS = ("done", "failed", "aborted")
+"""The states of ``status.job_result`` after which a job runs no more."""
 
 
 class Client:
@@ -118,7 +134,8 @@ class Client:
             frames = self._req.recv_multipart()
         except zmq.Again:
             self._connect()  # a REQ socket that missed its reply cannot send again
-            raise DaemonTimeout(f"no reply from {self.command_addr} within {self.timeout_s} s") from None
+            raise DaemonTimeout(f"no reply from {self.command_addr} within {self.timeout_s} s",
+                                endpoint=self.command_addr, timeout_s=self.timeout_s) from None
         return protocol.reply_result(frames)
 
     # the commands
@@ -159,6 +176,37 @@ class Client:
     def set_params(self, params: dict) -> dict:
         """Change some parameters of the current controller (while running: its safe keys only)."""
         return self.request("set_params", {"params": params})
+
+    def identify(self, *, method: str | None = None, out: str | None = None) -> dict:
+        """Start the daemon's identification job (``method`` ``"nnls"`` or ``"lms"``, ``out`` the
+        model file, a path on the daemon's machine; defaults: its config's). Replies at once
+        with the status; follow the job with :meth:`wait_identify`."""
+        args = {key: value for key, value in (("method", method), ("out", out)) if value is not None}
+        return self.request("identify", args)
+
+    def wait_identify(self, *, poll_s: float = 0.25, on_status=None) -> dict:
+        """Poll ``status`` every ``poll_s`` until the identification job ends, calling
+        ``on_status(status)`` after each poll; returns ``status.job_result`` when it is done
+        (the ``stagehil identify --json`` object, with ``model_loaded``).
+
+        Raises :class:`JobError` when the job failed, was aborted (``estop``), or none was
+        started. Interrupting the wait (Ctrl-C) leaves the job running in the daemon.
+        """
+        while True:
+            status = self.status()
+            if on_status is not None:
+                on_status(status)
+            result = status["job_result"]
+            if result is None:
+                raise JobError("the daemon has run no identification job: `identify` starts one")
+            if result["state"] == "done":
+                return result
+            if result["state"] == "failed":
+                raise JobError(f"the identification failed in the daemon: {result.get('error', 'no reason given')}")
+            if result["state"] == "aborted":
+                raise JobError("the identification was aborted (an estop, or a fault): no model was written, "
+                               "the daemon goes on with the one it had")
+            time.sleep(poll_s)
 
     def batches(self, *, seconds: float | None = None, until_k: int | None = None, idle_s: float = 1.0):
         """Telemetry as it arrives: yields ``(header, rows, gap)`` per ``tel`` batch, ``gap`` the

@@ -11,10 +11,16 @@ from __future__ import annotations
 
 import re
 import tomllib
+import types
+import typing
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, Literal
 
+import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic.fields import FieldInfo
+from pydantic_core import PydanticUndefined
 
 from stagehil.errors import ConfigError, format_validation_error
 
@@ -26,23 +32,32 @@ class _Section(BaseModel):
 
 
 class LoopConfig(_Section):
+    """The control loop's rate and how it asks the OS for real-time scheduling (docs/architecture.md)."""
+
     rate_hz: float = Field(10_000.0, gt=0, le=100_000, description="control loop rate, Hz")
-    realtime: Literal["auto", "off", "require"] = "auto"
-    cpu: int | None = Field(None, ge=0, description="CPU to pin the loop to")
-    priority: int = Field(80, ge=1, le=99, description="SCHED_FIFO priority")
+    realtime: Literal["auto", "off", "require"] = Field(
+        "auto", description="real-time set-up of the loop process (SCHED_FIFO, CPU pinning, locked memory): auto: "
+        "what the OS grants, reported; off: none; require: refuse to start without it")
+    cpu: int | None = Field(None, ge=0, description="CPU to pin the loop to (none: not pinned)")
+    priority: int = Field(80, ge=1, le=99, description="SCHED_FIFO priority of the loop (1)")
     max_consecutive_overruns: int | None = Field(
         100, ge=0, description="more overrunning cycles in a row than this latch a fault (outputs safe); none: only count"
     )
 
 
 class DriverConfig(_Section):
-    name: str = Field("sim", description="an entry point in the stagehil.drivers group")
-    options: dict[str, Any] = Field(default_factory=dict)
+    """The DAQ driver: the simulated stage, the model stage or a real card."""
+
+    name: str = Field("sim", description="an entry point in the stagehil.drivers group (sim, model, pci1710, ...)")
+    options: dict[str, Any] = Field(
+        default_factory=dict, description="the driver's own options, validated by it (below, per driver)")
 
 
 class IoConfig(_Section):
-    ao_channel: int = Field(0, ge=0)
-    ai_channel: int = Field(0, ge=0)
+    """Which channels the loop uses and how their volts become micrometres and piezo volts."""
+
+    ao_channel: int = Field(0, ge=0, description="analog output that drives the amplifier (channel number)")
+    ai_channel: int = Field(0, ge=0, description="analog input that reads the position sensor (channel number)")
     sensor_um_per_v: float = Field(10.0, gt=0, description="position sensor scale, um per AI volt")
     sensor_offset_um: float = Field(0.0, description="position at 0 V on the sensor input, um")
     # Not in the first contract list: the loop needs it to turn piezo volts into DAQ volts.
@@ -50,6 +65,8 @@ class IoConfig(_Section):
 
 
 class ModelConfig(_Section):
+    """The stage model the controllers are built on."""
+
     path: Path = Field(
         Path("../models/sim-kp.json"),
         description="the stage-model file `stagehil identify` writes (KP weights, dynamics, tuned parameters)",
@@ -59,7 +76,8 @@ class ModelConfig(_Section):
 class IdentifyConfig(_Section):
     """How `stagehil identify` excites the stage and fits the model."""
 
-    method: Literal["nnls", "lms"] = "nnls"
+    method: Literal["nnls", "lms"] = Field(
+        "nnls", description="fit: non-negative least squares, or the paper's gradient descent (eq 11)")
     levels: int = Field(
         40, ge=1, le=200,
         description="L; N = (L+1)(L+2)/2 kernels (the paper: 17; a finer mesh models small reversals, docs/identification.md)",
@@ -109,16 +127,22 @@ class AmplifierConfig(_Section):
 
 
 class ControllerConfig(_Section):
-    name: str = "adaptive-kp-inverse"
-    params: dict[str, Any] = Field(default_factory=dict)
+    """The controller the daemon runs (`stagehil simulate --help` lists them; docs/control.md)."""
+
+    name: str = Field("adaptive-kp-inverse", description="a controller's name")
+    params: dict[str, Any] = Field(
+        default_factory=dict, description="its parameters over the ones `stagehil tune` saved with the stage model "
+        "(docs/control.md lists each controller's, with units)")
 
 
 class SafetyConfig(_Section):
-    u_min_v: float = Field(0.0, description="lowest piezo voltage the loop may command")
-    u_max_v: float = Field(100.0, description="highest piezo voltage the loop may command")
-    slew_v_per_s: float = Field(1.0e6, gt=0, description="largest piezo voltage rate")
-    y_min_um: float = Field(-5.0, description="position below which the loop faults")
-    y_max_um: float = Field(105.0, description="position above which the loop faults")
+    """The limits the loop enforces and the supervisor's faults (docs/safety.md)."""
+
+    u_min_v: float = Field(0.0, description="lowest piezo voltage the loop may command, V (below u_max_v)")
+    u_max_v: float = Field(100.0, description="highest piezo voltage the loop may command, V")
+    slew_v_per_s: float = Field(1.0e6, gt=0, description="largest piezo voltage rate, V/s")
+    y_min_um: float = Field(-5.0, description="position below which the loop faults, um")
+    y_max_um: float = Field(105.0, description="position above which the loop faults, um")
     # The supervisor of a tracking loop (stagehil/safety.py, docs/safety.md): oscillation,
     # following error, sensor at the converter's rails.
     oscillation_v_rms: float | None = Field(
@@ -177,9 +201,11 @@ def check_endpoint(value: str) -> str:
 
 
 class TelemetryConfig(_Section):
-    pub: str = "tcp://127.0.0.1:5555"
-    batch_hz: float = Field(100.0, gt=0, le=10_000)
-    json_hz: float = Field(50.0, gt=0, le=1_000)
+    """The telemetry publisher (docs/protocol.md)."""
+
+    pub: str = Field("tcp://127.0.0.1:5555", description="where the PUB socket binds: tcp://HOST:PORT or ipc://PATH")
+    batch_hz: float = Field(100.0, gt=0, le=10_000, description="binary batches (topic tel) per second, Hz")
+    json_hz: float = Field(50.0, gt=0, le=1_000, description="decimated JSON rows (topic tel.json) per second, Hz")
     # ZeroMQ CURVE on the telemetry socket (stagehil.auth, docs/protocol.md#authentication):
     # the server key is [command] curve_secret_key; a subscriber's key must be in this
     # allow-list or in [command] curve_allowed_clients (commanding implies reading).
@@ -198,7 +224,10 @@ class TelemetryConfig(_Section):
 
 
 class CommandConfig(_Section):
-    bind: str = "tcp://127.0.0.1:5556"
+    """The command socket (docs/protocol.md)."""
+
+    bind: str = Field("tcp://127.0.0.1:5556", description="where the REP socket binds: tcp://HOST:PORT or ipc://PATH; "
+                      "CURVE is required when it is not a loopback address")
     # ZeroMQ CURVE on the command socket (stagehil.auth, docs/protocol.md#authentication);
     # required when bind is not a loopback address. The files are read and their
     # permissions checked by `stagehil config check` and at start, not when the config loads.
@@ -311,3 +340,184 @@ def load_config(path: str | Path = DEFAULT_CONFIG) -> Config:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return parse_config(doc, source=path.resolve())
+
+
+# -- the reference of every key (docs/config.md) ---------------------------------------------
+
+REFERENCE_COMMAND = "stagehil config reference > docs/config.md"
+
+_UNIT_WORDS = {"hz": "Hz", "um": "um", "nm": "nm", "v": "V", "s": "s", "us": "us", "pct": "%", "db": "dB",
+               "deg": "deg", "samples": "samples", "bits": "bits", "decade": "decade"}
+
+
+def unit_of(key: str) -> str:
+    """The unit a key's name ends in (design notes, "Units and names"): ``rate_hz`` -> Hz,
+    ``slew_v_per_s`` -> V/s, ``noise_nm_rms`` -> nm RMS; "" when the name carries none."""
+    words = key.split("_")
+    rms = words[-1] == "rms"
+    if rms:
+        words = words[:-1]
+    i = len(words)
+    while i > 1 and (words[i - 1] in _UNIT_WORDS or (words[i - 1] == "per" and i < len(words))):
+        i -= 1
+    tail = words[i:]
+    if not tail or tail[0] == "per":
+        return ""
+    unit = "/".join(_UNIT_WORDS[w] for w in tail if w != "per")
+    if words[i - 1] == "per":  # q_per_s: a rate of a count
+        unit = "1/" + unit
+    return f"{unit} RMS" if rms else unit
+
+
+def _type_name(annotation: Any) -> str:
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is Literal:
+        return " \\| ".join(f'`"{a}"`' if isinstance(a, str) else f"`{a}`" for a in args)
+    if origin in (typing.Union, types.UnionType):
+        kinds = [_type_name(a) for a in args if a is not type(None)]
+        return " or ".join(kinds) + (" or none" if type(None) in args else "")
+    if origin is tuple:
+        return "[" + ", ".join(_type_name(a) for a in args) + "]"
+    if origin is dict:
+        key, value = args
+        if value is Any:
+            return "table"
+        return f"table of {'tables' if _nested(value)[0] else _type_name(value)} by {_type_name(key)}"
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return "table"
+    if annotation is Path:
+        return "path"
+    return getattr(annotation, "__name__", str(annotation))
+
+
+def _num(x: float) -> str:
+    """``10000``, ``1000000``, ``0.002``: whole numbers in full, others as short as exact."""
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
+
+def _toml(value: Any) -> str:
+    if value is None:
+        return "none (leave it out)"
+    if isinstance(value, bool):
+        return f"`{str(value).lower()}`"
+    if isinstance(value, float):
+        return f"`{_num(value)}`"
+    if isinstance(value, (str, Path)):
+        return f'`"{value}"`'
+    if isinstance(value, tuple):
+        return "`[" + ", ".join(_toml(v).strip("`") for v in value) + "]`"
+    if isinstance(value, dict) and not value:
+        return "empty"
+    return f"`{value}`"
+
+
+def _default(field: FieldInfo) -> str:
+    if field.default_factory is not None:
+        value = field.default_factory()
+        return "its keys' defaults" if isinstance(value, BaseModel) else _toml(value)
+    if field.default is PydanticUndefined:
+        return "required"
+    return _toml(field.default)
+
+
+def _range(field: FieldInfo) -> str:
+    """The bounds of a key as ``0 < x <= 100000``, ``>= 0`` or ``< 1`` (pydantic's ge, gt, le, lt)."""
+    low = high = None
+    for c in field.metadata:
+        if isinstance(c, annotated_types.Ge):
+            low = ("<=", c.ge)
+        elif isinstance(c, annotated_types.Gt):
+            low = ("<", c.gt)
+        elif isinstance(c, annotated_types.Le):
+            high = ("<=", c.le)
+        elif isinstance(c, annotated_types.Lt):
+            high = ("<", c.lt)
+        elif isinstance(c, annotated_types.MinLen):
+            return f"at least {c.min_length} characters"
+    if low and high:
+        return f"{_num(low[1])} {low[0]} x {high[0]} {_num(high[1])}"
+    if low:
+        return f"{low[0].replace('<', '>')} {_num(low[1])}"
+    if high:
+        return f"{high[0]} {_num(high[1])}"
+    return ""
+
+
+def _nested(annotation: Any) -> tuple[type[BaseModel] | None, str]:
+    """The model a key's value is made of, and the table suffix it gets: ``(Model, "")`` for a
+    sub-table, ``(Model, ".N")`` for a table of them by key, else ``(None, "")``."""
+    for a in (annotation, *typing.get_args(annotation)):
+        if isinstance(a, type) and issubclass(a, BaseModel):
+            return a, ""
+        if typing.get_origin(a) is dict:
+            value = typing.get_args(a)[1]
+            if isinstance(value, type) and issubclass(value, BaseModel):
+                return value, ".N"
+    return None, ""
+
+
+def _doc(model: type[BaseModel]) -> str:
+    doc = model.__dict__.get("__doc__") or ""
+    return " ".join(line.strip() for line in doc.strip().splitlines()).replace("``", "`")
+
+
+def _model_tables(table: str, model: type[BaseModel], seen: dict[type, str], *, ref: str | None = None) -> list[str]:
+    """The Markdown of ``[table]`` (the keys of ``model``) and of the tables nested in it;
+    a model already shown under another table is referred to (by its ``ref``, default the
+    table's name), not repeated."""
+    rows = ["| key | type | unit | default | range | description |", "|---|---|---|---|---|---|"]
+    nested: list[tuple[str, type[BaseModel]]] = []
+    for key, field in model.model_fields.items():
+        if field.exclude:
+            continue
+        sub, suffix = _nested(field.annotation)
+        description = (field.description or "").replace("|", "\\|")
+        if sub is not None:
+            where = seen.get(sub)
+            description += (" " if description else "") + (
+                f"(the keys of {where})" if where else f"(`[{table}.{key}{suffix}]` below)")
+            if where is None:
+                seen[sub] = f"`[{table}.{key}{suffix}]`"
+                nested.append((f"{table}.{key}{suffix}", sub))
+        rows.append(f"| `{key}` | {_type_name(field.annotation)} | {unit_of(key)} | {_default(field)} | "
+                    f"{_range(field)} | {description} |")
+    seen.setdefault(model, ref or f"`[{table}]`")
+    out = [f"### `[{table}]`", ""]
+    if _doc(model):
+        out += [_doc(model), ""]
+    out += [*rows, ""]
+    for sub_table, sub in nested:
+        out += _model_tables(sub_table, sub, seen)
+    return out
+
+
+def reference_markdown(plugins: Iterable[tuple[str, str, type[BaseModel]]] = ()) -> str:
+    """docs/config.md: every section and key of the config, with its type, unit, default,
+    range and description, from the models above; then the options of each of ``plugins``,
+    ``(table, name, Options)`` such as ``("driver", "sim", SimOptions)`` (the command line
+    passes those stagehil ships, from the entry points: `stagehil config reference`)."""
+    out = [
+        "# Configuration reference",
+        "",
+        f"Generated from the pydantic models by `{REFERENCE_COMMAND}`: edit the models",
+        "(`stagehil/config.py`, the drivers' `options.py`), not this page. A config file is TOML;",
+        "unknown keys are errors, relative paths are relative to the file, and a section or key left",
+        "out takes its default. The unit is the one the key's name ends in (`_hz`, `_um`, `_v`, ...);",
+        "the description says it where the name does not. Ranges are checked when the file loads.",
+        "",
+        "## Sections",
+        "",
+    ]
+    seen: dict[type, str] = {}
+    for key, field in Config.model_fields.items():
+        model, _ = _nested(field.annotation)
+        if model is None or field.exclude:
+            continue
+        tables = _model_tables(key, model, seen)
+        if field.default is None:
+            tables[2:2] = [f"Optional, absent by default{': ' + field.description if field.description else ''}.", ""]
+        out += tables
+    for table, name, options in plugins:
+        out += [f"## `[{table}.options]` when `[{table}] name = \"{name}\"`", ""]
+        out += _model_tables(f"{table}.options", options, seen, ref=f"`[{table}.options]` of `{name}`")[2:]
+    return "\n".join(out).rstrip() + "\n"

@@ -16,13 +16,28 @@ from __future__ import annotations
 import numpy as np
 
 from stagehil.config import IoConfig
-from stagehil.control import ControllerBase
+from stagehil.control import ControllerBase, Signal
 from stagehil.daq import DaqDriver
 from stagehil.safety import PositionFault, SafetyLimits
 
-BASE_FIELDS = ("t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code")
-"""The columns every row starts with; ``fault_code`` is 0, or the latched fault's code
-(``stagehil.safety.FAULT_CAUSES``) in every row from the one of the tripping cycle on."""
+BASE_SIGNALS = (
+    Signal("t", "s", "time of the cycle, k dt: from the loop's start (the daemon's) or the run's (simulate)"),
+    Signal("k", "1", "cycle index"),
+    Signal("yd_um", "um", "desired position (the reference)"),
+    Signal("y_um", "um", "measured position (the sensor, scaled by [io])"),
+    Signal("e_um", "um", "tracking error y - yd"),
+    Signal("u_v", "V", "piezo voltage the controller commands, after the safety limits"),
+    Signal("ao_v", "V", "DAQ output voltage, u / amplifier gain"),
+    Signal("fault_code", "1", "0, or the latched safety fault's code (stagehil.safety.FAULT_CAUSES)"),
+)
+"""The columns every row starts with, before the controller's own ``signals``; ``fault_code``
+is 0, or the latched fault's code in every row from the one of the tripping cycle on."""
+BASE_FIELDS = tuple(s.name for s in BASE_SIGNALS)
+
+
+def row_signals(controller: type[ControllerBase]) -> dict[str, Signal]:
+    """Every column of a telemetry row of ``controller`` (a class) by name: unit and meaning."""
+    return {s.name: s for s in (*BASE_SIGNALS, *controller.signals)}
 
 
 class Cycle:

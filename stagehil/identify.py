@@ -25,32 +25,36 @@ from stagehil.dynamics import DynamicsPlan, dynamics_excitation, estimate_respon
 from stagehil.daq import DaqDriver, create_driver
 from stagehil.errors import ParameterError
 from stagehil.hysteresis import KPOperator, fit_stats, identify_lms, identify_nnls, nnls_lag_residuals
+from stagehil.progress import Progress, report_to
 
 FIT_ROWS = 60_000  # rows the NNLS fit keeps after thinning (KP is rate independent)
 LMS_ROWS = 2_000  # rows per LMS epoch: many short epochs converge faster than a few long ones
 MAX_LAG = 10  # samples of measurement lag searched (loop, transport delay, model mismatch)
 CREEP_TIME_CONSTANTS_S = (0.1, 1.0, 10.0)  # one creep term per decade the excitation spans
+PROGRESS_SAMPLES = 5_000  # samples played between two progress reports
+FIT_STEPS = ("fitting the KP model", "fitting the dynamics", "judging every controller's default parameters")
 
 
-def drive_open_loop(driver: DaqDriver, io: IoConfig, u_v: np.ndarray, *, progress=None) -> np.ndarray:
+def drive_open_loop(driver: DaqDriver, io: IoConfig, u_v: np.ndarray, *, progress: Progress | None = None,
+                    what: str = "playing the signal open loop") -> np.ndarray:
     """Apply piezo voltages ``u_v`` one per period; return the measured positions (um).
 
-    ``y[k]`` is read at the start of cycle k, before ``u_v[k]`` is written. ``progress``, if
-    given, is called with the fraction done every tenth of the signal.
+    ``y[k]`` is read at the start of cycle k, before ``u_v[k]`` is written. ``progress``
+    (``stagehil.progress``) hears the samples played so far, as ``what``.
     """
+    say = report_to(progress)
     ao = np.zeros(1)
     ai = np.zeros(1)
     y = np.empty(u_v.size)
     scale, offset, gain = io.sensor_um_per_v, io.sensor_offset_um, io.amplifier_gain
-    tenth = max(1, u_v.size // 10)
-    for start in range(0, u_v.size, tenth):
-        for k, u in enumerate(u_v[start : start + tenth].tolist(), start):
+    for start in range(0, u_v.size, PROGRESS_SAMPLES):
+        say(start, u_v.size, what)
+        for k, u in enumerate(u_v[start : start + PROGRESS_SAMPLES].tolist(), start):
             driver.read(ai)
             y[k] = ai[0] * scale + offset
             ao[0] = u / gain
             driver.write(ao)
-        if progress is not None:
-            progress(min(1.0, (start + tenth) / u_v.size))
+    say(u_v.size, u_v.size, what)
     return y
 
 
@@ -110,17 +114,16 @@ def identification_signal(cfg: Config) -> IdentificationSignal:
     return IdentificationSignal(u, exc.u.size, exc.precondition_samples, exc.u.size + u_val.size, plan)
 
 
-def run_identification(cfg: Config, *, method: str | None = None, out_path=None, progress=None) -> dict[str, Any]:
+def run_identification(cfg: Config, *, method: str | None = None, out_path=None,
+                       progress: Progress | None = None) -> dict[str, Any]:
     """Identify the configured stage; returns the `identify --json` result (design page).
-    ``progress``, if given, is called with a line of text at each step."""
-    say = progress or (lambda line: None)
+    ``progress`` (``stagehil.progress``) hears the samples played, then the fit's steps."""
     signal = identification_signal(cfg)
-    say(f"identify: playing {signal.u_v.size} samples ({signal.u_v.size * cfg.period_s:.0f} s of the stage's time): "
-        "the KP excitation, the held-out wave, the dynamics test")
+    what = f"identify: playing {signal.u_v.size * cfg.period_s:.0f} s of excitation and tests, samples"
     driver = create_driver(cfg.driver.name, cfg.driver.options)
     try:
         driver.open(cfg.period_s, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        y = drive_open_loop(driver, cfg.io, signal.u_v, progress=lambda f: say(f"identify: played {100 * f:.0f} %"))
+        y = drive_open_loop(driver, cfg.io, signal.u_v, progress=progress, what=what)
         driver.safe_state()
     finally:
         driver.close()
@@ -128,17 +131,18 @@ def run_identification(cfg: Config, *, method: str | None = None, out_path=None,
 
 
 def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray, *, method: str | None = None, out_path=None,
-                       progress=None) -> dict[str, Any]:
+                       progress: Progress | None = None) -> dict[str, Any]:
     """Fit, validate and save the model from the measured response ``y`` to ``signal``.
 
     ``y[k]`` is the position read at the start of cycle k, before ``u_v[k]`` was written (the
-    daemon's job and `drive_open_loop` both measure it so).
+    daemon's job and `drive_open_loop` both measure it so). ``progress`` hears each of
+    ``FIT_STEPS`` as it starts.
     """
-    say = progress or (lambda line: None)
+    say = report_to(progress)
     idc = cfg.identify
     method = method or idc.method
     rate, dt = cfg.loop.rate_hz, cfg.period_s
-    say(f"identify: fitting the KP model ({method}, L = {idc.levels})")
+    say(0, len(FIT_STEPS), f"identify: {FIT_STEPS[0]} ({method}, L = {idc.levels})")
     u = signal.u_v
 
     def make_operator():
@@ -168,10 +172,8 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
         raise ParameterError("the position sensor read at its rails throughout the excitation: check [io] and the sensor")
     training = fit_stats("identification excitation", y_fit[train], prediction[train])
     validation = fit_stats("paper complex wave", y_fit[val], prediction[val])
-    rail_pct = 100.0 * float(np.mean(~reads[:n_kp]))
-    if rail_pct > 0.0:
-        say(f"identify: the sensor read at its rails for {rail_pct:.1f} % of the excitation: left out of the fit")
-    say("identify: fitting the dynamics")
+    rail_pct = 100.0 * float(np.mean(~reads[:n_kp]))  # in the result, which says what it means
+    say(1, len(FIT_STEPS), f"identify: {FIT_STEPS[1]}")
     dynamics = fit_dynamics(signal, y, model, rate)
     path = out_path or cfg.model_path
     model.info.update(
@@ -190,7 +192,7 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
     )
     from stagehil.tune import evaluate_defaults
 
-    say("identify: judging every controller's default parameters on the identified stage")
+    say(2, len(FIT_STEPS), f"identify: {FIT_STEPS[2]}")
     defaults = evaluate_defaults(cfg, model)
     model.info["controllers"] = {
         d["controller"]: {"params": d["params"], "margins": d["margins"], "refused": d["refused"], "source": "identify",
@@ -201,6 +203,7 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
     from stagehil.report import bode_figure
 
     figure = bode_figure(model.info["dynamics"], Path(saved).with_suffix(".bode.png"))
+    say(len(FIT_STEPS), len(FIT_STEPS), "identify: done")
     return {
         "method": method,
         "levels": idc.levels,

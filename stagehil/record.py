@@ -88,6 +88,13 @@ class RecordingExistsError(RecordingError, FileExistsError):
     """The recording's file exists and was not to be replaced."""
 
 
+def refuse_existing(path: str | os.PathLike, *, overwrite: bool) -> None:
+    """``RecordingExistsError`` when ``path`` exists and is not to be replaced: ``Recorder``'s
+    own check, for a caller that checks before long work rather than after it."""
+    if not overwrite and Path(path).exists():
+        raise RecordingExistsError(f"{path} exists; give another file name, or --force to replace it")
+
+
 def _now_utc() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
 
@@ -190,8 +197,7 @@ class Recorder:
         self._meta = _check_meta(meta or {})
         self.path = Path(path)
         self.dtype = np.dtype([(name, "<f8") for name in self.fields])
-        if not overwrite and self.path.exists():
-            raise RecordingExistsError(f"{self.path} exists; give another file name, or --force to replace it")
+        refuse_existing(self.path, overwrite=overwrite)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

@@ -1,18 +1,24 @@
 """PNG figures of a recorded closed-loop run (``stagehil.record`` files).
 
-``make_report(recording, out_dir)`` writes
+``report_figures(recording)`` draws them as matplotlib ``Figure`` objects and
+``make_report(recording, out_dir)`` writes them as PNG:
 
-- ``tracking.png``: desired ``yd_um`` and measured ``y_um`` against time, and below them
-  the tracking error ``e_um`` (in nm when its peak after the settle interval is under
-  1 um), with the run's error figures from ``meta`` when it has them;
-- ``control.png``: the piezo voltage ``u_v`` against time (with the safety limits when the
+- ``tracking``: desired ``yd_um`` and measured ``y_um`` against time, and below them
+  the tracking error ``e_um`` in nm;
+- ``control``: the piezo voltage ``u_v`` against time (with the safety limits when the
   recorded config has them);
-- ``estimates.png``: one panel per adaptive estimate (fields ending in ``_hat``, as in the
+- ``estimates``: one panel per adaptive estimate (fields ending in ``_hat``, as in the
   paper's Figures 8 and 10); only when the recording has such fields;
-- ``hysteresis.png``: the loop ``y_um`` against ``u_v``.
+- ``hysteresis``: the loop ``y_um`` against ``u_v``.
 
-The settle interval (``t < settle_s``, excluded from the error figures) is shaded grey on
-the time plots and drawn grey in the loop.
+Every title names the controller and the reference (from ``meta``, when the recording has
+them) and the run's error figures, RMS and max |e| in nm, computed from the recording itself
+over its settled part: from ``settle_s`` after the first row on, up to a latched fault
+(``fault_code``). Every plotted signal carries its unit and meaning from where it is
+declared (``stagehil.cycle.BASE_SIGNALS`` and the controller's ``signals``). Time is from
+the first row: a daemon's ``t`` counts from the loop's start, not the run's, and the axis
+label says what was subtracted. The settle interval is shaded grey on the time plots and
+drawn grey in the loop.
 
 Rendering uses matplotlib's Agg canvas on ``matplotlib.figure.Figure`` objects directly:
 no pyplot, no ``matplotlib.use()``, so nothing changes in the caller's matplotlib state.
@@ -25,6 +31,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,10 +39,12 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from stagehil.control import Signal, controller_class, controller_names
+from stagehil.cycle import row_signals
+from stagehil.errors import ParameterError
 from stagehil.record import RecordingError, open_recording, recording_meta
 
 REQUIRED_FIELDS = ("t", "yd_um", "y_um", "e_um", "u_v")
-RESULT_KEYS = (("rms_error_um", "RMS"), ("mean_abs_error_um", "mean |e|"), ("max_abs_error_um", "max |e|"))
 FIGSIZE_IN = (8.0, 5.0)
 DPI = 120
 BLOCK_ROWS = 1 << 18  # rows read from the file at a time
@@ -81,31 +90,58 @@ class _Series:
         return np.concatenate(self.t), np.concatenate(self.y)
 
 
+@dataclass(frozen=True)
+class ErrorFigures:
+    """The tracking error over the settled part of a recording (``samples`` rows), um;
+    None when no row is settled."""
+
+    rms_um: float | None
+    max_abs_um: float | None
+    samples: int
+
+    def text(self, settle_s: float | None) -> str:
+        """``"RMS 12.3 nm, max |e| 45.6 nm after 1 s settle"``, as the titles show it."""
+        if self.rms_um is None:
+            return "no settled samples to measure the error on"
+        after = f" after {settle_s:g} s settle" if settle_s else ""
+        return f"RMS {_nm(self.rms_um)} nm, max |e| {_nm(self.max_abs_um)} nm{after}"
+
+
 def _read_decimated(ds, time_fields: list[str], max_points: int, settle_s: float):
-    """One pass over the dataset: decimated time series, a strided (u, y) loop, error peak."""
+    """One pass over the dataset: decimated time series and a strided (u, y) loop, both on
+    the time from the first row; the error figures from ``settle_s`` after it."""
     n = int(ds.shape[0])
     bucket = max(1, math.ceil(2 * n / max_points))  # two points (min, max) per bucket
     stride = max(1, math.ceil(n / max_points))
     block = max(bucket, (BLOCK_ROWS // bucket) * bucket)  # whole buckets per block
     series = {name: _Series(bucket) for name in time_fields}
     loop_t, loop_u, loop_y = [], [], []
-    peak_e = 0.0
+    t_first = float(ds[0]["t"])
+    t_first = t_first if math.isfinite(t_first) else 0.0
+    has_fault_code = "fault_code" in ds.dtype.names
+    sum_sq, peak, count = 0.0, 0.0, 0
     for s0 in range(0, n, block):
         rows = ds[s0 : min(n, s0 + block)]
-        t = np.asarray(rows["t"], dtype=float)
+        t = np.asarray(rows["t"], dtype=float) - t_first
         for name, s in series.items():
             s.add(t, np.asarray(rows[name], dtype=float))
         pick = slice((-s0) % stride, None, stride)
         loop_t.append(t[pick])
         loop_u.append(np.asarray(rows["u_v"], dtype=float)[pick])
         loop_y.append(np.asarray(rows["y_um"], dtype=float)[pick])
-        e = np.abs(np.asarray(rows["e_um"], dtype=float)[t >= settle_s])
-        e = e[np.isfinite(e)]
+        e = np.asarray(rows["e_um"], dtype=float)
+        settled = t >= settle_s
+        if has_fault_code:
+            settled &= np.asarray(rows["fault_code"], dtype=float) == 0.0
+        e = e[settled & np.isfinite(e)]
         if e.size:
-            peak_e = max(peak_e, float(e.max()))
+            sum_sq += float(e @ e)
+            peak = max(peak, float(np.abs(e).max()))
+            count += e.size
     lines = {name: s.arrays() for name, s in series.items()}
     loop = (np.concatenate(loop_t), np.concatenate(loop_u), np.concatenate(loop_y))
-    return lines, loop, peak_e
+    errors = ErrorFigures(math.sqrt(sum_sq / count), peak, count) if count else ErrorFigures(None, None, 0)
+    return lines, loop, errors, t_first
 
 
 def _number(value: Any) -> float | None:
@@ -113,17 +149,6 @@ def _number(value: Any) -> float | None:
         return None
     x = float(value)
     return x if math.isfinite(x) else None
-
-
-def _results(meta: dict) -> dict[str, float]:
-    """Error figures from ``meta["results"]``, or from the top level (simulate's JSON)."""
-    found: dict[str, float] = {}
-    for source in (meta, meta.get("results") if isinstance(meta.get("results"), dict) else {}):
-        for key, _ in RESULT_KEYS:
-            x = _number(source.get(key))
-            if x is not None:
-                found[key] = x
-    return found
 
 
 def _safety_limits(meta: dict) -> tuple[float | None, float | None]:
@@ -134,11 +159,32 @@ def _safety_limits(meta: dict) -> tuple[float | None, float | None]:
     return _number(safety.get("u_min_v")), _number(safety.get("u_max_v"))
 
 
-def _title(meta: dict, recording: Path) -> str:
+def _run_name(meta: dict, recording: Path) -> str:
+    """``"controller NAME, reference REF"`` from ``meta`` (a daemon's reference is an object
+    with its ``name``, simulate's the REF string), or the file's name without either."""
     controller, reference = meta.get("controller"), meta.get("reference")
+    if isinstance(reference, dict):
+        reference = reference.get("name")
     parts = [f"controller {controller}" if controller else None, f"reference {reference}" if reference else None]
     parts = [p for p in parts if p]
     return ", ".join(parts) if parts else recording.name
+
+
+def signal_table(meta: dict) -> dict[str, Signal]:
+    """Unit and meaning of every field a recording may have: the recorded controller's own
+    declarations first, then those of any other controller that declares the name."""
+    table: dict[str, Signal] = {}
+    for name in controller_names():
+        table |= row_signals(controller_class(name))
+    try:
+        table |= row_signals(controller_class(str(meta.get("controller"))))
+    except ParameterError:  # not recorded, or a controller this stagehil does not have
+        pass
+    return table
+
+
+def _describe(table: dict[str, Signal], name: str) -> Signal:
+    return table.get(name) or Signal(name, "?", "a field this stagehil does not describe")
 
 
 def _new_figure(height_in: float = FIGSIZE_IN[1]) -> Figure:
@@ -147,16 +193,16 @@ def _new_figure(height_in: float = FIGSIZE_IN[1]) -> Figure:
     return fig
 
 
-def _shade_settle(ax, t0: float, settle_s: float, *, label: bool) -> None:
-    if settle_s > t0:
-        ax.axvspan(t0, settle_s, color=SETTLE_COLOR, alpha=0.2, lw=0, label="settle (excluded)" if label else None)
+def _shade_settle(ax, settle_s: float, *, label: bool) -> None:
+    if settle_s > 0.0:
+        ax.axvspan(0.0, settle_s, color=SETTLE_COLOR, alpha=0.2, lw=0, label="settle (excluded)" if label else None)
 
 
 def _legend_above(ax) -> None:
-    """One row of legend entries just above the axes, where it never hides data."""
+    """The legend entries just above the axes, where they never hide data."""
     handles, labels = ax.get_legend_handles_labels()
     if handles:
-        ax.legend(handles, labels, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=len(handles),
+        ax.legend(handles, labels, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=1 if len(handles) > 2 else len(handles),
                   frameon=False, fontsize="small", borderaxespad=0.2)
 
 
@@ -171,39 +217,25 @@ def _fmt(x: float) -> str:
     return f"{x:.3g}"
 
 
-def make_report(
+def _nm(x_um: float) -> str:
+    return f"{x_um * 1e3:.3g}"
+
+
+def _time_label(t_first: float) -> str:
+    if t_first == 0.0:
+        return "time from the run's start (s)"
+    return f"time from the run's start (s): recorded t - {t_first:.4f} s, the loop's time at the first row"
+
+
+def report_figures(
     recording_path: str | os.PathLike,
-    out_dir: str | os.PathLike,
     *,
     settle_s: float | None = None,
     max_points: int = 20_000,
-) -> list[Path]:
-    """Write the PNG figures of a recording into ``out_dir`` and return their paths.
-
-    Parameters
-    ----------
-    recording_path : str or os.PathLike
-        A file written by ``stagehil.record.Recorder`` with at least the fields
-        ``t, yd_um, y_um, e_um, u_v`` (it may still be being written: the rows so far).
-    out_dir : str or os.PathLike
-        Directory for the figures; created if missing. Existing figures are replaced.
-    settle_s : float, optional
-        The start-up interval excluded from the error figures, shaded in the plots.
-        Default: ``meta["settle_s"]`` of the recording, else none.
-    max_points : int
-        Most points drawn per line (>= 100); longer signals are decimated.
-
-    Returns
-    -------
-    list of Path
-        ``tracking.png``, ``control.png``, ``estimates.png`` (only if the recording has
-        ``*_hat`` fields) and ``hysteresis.png``, in that order.
-
-    Raises
-    ------
-    RecordingError
-        Not a recording, no rows, or a required field is missing.
-    """
+) -> dict[str, Figure]:
+    """The figures of a recording, by name (``tracking``, ``control``, ``estimates`` if the
+    recording has ``*_hat`` fields, ``hysteresis``), not yet written; parameters and errors
+    as :func:`make_report`."""
     recording_path = Path(recording_path)
     if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 100:
         raise RecordingError(f"max_points must be an integer >= 100, got {max_points!r}")
@@ -225,79 +257,74 @@ def make_report(
             settle_s = _number(settle_s)
             if settle_s is None:
                 raise RecordingError("settle_s must be a finite number of seconds")
-        settle = settle_s if settle_s is not None else -math.inf
+        settle = settle_s if settle_s is not None else 0.0
         hats = [name for name in fields if name.endswith("_hat")]
-        lines, loop, peak_e = _read_decimated(ds, ["yd_um", "y_um", "e_um", "u_v", *hats], max_points, settle)
+        lines, loop, errors, t_first = _read_decimated(ds, ["yd_um", "y_um", "e_um", "u_v", *hats], max_points, settle)
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    title = _title(meta, recording_path)
-    t_all = lines["y_um"][0]
-    t0 = float(np.nanmin(t_all)) if np.isfinite(t_all).any() else 0.0
-    settle_txt = f" after {_fmt(settle_s)} s settle" if settle_s is not None and settle_s > t0 else ""
-    written: list[Path] = []
+    sig = signal_table(meta)
+    title = f"{_run_name(meta, recording_path)}\n{errors.text(settle_s)}"
+    time_label = _time_label(t_first)
+    figures: dict[str, Figure] = {}
 
     # -- tracking ------------------------------------------------------------------
-    nm = peak_e < 1.0
-    e_scale, e_unit = (1e3, "nm") if nm else (1.0, "um")
+    yd, y, e = (_describe(sig, name) for name in ("yd_um", "y_um", "e_um"))
     fig = _new_figure()
     ax1, ax2 = fig.subplots(2, 1, sharex=True, height_ratios=[3, 2])
-    ax1.plot(*lines["yd_um"], color="C1", lw=2.0, alpha=0.6, label="desired yd")
-    ax1.plot(*lines["y_um"], color="C0", lw=0.8, label="measured y")
-    _shade_settle(ax1, t0, settle, label=True)
-    ax1.set_ylabel("position (um)")
+    ax1.plot(*lines["yd_um"], color="C1", lw=2.0, alpha=0.6, label=f"{yd.name}: {yd.meaning}")
+    ax1.plot(*lines["y_um"], color="C0", lw=0.8, label=f"{y.name}: {y.meaning}")
+    _shade_settle(ax1, settle, label=True)
+    ax1.set_ylabel(f"position ({yd.unit})")
     _legend_above(ax1)
     fig.suptitle(f"Tracking: {title}")
-    te, e = lines["e_um"]
-    ax2.plot(te, e * e_scale, color="C3", lw=0.6, label="tracking error e")
+    te, ev = lines["e_um"]
+    ax2.plot(te, ev * 1e3, color="C3", lw=0.6, label=f"{e.name}: {e.meaning}, shown in nm")
     ax2.axhline(0.0, color="0.3", lw=0.5)
-    _shade_settle(ax2, t0, settle, label=False)
-    if settle_s is not None and settle_s > t0 and np.isfinite(e).any():
+    _shade_settle(ax2, settle, label=False)
+    if settle > 0.0 and np.isfinite(ev).any():
         # Zoom on the error after settling; the transient may be far larger.
-        after = e[(te >= settle_s) & np.isfinite(e)] * e_scale
+        after = ev[(te >= settle) & np.isfinite(ev)] * 1e3
         if after.size:
             lo, hi = float(after.min()), float(after.max())
             pad = 0.1 * (hi - lo) or max(abs(hi), 1e-3)
             ax2.set_ylim(lo - pad, hi + pad)
-    results = _results(meta)
-    if results:
-        text = ", ".join(f"{label} {_fmt(results[key] * e_scale)} {e_unit}" for key, label in RESULT_KEYS if key in results)
-        ax2.set_title(f"{text}{settle_txt}", fontsize="medium", loc="left")
-    ax2.set_ylabel(f"error ({e_unit})")
-    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel(f"{e.name} (nm)")
+    ax2.set_xlabel(time_label)
+    _legend_above(ax2)
     for ax in (ax1, ax2):
         ax.grid(True, alpha=0.4)
-    written.append(_save(fig, out / "tracking.png"))
+    figures["tracking"] = fig
 
     # -- control -------------------------------------------------------------------
+    u = _describe(sig, "u_v")
     fig = _new_figure()
     ax = fig.subplots()
-    ax.plot(*lines["u_v"], color="C2", lw=0.8, label="piezo voltage u")
-    _shade_settle(ax, t0, settle, label=True)
+    ax.plot(*lines["u_v"], color="C2", lw=0.8, label=f"{u.name}: {u.meaning}")
+    _shade_settle(ax, settle, label=True)
     limits = [x for x in _safety_limits(meta) if x is not None]
     for i, limit in enumerate(limits):
-        label = f"safety limits ({', '.join(_fmt(x) for x in limits)} V)" if i == 0 else None
+        label = f"[safety] limits ({', '.join(_fmt(x) for x in limits)} V)" if i == 0 else None
         ax.axhline(limit, color="C3", ls="--", lw=0.8, label=label)
     fig.suptitle(f"Control: {title}")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("piezo voltage u (V)")
+    ax.set_xlabel(time_label)
+    ax.set_ylabel(f"{u.name} ({u.unit})")
     ax.grid(True, alpha=0.4)
     _legend_above(ax)
-    written.append(_save(fig, out / "control.png"))
+    figures["control"] = fig
 
     # -- adaptive estimates ----------------------------------------------------------
     if hats:
-        fig = _new_figure(max(FIGSIZE_IN[1], 1.4 * len(hats) + 1.0))
+        fig = _new_figure(max(FIGSIZE_IN[1], 1.6 * len(hats) + 1.2))
         axes = np.atleast_1d(fig.subplots(len(hats), 1, sharex=True))
         for i, (ax, name) in enumerate(zip(axes, hats)):
+            s = _describe(sig, name)
             ax.plot(*lines[name], color=f"C{i % 10}", lw=0.8)
-            _shade_settle(ax, t0, settle, label=i == 0)
-            ax.set_ylabel(name)
+            _shade_settle(ax, settle, label=False)
+            ax.set_title(s.meaning, fontsize="small", loc="left")
+            ax.set_ylabel(f"{name} ({s.unit})")
             ax.grid(True, alpha=0.4)
-        _legend_above(axes[0])
         fig.suptitle(f"Adaptive estimates: {title}")
-        axes[-1].set_xlabel("time (s)")
-        written.append(_save(fig, out / "estimates.png"))
+        axes[-1].set_xlabel(time_label)
+        figures["estimates"] = fig
 
     # -- hysteresis loop -------------------------------------------------------------
     lt, lu, ly = loop
@@ -312,11 +339,50 @@ def make_report(
     else:
         ax.plot(lu, ly, color="C0", lw=0.5)
     fig.suptitle(f"Hysteresis loop: {title}")
-    ax.set_xlabel("piezo voltage u (V)")
-    ax.set_ylabel("measured position y (um)")
+    ax.set_xlabel(f"{u.name} ({u.unit}): {u.meaning}")
+    ax.set_ylabel(f"{y.name} ({y.unit}): {y.meaning}")
     ax.grid(True, alpha=0.4)
-    written.append(_save(fig, out / "hysteresis.png"))
-    return written
+    figures["hysteresis"] = fig
+    return figures
+
+
+def make_report(
+    recording_path: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    settle_s: float | None = None,
+    max_points: int = 20_000,
+) -> list[Path]:
+    """Write the PNG figures of a recording into ``out_dir`` and return their paths.
+
+    Parameters
+    ----------
+    recording_path : str or os.PathLike
+        A file written by ``stagehil.record.Recorder`` with at least the fields
+        ``t, yd_um, y_um, e_um, u_v`` (it may still be being written: the rows so far).
+    out_dir : str or os.PathLike
+        Directory for the figures; created if missing. Existing figures are replaced.
+    settle_s : float, optional
+        The start-up interval (s from the first row) excluded from the error figures,
+        shaded in the plots. Default: ``meta["settle_s"]`` of the recording, else none.
+    max_points : int
+        Most points drawn per line (>= 100); longer signals are decimated.
+
+    Returns
+    -------
+    list of Path
+        ``tracking.png``, ``control.png``, ``estimates.png`` (only if the recording has
+        ``*_hat`` fields) and ``hysteresis.png``, in that order.
+
+    Raises
+    ------
+    RecordingError
+        Not a recording, no rows, or a required field is missing.
+    """
+    figures = report_figures(recording_path, settle_s=settle_s, max_points=max_points)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return [_save(fig, out / f"{name}.png") for name, fig in figures.items()]
 
 
 def bode_figure(dynamics: dict[str, Any], path: Path, *, margins: dict[str, dict] | None = None) -> Path:

@@ -33,6 +33,7 @@ from stagehil.excitation import paper_complex_voltage, triangle
 from stagehil.hysteresis import KPModel, KPOperator, identify_lms
 from stagehil.identify import drive_open_loop, run_identification
 from stagehil.daq import create_driver
+from stagehil.progress import Progress, report_to
 from stagehil.report import make_report
 from stagehil.simulate import run_simulation
 
@@ -57,11 +58,12 @@ def _with_options(cfg: Config, **options) -> Config:
     return parse_config(doc, source=cfg.source)
 
 
-def paper_identification(cfg: Config) -> dict[str, Any]:
+def paper_identification(cfg: Config, *, progress: Progress | None = None) -> dict[str, Any]:
     """The paper's protocol: gradient descent (eta_g = 0.01, L = 17) on a 1 Hz, 0..75 V triangle.
 
     Reports the maximum modelling error over the last period of the triangle (its "steady"
-    error) and, with those weights, over the complex wave that follows.
+    error) and, with those weights, over the complex wave that follows. ``progress`` hears the
+    samples played.
     """
     rate = cfg.loop.rate_hz
     t = np.arange(int(20 * rate)) / rate
@@ -71,7 +73,8 @@ def paper_identification(cfg: Config) -> dict[str, Any]:
     driver = create_driver(cfg.driver.name, cfg.driver.options)
     try:
         driver.open(cfg.period_s, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        y = drive_open_loop(driver, cfg.io, u)
+        y = drive_open_loop(driver, cfg.io, u, progress=progress,
+                            what="reproduce: the paper's identification protocol, samples")
     finally:
         driver.close()
     lag = 2  # read-then-write plus the stage's one-sample transport delay
@@ -113,18 +116,20 @@ def _comparison_figure(runs: dict[str, tuple[np.ndarray, tuple[str, ...]]], path
     return path
 
 
-def reproduce(cfg: Config, out: Path, *, log=print) -> dict[str, Any]:
+def reproduce(cfg: Config, out: Path, *, progress: Progress | None = None) -> dict[str, Any]:
+    """Run every experiment (module docstring) into ``out``; returns what ``results.json`` holds.
+    ``progress`` (``stagehil.progress``) hears each section's steps: identification, tuning,
+    every controller on both references, the figures, the robustness cases."""
+    say = report_to(progress)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    log("identification (NNLS on the excitation, and the paper's LMS protocol)")
-    ident = run_identification(cfg, out_path=out / "sim-kp.json")
-    log("tuning every controller for the identified stage (stagehil tune)")
+    ident = run_identification(cfg, out_path=out / "sim-kp.json", progress=progress)
     from stagehil.config import ModelConfig
     from stagehil.tune import tune_all
 
-    tune_all(cfg.model_copy(update={"model": ModelConfig(path=(out / "sim-kp.json").resolve())}))
+    tune_all(cfg.model_copy(update={"model": ModelConfig(path=(out / "sim-kp.json").resolve())}), progress=progress)
     model = KPModel.load(out / "sim-kp.json")
-    paper_ident = paper_identification(cfg)
+    paper_ident = paper_identification(cfg, progress=progress)
 
     def sim(controller, reference, *, stage=cfg, record=None, on_fault="raise"):
         # each controller takes its own copy of the model (ControllerContext.require_model)
@@ -133,18 +138,19 @@ def reproduce(cfg: Config, out: Path, *, log=print) -> dict[str, Any]:
             model=model, record=record, on_fault=on_fault,
         )
 
-    log("every controller on both paper references")
     table: dict[str, dict[str, dict[str, float]]] = {}
     runs: dict[tuple[str, str], tuple[np.ndarray, tuple[str, ...]]] = {}
-    for name in controller_names():
-        for ref in REFERENCES:
-            record = out / f"{name}-{ref}.h5" if name in ("adaptive-kp", "adaptive-kp-inverse", "smc") else None
-            result, rows, fields = sim(name, ref, record=record)
-            table.setdefault(name, {})[ref] = result
-            if record is not None:
-                runs[(name, ref)] = (rows, fields)
+    pairs = [(name, ref) for name in controller_names() for ref in REFERENCES]
+    for i, (name, ref) in enumerate(pairs):
+        say(i, len(pairs), f"reproduce: every controller on both paper references: {name} on {ref}")
+        record = out / f"{name}-{ref}.h5" if name in ("adaptive-kp", "adaptive-kp-inverse", "smc") else None
+        result, rows, fields = sim(name, ref, record=record)
+        table.setdefault(name, {})[ref] = result
+        if record is not None:
+            runs[(name, ref)] = (rows, fields)
     figures = []
-    for (name, ref) in runs:
+    for i, (name, ref) in enumerate(runs):
+        say(i, len(runs), f"reproduce: figures of {name} on {ref}")
         sub = out / "figures" / f"{name}-{ref}"
         figures += make_report(out / f"{name}-{ref}.h5", sub, settle_s=SETTLE_S)
         (out / f"{name}-{ref}.h5").unlink()
@@ -156,7 +162,6 @@ def reproduce(cfg: Config, out: Path, *, log=print) -> dict[str, Any]:
         )
     )
 
-    log("robustness of adaptive-kp-inverse")
     robust = {}
     nominal = cfg.driver.options
     f0 = float(nominal.get("resonance_hz", 800.0))
@@ -168,12 +173,14 @@ def reproduce(cfg: Config, out: Path, *, log=print) -> dict[str, Any]:
         "gain +30 %": {"gain_um_per_v": 1.3 * g0},
         "bouc-wen hysteresis": {"hysteresis": "bouc-wen"},
     }
-    for label, opts in cases.items():
+    for i, (label, opts) in enumerate(cases.items()):
+        say(i, len(cases), f"reproduce: robustness of adaptive-kp-inverse: {label}")
         stage = _with_options(cfg, **opts)
         # a design for one stage may well be unstable on another: the supervisor stops it, and
         # that is the result (re-identify and re-tune when the stage changes)
         robust[label] = {ref: sim("adaptive-kp-inverse", ref, stage=stage, on_fault="report")[0]
                          for ref in (*REFERENCES, REACHABLE)}
+    say(len(cases), len(cases), "reproduce: done")
 
     kp_c = table["adaptive-kp"]["paper-complex"]["mean_abs_error_um"]
     smc_c = table["smc"]["paper-complex"]["mean_abs_error_um"]

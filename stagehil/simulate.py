@@ -39,13 +39,16 @@ def run_simulation(
     params: dict[str, Any] | None = None,
     model: KPModel | None = None,
     record: Path | None = None,
+    overwrite: bool = True,
     base_dir: Path | None = None,
     on_fault: Literal["raise", "report"] = "raise",
 ) -> tuple[dict[str, Any], np.ndarray, tuple[str, ...]]:
     """Run one closed-loop case; returns (the `simulate --json` result, telemetry rows, fields).
 
     ``params`` default to ``[controller.params]`` when ``controller`` is the configured one.
-    Everything is validated before the driver is opened or a file is written.
+    ``record``: a recording of the run is written there (``overwrite=False``: unless the file
+    exists, ``RecordingExistsError``). Everything is validated before the driver is opened
+    or a file is written.
 
     A safety fault stops the run with the output safe. ``on_fault="raise"`` (the default, so
     that a caller comparing results can never take a faulted run for a good one) then raises
@@ -66,6 +69,10 @@ def run_simulation(
         raise ParameterError(
             f"duration {duration_s} s with settle {settle_s} s leaves no sample to measure at {cfg.loop.rate_hz:g} Hz"
         )
+    if record is not None:
+        from stagehil.record import refuse_existing
+
+        refuse_existing(record, overwrite=overwrite)
     if params is None:
         params = cfg.controller.params if controller == cfg.controller.name else {}
     ref = parse_reference(reference, dt_s=dt, duration_s=duration_s, base_dir=base_dir)
@@ -130,7 +137,7 @@ def run_simulation(
     if record is not None:
         from stagehil.record import Recorder
 
-        with Recorder(record, fields, meta={"kind": "simulate", **{k: v for k, v in result.items()}}) as rec:
+        with Recorder(record, fields, overwrite=overwrite, meta={"kind": "simulate", **{k: v for k, v in result.items()}}) as rec:
             rec.append(rows)
     if trip is not None and on_fault == "raise":
         trip.result = result

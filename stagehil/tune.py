@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +46,7 @@ from stagehil.dynamics import dynamics_of
 from stagehil.errors import ParameterError, StagehilError
 from stagehil.hysteresis import KPModel
 from stagehil.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, Margins, loop_margins, loop_response
+from stagehil.progress import Progress, report_to
 
 TUNING_REFERENCE = "multisine"
 TUNING_DURATION_S = 3.0
@@ -179,13 +180,15 @@ def primary_candidates(name: str, stage: Stage) -> list[dict[str, Any]]:
     return [{"surface_hz": f} for f in surfaces]
 
 
-def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Design ``controller`` for the identified stage; returns the `tune --json` object (not saved)."""
+def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: Progress | None = None) -> dict[str, Any]:
+    """Design ``controller`` for the identified stage; returns the `tune --json` object (not saved).
+    ``progress`` (``stagehil.progress``) hears every candidate judged: the bandwidth grid, then
+    the pass over the other parameters."""
     t0 = time.perf_counter()
     stage = stage or Stage(cfg)
     cls = controller_class(controller)
     defaults = cls.Params().model_dump()
-    say = progress or (lambda line: None)
+    say = report_to(progress)
     evaluations = 0
     best: tuple[float, dict[str, Any], Margins | None] | None = None  # meets the design margins
     fallback: tuple[float, dict[str, Any], Margins | None] | None = None  # meets only the minimum
@@ -203,7 +206,7 @@ def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: 
             verdict = judge(stage, controller, params)
             evaluations += 1
             margins, rms = verdict
-            say(f"tune {controller}: {i}/{len(grid)} {_brief(change)} -> {_verdict(margins, rms)}")
+            say(i, len(grid), f"tune {controller}: {_brief(change)} -> {_verdict(margins, rms)}")
             if margins is not None and not margins.meets():
                 score = -1.0 if isinstance(margins, Unstable) else _margin_score(margins)
                 if closest is None or score > closest[0]:
@@ -218,24 +221,22 @@ def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: 
         best, design_gm = fallback, MIN_GAIN_MARGIN_DB
     if best is None or not math.isfinite(best[0]):
         reason = _refusal(controller, stage, closest)
-        say(f"tune {controller}: refused: {reason}")
         return _result(controller, defaults, closest[2] if closest else None, reason, math.inf, evaluations, t0, stage)
     rms, params, margins = best
     secondary = dict(SECONDARY.get(controller, {}))
     if params.get("notch_damping"):
         secondary["notch_damping"] = [0.3, 0.7]
-    for key, values in secondary.items():
-        for value in values:
-            if params.get(key) == value:
-                continue
-            trial = {**params, key: value}
-            m, r = judge(stage, controller, trial)
-            evaluations += 1
-            ok = m is None or m.meets(design_gm)
-            say(f"tune {controller}: {key}={value} -> {_verdict(m, r)}")
-            if ok and r < rms:
-                rms, params, margins = r, trial, m
-    say(f"tune {controller}: done, rms {rms * 1e3:.1f} nm on the model ({evaluations} candidates, {time.perf_counter() - t0:.0f} s)")
+    trials = [(key, value) for key, values in secondary.items() for value in values]
+    for j, (key, value) in enumerate(trials, 1):
+        if params.get(key) == value:
+            continue
+        trial = {**params, key: value}
+        m, r = judge(stage, controller, trial)
+        evaluations += 1
+        ok = m is None or m.meets(design_gm)
+        say(j, len(trials), f"tune {controller}: {key}={value} -> {_verdict(m, r)}")
+        if ok and r < rms:
+            rms, params, margins = r, trial, m
     return _result(controller, params, margins, None, rms, evaluations, t0, stage)
 
 
@@ -265,10 +266,18 @@ def judge(stage: Stage, name: str, params: dict[str, Any]) -> tuple[Margins | No
     return margins, stage.tracking(name, params)
 
 
-def tune_all(cfg: Config, controllers: list[str] | None = None, *, progress=None, save: bool = True) -> list[dict[str, Any]]:
-    """Tune every controller (or those named), save them with the stage model, return the results."""
+def tune_all(cfg: Config, controllers: list[str] | None = None, *, progress: Progress | None = None,
+             save: bool = True) -> list[dict[str, Any]]:
+    """Tune every controller (or those named), save them with the stage model, return the results.
+    ``progress`` hears each controller's candidates, prefixed with which controller of how many."""
     stage = Stage(cfg)
-    results = [tune(cfg, name, stage=stage, progress=progress) for name in (controllers or controller_names())]
+    names = controllers or controller_names()
+    say = report_to(progress)
+    results = []
+    for i, name in enumerate(names, 1):
+        prefix = f"[{i}/{len(names)}] " if len(names) > 1 else ""
+        results.append(tune(cfg, name, stage=stage,
+                            progress=lambda done, total, what, prefix=prefix: say(done, total, prefix + what)))
     if save:
         save_results(stage, results, source="tune")
     return results

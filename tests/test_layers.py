@@ -52,6 +52,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "stagehil.record",
         "stagehil.report",
         "stagehil.benchloop",
+        "stagehil.progress",  # the long offline functions' progress callback
+        "stagehil.scope",  # the live plot client (Qt: the optional `scope` extra)
     ),
     "daemon": ("stagehil.daemon",),  # a module now, a package (stagehil/daemon/) later: both
     "shell": ("stagehil.config", "stagehil.log", "stagehil.systemd"),

@@ -42,7 +42,8 @@ class EmulatorOptions(BaseModel):
                               description="the simulated stage wired to AO 0 / AI 0 / AI 1 (the `sim` driver's options, "
                                           "without dac_bits and adc_bits: the card's 12-bit converters quantise)")
     conversion_us: float = Field(10.0, ge=0.0, le=1000.0, description="A/D conversion time (us): 10 at the card's 100 kS/s")
-    faults: EmulatorFaultOptions = Field(default_factory=EmulatorFaultOptions)
+    faults: EmulatorFaultOptions = Field(default_factory=EmulatorFaultOptions,
+                                         description="faults of the emulated card, all off by default")
 
     @field_validator("stage", mode="before")
     @classmethod

@@ -50,8 +50,8 @@ class ModelStageOptions(BaseModel):
     )
     sensor_um_per_v: float = Field(10.0, gt=0.0, description="sensor scale, um per AI volt")
     amplifier_gain: float = Field(10.0, gt=0.0, le=1000.0, description="piezo volts per DAQ volt")
-    dac_bits: int = Field(12, ge=1, le=24)
-    adc_bits: int = Field(12, ge=1, le=24)
+    dac_bits: int = Field(12, ge=1, le=24, description="DAC resolution over 0..10 V (bits)")
+    adc_bits: int = Field(12, ge=1, le=24, description="ADC resolution over 0..10 V (bits)")
 
 
 # State vector: converters, amplifier, the modes' coefficients and histories, the creep lags,

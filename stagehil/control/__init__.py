@@ -7,7 +7,9 @@ Every controller implements::
     telemetry() -> dict           # a few internal values by name (estimates, sigma, ...)
 
 and keeps the same values in ``tel`` (a float64 array, order ``fields``) so the loop can
-copy them into its telemetry row without building a dict every cycle. ``step`` never
+copy them into its telemetry row without building a dict every cycle. A controller declares
+those values as ``signals``, each with its unit and a line on what it is (``Signal``);
+``fields`` are their names, derived, and `stagehil report` labels its plots from them. ``step`` never
 returns NaN or a value outside ``[u_min_v, u_max_v]``, whatever it is fed: the base class
 turns the inputs into plain floats, treats a non-finite or absurd position (beyond
 ``INPUT_LIMIT_UM``) as a failed read (``y`` is NaN for the controller: hold, learn nothing)
@@ -24,7 +26,7 @@ import math
 import pkgutil
 from dataclasses import dataclass
 from functools import cache
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import pydantic
@@ -121,6 +123,15 @@ class ControllerContext:
             raise ParameterError(f"controller.params.surface_hz: {exc}") from None
 
 
+class Signal(NamedTuple):
+    """One telemetry field: its ``name``, its ``unit`` ("um", "V", "s"; "1" for a pure number)
+    and its ``meaning`` in one line, for plots and documentation."""
+
+    name: str
+    unit: str
+    meaning: str
+
+
 INPUT_LIMIT_UM = 1.0e6  # a metre: no stage reads or targets that; beyond it an input is garbage
 
 
@@ -133,11 +144,16 @@ class ControllerBase:
 
     name: ClassVar[str] = ""
     Params: ClassVar[type[pydantic.BaseModel]]
-    fields: ClassVar[tuple[str, ...]] = ()
+    signals: ClassVar[tuple[Signal, ...]] = ()  # the values ``telemetry()`` and ``tel`` carry, in order
+    fields: ClassVar[tuple[str, ...]] = ()  # their names, derived from ``signals``
     safe_keys: ClassVar[frozenset[str]] = frozenset()  # parameters `set_params` may change while running
     # True for a controller whose ``_step`` ends in ``guard_output`` itself (a compiled step):
     # the base class then does not guard the same value twice.
     step_guards_output: ClassVar[bool] = False
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        cls.fields = tuple(s.name for s in cls.signals)
 
     def __init__(self, params: pydantic.BaseModel, ctx: ControllerContext):
         self.params = params

@@ -6,7 +6,7 @@ from numba import njit
 from pydantic import Field, model_validator
 
 from stagehil._kpjit import model_current
-from stagehil.control import ControllerBase, ControllerContext, Params
+from stagehil.control import ControllerBase, ControllerContext, Params, Signal
 from stagehil.control._surface import PRIMED, SurfaceLaw, law_observe, law_prime, nominal_theta, resonance_notch
 
 
@@ -44,7 +44,18 @@ class AdaptiveSurfaceBase(ControllerBase):
     arithmetic took most of the cycle (docs/architecture.md, "The cycle's cost").
     """
 
-    fields = ("f0_hat", "f1_hat", "g0_hat", "g1_hat", "d_hat", "sigma_um", "eps_um", "h_um")
+    # The estimates of the predictor sigma(k+2) = f0 y(k) + f1 y(k-1) + g0 H(k) + g1 H(k-1) - c yd(k+2)
+    # (eq 14, ``_surface``), which the law solves for H(k), then the surface, the estimator's error, H.
+    signals = (
+        Signal("f0_hat", "1", "estimated f0: the two-step predictor's weight on y(k) (eq 14)"),
+        Signal("f1_hat", "1", "estimated f1: the predictor's weight on y(k-1) (eq 14)"),
+        Signal("g0_hat", "1", "estimated g0: the weight on H(k), the stage's gain on the KP output (eq 14)"),
+        Signal("g1_hat", "1", "estimated g1: the predictor's weight on H(k-1) (eq 14)"),
+        Signal("d_hat", "um", "estimated offset (creep, the KP model's error); 0 unless bias or bias_gain"),
+        Signal("sigma_um", "um", "error surface sigma(k) = c(z^-1) e(k) (eq 13)"),
+        Signal("eps_um", "um", "the estimator's prediction error epsilon(k) = c y(k) - theta_hat phi(k) (eqs 17-22)"),
+        Signal("h_um", "um", "the KP model's output H[u](k) for the voltage applied"),
+    )
     # Gains of the estimator and the reaching term: changing them between two samples is
     # harmless (no state to re-initialise), so `set_params` may change them while running.
     safe_keys = frozenset({"gamma", "dead_zone_um", "leakage", "kappa"})

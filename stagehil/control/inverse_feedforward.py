@@ -6,7 +6,7 @@ import math
 
 from pydantic import Field
 
-from stagehil.control import ControllerBase, ControllerContext, Params
+from stagehil.control import ControllerBase, ControllerContext, Params, Signal
 
 
 class InverseFeedforwardParams(Params):
@@ -16,7 +16,7 @@ class InverseFeedforwardParams(Params):
 class InverseFeedforward(ControllerBase):
     name = "inverse-feedforward"
     Params = InverseFeedforwardParams
-    fields = ("h_um",)
+    signals = (Signal("h_um", "um", "the KP model's output H[u](k) for the voltage applied"),)
 
     def __init__(self, params: InverseFeedforwardParams, ctx: ControllerContext):
         self.model = ctx.require_model(self.name, invertible=True)

@@ -11,7 +11,7 @@ import math
 
 from pydantic import Field
 
-from stagehil.control import ControllerBase, ControllerContext
+from stagehil.control import ControllerBase, ControllerContext, Signal
 from stagehil.control._pid import PIDCore, PIDGains
 
 
@@ -27,7 +27,10 @@ class InverseFeedforwardPIDParams(PIDGains):
 class InverseFeedforwardPID(ControllerBase):
     name = "inverse-feedforward+pid"
     Params = InverseFeedforwardPIDParams
-    fields = ("h_um", "correction_um")
+    signals = (
+        Signal("h_um", "um", "the KP model's output H[u](k) for the voltage applied"),
+        Signal("correction_um", "um", "the PID's correction, added to the setpoint before the inversion"),
+    )
 
     def __init__(self, params: InverseFeedforwardPIDParams, ctx: ControllerContext):
         self.model = ctx.require_model(self.name, invertible=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from stagehil.control import ControllerBase, ControllerContext
+from stagehil.control import ControllerBase, ControllerContext, Signal
 from stagehil.control._pid import PIDCore, PIDGains
 
 
@@ -18,7 +18,7 @@ class PIDParams(PIDGains):
 class PID(ControllerBase):
     name = "pid"
     Params = PIDParams
-    fields = ("p_i_v",)
+    signals = (Signal("p_i_v", "V", "the integral term of the PID's output"),)
 
     def __init__(self, params: PIDParams, ctx: ControllerContext):
         self.core = PIDCore(params, ctx.dt_s)

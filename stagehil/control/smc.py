@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from stagehil.control import ControllerBase, ControllerContext, Params
+from stagehil.control import ControllerBase, ControllerContext, Params, Signal
 from stagehil.control._linear import major_loop_line
 from stagehil.control._surface import SurfaceLaw, nominal_theta
 
@@ -45,7 +45,11 @@ class SMCParams(Params):
 class SMC(ControllerBase):
     name = "smc"
     Params = SMCParams
-    fields = ("sigma_um", "s_um", "h_um")
+    signals = (
+        Signal("sigma_um", "um", "error surface sigma(k) = c(z^-1) e(k) (the paper's eq 13)"),
+        Signal("s_um", "um", "integral sliding surface s(k) = sigma(k) + ki dt sum e, which the reaching law drives"),
+        Signal("h_um", "um", "the straight actuator line's output k_u u + h0 for the voltage applied"),
+    )
 
     def __init__(self, params: SMCParams, ctx: ControllerContext):
         c1, c2 = ctx.surface(params.surface_hz)

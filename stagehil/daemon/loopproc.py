@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from stagehil import protocol
+from stagehil import kernel_cache_lock, protocol
 from stagehil.config import Config
 from stagehil.errors import StagehilError
 from stagehil.safety import FAULT_CAUSES, SafetyFault
@@ -482,8 +482,9 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     snapshot = LoopSnapshot(box_shm[2].buf)
     st = None
     try:
-        st = LoopState(cfg, ring, traj.array, send_event=conn.send)
-        st.warm_up()
+        with kernel_cache_lock():  # another daemon compiling into the same cache waits, or we do
+            st = LoopState(cfg, ring, traj.array, send_event=conn.send)
+            st.warm_up()
         # Compiling leaves a large heap behind; collect it now and move what survives out of
         # the collector's reach, so no collection inside the loop walks it (realtime "auto"
         # also disables the collector; with "off" it stays on for what the loop allocates).
