@@ -270,6 +270,12 @@ class SafetyLimits:
         s[_U_OUT] = u_now
         s[_ZR:_DECAY_R] = 0.0
 
+    def warm_up(self) -> None:
+        """Load the kernel now (compile it, on a fresh cache), on a copy of the state: it runs
+        only in tracking cycles, and the first of those must not be the one that compiles it
+        (measured on a fresh cache: a 0.5 s first cycle of the first run)."""
+        self._kernel(self.state.copy(), 0.0, 0.0, self.u_min)
+
     def state_u_written(self) -> float:
         """The last piezo voltage a supervised cycle let through (the one on the output)."""
         return float(self.state[_U_OUT])

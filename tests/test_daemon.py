@@ -333,6 +333,7 @@ def test_with_a_fresh_numba_cache_every_command_answers_and_kill_9_leaves_no_pro
     d = start_daemon(config, cmd_port, pub_port, env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
     try:
         c = d["client"]
+        compiled_before_ready = set(cache.rglob("*.nbi"))
         assert c.load_builtin("paper-triangle", duration_s=3.0)["reference"]["samples"] == 30_000
         assert c.start()["state"] == "running"
         assert c.status()["state"] == "running"
@@ -340,7 +341,8 @@ def test_with_a_fresh_numba_cache_every_command_answers_and_kill_9_leaves_no_pro
         wait_state(c, "idle")
         for name in ("smc", "pid", "adaptive-kp", "adaptive-kp-inverse"):
             assert c.set_controller(name)["controller"]["name"] == name
-        assert any(cache.rglob("*.nbi"))  # it did compile into the empty cache
+        assert compiled_before_ready  # it did compile into the empty cache, all of it before it was ready:
+        assert set(cache.rglob("*.nbi")) == compiled_before_ready  # a run and every controller compiled nothing
         main = d["proc"].pid
         children = [p for p in _pids() if _ppid(p) == main]
         assert children, "the loop process should be a child of the main process"

@@ -199,8 +199,9 @@ class LoopState:
     def warm_up(self) -> None:
         """Step every controller this loop could be switched to, on copies, before the loop is
         ready: their compiled kernels are then loaded (or compiled, on a fresh cache) now,
-        not inside a timed cycle at the first ``start`` or ``set_controller``. Also runs two
-        hold cycles (the driver's own kernels), which write the hold value the loop would."""
+        not inside a timed cycle at the first ``start`` or ``set_controller``. Also the safety
+        supervisor's kernel, and two hold cycles (the driver's own kernels), which write the
+        hold value the loop would."""
         from stagehil.control import controller_names, create_controller
 
         y = self.y_last
@@ -214,6 +215,7 @@ class LoopState:
                 continue
             for i in range(WARMUP_STEPS):
                 ctl.step(y + 0.01 * math.sin(0.05 * i), window)
+        self.cycle.safety.warm_up()
         scratch = np.empty(self.n_fields)
         for _ in range(2):
             self.cycle.hold(0, self.hold_u, scratch)
