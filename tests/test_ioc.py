@@ -70,7 +70,7 @@ def ioc(kp_config, tmp_path_factory):
     deadline = time.monotonic() + TIMEOUT_S
     while True:
         try:
-            if read(PREFIX + "State", timeout=1.0).data[0] in (b"idle", 0):
+            if read(PREFIX + "State", timeout=1.0, repeater=False).data[0] in (b"idle", 0):
                 break
         except Exception:
             pass
@@ -98,7 +98,7 @@ def ioc(kp_config, tmp_path_factory):
 def get(name, **kwargs):
     from caproto.sync.client import read
 
-    return read(PREFIX + name, timeout=5.0, **kwargs)
+    return read(PREFIX + name, timeout=5.0, repeater=False, **kwargs)  # spawn no CA repeater that outlives the test
 
 
 def value(name):
@@ -109,7 +109,7 @@ def value(name):
 def put(name, v, **kwargs):
     from caproto.sync.client import write
 
-    return write(PREFIX + name, v, notify=True, timeout=5.0, **kwargs)
+    return write(PREFIX + name, v, notify=True, timeout=5.0, repeater=False, **kwargs)
 
 
 def state():
