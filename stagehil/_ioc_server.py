@@ -82,6 +82,9 @@ class StageIOC(PVGroup):
         self.connected = False
         self.move_task: asyncio.Task | None = None
         self.stop_requested = False
+        # The alarm of the last refused put or failed move, (status, severity): it stays on {P}pos
+        # until the next accepted put, as a record's alarm stays until it is processed again.
+        self.put_alarm: tuple | None = None
         self.loaded_end_um: float | None = None  # the last setpoint this IOC loaded (None: not ours)
 
     # -- daemon requests, off the event loop ---------------------------------------------------
@@ -162,6 +165,8 @@ class StageIOC(PVGroup):
                 severity, status = AlarmSeverity.INVALID_ALARM, AlarmStatus.COMM
             elif self.status and self.status["state"] == "fault":
                 severity, status = AlarmSeverity.MAJOR_ALARM, AlarmStatus.STATE
+            elif self.put_alarm is not None:
+                status, severity = self.put_alarm
             alarm = self.pos.alarm
             if (alarm.severity, alarm.status) != (severity, status):
                 await alarm.write(status=status, severity=severity)
@@ -202,6 +207,7 @@ class StageIOC(PVGroup):
                 raise Refused("the daemon is stopping: wait for idle")
         except Refused as exc:
             _log.warning("ioc.move_refused", target=value, why=str(exc))
+            self.put_alarm = (exc.status, AlarmSeverity.MINOR_ALARM)
             await instance.alarm.write(status=exc.status, severity=AlarmSeverity.MINOR_ALARM)
             raise
         previous = self.move_task
@@ -213,6 +219,7 @@ class StageIOC(PVGroup):
         await f.motor_is_moving.write(1)
         await f.direction_of_travel.write(1 if value >= f.user_readback_value.value else 0)
         self.move_task = asyncio.create_task(self._move(value))
+        self.put_alarm = None
         if instance.alarm.severity != AlarmSeverity.NO_ALARM:
             await instance.alarm.write(status=AlarmStatus.NO_ALARM, severity=AlarmSeverity.NO_ALARM)
         return value
@@ -234,6 +241,7 @@ class StageIOC(PVGroup):
         finally:
             await f.motor_is_moving.write(0)
             if not ok:
+                self.put_alarm = (AlarmStatus.STATE, AlarmSeverity.MAJOR_ALARM)
                 await self.pos.alarm.write(status=AlarmStatus.STATE, severity=AlarmSeverity.MAJOR_ALARM)
             await f.done_moving_to_value.write(1)
 

@@ -29,13 +29,11 @@ answer makes ``{P}State`` ``disconnected`` (alarm COMM/INVALID); the IOC keeps t
 from __future__ import annotations
 
 import argparse
-import asyncio
 import math
 import os
 import threading
 import time
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
