@@ -572,7 +572,8 @@ class Service:
     def publish(self) -> None:
         """Drain the ring: one ``tel`` batch per telemetry layout (a controller switch changes
         the fields from a known cycle on), and the decimated ``tel.json`` rows. The daemon's
-        recorder, if any, gets the same batches, between a run's begin and end."""
+        recorder, if any, gets the same batches (between runs too: it keeps the last second, so a
+        run's first rows are in its file), and a run's begin and end."""
         rec = self.recorder
         if rec is not None:
             rec.poll()
