@@ -885,6 +885,13 @@ def build_parser() -> argparse.ArgumentParser:
     scope.add_scope_arguments(scope_parser)
     scope_parser.set_defaults(func=scope.run, show=scope.print_result)
 
+    from stagehil import ioc  # imports no caproto: that waits for the server (the `epics` extra)
+
+    ioc_parser = sub.add_parser("ioc", help="the stage on EPICS Channel Access: a motor record and the daemon's "
+                                            "state as PVs (docs/epics.md; pip install 'stagehil[epics]')")
+    ioc.add_ioc_arguments(ioc_parser)
+    ioc_parser.set_defaults(func=ioc.run, show=ioc.print_result)
+
     safe = sub.add_parser("safe-state", help="put the configured driver's outputs in the safe state and exit")
     _add_config_option(safe)
     _add_json_option(safe)

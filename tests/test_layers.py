@@ -54,6 +54,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "stagehil.benchloop",
         "stagehil.progress",  # the long offline functions' progress callback
         "stagehil.scope",  # the live plot client (Qt: the optional `scope` extra)
+        "stagehil.ioc",  # the EPICS IOC, a client of the daemon (caproto: the optional `epics` extra)
+        "stagehil._ioc_server",  # its PVs, imported only when it runs
     ),
     "daemon": ("stagehil.daemon",),  # a module now, a package (stagehil/daemon/) later: both
     "shell": ("stagehil.config", "stagehil.log", "stagehil.systemd"),

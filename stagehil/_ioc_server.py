@@ -1,0 +1,386 @@
+"""The PVs of `stagehil ioc` (caproto's asyncio server): imported only when the IOC runs, so
+that ``stagehil`` works without the ``epics`` extra. The behaviour is described in
+:mod:`stagehil.ioc` and docs/epics.md."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
+
+import numpy as np
+from caproto import AlarmSeverity, AlarmStatus, ChannelType
+from caproto.asyncio.server import start_server
+from caproto.server import PVGroup, pvproperty
+from caproto._utils import get_server_address_list
+
+from stagehil import log
+from stagehil.client import Client, DaemonTimeout
+from stagehil.ioc import (CHUNK_S, REQUEST_TIMEOUT_S, STATES, WAVEFORM_POINTS, WAVEFORM_S, TelemetryRing, ramp,
+                          settle_index)
+from stagehil.protocol import CommandError
+
+_log = log.get_logger("stagehil.ioc")
+
+
+class Refused(Exception):
+    """A put the IOC refuses: the client's put fails, and the PV shows ``status``/``severity``."""
+
+    def __init__(self, message: str, status=AlarmStatus.STATE):
+        super().__init__(message)
+        self.status = status
+
+
+def _num(value, default=math.nan) -> float:
+    return default if value is None else float(value)
+
+
+class StageIOC(PVGroup):
+    """The PVs of one stage (docs/epics.md has the table)."""
+
+    pos = pvproperty(value=0.0, name="pos", record="motor", precision=4, units="um", alarm_group="pos",
+                     doc="the stage's position (motor record)")
+    settle_time = pvproperty(value=0.02, name="pos:SettleTime", units="s", precision=3, alarm_group="settle",
+                             doc="time within .RDBD after the ramp before .DMOV=1 (s of loop time)")
+    state = pvproperty(value="disconnected", name="State", dtype=ChannelType.ENUM, enum_strings=list(STATES),
+                       read_only=True, alarm_group="state")
+    fault = pvproperty(value="", name="Fault", dtype=ChannelType.CHAR, max_length=1024, report_as_string=True,
+                       read_only=True, alarm_group="fault")
+    fault_cause = pvproperty(value="", name="Fault:Cause", dtype=ChannelType.STRING, read_only=True,
+                             alarm_group="fault")
+    reset_fault = pvproperty(value=0, name="ResetFault", alarm_group="reset")
+    estop = pvproperty(value=0, name="Estop", alarm_group="estop")
+    controller = pvproperty(value="", name="Controller", dtype=ChannelType.STRING, alarm_group="controller")
+    error_rms_nm = pvproperty(value=0.0, name="Error:RMS_nm", units="nm", precision=2, read_only=True,
+                              alarm_group="tel")
+    jitter_p99_us = pvproperty(value=0.0, name="Loop:JitterP99_us", units="us", precision=2, read_only=True,
+                               alarm_group="loop")
+    overruns = pvproperty(value=0, name="Loop:Overruns", read_only=True, alarm_group="loop")
+    tel_t = pvproperty(value=[0.0], name="Tel:T_s", max_length=WAVEFORM_POINTS, units="s", read_only=True,
+                       alarm_group="tel")
+    tel_y = pvproperty(value=[0.0], name="Tel:Y_um", max_length=WAVEFORM_POINTS, units="um", read_only=True,
+                       alarm_group="tel")
+    tel_yd = pvproperty(value=[0.0], name="Tel:Yd_um", max_length=WAVEFORM_POINTS, units="um", read_only=True,
+                        alarm_group="tel")
+    tel_e = pvproperty(value=[0.0], name="Tel:E_nm", max_length=WAVEFORM_POINTS, units="nm", read_only=True,
+                       alarm_group="tel")
+    tel_u = pvproperty(value=[0.0], name="Tel:U_V", max_length=WAVEFORM_POINTS, units="V", read_only=True,
+                       alarm_group="tel")
+
+    def __init__(self, *, command: str, telemetry: str, curve, limits, velocity: float, tolerance: float,
+                 settle_s: float, **kwargs):
+        super().__init__(**kwargs)
+        self.command_addr, self.telemetry_addr, self.curve = command, telemetry, curve
+        self.limits, self.velocity0, self.tolerance0, self.settle0 = limits, velocity, tolerance, settle_s
+        self.client = Client(command, telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=curve)
+        self.estop_client = Client(command, telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=curve)
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="stagehil-ioc-cmd")
+        self.estop_pool = ThreadPoolExecutor(1, thread_name_prefix="stagehil-ioc-estop")
+        self.ring = TelemetryRing(command, telemetry, curve)
+        self.status: dict | None = None
+        self.connected = False
+        self.move_task: asyncio.Task | None = None
+        self.stop_requested = False
+        # The alarm of the last refused put or failed move, (status, severity): it stays on {P}pos
+        # until the next accepted put, as a record's alarm stays until it is processed again.
+        self.put_alarm: tuple | None = None
+        self.loaded_end_um: float | None = None  # the last setpoint this IOC loaded (None: not ours)
+
+    # -- daemon requests, off the event loop ---------------------------------------------------
+    async def call(self, method: str, *args, estop: bool = False, **kwargs):
+        """``Client.method(*args, **kwargs)`` in the worker thread (``estop``: e-stop's own)."""
+        client, pool = (self.estop_client, self.estop_pool) if estop else (self.client, self.pool)
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(pool, partial(getattr(client, method), *args, **kwargs))
+
+    async def refresh_status(self) -> dict | None:
+        try:
+            self.status = await self.call("status")
+        except DaemonTimeout:
+            self.status = None
+        await self.show_status()
+        return self.status
+
+    async def show_status(self) -> None:
+        s = self.status
+        if s is None:
+            if self.connected or self.state.value != "disconnected":
+                _log.warning("ioc.disconnected", command=self.command_addr)
+            self.connected = False
+            await self.state.write("disconnected", status=AlarmStatus.COMM, severity=AlarmSeverity.INVALID_ALARM)
+            return
+        if not self.connected:
+            _log.info("ioc.connected", command=self.command_addr, state=s["state"])
+        self.connected = True
+        fault = s["state"] == "fault"
+        await _write_if(self.state, s["state"], status=AlarmStatus.STATE if fault else AlarmStatus.NO_ALARM,
+                        severity=AlarmSeverity.MAJOR_ALARM if fault else AlarmSeverity.NO_ALARM)
+        await _write_if(self.fault, s["fault"] or "")
+        await _write_if(self.fault_cause, (s.get("fault_cause") or "")[:39])
+        await _write_if(self.controller, s["controller"]["name"][:39])
+        lp = s["loop"]
+        await _write_if(self.jitter_p99_us, _num(lp["jitter_us"]["p99"]))
+        await _write_if(self.overruns, int(lp["overruns"]))
+
+    # -- background tasks ------------------------------------------------------------------------
+    @pos.startup
+    async def pos(self, instance, async_lib):
+        f = self.pos.field_inst
+        lo, hi = self.limits
+        await self.pos.write_metadata(lower_ctrl_limit=lo, upper_ctrl_limit=hi, units="um", precision=4)
+        for field, value in ((f.user_low_limit, lo), (f.user_high_limit, hi), (f.dial_low_limit, lo),
+                             (f.dial_high_limit, hi), (f.velocity, self.velocity0), (f.max_velocity, 10 * self.velocity0),
+                             (f.retry_deadband, self.tolerance0), (f.engineering_units, "um"),
+                             (f.display_precision, 4), (f.done_moving_to_value, 1), (f.motor_is_moving, 0),
+                             (f.motor_step_size, 1e-4)):
+            await field.write(value)
+        await self.settle_time.write(self.settle0)
+        self.ring.start()
+        asyncio.create_task(self._status_loop())
+        asyncio.create_task(self._readback_loop())
+        asyncio.create_task(self._waveform_loop())
+
+    async def _status_loop(self):
+        while True:
+            await self.refresh_status()
+            await asyncio.sleep(0.2 if self.connected else 1.0)
+
+    async def _readback_loop(self):
+        """RBV (the mean of the last 5 ms of y) at 20 Hz, and its alarm: COMM while the daemon
+        is silent, STATE in fault."""
+        f = self.pos.field_inst
+        while True:
+            await asyncio.sleep(0.05)
+            rows = self.ring.rows(last_s=0.005)
+            fresh = self.connected and len(rows) > 0
+            if fresh:
+                rbv = float(np.mean(rows[:, 2]))
+                if rbv != f.user_readback_value.value:
+                    await f.user_readback_value.write(rbv)
+                    await f.dial_readback_value.write(rbv)
+            severity = AlarmSeverity.NO_ALARM
+            status = AlarmStatus.NO_ALARM
+            if not self.connected:
+                severity, status = AlarmSeverity.INVALID_ALARM, AlarmStatus.COMM
+            elif self.status and self.status["state"] == "fault":
+                severity, status = AlarmSeverity.MAJOR_ALARM, AlarmStatus.STATE
+            elif self.put_alarm is not None:
+                status, severity = self.put_alarm
+            alarm = self.pos.alarm
+            if (alarm.severity, alarm.status) != (severity, status):
+                await alarm.write(status=status, severity=severity)
+
+    async def _waveform_loop(self):
+        while True:
+            await asyncio.sleep(0.2)
+            rows = self.ring.rows(last_s=WAVEFORM_S)
+            if len(rows) == 0:
+                continue
+            step = max(1, int(math.ceil(len(rows) / WAVEFORM_POINTS)))
+            d = rows[::step][-WAVEFORM_POINTS:]
+            dt = self.ring.dt or 0.0
+            await self.tel_t.write((d[:, 0] * dt).tolist())
+            await self.tel_yd.write(d[:, 1].tolist())
+            await self.tel_y.write(d[:, 2].tolist())
+            await self.tel_e.write((d[:, 3] * 1000.0).tolist())
+            await self.tel_u.write(d[:, 4].tolist())
+            e = rows[:, 3]
+            e = e[np.isfinite(e)]
+            await self.error_rms_nm.write(float(np.sqrt(np.mean(e ** 2)) * 1000.0) if len(e) else 0.0)
+
+    # -- the positioner --------------------------------------------------------------------------
+    @pos.putter
+    async def pos(self, instance, value):
+        value = float(value)
+        lo, hi = self.limits
+        f = self.pos.field_inst
+        try:
+            if not math.isfinite(value) or not lo <= value <= hi:
+                raise Refused(f"{value} um is outside the soft limits {lo}..{hi} um", AlarmStatus.SOFT)
+            status = await self.refresh_status()
+            if status is None:
+                raise Refused(f"no daemon answers at {self.command_addr}", AlarmStatus.COMM)
+            if status["state"] == "fault":
+                raise Refused(f"the daemon is in fault ({status['fault']}): put 1 to ResetFault first")
+            if status["state"] == "stopping":
+                raise Refused("the daemon is stopping: wait for idle")
+        except Refused as exc:
+            _log.warning("ioc.move_refused", target=value, why=str(exc))
+            self.put_alarm = (exc.status, AlarmSeverity.MINOR_ALARM)
+            await instance.alarm.write(status=exc.status, severity=AlarmSeverity.MINOR_ALARM)
+            raise
+        previous = self.move_task
+        if previous is not None and not previous.done():
+            self.stop_requested = True  # the running move stops feeding; this one goes on from its end
+            await asyncio.wait([previous])
+        self.stop_requested = False
+        await f.done_moving_to_value.write(0)
+        await f.motor_is_moving.write(1)
+        await f.direction_of_travel.write(1 if value >= f.user_readback_value.value else 0)
+        self.move_task = asyncio.create_task(self._move(value))
+        self.put_alarm = None
+        if instance.alarm.severity != AlarmSeverity.NO_ALARM:
+            await instance.alarm.write(status=AlarmStatus.NO_ALARM, severity=AlarmSeverity.NO_ALARM)
+        return value
+
+    @pos.fields.stop.putter
+    async def _stop_put(fields, instance, value):
+        ioc = fields.parent.group
+        if value:
+            ioc.stop_requested = True
+        return 0
+
+    async def _move(self, target: float) -> None:
+        f = self.pos.field_inst
+        ok = False
+        try:
+            ok = await self._drive(target)
+        except Exception as exc:  # noqa: BLE001 - a move that fails ends with DMOV=1 and an alarm
+            _log.warning("ioc.move_failed", target=target, error=str(exc))
+        finally:
+            await f.motor_is_moving.write(0)
+            if not ok:
+                self.put_alarm = (AlarmStatus.STATE, AlarmSeverity.MAJOR_ALARM)
+                await self.pos.alarm.write(status=AlarmStatus.STATE, severity=AlarmSeverity.MAJOR_ALARM)
+            await f.done_moving_to_value.write(1)
+
+    async def _drive(self, target: float) -> bool:
+        """Send the trajectory in chunks, then wait for it to settle; True when it did."""
+        s = self.status
+        dt = s["loop"]["dt"]
+        last = self.ring.rows(last_s=0.005)
+        if s["state"] == "idle":
+            start_um = float(np.mean(last[:, 2])) if len(last) else self.pos.field_inst.user_readback_value.value
+        elif s["state"] == "running" and self.loaded_end_um is not None:
+            start_um = self.loaded_end_um
+        elif s["state"] == "running" and s["reference"] and s["reference"]["remaining"] == 0 and len(last):
+            start_um = float(last[-1, 1])  # held at the end of a trajectory: its last setpoint
+        else:
+            raise CommandError("bad_state", "the daemon is playing a trajectory this IOC did not load: "
+                                            "wait for its end, or stop it")
+        path = ramp(start_um, target, velocity_um_s=float(self.pos.field_inst.velocity.value), dt=dt)
+        settle_s = float(self.settle_time.value)
+        hold = np.full(int(math.ceil((settle_s + CHUNK_S) / dt)), target)
+        trajectory = np.concatenate([path, hold])
+        chunk = max(1, int(round(CHUNK_S / dt)))
+        k_before = float(last[-1, 0]) if len(last) else -1.0
+        sent = 0
+        end_um = start_um
+        idle = s["state"] == "idle"
+        while sent < len(trajectory):
+            if self.stop_requested:
+                break
+            piece = trajectory[sent:sent + chunk]
+            if idle:
+                await self.call("load_setpoints", piece, dt)
+                await self.call("start")
+                idle = False
+            else:
+                result = await self.call("load_setpoints", piece, dt, append=True)
+                if result["state"] != "running":
+                    raise CommandError("bad_state", f"the daemon went {result['state']} during the move")
+            sent += len(piece)
+            end_um = self.loaded_end_um = float(piece[-1])
+            while sent < len(trajectory) and not self.stop_requested:
+                st = await self.call("status")
+                if st["state"] != "running":
+                    raise CommandError("bad_state", f"the daemon went {st['state']} during the move")
+                if st["reference"]["remaining"] < chunk:
+                    break
+                await asyncio.sleep(0.02)
+        if end_um != target:
+            await self.pos.write(end_um, verify_value=False)  # a stopped move: VAL is where it stops
+        k_after = float(self.ring.rows(last_s=0.005)[-1, 0]) if len(self.ring.rows(last_s=0.005)) else k_before
+        return await self._settle(end_um, k_after if end_um == target else k_before, dt)
+
+    async def _settle(self, target: float, since_k: float, dt: float) -> bool:
+        """Wait until the setpoint has reached ``target`` and ``y`` has stayed within .RDBD
+        for the settle time (loop time, from the telemetry rows after ``since_k``)."""
+        f = self.pos.field_inst
+        settle_n = max(1, int(round(float(self.settle_time.value) / dt)))
+        give_up_n = int(round((2.0 + float(self.settle_time.value)) / dt))
+        k_reached = None
+        while True:
+            await asyncio.sleep(0.02)
+            if self.status is None or self.status["state"] not in ("running",):
+                if self.status is not None:
+                    return False
+                continue
+            rows = self.ring.rows(since_k=since_k)
+            if not len(rows):
+                continue
+            if k_reached is None:
+                at = np.nonzero(rows[:, 1] == target)[0]
+                if not len(at):
+                    continue
+                k_reached = rows[at[0], 0]
+            after = rows[rows[:, 0] >= k_reached]
+            if settle_index(after[:, 0], after[:, 2], target=target, tolerance=float(f.retry_deadband.value),
+                            settle_n=settle_n) is not None:
+                return True
+            if after[-1, 0] - k_reached > give_up_n:
+                _log.warning("ioc.not_settled", target=target, tolerance=float(f.retry_deadband.value))
+                return False
+
+    # -- the daemon's other verbs ----------------------------------------------------------------
+    @estop.putter
+    async def estop(self, instance, value):
+        if value:
+            try:
+                await self.call("estop", estop=True)
+            except DaemonTimeout as exc:
+                await instance.alarm.write(status=AlarmStatus.COMM, severity=AlarmSeverity.INVALID_ALARM)
+                raise Refused(str(exc), AlarmStatus.COMM) from None
+            self.stop_requested = True
+            await self.refresh_status()
+        return 0
+
+    @reset_fault.putter
+    async def reset_fault(self, instance, value):
+        if value:
+            await self._command(instance, "reset_fault")
+            self.loaded_end_um = None  # the daemon is idle, at its safe output
+        return 0
+
+    @controller.putter
+    async def controller(self, instance, value):
+        await self._command(instance, "set_controller", str(value))
+        return str(value)
+
+    async def _command(self, instance, method: str, *args):
+        try:
+            await self.call(method, *args)
+        except (CommandError, DaemonTimeout) as exc:
+            _log.warning("ioc.refused", command=method, error=str(exc))
+            await instance.alarm.write(status=AlarmStatus.STATE, severity=AlarmSeverity.MINOR_ALARM)
+            raise Refused(str(exc)) from None
+        if instance.alarm.severity != AlarmSeverity.NO_ALARM:
+            await instance.alarm.write(status=AlarmStatus.NO_ALARM, severity=AlarmSeverity.NO_ALARM)
+        await self.refresh_status()
+
+
+async def _write_if(prop, value, **alarm) -> None:
+    """Write ``value`` (and the alarm) only when it changed: no monitor traffic for nothing."""
+    same = prop.value == value or (isinstance(value, float) and isinstance(prop.value, float)
+                                   and math.isnan(value) and math.isnan(prop.value))
+    if same and (not alarm or (prop.alarm.status, prop.alarm.severity) == (alarm["status"], alarm["severity"])):
+        return
+    await prop.write(value, verify_value=False, **alarm)  # not through the putter: no command
+
+
+def serve(*, prefix: str, command: str, telemetry: str, curve, limits, velocity: float, tolerance: float,
+          settle_s: float) -> None:
+    """Run the IOC until interrupted (caproto's asyncio server, interfaces from
+    ``EPICS_CAS_INTF_ADDR_LIST``, port from ``EPICS_CA_SERVER_PORT``)."""
+    ioc = StageIOC(prefix=prefix, command=command, telemetry=telemetry, curve=curve, limits=limits,
+                   velocity=velocity, tolerance=tolerance, settle_s=settle_s)
+    _log.info("ioc.start", prefix=prefix, command=command, telemetry=telemetry, pvs=len(ioc.pvdb))
+    try:
+        asyncio.run(start_server(ioc.pvdb, interfaces=get_server_address_list()))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        ioc.ring.close()
+        ioc.pool.shutdown(wait=False, cancel_futures=True)
+        ioc.estop_pool.shutdown(wait=False, cancel_futures=True)
