@@ -5,20 +5,23 @@ that ``stagehil`` works without the ``epics`` extra. The behaviour is described 
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 
 import numpy as np
 from caproto import AlarmSeverity, AlarmStatus, ChannelType
+from caproto._data import CannotExceedLimits
 from caproto.asyncio.server import start_server
-from caproto.server import PVGroup, pvproperty
+from caproto.server import (PVGroup, PvpropertyChar, PvpropertyDouble, PvpropertyInteger, PvpropertyString,
+                            pvproperty)
 from caproto._utils import get_server_address_list
 
 from stagehil import log
 from stagehil.client import Client, DaemonTimeout
-from stagehil.ioc import (CHUNK_S, REQUEST_TIMEOUT_S, STATES, WAVEFORM_POINTS, WAVEFORM_S, TelemetryRing, ramp,
-                          settle_index)
+from stagehil.ioc import (CHUNK_S, REF_MAX_POINTS, REQUEST_TIMEOUT_S, STATES, WAVEFORM_POINTS, WAVEFORM_S,
+                          TelemetryRing, ramp, resample, settle_index)
 from stagehil.protocol import CommandError
 
 _log = log.get_logger("stagehil.ioc")
@@ -36,22 +39,84 @@ def _num(value, default=math.nan) -> float:
     return default if value is None else float(value)
 
 
+class _RefusalAlarm:
+    """A writable PV whose refused puts leave an alarm on it: a value caproto cannot convert to
+    the PV's type or one outside its control limits (status WRITE, SOFT for a limit), and one
+    the IOC or the daemon refuses (:class:`Refused`'s status). The client's put fails too, and
+    nothing changes. The alarm stays until the PV's next accepted put."""
+
+    async def write_from_dbr(self, *args, **kwargs):
+        try:
+            return await super().write_from_dbr(*args, **kwargs)
+        except Exception as exc:
+            await self.group.refused(self, exc)
+            raise
+
+
+class _Double(_RefusalAlarm, PvpropertyDouble):
+    pass
+
+
+class _Integer(_RefusalAlarm, PvpropertyInteger):
+    pass
+
+
+class _String(_RefusalAlarm, PvpropertyString):
+    pass
+
+
+class _Char(_RefusalAlarm, PvpropertyChar):
+    pass
+
+
 class StageIOC(PVGroup):
     """The PVs of one stage (docs/epics.md has the table)."""
 
-    pos = pvproperty(value=0.0, name="pos", record="motor", precision=4, units="um", alarm_group="pos",
-                     doc="the stage's position (motor record)")
-    settle_time = pvproperty(value=0.02, name="pos:SettleTime", units="s", precision=3, alarm_group="settle",
-                             doc="time within .RDBD after the ramp before .DMOV=1 (s of loop time)")
+    pos = pvproperty(value=0.0, name="pos", record="motor", dtype=_Double, precision=4, units="um",
+                     alarm_group="pos", doc="the stage's position (motor record)")
+    settle_time = pvproperty(value=0.02, name="pos:SettleTime", dtype=_Double, units="s", precision=3,
+                             alarm_group="settle", doc="time within .RDBD after the ramp before .DMOV=1 (s of loop time)")
     state = pvproperty(value="disconnected", name="State", dtype=ChannelType.ENUM, enum_strings=list(STATES),
                        read_only=True, alarm_group="state")
-    fault = pvproperty(value="", name="Fault", dtype=ChannelType.CHAR, max_length=1024, report_as_string=True,
-                       read_only=True, alarm_group="fault")
+    # Long text is a CHAR waveform (read it as a string with `caget -S`, pyepics `as_string=True`).
+    fault = pvproperty(value="", name="Fault", dtype=ChannelType.CHAR, max_length=1024, read_only=True,
+                       alarm_group="fault")
     fault_cause = pvproperty(value="", name="Fault:Cause", dtype=ChannelType.STRING, read_only=True,
                              alarm_group="fault")
-    reset_fault = pvproperty(value=0, name="ResetFault", alarm_group="reset")
-    estop = pvproperty(value=0, name="Estop", alarm_group="estop")
-    controller = pvproperty(value="", name="Controller", dtype=ChannelType.STRING, alarm_group="controller")
+    reset_fault = pvproperty(value=0, name="ResetFault", dtype=_Integer, alarm_group="reset")
+    estop = pvproperty(value=0, name="Estop", dtype=_Integer, alarm_group="estop")
+    controller = pvproperty(value="", name="Controller", dtype=_String, alarm_group="controller")
+    controller_params = pvproperty(value="{}", name="Controller:Params", dtype=_Char, max_length=4096,
+                                   alarm_group="params",
+                                   doc="the controller's parameters as JSON; put a JSON object of those to change")
+    # The loaded reference: a waveform of setpoints with its dt, or a built-in; start and stop.
+    ref_setpoints = pvproperty(value=[0.0], name="Ref:Setpoints_um", dtype=_Double, max_length=REF_MAX_POINTS,
+                               units="um", alarm_group="ref", doc="put: load these setpoints, Ref:Dt_s apart")
+    ref_dt = pvproperty(value=1e-4, name="Ref:Dt_s", dtype=_Double, units="s", precision=6, alarm_group="ref_dt",
+                        doc="the period of Ref:Setpoints_um (resampled to the loop's when it differs)")
+    ref_builtin = pvproperty(value="", name="Ref:Builtin", dtype=_String, alarm_group="ref",
+                             doc="put: load this built-in reference (NAME or NAME:key=value,...)")
+    ref_duration = pvproperty(value=10.0, name="Ref:Duration_s", dtype=_Double, units="s", precision=3,
+                              alarm_group="ref_dt", doc="the length of the next Ref:Builtin")
+    ref_name = pvproperty(value="", name="Ref:Name", dtype=ChannelType.STRING, read_only=True, alarm_group="ref_ro")
+    ref_samples = pvproperty(value=0, name="Ref:Samples", read_only=True, alarm_group="ref_ro")
+    ref_remaining = pvproperty(value=0, name="Ref:Remaining", read_only=True, alarm_group="ref_ro")
+    ref_start = pvproperty(value=0, name="Ref:Start", dtype=_Integer, alarm_group="ref_cmd")
+    ref_stop = pvproperty(value=0, name="Ref:Stop", dtype=_Integer, alarm_group="ref_cmd")
+    # The last completed run (the daemon's status.last_run).
+    last_reference = pvproperty(value="", name="LastRun:Reference", dtype=ChannelType.STRING, read_only=True,
+                                alarm_group="last")
+    last_controller = pvproperty(value="", name="LastRun:Controller", dtype=ChannelType.STRING, read_only=True,
+                                 alarm_group="last")
+    last_ended_by = pvproperty(value="", name="LastRun:EndedBy", dtype=ChannelType.STRING, read_only=True,
+                               alarm_group="last")
+    last_rms_nm = pvproperty(value=0.0, name="LastRun:RMS_nm", units="nm", precision=2, read_only=True,
+                             alarm_group="last")
+    last_max_nm = pvproperty(value=0.0, name="LastRun:MaxAbs_nm", units="nm", precision=2, read_only=True,
+                             alarm_group="last")
+    last_samples = pvproperty(value=0, name="LastRun:Samples", read_only=True, alarm_group="last")
+    last_json = pvproperty(value="", name="LastRun:Json", dtype=ChannelType.CHAR, max_length=4096, read_only=True,
+                           alarm_group="last")
     error_rms_nm = pvproperty(value=0.0, name="Error:RMS_nm", units="nm", precision=2, read_only=True,
                               alarm_group="tel")
     jitter_p99_us = pvproperty(value=0.0, name="Loop:JitterP99_us", units="us", precision=2, read_only=True,
@@ -86,6 +151,7 @@ class StageIOC(PVGroup):
         # until the next accepted put, as a record's alarm stays until it is processed again.
         self.put_alarm: tuple | None = None
         self.loaded_end_um: float | None = None  # the last setpoint this IOC loaded (None: not ours)
+        self.val_synced = False  # VAL set from the daemon since the last (re)connection
 
     # -- daemon requests, off the event loop ---------------------------------------------------
     async def call(self, method: str, *args, estop: bool = False, **kwargs):
@@ -119,9 +185,43 @@ class StageIOC(PVGroup):
         await _write_if(self.fault, s["fault"] or "")
         await _write_if(self.fault_cause, (s.get("fault_cause") or "")[:39])
         await _write_if(self.controller, s["controller"]["name"][:39])
+        await _write_if(self.controller_params, _params_json(s["controller"]["params"]))
         lp = s["loop"]
         await _write_if(self.jitter_p99_us, _num(lp["jitter_us"]["p99"]))
         await _write_if(self.overruns, int(lp["overruns"]))
+        ref = s["reference"] or {}
+        await _write_if(self.ref_name, (ref.get("name") or "")[:39])
+        await _write_if(self.ref_samples, int(ref.get("samples", 0)))
+        await _write_if(self.ref_remaining, int(ref.get("remaining", 0)))
+        await self._show_motion(s)
+        last = s.get("last_run")
+        if last is not None:
+            await _write_if(self.last_reference, (last.get("reference") or "")[:39])
+            await _write_if(self.last_controller, (last.get("controller") or "")[:39])
+            await _write_if(self.last_ended_by, last["ended_by"] if last["end_state"] != "fault"
+                            else f"fault: {last.get('fault_cause')}"[:39])
+            await _write_if(self.last_rms_nm, _num(last.get("rms_error_um")) * 1000.0)
+            await _write_if(self.last_max_nm, _num(last.get("max_abs_error_um")) * 1000.0)
+            await _write_if(self.last_samples, int(last.get("tracked_samples", 0)))
+            await _write_if(self.last_json, json.dumps(last, sort_keys=True)[:4095])
+
+    def _foreign_motion(self, s: dict) -> bool:
+        """The daemon plays a trajectory that is not a move of this IOC (one loaded through
+        Ref:*, by another client, or before this IOC started)."""
+        if s["state"] == "stopping":
+            return True
+        ref = s["reference"] or {}
+        return s["state"] == "running" and ref.get("remaining", 0) > 0 and self.loaded_end_um is None
+
+    async def _show_motion(self, s: dict) -> None:
+        """.DMOV/.MOVN while no move of this IOC runs: moving while the daemon plays a trajectory
+        of another origin, done otherwise (what a restarted IOC shows of a run it did not start)."""
+        if self.move_task is not None and not self.move_task.done():
+            return
+        f = self.pos.field_inst
+        moving = self._foreign_motion(s)
+        await _write_if(f.motor_is_moving, int(moving))
+        await _write_if(f.done_moving_to_value, int(not moving))
 
     # -- background tasks ------------------------------------------------------------------------
     @pos.startup
@@ -129,6 +229,8 @@ class StageIOC(PVGroup):
         f = self.pos.field_inst
         lo, hi = self.limits
         await self.pos.write_metadata(lower_ctrl_limit=lo, upper_ctrl_limit=hi, units="um", precision=4)
+        for readback in (f.user_readback_value, f.dial_readback_value):  # what ophyd's EpicsMotor reads
+            await readback.write_metadata(units="um", precision=4)  # no limits: a readback is never refused
         for field, value in ((f.user_low_limit, lo), (f.user_high_limit, hi), (f.dial_low_limit, lo),
                              (f.dial_high_limit, hi), (f.velocity, self.velocity0), (f.max_velocity, 10 * self.velocity0),
                              (f.retry_deadband, self.tolerance0), (f.engineering_units, "um"),
@@ -159,6 +261,14 @@ class StageIOC(PVGroup):
                 if rbv != f.user_readback_value.value:
                     await f.user_readback_value.write(rbv)
                     await f.dial_readback_value.write(rbv)
+                if not self.val_synced and self.status is not None:
+                    # (Re)connected: VAL shows where the stage is sent (the setpoint it holds,
+                    # or where it rests when idle), not this IOC's last put or its default.
+                    running = self.status["state"] in ("running", "stopping")
+                    await self.pos.write(float(rows[-1, 1]) if running else rbv, verify_value=False)
+                    self.val_synced = True
+            elif not self.connected:
+                self.val_synced = False
             severity = AlarmSeverity.NO_ALARM
             status = AlarmStatus.NO_ALARM
             if not self.connected:
@@ -189,27 +299,46 @@ class StageIOC(PVGroup):
             e = e[np.isfinite(e)]
             await self.error_rms_nm.write(float(np.sqrt(np.mean(e ** 2)) * 1000.0) if len(e) else 0.0)
 
+    # -- refused and accepted puts ---------------------------------------------------------------
+    async def refused(self, instance, exc: Exception) -> None:
+        """A put to ``instance`` was refused (see :class:`_RefusalAlarm`): its alarm says why
+        until its next accepted put (on ``{P}pos`` the readback loop keeps it: :attr:`put_alarm`)."""
+        if isinstance(exc, Refused):
+            status = exc.status
+        elif isinstance(exc, CannotExceedLimits):
+            status = AlarmStatus.SOFT
+        else:  # a value that does not convert to the PV's type
+            status = AlarmStatus.WRITE
+        _log.warning("ioc.put_refused", pv=getattr(instance, "pvname", instance.name), error=str(exc))
+        if instance is self.pos:
+            self.put_alarm = (status, AlarmSeverity.MINOR_ALARM)
+        await instance.alarm.write(status=status, severity=AlarmSeverity.MINOR_ALARM)
+
+    async def accepted(self, instance) -> None:
+        """A put to ``instance`` was accepted: the alarm of an earlier refusal goes."""
+        if instance is self.pos:
+            self.put_alarm = None
+        if instance.alarm.severity != AlarmSeverity.NO_ALARM:
+            await instance.alarm.write(status=AlarmStatus.NO_ALARM, severity=AlarmSeverity.NO_ALARM)
+
     # -- the positioner --------------------------------------------------------------------------
     @pos.putter
     async def pos(self, instance, value):
         value = float(value)
         lo, hi = self.limits
         f = self.pos.field_inst
-        try:
-            if not math.isfinite(value) or not lo <= value <= hi:
-                raise Refused(f"{value} um is outside the soft limits {lo}..{hi} um", AlarmStatus.SOFT)
-            status = await self.refresh_status()
-            if status is None:
-                raise Refused(f"no daemon answers at {self.command_addr}", AlarmStatus.COMM)
-            if status["state"] == "fault":
-                raise Refused(f"the daemon is in fault ({status['fault']}): put 1 to ResetFault first")
-            if status["state"] == "stopping":
-                raise Refused("the daemon is stopping: wait for idle")
-        except Refused as exc:
-            _log.warning("ioc.move_refused", target=value, why=str(exc))
-            self.put_alarm = (exc.status, AlarmSeverity.MINOR_ALARM)
-            await instance.alarm.write(status=exc.status, severity=AlarmSeverity.MINOR_ALARM)
-            raise
+        if not math.isfinite(value) or not lo <= value <= hi:
+            raise Refused(f"{value} um is outside the soft limits {lo}..{hi} um", AlarmStatus.SOFT)
+        status = await self.refresh_status()
+        if status is None:
+            raise Refused(f"no daemon answers at {self.command_addr}", AlarmStatus.COMM)
+        if status["state"] == "fault":
+            raise Refused(f"the daemon is in fault ({status['fault']}): put 1 to ResetFault first")
+        if status["state"] == "stopping":
+            raise Refused("the daemon is stopping: wait for idle")
+        if self._foreign_motion(status):
+            raise Refused("the daemon is playing a trajectory this IOC did not load: wait for its end, "
+                          "or put 1 to Ref:Stop")
         previous = self.move_task
         if previous is not None and not previous.done():
             self.stop_requested = True  # the running move stops feeding; this one goes on from its end
@@ -219,9 +348,8 @@ class StageIOC(PVGroup):
         await f.motor_is_moving.write(1)
         await f.direction_of_travel.write(1 if value >= f.user_readback_value.value else 0)
         self.move_task = asyncio.create_task(self._move(value))
-        self.put_alarm = None
-        if instance.alarm.severity != AlarmSeverity.NO_ALARM:
-            await instance.alarm.write(status=AlarmStatus.NO_ALARM, severity=AlarmSeverity.NO_ALARM)
+        self.val_synced = True
+        await self.accepted(instance)
         return value
 
     @pos.fields.stop.putter
@@ -330,9 +458,9 @@ class StageIOC(PVGroup):
             try:
                 await self.call("estop", estop=True)
             except DaemonTimeout as exc:
-                await instance.alarm.write(status=AlarmStatus.COMM, severity=AlarmSeverity.INVALID_ALARM)
                 raise Refused(str(exc), AlarmStatus.COMM) from None
             self.stop_requested = True
+            await self.accepted(instance)
             await self.refresh_status()
         return 0
 
@@ -348,16 +476,86 @@ class StageIOC(PVGroup):
         await self._command(instance, "set_controller", str(value))
         return str(value)
 
-    async def _command(self, instance, method: str, *args):
+    @controller_params.putter
+    async def controller_params(self, instance, value):
         try:
-            await self.call(method, *args)
-        except (CommandError, DaemonTimeout) as exc:
-            _log.warning("ioc.refused", command=method, error=str(exc))
-            await instance.alarm.write(status=AlarmStatus.STATE, severity=AlarmSeverity.MINOR_ALARM)
+            params = json.loads(value)
+        except ValueError as exc:
+            raise Refused(f"Controller:Params takes a JSON object, e.g. {{\"surface_hz\": 150}}: {exc}",
+                          AlarmStatus.WRITE) from None
+        if not isinstance(params, dict) or not params:
+            raise Refused("Controller:Params takes a JSON object of at least one parameter", AlarmStatus.WRITE)
+        result = await self._command(instance, "set_params", params)
+        return _params_json(result["controller"]["params"])
+
+    @ref_setpoints.putter
+    async def ref_setpoints(self, instance, value):
+        y_um = np.asarray(value, dtype=np.float64)
+        status = self.status
+        if status is None:
+            raise Refused(f"no daemon answers at {self.command_addr}", AlarmStatus.COMM)
+        loop_dt = float(status["loop"]["dt"])
+        try:
+            setpoints = resample(y_um, dt_s=float(self.ref_dt.value), to_dt_s=loop_dt)
+        except ValueError as exc:
+            raise Refused(str(exc), AlarmStatus.WRITE) from None
+        await self._command(instance, "load_setpoints", setpoints, loop_dt)
+        self.loaded_end_um = None  # a trajectory, not a move of this IOC
+        return value
+
+    @ref_dt.putter
+    async def ref_dt(self, instance, value):
+        if not (math.isfinite(value) and value > 0):
+            raise Refused(f"Ref:Dt_s must be > 0 s, got {value}", AlarmStatus.WRITE)
+        await self.accepted(instance)
+        return value
+
+    @ref_duration.putter
+    async def ref_duration(self, instance, value):
+        if not (math.isfinite(value) and value > 0):
+            raise Refused(f"Ref:Duration_s must be > 0 s, got {value}", AlarmStatus.WRITE)
+        await self.accepted(instance)
+        return value
+
+    @ref_builtin.putter
+    async def ref_builtin(self, instance, value):
+        await self._command(instance, "load_builtin", str(value), duration_s=float(self.ref_duration.value))
+        self.loaded_end_um = None
+        return str(value)
+
+    @ref_start.putter
+    async def ref_start(self, instance, value):
+        if value:
+            if self.move_task is not None and not self.move_task.done():
+                raise Refused("a move of {P}pos is under way: wait for .DMOV=1, or put 1 to .STOP")
+            await self._command(instance, "start")
+            self.loaded_end_um = None
+        return 0
+
+    @ref_stop.putter
+    async def ref_stop(self, instance, value):
+        if value:
+            self.stop_requested = True  # a move of this IOC stops feeding too
+            await self._command(instance, "stop")
+            self.loaded_end_um = None
+        return 0
+
+    async def _command(self, instance, method: str, *args, **kwargs):
+        """``Client.method(...)`` for a put to ``instance``: a refusal (the daemon's error, or no
+        daemon) is a :class:`Refused` with the daemon's message; then the status is read anew."""
+        try:
+            result = await self.call(method, *args, **kwargs)
+        except CommandError as exc:
             raise Refused(str(exc)) from None
-        if instance.alarm.severity != AlarmSeverity.NO_ALARM:
-            await instance.alarm.write(status=AlarmStatus.NO_ALARM, severity=AlarmSeverity.NO_ALARM)
+        except DaemonTimeout as exc:
+            raise Refused(str(exc), AlarmStatus.COMM) from None
+        await self.accepted(instance)
         await self.refresh_status()
+        return result
+
+
+def _params_json(params: dict) -> str:
+    return json.dumps(params, sort_keys=True)
 
 
 async def _write_if(prop, value, **alarm) -> None:

@@ -51,6 +51,9 @@ WAVEFORM_S = 1.0
 RING_S = 4.0
 """Telemetry kept in the IOC (s of loop time): the waveforms' second and the settle check's rows."""
 STATES = ("idle", "running", "stopping", "fault", "disconnected")
+REF_MAX_POINTS = 1_000_000
+"""The longest ``{P}Ref:Setpoints_um`` (100 s at 10 kHz, 8 MB: a CA client sends it only with
+``EPICS_CA_MAX_ARRAY_BYTES`` above that)."""
 REQUEST_TIMEOUT_S = 1.0
 
 _log = log.get_logger("stagehil.ioc")
@@ -81,6 +84,27 @@ def ramp(y0: float, y1: float, *, velocity_um_s: float, dt: float, min_s: float 
     tau = np.arange(1, n + 1) / n
     out = y0 + (y1 - y0) * (tau - np.sin(2 * np.pi * tau) / (2 * np.pi))
     out[-1] = y1
+    return out
+
+
+def resample(y_um: np.ndarray, *, dt_s: float, to_dt_s: float) -> np.ndarray:
+    """Setpoints ``y_um``, ``dt_s`` apart, on the loop's grid ``to_dt_s`` (linear interpolation
+    over the same span; the last sample is kept). The daemon takes trajectories only on its
+    own period (docs/protocol.md), so a waveform written at another period is resampled here."""
+    y = np.asarray(y_um, dtype=np.float64).ravel()
+    if y.size == 0:
+        raise ValueError("an empty trajectory: write at least one setpoint")
+    if not np.all(np.isfinite(y)):
+        raise ValueError(f"setpoint {int(np.argmin(np.isfinite(y)))} is not finite")
+    if not (dt_s > 0 and math.isfinite(dt_s)):
+        raise ValueError(f"the setpoints' period must be > 0 s, got {dt_s!r}")
+    if math.isclose(dt_s, to_dt_s, rel_tol=1e-9) or y.size == 1:
+        return y
+    span_s = (y.size - 1) * dt_s
+    t_new = np.arange(int(math.floor(span_s / to_dt_s + 1e-9)) + 1) * to_dt_s
+    out = np.interp(t_new, np.arange(y.size) * dt_s, y)
+    if span_s - t_new[-1] > 1e-6 * to_dt_s:  # the span is not a whole number of loop periods
+        out = np.append(out, y[-1])
     return out
 
 

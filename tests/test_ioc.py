@@ -3,15 +3,18 @@ that stagehil does not contain (caproto's sync client; ophyd's EpicsMotor with B
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
 import pytest
 
-from stagehil.ioc import client_endpoint, ramp, settle_index
+from stagehil.client import Client
+from stagehil.ioc import client_endpoint, ramp, resample, settle_index
 
 from conftest import ROOT
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon
@@ -39,6 +42,16 @@ def test_settle_index_needs_the_run_in_a_row():
     assert settle_index(k_gap, np.ones(10), target=1.0, tolerance=0.1, settle_n=6) is None
 
 
+def test_resample_keeps_the_span_and_the_last_setpoint():
+    out = resample(np.array([0.0, 1.0, 2.0]), dt_s=1e-3, to_dt_s=1e-4)
+    np.testing.assert_allclose(out, np.linspace(0.0, 2.0, 21), atol=1e-12)
+    np.testing.assert_allclose(resample(np.arange(11.0), dt_s=1e-4, to_dt_s=3e-4), [0.0, 3.0, 6.0, 9.0, 10.0])
+    assert resample(np.array([5.0]), dt_s=1e-3, to_dt_s=1e-4).tolist() == [5.0]
+    for bad in (np.array([]), np.array([1.0, np.nan])):
+        with pytest.raises(ValueError):
+            resample(bad, dt_s=1e-3, to_dt_s=1e-4)
+
+
 def test_client_endpoint_reaches_a_wildcard_bind_on_loopback():
     assert client_endpoint("tcp://*:5556") == "tcp://127.0.0.1:5556"
     assert client_endpoint("tcp://0.0.0.0:5555") == "tcp://127.0.0.1:5555"
@@ -47,6 +60,50 @@ def test_client_endpoint_reaches_a_wildcard_bind_on_loopback():
 
 # -- the IOC on a daemon ----------------------------------------------------------------------
 
+def ca_env(ca_port: int) -> dict:
+    """Channel Access on loopback only, on the test's own port (no other IOC answers)."""
+    return dict(EPICS_CA_SERVER_PORT=str(ca_port), EPICS_CA_ADDR_LIST="127.0.0.1", EPICS_CA_AUTO_ADDR_LIST="NO",
+                EPICS_CAS_INTF_ADDR_LIST="127.0.0.1", EPICS_CAS_BEACON_ADDR_LIST="127.0.0.1",
+                EPICS_CAS_AUTO_BEACON_ADDR_LIST="NO")
+
+
+def start_ioc(config, ca_port: int, log, *, ready_states=("idle",)) -> subprocess.Popen:
+    """`stagehil ioc` in a subprocess; returns once its State reads one of ``ready_states``."""
+    from caproto.sync.client import read
+
+    proc = subprocess.Popen([sys.executable, "-m", "stagehil.cli", "ioc", "--config", str(config), "--prefix", PREFIX,
+                             "--tolerance", str(TOLERANCE_UM)],
+                            cwd=ROOT, env=dict(os.environ, **ca_env(ca_port)), stdout=subprocess.DEVNULL,
+                            stderr=log.open("a"))
+    deadline = time.monotonic() + TIMEOUT_S
+    while True:
+        try:
+            got = read(PREFIX + "State", timeout=1.0, repeater=False, data_type=_string_type())
+            if got.data[0].decode() in ready_states:
+                return proc
+        except Exception:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"the IOC did not come up in {ready_states}: {log.read_text()[-3000:]}")
+        time.sleep(0.3)
+
+
+def end_ioc(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+
+
+def _string_type():
+    from caproto import ChannelType
+
+    return ChannelType.STRING
+
+
 @pytest.fixture(scope="module")
 def ioc(kp_config, tmp_path_factory):
     pytest.importorskip("caproto")
@@ -54,45 +111,25 @@ def ioc(kp_config, tmp_path_factory):
     cmd_port, pub_port, ca_port = free_port(), free_port(), free_port()
     config = daemon_config(kp_config[1], directory, cmd_port=cmd_port, pub_port=pub_port, seed=61)
     daemon = start_daemon(config, cmd_port, pub_port)
-    env = dict(os.environ, EPICS_CA_SERVER_PORT=str(ca_port), EPICS_CA_ADDR_LIST="127.0.0.1",
-               EPICS_CA_AUTO_ADDR_LIST="NO", EPICS_CAS_INTF_ADDR_LIST="127.0.0.1",
-               EPICS_CAS_BEACON_ADDR_LIST="127.0.0.1", EPICS_CAS_AUTO_BEACON_ADDR_LIST="NO")
-    log = directory / "ioc.log"
-    proc = subprocess.Popen([sys.executable, "-m", "stagehil.cli", "ioc", "--config", str(config), "--prefix", PREFIX,
-                             "--tolerance", str(TOLERANCE_UM)],
-                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log.open("w"))
     # The sync client reads these when it makes its sockets: this test process is the CA client.
     saved = {key: os.environ.get(key) for key in ("EPICS_CA_SERVER_PORT", "EPICS_CA_ADDR_LIST",
                                                   "EPICS_CA_AUTO_ADDR_LIST")}
-    os.environ.update(EPICS_CA_SERVER_PORT=str(ca_port), EPICS_CA_ADDR_LIST="127.0.0.1", EPICS_CA_AUTO_ADDR_LIST="NO")
-    from caproto.sync.client import read
-
-    deadline = time.monotonic() + TIMEOUT_S
-    while True:
-        try:
-            if read(PREFIX + "State", timeout=1.0, repeater=False).data[0] in (b"idle", 0):
-                break
-        except Exception:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            stop_daemon(daemon)
-            pytest.fail(f"the IOC did not come up: {log.read_text()[-3000:]}")
-        time.sleep(0.3)
-    yield {"daemon": daemon, "proc": proc, "log": log, "ca_port": ca_port, "env": env}
-    proc.terminate()
+    os.environ.update({key: ca_env(ca_port)[key] for key in saved})
+    log = directory / "ioc.log"
+    state = {"daemon": daemon, "config": config, "log": log, "ca_port": ca_port, "directory": directory}
     try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(10)
-    stop_daemon(daemon)
-    print(f"--- the IOC's log:\n{log.read_text()[-3000:]}")
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+        state["proc"] = start_ioc(config, ca_port, log)
+        yield state
+    finally:
+        if "proc" in state:
+            end_ioc(state["proc"])
+        stop_daemon(daemon)
+        print(f"--- the IOC's log:\n{log.read_text()[-3000:]}")
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def get(name, **kwargs):
@@ -118,6 +155,17 @@ def state():
     return get("State", data_type=ChannelType.STRING).data[0].decode()
 
 
+def text(name) -> str:
+    """A long string (a CHAR waveform), as `caget -S` shows it."""
+    return bytes(get(name).data).rstrip(b"\0").decode()
+
+
+def alarm(name) -> tuple[int, int]:
+    """(status, severity) of a PV."""
+    md = get(name, data_type="time").metadata
+    return int(md.status), int(md.severity)
+
+
 def wait_for(predicate, what: str, timeout_s: float = TIMEOUT_S):
     deadline = time.monotonic() + timeout_s
     while not predicate():
@@ -129,7 +177,10 @@ def test_every_pv_reads(ioc):
     names = ["pos", "pos.VAL", "pos.RBV", "pos.DMOV", "pos.MOVN", "pos.STOP", "pos.EGU", "pos.HLM", "pos.LLM",
              "pos.PREC", "pos.VELO", "pos.RDBD", "pos.TDIR", "pos.HLS", "pos.LLS", "pos:SettleTime", "State", "Fault",
              "Fault:Cause", "ResetFault", "Estop", "Controller", "Error:RMS_nm", "Loop:JitterP99_us", "Loop:Overruns",
-             "Tel:T_s", "Tel:Y_um", "Tel:Yd_um", "Tel:E_nm", "Tel:U_V"]
+             "Tel:T_s", "Tel:Y_um", "Tel:Yd_um", "Tel:E_nm", "Tel:U_V", "Controller:Params", "Ref:Setpoints_um",
+             "Ref:Dt_s", "Ref:Builtin", "Ref:Duration_s", "Ref:Name", "Ref:Samples", "Ref:Remaining", "Ref:Start",
+             "Ref:Stop", "LastRun:Reference", "LastRun:Controller", "LastRun:EndedBy", "LastRun:RMS_nm",
+             "LastRun:MaxAbs_nm", "LastRun:Samples", "LastRun:Json"]
     for name in names:
         get(name)
     assert value("pos.EGU") in (b"um", "um")
@@ -138,6 +189,58 @@ def test_every_pv_reads(ioc):
     wait_for(lambda: len(get("Tel:Y_um").data) > 100, "the telemetry waveforms")
     assert len(get("Tel:Y_um").data) <= 1000
     assert value("Loop:Overruns") >= 0
+
+
+def test_controller_params_read_as_json_and_are_set_while_idle(ioc):
+    from caproto import ErrorResponseReceived
+
+    client = ioc["daemon"]["client"]
+    params = json.loads(text("Controller:Params"))
+    assert params == client.status()["controller"]["params"]
+    key = next(k for k, v in params.items() if isinstance(v, float) and v > 0)
+    put("Controller:Params", json.dumps({key: params[key] * 0.9}).encode())
+    assert client.status()["controller"]["params"][key] == pytest.approx(params[key] * 0.9)
+    wait_for(lambda: json.loads(text("Controller:Params"))[key] == pytest.approx(params[key] * 0.9),
+             "Controller:Params to show the new value")
+    assert alarm("Controller:Params")[1] == 0
+    for bad in ("not json", "[1, 2]", json.dumps({"no_such_key": 1.0})):
+        with pytest.raises(ErrorResponseReceived):
+            put("Controller:Params", bad.encode())
+        assert alarm("Controller:Params")[1] != 0
+        assert client.status()["controller"]["params"][key] == pytest.approx(params[key] * 0.9)
+    put("Controller:Params", json.dumps({key: params[key]}).encode())  # back as it was; the alarm goes
+    assert alarm("Controller:Params")[1] == 0
+
+
+def test_a_reference_waveform_at_its_own_dt_loads_plays_and_reports_its_run(ioc):
+    client = ioc["daemon"]["client"]
+    loop_dt = client.status()["loop"]["dt"]
+    # 0.3 s of a 5 -> 15 um ramp, 1 ms apart: the IOC resamples it to the loop's period
+    put("Ref:Dt_s", 1e-3)
+    waveform = np.linspace(5.0, 15.0, 301)
+    put("Ref:Setpoints_um", waveform)
+    ref = client.status()["reference"]
+    assert ref["name"] == "binary" and ref["samples"] == round(0.3 / loop_dt) + 1
+    wait_for(lambda: value("Ref:Samples") == ref["samples"], "Ref:Samples")
+    put("Ref:Start", 1)
+    wait_for(lambda: state() == "running", "State running")
+    assert value("pos.DMOV") == 0 and value("pos.MOVN") == 1  # a trajectory plays: the positioner moves
+    wait_for(lambda: value("Ref:Remaining") == 0, "the end of the trajectory (held)")
+    wait_for(lambda: value("pos.DMOV") == 1, "DMOV=1 once held")
+    put("Ref:Stop", 1)
+    wait_for(lambda: state() == "idle", "State idle after Ref:Stop")
+    last = client.status()["last_run"]
+    assert last["ended_by"] == "stop" and last["reference"] == "binary"
+    wait_for(lambda: value("LastRun:Samples") == last["tracked_samples"], "LastRun:Samples")
+    assert value("LastRun:EndedBy") == b"stop"
+    assert value("LastRun:RMS_nm") == pytest.approx(last["rms_error_um"] * 1000.0)
+    assert value("LastRun:MaxAbs_nm") == pytest.approx(last["max_abs_error_um"] * 1000.0)
+    assert json.loads(text("LastRun:Json"))["k_start"] == last["k_start"]
+    # a built-in by name, its duration from Ref:Duration_s
+    put("Ref:Duration_s", 0.5)
+    put("Ref:Builtin", "paper-triangle")
+    ref = client.status()["reference"]
+    assert ref["name"] == "paper-triangle" and ref["duration_s"] == pytest.approx(0.5)
 
 
 def test_a_move_settles_within_tolerance_and_the_daemon_agrees(ioc):
@@ -157,16 +260,30 @@ def test_a_move_settles_within_tolerance_and_the_daemon_agrees(ioc):
     assert abs(np.mean(y) - rbv) <= TOLERANCE_UM
 
 
-def test_a_put_outside_the_limits_is_refused_with_an_alarm_and_changes_nothing(ioc):
-    from caproto import ChannelType, ErrorResponseReceived
+def test_a_put_outside_the_limits_or_of_the_wrong_type_is_refused_with_an_alarm_and_changes_nothing(ioc):
+    from caproto import AlarmStatus, ErrorResponseReceived
 
+    client = ioc["daemon"]["client"]
     before = value("pos")
-    reference = ioc["daemon"]["client"].status()["reference"]
+    reference = client.status()["reference"]
     with pytest.raises(ErrorResponseReceived):
         put("pos", 104.5)
     assert value("pos") == before and value("pos.DMOV") == 1
-    assert get("pos", data_type=ChannelType.TIME_DOUBLE).metadata.severity != 0
-    assert ioc["daemon"]["client"].status()["reference"]["samples"] == reference["samples"]
+    assert alarm("pos") == (AlarmStatus.SOFT, 1)
+    time.sleep(0.2)  # the readback loop (20 Hz) keeps a refusal's alarm until the next accepted put
+    assert alarm("pos") == (AlarmStatus.SOFT, 1)
+    with pytest.raises(ErrorResponseReceived):
+        put("pos", "thirty", data_type=_string_type())  # not a number
+    assert value("pos") == before and alarm("pos") == (AlarmStatus.WRITE, 1)
+    dt_before = value("Ref:Dt_s")
+    with pytest.raises(ErrorResponseReceived):
+        put("Ref:Dt_s", -1.0)
+    assert alarm("Ref:Dt_s")[1] != 0 and value("Ref:Dt_s") == dt_before
+    with pytest.raises(ErrorResponseReceived):
+        put("Ref:Setpoints_um", np.full(10, 20.0))  # running: only this IOC's moves append
+    assert alarm("Ref:Setpoints_um")[1] != 0
+    assert client.status()["reference"]["samples"] == reference["samples"]
+    assert client.status()["state"] == "running"
 
 
 def test_estop_faults_refuses_a_move_and_reset_clears_it(ioc):
@@ -178,12 +295,70 @@ def test_estop_faults_refuses_a_move_and_reset_clears_it(ioc):
     with pytest.raises(ErrorResponseReceived):
         put("pos", 20.0)
     assert get("pos", data_type=ChannelType.TIME_DOUBLE).metadata.severity != 0
+    params = ioc["daemon"]["client"].status()["controller"]["params"]
+    key = next(iter(params))
+    with pytest.raises(ErrorResponseReceived):
+        put("Controller:Params", json.dumps({key: params[key]}).encode())
+    assert alarm("Controller:Params")[1] != 0
+    with pytest.raises(ErrorResponseReceived):
+        put("Ref:Start", 1)
     assert ioc["daemon"]["client"].status()["state"] == "fault"
     put("ResetFault", 1)
     wait_for(lambda: state() == "idle", "State idle after ResetFault")
     put("pos", 10.0)
     wait_for(lambda: value("pos.DMOV") == 1, "DMOV=1 after the move to 10 um")
     assert abs(value("pos.RBV") - 10.0) <= TOLERANCE_UM
+
+
+def test_killing_the_ioc_mid_move_leaves_the_stage_holding_and_a_new_ioc_shows_the_truth(ioc):
+    client = ioc["daemon"]["client"]
+    put("pos.VELO", 20.0)  # 10 -> 40 um takes 3 s
+    put("pos", 40.0)
+    wait_for(lambda: value("pos.RBV") > 15.0, "the move under way")
+    ioc["proc"].kill()
+    ioc["proc"].wait(10)
+    wait_for(lambda: client.status()["reference"]["remaining"] == 0, "the loaded chunks played out")
+    assert client.status()["state"] == "running"  # the run goes on: the daemon holds the last setpoint
+    time.sleep(0.1)
+    fields, rows, _ = client.telemetry(seconds=0.3)
+    yd, y = rows[:, fields.index("yd_um")], rows[:, fields.index("y_um")]
+    held = yd[-1]
+    assert 15.0 < held < 40.0 and np.all(yd == held)  # stopped where the feed stopped, not at 0 V
+    assert abs(np.mean(y) - held) <= TOLERANCE_UM
+
+    ioc["proc"] = start_ioc(ioc["config"], ioc["ca_port"], ioc["log"], ready_states=("running",))
+    wait_for(lambda: value("pos") == held, "VAL to show the held setpoint")
+    assert value("pos.DMOV") == 1 and value("pos.MOVN") == 0
+    assert abs(value("pos.RBV") - held) <= TOLERANCE_UM and alarm("pos")[1] == 0
+    put("pos", 20.0)  # and it moves on from there
+    wait_for(lambda: value("pos.DMOV") == 1, "DMOV=1 after the move to 20 um")
+    assert abs(value("pos.RBV") - 20.0) <= TOLERANCE_UM
+
+    # a daemon in fault while no IOC watched: the new one shows it
+    ioc["proc"].kill()
+    ioc["proc"].wait(10)
+    client.estop()
+    ioc["proc"] = start_ioc(ioc["config"], ioc["ca_port"], ioc["log"], ready_states=("fault",))
+    assert alarm("State")[1] != 0 and "estop" in value("Fault:Cause").decode()
+    put("ResetFault", 1)
+    wait_for(lambda: state() == "idle", "State idle after ResetFault")
+
+
+def test_an_ioc_without_a_daemon_says_disconnected_with_a_comm_alarm(ioc, kp_config, tmp_path):
+    from caproto import AlarmStatus
+
+    config = daemon_config(kp_config[1], tmp_path, cmd_port=free_port(), pub_port=free_port(), seed=61)
+    ca_port = free_port()
+    os.environ["EPICS_CA_SERVER_PORT"] = str(ca_port)
+    proc = None
+    try:
+        proc = start_ioc(config, ca_port, tmp_path / "ioc.log", ready_states=("disconnected",))
+        wait_for(lambda: alarm("State") == (AlarmStatus.COMM, 3) and alarm("pos")[0] == AlarmStatus.COMM,
+                 "COMM alarms on State and pos")
+    finally:
+        os.environ["EPICS_CA_SERVER_PORT"] = str(ioc["ca_port"])
+        if proc is not None:
+            end_ioc(proc)
 
 
 def test_a_bluesky_scan_with_ophyd_epicsmotor_settles_at_every_point(ioc):
@@ -200,14 +375,47 @@ def test_a_bluesky_scan_with_ophyd_epicsmotor_settles_at_every_point(ioc):
     det = EpicsSignalRO(PREFIX + "Error:RMS_nm", name="error_rms_nm")
     motor.wait_for_connection(timeout=20.0)
     det.wait_for_connection(timeout=20.0)
+    # The daemon's own telemetry over the whole scan, to check the documents against
+    rows_seen, done = [], threading.Event()
+
+    def subscribe():
+        with Client(ioc["daemon"]["cmd"], ioc["daemon"]["pub"], timeout_s=5.0) as sub:
+            for header, rows, _gap in sub.batches(idle_s=0.2):
+                if done.is_set():
+                    return
+                if header is not None:
+                    rows_seen.append((header["fields"], rows))
+
+    thread = threading.Thread(target=subscribe, daemon=True)
+    thread.start()
+    time.sleep(0.3)  # subscribed before the first move
     docs = []
     RE = RunEngine({})
-    RE(scan([det], motor, 10, 40, 7), lambda name, doc: docs.append((name, doc)))
+    try:
+        RE(scan([det], motor, 10, 40, 7), lambda name, doc: docs.append((name, doc)))
+    finally:
+        time.sleep(0.1)
+        done.set()
+        thread.join(10)
     names = [name for name, _ in docs]
     assert names == ["start", "descriptor"] + ["event"] * 7 + ["stop"]
-    assert docs[-1][1]["exit_status"] == "success"
-    readbacks = [doc["data"]["stage"] for name, doc in docs if name == "event"]
+    assert docs[-1][1]["exit_status"] == "success" and docs[0][1]["num_points"] == 7
+    assert set(docs[1][1]["data_keys"]) >= {"stage", "stage_user_setpoint", "error_rms_nm"}
+    assert docs[1][1]["data_keys"]["stage"]["units"] == "um"
+    events = [doc for name, doc in docs if name == "event"]
+    readbacks = np.array([doc["data"]["stage"] for doc in events])
     np.testing.assert_allclose(readbacks, np.linspace(10, 40, 7), atol=TOLERANCE_UM)
+    # Each readback is what the daemon's telemetry shows while it held that point
+    fields = rows_seen[-1][0]
+    tel = np.vstack([rows for f, rows in rows_seen if f == fields])
+    yd, y = tel[:, fields.index("yd_um")], tel[:, fields.index("y_um")]
+    for doc, rbv in zip(events, readbacks):
+        target = doc["data"]["stage_user_setpoint"]
+        held = y[yd == target]
+        held = held[len(held) // 2:]  # after the settle transient
+        assert len(held) > 0, f"no telemetry row held {target} um"
+        assert abs(rbv - np.mean(held)) <= TOLERANCE_UM
+        assert held.min() - TOLERANCE_UM <= rbv <= held.max() + TOLERANCE_UM
     # the daemon holds the last point: its own telemetry agrees with the last readback
     fields, rows, _ = ioc["daemon"]["client"].telemetry(seconds=0.3)
     assert abs(np.mean(rows[:, fields.index("y_um")]) - 40.0) <= TOLERANCE_UM
