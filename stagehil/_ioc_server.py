@@ -18,7 +18,7 @@ from caproto.server import (PVGroup, PvpropertyChar, PvpropertyDouble, Pvpropert
                             pvproperty)
 from caproto._utils import get_server_address_list
 
-from stagehil import log
+from stagehil import log, systemd
 from stagehil.client import Client, DaemonTimeout
 from stagehil.ioc import (CHUNK_S, REF_MAX_POINTS, REQUEST_TIMEOUT_S, STATES, WAVEFORM_POINTS, WAVEFORM_S,
                           TelemetryRing, ramp, resample, settle_index)
@@ -138,6 +138,7 @@ class StageIOC(PVGroup):
         super().__init__(**kwargs)
         self.command_addr, self.telemetry_addr, self.curve = command, telemetry, curve
         self.limits, self.velocity0, self.tolerance0, self.settle0 = limits, velocity, tolerance, settle_s
+        self.limits0 = limits  # from [safety] and --margin: .HLM/.LLM may narrow, never widen past these
         self.client = Client(command, telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=curve)
         self.estop_client = Client(command, telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=curve)
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="stagehil-ioc-cmd")
@@ -173,11 +174,13 @@ class StageIOC(PVGroup):
         if s is None:
             if self.connected or self.state.value != "disconnected":
                 _log.warning("ioc.disconnected", command=self.command_addr)
+                systemd.status(f"no daemon answers at {self.command_addr}")
             self.connected = False
             await self.state.write("disconnected", status=AlarmStatus.COMM, severity=AlarmSeverity.INVALID_ALARM)
             return
         if not self.connected:
             _log.info("ioc.connected", command=self.command_addr, state=s["state"])
+            systemd.status(f"serving {self.prefix}pos; daemon at {self.command_addr} {s['state']}")
         self.connected = True
         fault = s["state"] == "fault"
         await _write_if(self.state, s["state"], status=AlarmStatus.STATE if fault else AlarmStatus.NO_ALARM,
@@ -239,6 +242,7 @@ class StageIOC(PVGroup):
             await field.write(value)
         await self.settle_time.write(self.settle0)
         self.ring.start()
+        systemd.ready(status=f"serving {self.prefix}pos; connecting to the daemon at {self.command_addr}")
         asyncio.create_task(self._status_loop())
         asyncio.create_task(self._readback_loop())
         asyncio.create_task(self._waveform_loop())
@@ -351,6 +355,32 @@ class StageIOC(PVGroup):
         self.val_synced = True
         await self.accepted(instance)
         return value
+
+    @pos.fields.user_high_limit.putter
+    async def _hlm_put(fields, instance, value):
+        await fields.parent.group.narrow_limits(high=float(value))
+        return value
+
+    @pos.fields.user_low_limit.putter
+    async def _llm_put(fields, instance, value):
+        await fields.parent.group.narrow_limits(low=float(value))
+        return value
+
+    async def narrow_limits(self, *, low: float | None = None, high: float | None = None) -> None:
+        """.HLM/.LLM puts: the soft limits may be narrowed (or widened back) within those from
+        ``[safety]`` and ``--margin``, never past them."""
+        lo, hi = self.limits
+        lo = lo if low is None else low
+        hi = hi if high is None else high
+        lo0, hi0 = self.limits0
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo0 <= lo < hi <= hi0):
+            raise Refused(f"soft limits {lo}..{hi} um: they must satisfy {lo0} <= LLM < HLM <= {hi0} um "
+                          "([safety] and --margin)", AlarmStatus.SOFT)
+        self.limits = (lo, hi)
+        f = self.pos.field_inst
+        await self.pos.write_metadata(lower_ctrl_limit=lo, upper_ctrl_limit=hi)
+        await f.dial_low_limit.write(lo)
+        await f.dial_high_limit.write(hi)
 
     @pos.fields.stop.putter
     async def _stop_put(fields, instance, value):

@@ -275,6 +275,15 @@ def test_a_put_outside_the_limits_or_of_the_wrong_type_is_refused_with_an_alarm_
     with pytest.raises(ErrorResponseReceived):
         put("pos", "thirty", data_type=_string_type())  # not a number
     assert value("pos") == before and alarm("pos") == (AlarmStatus.WRITE, 1)
+    # the soft limits narrow, and widen back, but never past [safety] less the margin
+    put("pos.HLM", 50.0)
+    with pytest.raises(ErrorResponseReceived):
+        put("pos", 60.0)
+    assert value("pos") == before
+    with pytest.raises(ErrorResponseReceived):
+        put("pos.HLM", 104.5)
+    assert value("pos.HLM") == 50.0
+    put("pos.HLM", 104.0)
     dt_before = value("Ref:Dt_s")
     with pytest.raises(ErrorResponseReceived):
         put("Ref:Dt_s", -1.0)

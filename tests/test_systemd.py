@@ -245,6 +245,24 @@ def test_unit_carries_the_agreed_settings(unit):
     assert "CPUSchedulingPolicy" not in settings  # the daemon sets SCHED_FIFO for its loop only
 
 
+def test_the_ioc_unit_serves_its_instance_after_its_daemon_without_binding_to_it():
+    settings: dict = {}
+    for line in _setting_lines((UNITS / "stagehil-ioc@.service").read_text()):
+        if "=" in line:
+            key, _, value = line.partition("=")
+            settings.setdefault(key, []).append(value)
+    assert settings["ExecStart"] == [f"{INSTALLED_COMMAND} ioc --config /etc/stagehil/%i.toml "
+                                     "--prefix ${STAGEHIL_IOC_PREFIX}"]
+    assert "stagehil@%i.service" in settings["After"][0].split()
+    assert "stagehil@%i.service" in settings["Wants"][0].split()
+    assert "Requires" not in settings and "BindsTo" not in settings and "PartOf" not in settings
+    assert settings["Environment"][0] == "STAGEHIL_IOC_PREFIX=STAGEHIL:%i:"  # one prefix per instance
+    assert settings["EnvironmentFile"] == ["-/etc/stagehil/%i.ioc.env"]
+    for key, value in {"Type": "notify", "User": "stagehil", "Restart": "always", "NoNewPrivileges": "yes",
+                       "ProtectSystem": "strict", "CapabilityBoundingSet": "", "RestrictRealtime": "yes"}.items():
+        assert settings.get(key) == [value], key
+
+
 def _analyze() -> str:
     exe = shutil.which("systemd-analyze")
     if exe is None:
@@ -296,7 +314,7 @@ def stub(tmp_path) -> Path:
 @pytest.mark.parametrize(
     ("unit", "as_name"),
     [("stagehil.service", "stagehil.service"), ("stagehil@.service", "stagehil@.service"),
-     ("stagehil@.service", "stagehil@sim.service")],
+     ("stagehil@.service", "stagehil@sim.service"), ("stagehil-ioc@.service", "stagehil-ioc@sim.service")],
 )
 def test_systemd_analyze_verify(tmp_path, stub, unit, as_name):
     exe = _analyze()
