@@ -56,6 +56,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "stagehil.scope",  # the live plot client (Qt: the optional `scope` extra)
         "stagehil.ioc",  # the EPICS IOC, a client of the daemon (caproto: the optional `epics` extra)
         "stagehil._ioc_server",  # its PVs, imported only when it runs
+        "stagehil.bluesky",  # the ophyd-async device, a client of the daemon (the optional `bluesky` extra)
     ),
     "daemon": ("stagehil.daemon",),  # a module now, a package (stagehil/daemon/) later: both
     "shell": ("stagehil.config", "stagehil.log", "stagehil.systemd"),
