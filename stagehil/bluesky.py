@@ -81,7 +81,8 @@ try:
     )
     from ophyd_async.core import StandardReadableFormat as Format
 except ImportError as exc:  # an optional extra: say which one
-    raise ImportError(f"stagehil.bluesky needs ophyd-async and bluesky ({exc}): pip install 'stagehil[bluesky]'") from exc
+    raise ImportError(f"stagehil.bluesky needs ophyd-async and bluesky ({exc}): "
+                      "pip install 'stagehil[bluesky]'") from exc
 
 from stagehil import protocol
 from stagehil.auth import CurveKeys

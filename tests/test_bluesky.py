@@ -20,7 +20,7 @@ import bluesky.plans as bp  # noqa: E402
 import bluesky.preprocessors as bpp  # noqa: E402
 from bluesky import RunEngine  # noqa: E402
 from bluesky.run_engine import call_in_bluesky_event_loop  # noqa: E402
-from ophyd_async.core import StoppedError, init_devices  # noqa: E402
+from ophyd_async.core import NotConnectedError, StoppedError, init_devices  # noqa: E402
 
 from stagehil.bluesky import (  # noqa: E402
     StageFaultError,
@@ -86,6 +86,10 @@ def test_in_mock_mode_a_set_arrives_at_once_and_a_fly_is_refused():
         with pytest.raises(StageLimitError):
             await stage.set(60.0)
         assert (await stage.read())["mock_stage"]["value"] == 12.5
+        await stage.stage()
+        with pytest.raises(NotConnectedError):
+            await stage.prepare(Trajectory("paper-triangle"))
+        await stage.unstage()
 
     call_in_bluesky_event_loop(go())
 
