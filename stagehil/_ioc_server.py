@@ -20,8 +20,9 @@ from caproto._utils import get_server_address_list
 
 from stagehil import log, systemd
 from stagehil.client import Client, DaemonTimeout
-from stagehil.ioc import (CHUNK_S, REF_MAX_POINTS, REQUEST_TIMEOUT_S, STATES, WAVEFORM_POINTS, WAVEFORM_S,
-                          TelemetryRing, ramp, resample, settle_index)
+from stagehil.ioc import REF_MAX_POINTS, WAVEFORM_POINTS, WAVEFORM_S, resample
+from stagehil.moves import (READBACK_S, REQUEST_TIMEOUT_S, STATES, MoveError, MoveFeed, NotSettledError,
+                            TelemetryRing, move_trajectory, readback_um, wait_settled)
 from stagehil.protocol import CommandError
 
 _log = log.get_logger("stagehil.ioc")
@@ -147,14 +148,17 @@ class StageIOC(PVGroup):
         self.status: dict | None = None
         self.connected = False
         self.move_task: asyncio.Task | None = None
-        self.stop_requested = False
+        self.feed = MoveFeed()  # what this IOC loaded for its moves, and the feeding of one
         # The alarm of the last refused put or failed move, (status, severity): it stays on {P}pos
         # until the next accepted put, as a record's alarm stays until it is processed again.
         self.put_alarm: tuple | None = None
-        self.loaded_end_um: float | None = None  # the last setpoint this IOC loaded (None: not ours)
         self.val_synced = False  # VAL set from the daemon since the last (re)connection
 
     # -- daemon requests, off the event loop ---------------------------------------------------
+    async def in_thread(self, fn):
+        """``fn()`` in the worker thread that owns the command socket."""
+        return await asyncio.get_running_loop().run_in_executor(self.pool, fn)
+
     async def call(self, method: str, *args, estop: bool = False, **kwargs):
         """``Client.method(*args, **kwargs)`` in the worker thread (``estop``: e-stop's own)."""
         client, pool = (self.estop_client, self.estop_pool) if estop else (self.client, self.pool)
@@ -208,21 +212,13 @@ class StageIOC(PVGroup):
             await _write_if(self.last_samples, int(last.get("tracked_samples", 0)))
             await _write_if(self.last_json, json.dumps(last, sort_keys=True)[:4095])
 
-    def _foreign_motion(self, s: dict) -> bool:
-        """The daemon plays a trajectory that is not a move of this IOC (one loaded through
-        Ref:*, by another client, or before this IOC started)."""
-        if s["state"] == "stopping":
-            return True
-        ref = s["reference"] or {}
-        return s["state"] == "running" and ref.get("remaining", 0) > 0 and self.loaded_end_um is None
-
     async def _show_motion(self, s: dict) -> None:
         """.DMOV/.MOVN while no move of this IOC runs: moving while the daemon plays a trajectory
         of another origin, done otherwise (what a restarted IOC shows of a run it did not start)."""
         if self.move_task is not None and not self.move_task.done():
             return
         f = self.pos.field_inst
-        moving = self._foreign_motion(s)
+        moving = self.feed.foreign_motion(s)
         await _write_if(f.motor_is_moving, int(moving))
         await _write_if(f.done_moving_to_value, int(not moving))
 
@@ -258,10 +254,9 @@ class StageIOC(PVGroup):
         f = self.pos.field_inst
         while True:
             await asyncio.sleep(0.05)
-            rows = self.ring.rows(last_s=0.005)
-            fresh = self.connected and len(rows) > 0
-            if fresh:
-                rbv = float(np.mean(rows[:, 2]))
+            rows = self.ring.rows(last_s=READBACK_S)
+            rbv = readback_um(rows) if self.connected else None
+            if rbv is not None:
                 if rbv != f.user_readback_value.value:
                     await f.user_readback_value.write(rbv)
                     await f.dial_readback_value.write(rbv)
@@ -340,14 +335,13 @@ class StageIOC(PVGroup):
             raise Refused(f"the daemon is in fault ({status['fault']}): put 1 to ResetFault first")
         if status["state"] == "stopping":
             raise Refused("the daemon is stopping: wait for idle")
-        if self._foreign_motion(status):
+        if self.feed.foreign_motion(status):
             raise Refused("the daemon is playing a trajectory this IOC did not load: wait for its end, "
                           "or put 1 to Ref:Stop")
         previous = self.move_task
         if previous is not None and not previous.done():
-            self.stop_requested = True  # the running move stops feeding; this one goes on from its end
+            self.feed.stop_requested = True  # the running move stops feeding; this one goes on from its end
             await asyncio.wait([previous])
-        self.stop_requested = False
         await f.done_moving_to_value.write(0)
         await f.motor_is_moving.write(1)
         await f.direction_of_travel.write(1 if value >= f.user_readback_value.value else 0)
@@ -386,7 +380,7 @@ class StageIOC(PVGroup):
     async def _stop_put(fields, instance, value):
         ioc = fields.parent.group
         if value:
-            ioc.stop_requested = True
+            ioc.feed.stop_requested = True
         return 0
 
     async def _move(self, target: float) -> None:
@@ -395,7 +389,7 @@ class StageIOC(PVGroup):
         try:
             ok = await self._drive(target)
         except Exception as exc:  # noqa: BLE001 - a move that fails ends with DMOV=1 and an alarm
-            _log.warning("ioc.move_failed", target=target, error=str(exc))
+            _log.warning("ioc.move_failed", target=target, error=f"{type(exc).__name__}: {exc}")
         finally:
             await f.motor_is_moving.write(0)
             if not ok:
@@ -404,82 +398,33 @@ class StageIOC(PVGroup):
             await f.done_moving_to_value.write(1)
 
     async def _drive(self, target: float) -> bool:
-        """Send the trajectory in chunks, then wait for it to settle; True when it did."""
-        s = self.status
-        dt = s["loop"]["dt"]
-        last = self.ring.rows(last_s=0.005)
-        if s["state"] == "idle":
-            start_um = float(np.mean(last[:, 2])) if len(last) else self.pos.field_inst.user_readback_value.value
-        elif s["state"] == "running" and self.loaded_end_um is not None:
-            start_um = self.loaded_end_um
-        elif s["state"] == "running" and s["reference"] and s["reference"]["remaining"] == 0 and len(last):
-            start_um = float(last[-1, 1])  # held at the end of a trajectory: its last setpoint
-        else:
-            raise CommandError("bad_state", "the daemon is playing a trajectory this IOC did not load: "
-                                            "wait for its end, or stop it")
-        path = ramp(start_um, target, velocity_um_s=float(self.pos.field_inst.velocity.value), dt=dt)
-        settle_s = float(self.settle_time.value)
-        hold = np.full(int(math.ceil((settle_s + CHUNK_S) / dt)), target)
-        trajectory = np.concatenate([path, hold])
-        chunk = max(1, int(round(CHUNK_S / dt)))
-        k_before = float(last[-1, 0]) if len(last) else -1.0
-        sent = 0
-        end_um = start_um
-        idle = s["state"] == "idle"
-        while sent < len(trajectory):
-            if self.stop_requested:
-                break
-            piece = trajectory[sent:sent + chunk]
-            if idle:
-                await self.call("load_setpoints", piece, dt)
-                await self.call("start")
-                idle = False
-            else:
-                result = await self.call("load_setpoints", piece, dt, append=True)
-                if result["state"] != "running":
-                    raise CommandError("bad_state", f"the daemon went {result['state']} during the move")
-            sent += len(piece)
-            end_um = self.loaded_end_um = float(piece[-1])
-            while sent < len(trajectory) and not self.stop_requested:
-                st = await self.call("status")
-                if st["state"] != "running":
-                    raise CommandError("bad_state", f"the daemon went {st['state']} during the move")
-                if st["reference"]["remaining"] < chunk:
-                    break
-                await asyncio.sleep(0.02)
-        if end_um != target:
-            await self.pos.write(end_um, verify_value=False)  # a stopped move: VAL is where it stops
-        k_after = float(self.ring.rows(last_s=0.005)[-1, 0]) if len(self.ring.rows(last_s=0.005)) else k_before
-        return await self._settle(end_um, k_after if end_um == target else k_before, dt)
-
-    async def _settle(self, target: float, since_k: float, dt: float) -> bool:
-        """Wait until the setpoint has reached ``target`` and ``y`` has stayed within .RDBD
-        for the settle time (loop time, from the telemetry rows after ``since_k``)."""
+        """Feed the move (:class:`stagehil.moves.MoveFeed`), then wait for it to settle; True
+        when it did. A stopped move ends where its feed stopped: VAL says so."""
         f = self.pos.field_inst
-        settle_n = max(1, int(round(float(self.settle_time.value) / dt)))
-        give_up_n = int(round((2.0 + float(self.settle_time.value)) / dt))
-        k_reached = None
-        while True:
-            await asyncio.sleep(0.02)
-            if self.status is None or self.status["state"] not in ("running",):
-                if self.status is not None:
-                    return False
-                continue
-            rows = self.ring.rows(since_k=since_k)
-            if not len(rows):
-                continue
-            if k_reached is None:
-                at = np.nonzero(rows[:, 1] == target)[0]
-                if not len(at):
-                    continue
-                k_reached = rows[at[0], 0]
-            after = rows[rows[:, 0] >= k_reached]
-            if settle_index(after[:, 0], after[:, 2], target=target, tolerance=float(f.retry_deadband.value),
-                            settle_n=settle_n) is not None:
-                return True
-            if after[-1, 0] - k_reached > give_up_n:
-                _log.warning("ioc.not_settled", target=target, tolerance=float(f.retry_deadband.value))
-                return False
+        status = await self._status_for_move()
+        dt = status["loop"]["dt"]
+        last = self.ring.rows(last_s=READBACK_S)
+        start_um = self.feed.start_um(status, last)
+        settle_s = float(self.settle_time.value)
+        trajectory = move_trajectory(start_um, target, velocity_um_s=float(f.velocity.value), settle_s=settle_s, dt=dt)
+        since_k = float(last[-1, 0]) if len(last) else -1.0
+        end_um = await self.feed.feed(trajectory, dt, idle=status["state"] == "idle", client=self.client,
+                                      in_thread=self.in_thread, refresh_status=self._status_for_move)
+        if end_um != target:
+            await self.pos.write(end_um, verify_value=False)
+        try:
+            await wait_settled(self.ring, end_um, since_k, dt=dt, tolerance_um=float(f.retry_deadband.value),
+                               settle_s=settle_s, refresh_status=self._status_for_move)
+        except NotSettledError as exc:
+            _log.warning("ioc.not_settled", target=end_um, why=str(exc))
+            return False
+        return True
+
+    async def _status_for_move(self) -> dict:
+        status = await self.refresh_status()
+        if status is None:
+            raise MoveError(f"no daemon answers at {self.command_addr}")
+        return status
 
     # -- the daemon's other verbs ----------------------------------------------------------------
     @estop.putter
@@ -489,7 +434,7 @@ class StageIOC(PVGroup):
                 await self.call("estop", estop=True)
             except DaemonTimeout as exc:
                 raise Refused(str(exc), AlarmStatus.COMM) from None
-            self.stop_requested = True
+            self.feed.stop_requested = True
             await self.accepted(instance)
             await self.refresh_status()
         return 0
@@ -498,7 +443,7 @@ class StageIOC(PVGroup):
     async def reset_fault(self, instance, value):
         if value:
             await self._command(instance, "reset_fault")
-            self.loaded_end_um = None  # the daemon is idle, at its safe output
+            self.feed.forget()  # the daemon is idle, at its safe output
         return 0
 
     @controller.putter
@@ -530,7 +475,7 @@ class StageIOC(PVGroup):
         except ValueError as exc:
             raise Refused(str(exc), AlarmStatus.WRITE) from None
         await self._command(instance, "load_setpoints", setpoints, loop_dt)
-        self.loaded_end_um = None  # a trajectory, not a move of this IOC
+        self.feed.forget()  # a trajectory, not a move of this IOC
         return value
 
     @ref_dt.putter
@@ -550,7 +495,7 @@ class StageIOC(PVGroup):
     @ref_builtin.putter
     async def ref_builtin(self, instance, value):
         await self._command(instance, "load_builtin", str(value), duration_s=float(self.ref_duration.value))
-        self.loaded_end_um = None
+        self.feed.forget()
         return str(value)
 
     @ref_start.putter
@@ -559,15 +504,15 @@ class StageIOC(PVGroup):
             if self.move_task is not None and not self.move_task.done():
                 raise Refused("a move of {P}pos is under way: wait for .DMOV=1, or put 1 to .STOP")
             await self._command(instance, "start")
-            self.loaded_end_um = None
+            self.feed.forget()
         return 0
 
     @ref_stop.putter
     async def ref_stop(self, instance, value):
         if value:
-            self.stop_requested = True  # a move of this IOC stops feeding too
+            self.feed.stop_requested = True  # a move of this IOC stops feeding too
             await self._command(instance, "stop")
-            self.loaded_end_um = None
+            self.feed.forget()
         return 0
 
     async def _command(self, instance, method: str, *args, **kwargs):

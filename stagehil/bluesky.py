@@ -22,16 +22,12 @@ without EPICS (docs/bluesky.md).
 A plain client of the daemon (docs/protocol.md, through :class:`stagehil.client.Client`), the
 same as ``stagehil ioc`` but without Channel Access: it never touches the loop.
 
-**Moves** are the IOC's (:mod:`stagehil.ioc`): the trajectory is :func:`stagehil.ioc.ramp`
-(zero velocity and acceleration at both ends, peak velocity ``velocity_um_s``) and a hold of
-the target, sent in chunks of :data:`stagehil.ioc.CHUNK_S` (``load_reference {"dt"}`` and
-``start`` from idle, ``append`` while running) kept one chunk ahead of the loop. ``set()``
-finishes when the telemetry shows ``|y - target| <= tolerance_um`` for ``settle_s`` of loop
-time after the setpoint reached the target (:func:`stagehil.ioc.settle_index`). At the end
-the daemon holds the last setpoint (still ``running``), so the stage stays where it was sent.
-``stop()`` stops feeding: the stage stops at the end of what is already loaded (at most two
-chunks of travel) and holds there; it does not send the daemon's ``stop``, which would ramp
-the output to the safe value (the stage would fall back to its rest position).
+**Moves** are made as :mod:`stagehil.moves` makes every positioner's (the IOC's too): a
+ramp at peak velocity ``velocity_um_s`` and a hold of the target, fed in chunks one ahead of
+the loop; ``set()`` finishes when ``|y - target| <= tolerance_um`` has held for ``settle_s``
+of loop time. At the end the daemon holds the last setpoint (still ``running``).
+``stop()`` stops the feed: the stage holds where the loaded part ends; the daemon's ``stop``,
+which would ramp the output to the safe value, is not sent.
 
 **Flying**: ``prepare(Trajectory(...))`` checks a built-in reference or an array of setpoints;
 ``kickoff()`` subscribes to the telemetry, loads the trajectory and starts it; ``complete()``
@@ -88,7 +84,8 @@ from stagehil import protocol
 from stagehil.auth import CurveKeys
 from stagehil.client import Client, DaemonTimeout
 from stagehil.errors import ParameterError, StagehilError
-from stagehil.ioc import CHUNK_S, TelemetryRing, ramp, settle_index
+from stagehil.moves import (READBACK_S, SETTLE_GIVE_UP_S, MoveError, MoveFeed, NotSettledError, TelemetryRing,
+                            move_trajectory, wait_settled)
 
 __all__ = ["FlyError", "MoveError", "NotSettledError", "StageFaultError", "StageLimitError", "StageState",
            "StagehilStage", "TelemetryGapError", "Trajectory"]
@@ -98,13 +95,8 @@ REQUEST_TIMEOUT_S = 2.0
 STATUS_POLL_S = 0.2
 """How often the state, fault and controller signals are refreshed from ``status`` (s)."""
 READBACK_POLL_S = 0.05
-READBACK_S = 0.005
-"""The readback is the mean of ``y_um`` over the last 5 ms of rows, 20 times a second (the IOC's RBV)."""
 ERROR_RMS_S = 1.0
 """``error_rms_nm`` is the RMS of ``e_um`` over the last second of rows (the IOC's Error:RMS_nm)."""
-SETTLE_GIVE_UP_S = 2.0
-"""A move fails (:class:`NotSettledError`) when ``y`` has not settled this long (loop time)
-plus ``settle_s`` after the setpoint reached the target."""
 SUBSCRIBE_TIMEOUT_S = 5.0
 """How long ``kickoff()`` waits for the first telemetry batch of its subscription (s)."""
 FLY_STALL_S = 5.0
@@ -137,16 +129,6 @@ class StageFaultError(StagehilError, RuntimeError):
         self.fault, self.fault_cause = fault, fault_cause
 
 
-class MoveError(StagehilError, RuntimeError):
-    """A move could not be carried out: the daemon is busy with a trajectory this device did
-    not load, or it left ``running`` during the move."""
-
-
-class NotSettledError(MoveError, TimeoutError):
-    """The move's trajectory was played, but ``y`` did not stay within ``tolerance_um`` of the
-    target for ``settle_s`` in time."""
-
-
 class FlyError(StagehilError, RuntimeError):
     """A fly did not play to its last sample: the run ended early (a ``stop`` from elsewhere),
     or its last row did not come in time."""
@@ -163,7 +145,7 @@ class TelemetryGapError(FlyError):
 
 class StageState(StrictEnum):
     """The daemon's state (docs/protocol.md, States), or ``disconnected`` while it does not
-    answer: the five of the IOC's ``{P}State`` (``stagehil.ioc.STATES``)."""
+    answer: the five of the IOC's ``{P}State`` (``stagehil.moves.STATES``)."""
 
     IDLE = "idle"
     RUNNING = "running"
@@ -487,13 +469,8 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
         self._limits: tuple[float, float] = (-math.inf, math.inf)
         self._dt: float | None = None
         self._limits_meta: dict = {}
-        # What this device last loaded for a move: where it ends, and the reference's sample
-        # count then (a trajectory of the daemon's with another count is not ours).
-        self._loaded_end_um: float | None = None
-        self._loaded_samples: int | None = None
+        self._moves = MoveFeed()  # what this device last loaded for a move, and the feeding of one
         self._move_lock = asyncio.Lock()
-        self._stop_feeding = False
-        self._feeding = False  # a move's chunks are being sent
         self._flight: _Flight | None = None
         super().__init__(name=name, connector=_StagehilConnector())
 
@@ -706,11 +683,7 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
         try:
             async with asyncio.timeout(limit_s):
                 async with self._move_lock:
-                    self._feeding = True
-                    try:
-                        end_um, since_k = await self._feed_move(float(target), velocity, settle)
-                    finally:
-                        self._feeding = False
+                    end_um, since_k = await self._feed_move(float(target), velocity, settle)
                 await self._settle(end_um, since_k, tolerance_um=tolerance, settle_s=settle)
         except TimeoutError as exc:
             if isinstance(exc, StagehilError):
@@ -719,113 +692,48 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
                                   "(the set()'s timeout)") from None
 
     async def _feed_move(self, target: float, velocity_um_s: float, settle_s: float) -> tuple[float, float]:
-        """Send the move in chunks, one ahead of the loop; returns where it ends (``target``, or
-        where a ``stop()`` left it) and the newest cycle before it was sent."""
+        """Send the move in chunks (:class:`stagehil.moves.MoveFeed`), one ahead of the loop;
+        returns where it ends (``target``, or where a ``stop()`` left it) and the newest cycle
+        before it was sent."""
         dt = self._dt
         status = await self._refresh_status()
         if status["state"] == "stopping":
             status = await self._wait_state("idle")
         if status["state"] == "fault":
             raise self._fault_error(status, f"the move to {target} um was not sent")
+        if self._flight is not None and self._flight.playing:
+            raise MoveError(f"{self.name}: a fly is playing; wait for complete(), or stop() it, before a move")
         last = self._ring.rows(last_s=READBACK_S)
         if not len(last):
             raise MoveError(f"{self.name}: no telemetry from {self._telemetry} lately: the position is not known")
-        reference = status.get("reference") or {}
-        idle = status["state"] == "idle"
-        if idle:
-            y = last[:, 2]
-            start_um = float(np.mean(y[np.isfinite(y)])) if np.isfinite(y).any() else float(last[-1, 1])
-        elif self._flight is not None and self._flight.playing:
-            raise MoveError(f"{self.name}: a fly is playing; wait for complete(), or stop() it, before a move")
-        elif self._loaded_end_um is not None and reference.get("samples") == self._loaded_samples:
-            start_um = self._loaded_end_um  # ours: go on from where the last move ends
-        elif reference.get("remaining") == 0:
-            start_um = float(last[-1, 1])  # held at the end of a trajectory: its last setpoint
-        else:
-            raise MoveError(f"{self.name}: the daemon is playing a trajectory this device did not load "
-                            f"({reference.get('name')}, {reference.get('remaining')} samples left): wait for its end, "
-                            "or stop it")
-        path = ramp(start_um, target, velocity_um_s=velocity_um_s, dt=dt)
-        hold = np.full(int(math.ceil((settle_s + CHUNK_S) / dt)), target)
-        trajectory = np.concatenate([path, hold])
-        chunk = max(1, int(round(CHUNK_S / dt)))
-        since_k = float(last[-1, 0])
-        end_um = start_um
-        sent = 0
-        self._stop_feeding = False
-        while sent < len(trajectory) and not self._stop_feeding:
-            piece = trajectory[sent:sent + chunk]
-            result = await self._in_thread(partial(self._send_piece, piece, dt, start=idle), requests=2)
-            idle = False
-            if result["state"] != "running":
-                raise MoveError(f"{self.name}: the daemon went {result['state']} during the move to {target} um")
-            sent += len(piece)
-            end_um = float(piece[-1])
-            while sent < len(trajectory) and not self._stop_feeding:
-                st = await self._refresh_status()
-                if st["state"] == "fault":
-                    raise self._fault_error(st, f"the move to {target} um failed")
-                if st["state"] != "running":
-                    raise MoveError(f"{self.name}: the daemon went {st['state']} during the move to {target} um "
-                                    "(a stop from elsewhere?)")
-                if st["reference"]["remaining"] < chunk:
-                    break
-                await asyncio.sleep(0.02)
-        return end_um, since_k
+        try:
+            start_um = self._moves.start_um(status, last)
+            trajectory = move_trajectory(start_um, target, velocity_um_s=velocity_um_s, settle_s=settle_s, dt=dt)
+            end_um = await self._moves.feed(trajectory, dt, idle=status["state"] == "idle", client=self._client,
+                                            in_thread=partial(self._in_thread, requests=2),
+                                            refresh_status=self._refresh_status,
+                                            check=partial(self._check_running, f"the move to {target} um"))
+        except MoveError as exc:
+            if isinstance(exc, StagehilError) and str(exc).startswith(self.name):
+                raise
+            raise MoveError(f"{self.name}: {exc}") from None
+        return end_um, float(last[-1, 0])
 
-    def _send_piece(self, piece: np.ndarray, dt: float, *, start: bool) -> dict:
-        """In the worker thread: load (and start) or append one chunk, and note what is loaded
-        there, in request order, so that a move cancelled mid-request is still accounted for."""
-        client = self._client
-        if start:
-            result = client.load_setpoints(piece, dt)
-            result = {**result, **client.start()}
-        else:
-            result = client.load_setpoints(piece, dt, append=True)
-        self._loaded_end_um = float(piece[-1])
-        self._loaded_samples = int(result["reference"]["samples"])
-        return result
+    def _check_running(self, what: str, status: dict) -> None:
+        if status["state"] == "fault":
+            raise self._fault_error(status, f"{what} failed")
 
     async def _settle(self, target: float, since_k: float, *, tolerance_um: float, settle_s: float) -> None:
         """Wait until the setpoint has reached ``target`` and ``y`` has stayed within
-        ``tolerance_um`` of it for ``settle_s`` of loop time (rows after ``since_k``)."""
-        dt = self._dt
-        settle_n = max(1, int(round(settle_s / dt)))
-        give_up_n = int(round((SETTLE_GIVE_UP_S + settle_s) / dt))
-        chunks: list[np.ndarray] = []
-        last_k, k_reached = since_k, None
-        polls = 0
-        while True:
-            await asyncio.sleep(0.02)
-            polls += 1
-            if polls % 5 == 0:
-                st = await self._refresh_status()
-                if st["state"] == "fault":
-                    raise self._fault_error(st, f"the move to {target} um failed")
-                if st["state"] != "running":
-                    raise MoveError(f"{self.name}: the daemon went {st['state']} before the move to {target} um "
-                                    "settled (a stop from elsewhere?)")
-            new = self._ring.rows(since_k=last_k)
-            if not len(new):
-                continue
-            last_k = float(new[-1, 0])
-            if k_reached is None:
-                at = np.nonzero(new[:, 1] == target)[0]
-                if not len(at):
-                    continue
-                k_reached = float(new[at[0], 0])
-                new = new[at[0]:]
-            chunks.append(new)
-            rows = np.vstack(chunks)
-            if settle_index(rows[:, 0], rows[:, 2], target=target, tolerance=tolerance_um,
-                            settle_n=settle_n) is not None:
-                return
-            if rows[-1, 0] - k_reached > give_up_n:
-                y = rows[-settle_n:, 2]
-                raise NotSettledError(
-                    f"{self.name}: y did not stay within {tolerance_um:g} um of {target} um for {settle_s:g} s in the "
-                    f"{SETTLE_GIVE_UP_S + settle_s:g} s after the setpoint got there (the last {settle_s:g} s: "
-                    f"y {np.nanmin(y):.4f}..{np.nanmax(y):.4f} um); raise tolerance_um, or look at the controller")
+        ``tolerance_um`` of it for ``settle_s`` of loop time (:func:`stagehil.moves.wait_settled`)."""
+        try:
+            await wait_settled(self._ring, target, since_k, dt=self._dt, tolerance_um=tolerance_um, settle_s=settle_s,
+                               refresh_status=self._refresh_status,
+                               check=partial(self._check_running, f"the move to {target} um"))
+        except NotSettledError as exc:
+            raise NotSettledError(f"{self.name}: {exc}") from None
+        except MoveError as exc:
+            raise MoveError(f"{self.name}: {exc}") from None
 
     async def _ensure_stopped(self) -> None:
         """What ``stop()`` (and ``unstage()``) does to the hardware: a playing fly ends (the
@@ -841,10 +749,10 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
                 await self._call("stop")
                 await self._wait_state("idle")
             return
-        if self._feeding:
-            self._stop_feeding = True
+        if self._moves.feeding:
+            self._moves.stop_requested = True
             deadline = time.monotonic() + STATE_WAIT_S
-            while self._feeding and time.monotonic() < deadline:
+            while self._moves.feeding and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
             # What was sent plays out (at most two chunks) and is held.
             while time.monotonic() < deadline:
@@ -892,8 +800,7 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
                 raise self._fault_error(status, "kickoff() was refused, nothing was sent")
             if status["state"] == "running":
                 reference = status.get("reference") or {}
-                ours = self._loaded_end_um is not None and reference.get("samples") == self._loaded_samples
-                if reference.get("remaining", 0) > 0 and not ours:
+                if reference.get("remaining", 0) > 0 and not self._moves.ours(status):
                     raise MoveError(f"{self.name}: the daemon is playing a trajectory this device did not load "
                                     f"({reference.get('name')}, {reference.get('remaining')} samples left): wait for "
                                     "its end, or stop it")
@@ -997,7 +904,7 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
             for i in range(chunk, arr.size, chunk):
                 result = client.load_setpoints(arr[i:i + chunk], dt_s, append=True)
         samples = int(result["reference"]["samples"])
-        self._loaded_end_um = self._loaded_samples = None  # not a move's: a move after it starts from the hold
+        self._moves.forget()  # not a move's: a move after it starts from the hold
         started = client.start()
         return int(started["k_start"]), samples, time.time()
 

@@ -32,7 +32,7 @@ from stagehil.bluesky import (  # noqa: E402
     _check_rows,
 )
 from stagehil.errors import ParameterError  # noqa: E402
-from stagehil.ioc import STATES  # noqa: E402
+from stagehil.moves import STATES  # noqa: E402
 from stagehil.record import read_recording  # noqa: E402
 
 from conftest import ROOT  # noqa: E402
@@ -47,7 +47,7 @@ TIMEOUT_S = 60.0  # bounds a hang; nothing here is timed
 
 def test_the_core_imports_without_ophyd_async_and_the_extra_is_named_when_missing():
     code = ("import sys; sys.modules['ophyd_async'] = None\n"
-            "import stagehil.client, stagehil.ioc, stagehil.record, stagehil.cli\n"
+            "import stagehil.client, stagehil.ioc, stagehil.moves, stagehil.record, stagehil.cli\n"
             "assert 'stagehil.bluesky' not in sys.modules\n"
             "try:\n    import stagehil.bluesky\nexcept ImportError as exc:\n    print(exc)\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)

@@ -54,6 +54,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "stagehil.benchloop",
         "stagehil.progress",  # the long offline functions' progress callback
         "stagehil.scope",  # the live plot client (Qt: the optional `scope` extra)
+        "stagehil.moves",  # point-to-point moves, shared by the positioners below
         "stagehil.ioc",  # the EPICS IOC, a client of the daemon (caproto: the optional `epics` extra)
         "stagehil._ioc_server",  # its PVs, imported only when it runs
         "stagehil.bluesky",  # the ophyd-async device, a client of the daemon (the optional `bluesky` extra)
