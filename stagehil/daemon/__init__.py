@@ -14,6 +14,8 @@ module             owns
 ``trajectory``     the loaded trajectory in shared memory (``TrajectoryBuffer``) and the
                    loop's position in it (``Playback``: the ramp-in kept apart from the source)
 ``jobs``           the identification job (``IdentifyJob``) and its fit worker process
+``runs``           the runs the service follows from the telemetry it publishes, and the
+                   ``status.last_run`` each leaves (its tracking figures)
 ``amplifier``      the serial amplifier of ``[amplifier]`` (``AmplifierSupervisor``): its
                    one thread in the service process (connect, status, safe state)
 =================  ==========================================================================

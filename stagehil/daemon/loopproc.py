@@ -148,6 +148,7 @@ class LoopState:
         self.controller_params = dict(cfg.controller.params)
         self.playback = Playback(trajectory, self.dt)
         self.state = "idle"
+        self.state_k = 0  # the first cycle of the state: results and events carry it (``state_k``)
         self.fault: str | None = None
         self.fault_cause: str | None = None  # FAULT_CAUSES' key of the latched fault
         self.fault_ramp: tuple[int, int, float] | None = None  # (k_start, n, u_from) while a fault ramps out
@@ -230,10 +231,10 @@ class LoopState:
         try:
             self._cycle(k, row)
         except SafetyFault as exc:  # a trip: outputs safe (at once, or ramped with the controller out)
-            self.enter_fault(str(exc), cause=exc.cause, ramp_from_v=exc.ramp_from_v)
+            self.enter_fault(str(exc), cause=exc.cause, ramp_from_v=exc.ramp_from_v, at_k=k)
             self._nan_row(k, row)
         except Exception as exc:  # a driver error, a bug: outputs safe, fault latched
-            self.enter_fault(f"{type(exc).__name__}: {exc}", cause="error")
+            self.enter_fault(f"{type(exc).__name__}: {exc}", cause="error", at_k=k)
             self._nan_row(k, row)
         self.ring.commit(k)
 
@@ -256,7 +257,7 @@ class LoopState:
             if i + 1 == job.n:
                 job.done = True
                 self.hold_u = job.buf[0, i]
-                self.send_event(Event("job_done", state=self.state))
+                self.send_event(Event("job_done", state=self.state, k=self.state_k))
             return
         u = self.hold_u
         if self.fault_ramp is not None:  # a fault's ramp to the safe value, the controller out
@@ -272,19 +273,25 @@ class LoopState:
             k0, n, u_from = self.ramp
             x = (k - k0) / n
             if x >= 1.0:
-                self.state = protocol.after_event("stopping", "done")
+                self.state, self.state_k = protocol.after_event("stopping", "done"), k
                 u = self.hold_u = self.u_safe
-                self.send_event(Event("done", state=self.state))
+                self.send_event(Event("done", state=self.state, k=k))
             else:
                 u = u_from + (self.u_safe - u_from) * x
         self.y_last = self.cycle.hold(k, u, row)
 
-    def enter_fault(self, why: str, *, cause: str = "error", ramp_from_v: float | None = None) -> None:
+    def enter_fault(self, why: str, *, cause: str = "error", ramp_from_v: float | None = None,
+                    at_k: int | None = None) -> None:
         """Outputs to the safe state and the fault latched (once: a fault already latched stays
         the first cause). ``cause`` is a key of ``FAULT_CAUSES``. With ``ramp_from_v`` (a first
         fault that asks for it, e.g. an oscillation) the output, still at ``ramp_from_v``, ramps
         to the safe value over ``[safety] fault_ramp_s`` in the following hold cycles, the
-        controller out of the loop; anything else, a later fault included, cuts at once."""
+        controller out of the loop; anything else, a later fault included, cuts at once.
+        ``at_k``: the first cycle in fault, the failing cycle's own when it failed (its row
+        carries the fault code); by default the next cycle (a command, an overrun, between
+        cycles)."""
+        if self.state != "fault":
+            self.state_k = self.k_now + 1 if at_k is None else at_k
         ramp = ramp_from_v is not None and self.state != "fault"
         if ramp:
             self.fault_ramp = (self.k_now + 1, max(1, self.cycle.safety.fault_ramp_n), ramp_from_v)
@@ -297,11 +304,11 @@ class LoopState:
         self.hold_u = self.u_safe
         if self.job is not None and not self.job.done:
             self.job.done = self.job.aborted = True
-            self.send_event(Event("job_done", message="aborted", state="fault"))
+            self.send_event(Event("job_done", message="aborted", state="fault", k=self.state_k))
         if self.state != "fault":
             self.state, self.fault, self.fault_cause = protocol.after_event(self.state, "fault"), why, cause
             self.cycle.fault_code = float(FAULT_CAUSES.get(cause, FAULT_CAUSES["error"]))
-            self.send_event(Event("fault", message=why, state="fault", cause=cause))
+            self.send_event(Event("fault", message=why, state="fault", cause=cause, k=self.state_k))
 
     # -- commands --------------------------------------------------------------------------
 
@@ -320,14 +327,15 @@ class LoopState:
     def handle(self, cmd: str, args: dict) -> Any:
         """Carry out one command; returns its result, raises ``ProtocolError`` to refuse it."""
         if cmd == Internal.PEEK:
-            return {"state": self.state, "samples": self.playback.n, "job": None if self.job is None else self.job.info()}
+            return {"state": self.state, "state_k": self.state_k, "samples": self.playback.n,
+                    "job": None if self.job is None else self.job.info()}
         if cmd == Internal.CONTROLLER:
             return self._controller_info
         if cmd == Internal.SHUTDOWN:
             return None
         if cmd == Internal.JOB_END:
             self._close_job()
-            return {"state": self.state}
+            return {"state": self.state, "state_k": self.state_k}
         if self.job is not None and not self.job.done and cmd not in _JOB_BUSY_OK:
             raise protocol.ProtocolError(
                 "bad_state", f"identification in progress ({100 * self.job.i / self.job.n:.0f} %): "
@@ -351,6 +359,7 @@ class LoopState:
         elif cmd == "stop":
             if self.state == "running":  # a second stop waits for the same ramp
                 self.ramp = (self.k_now + 1, max(1, int(STOP_RAMP_S / self.dt)), self.hold_u)
+            result = {"k_stop": self.ramp[0]}
         elif cmd == "estop":
             self.enter_fault("estop: outputs in the safe state; send reset_fault to clear", cause="estop")
         elif cmd == "reset_fault":
@@ -371,8 +380,9 @@ class LoopState:
             if self.job is not None:
                 raise protocol.ProtocolError("bad_state", "an identification job is already running")
             self.job = LoopJob(args["shm"], int(args["samples"]))
-        self.state = after
-        return {"state": self.state, "fault": self.fault, "fault_cause": self.fault_cause,
+        if after != self.state:
+            self.state, self.state_k = after, self.k_now + 1
+        return {"state": self.state, "state_k": self.state_k, "fault": self.fault, "fault_cause": self.fault_cause,
                 "reference": self.playback.info(playing=self.state == "running"), **result}
 
     def _load(self, args: dict, append: bool) -> None:
@@ -420,8 +430,8 @@ class LoopState:
         except StagehilError:
             self.model = old
             raise
-        return {"state": self.state, "fields": list(self.fields), "fields_from_k": self.fields_from_k,
-                "controller": self._controller_info}
+        return {"state": self.state, "state_k": self.state_k, "fields": list(self.fields),
+                "fields_from_k": self.fields_from_k, "controller": self._controller_info}
 
     def _close_job(self) -> None:
         if self.job is not None:

@@ -65,6 +65,7 @@ class Event(NamedTuple):
     message: str = ""
     state: str = ""
     cause: str = ""  # a fault's cause (``stagehil.safety.FAULT_CAUSES``)
+    k: int = -1  # the first cycle of ``state`` (the loop's ``state_k``); -1: not said
 
 
 class Mailbox:

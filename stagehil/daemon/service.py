@@ -44,6 +44,7 @@ from stagehil.errors import ConfigError, StagehilError, UnavailableError
 from stagehil.daemon.jobs import IdentifyJob
 from stagehil.daemon.loopproc import MAX_FIELDS, LoopSnapshot, loop_main
 from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
+from stagehil.daemon.runs import Run, RunLog
 from stagehil.daemon.startup import CheckedConfig, keep_off_cpus
 from stagehil.daemon.trajectory import TrajectoryBuffer
 
@@ -115,6 +116,7 @@ class Service:
         self.seq = 0
         self.dropped = 0
         self.last_state = "idle"
+        self._state_k = 0  # the first cycle of last_state, as the loop said (its state_k)
         self.controller_info: dict = {}  # the loop's controller description (by revision)
         self.fault_text: str | None = None  # what latched the fault, from the loop's replies and events
         self.fault_cause: str | None = None  # and its cause (stagehil.safety.FAULT_CAUSES)
@@ -136,8 +138,11 @@ class Service:
 
             self.amplifier = AmplifierSupervisor(cfg, logger=self.log)
         self.recorder = None  # the daemon's own recorder (stagehil.daemon.recorder), made in start_loop
-        self._runs_begun = self._runs_recorded = 0  # runs begun, and those whose recording began
-        self._run_k_start = 0  # the last run's first cycle
+        self.runs = RunLog()  # the runs followed until their rows are all drained (runs.Run)
+        self.last_run: dict | None = None  # status.last_run: the last completed run's result
+        self._recording_run: Run | None = None  # the run the recorder was told began (and not yet ended)
+        self._in_call = False  # a call to the loop is in flight: drained rows are held (RunLog.hold)
+        self._publishing = False
         self.auth = None
         if checked.curve is not None:
             from stagehil.auth import AuthServer
@@ -260,28 +265,36 @@ class Service:
         """Post one call and wait for *its* reply (publishing meanwhile); others are dropped."""
         self._next_id += 1
         cid = self._next_id
-        self.calls.post(cid, Call(cid, str(cmd.value if isinstance(cmd, Internal) else cmd), dict(args or {})))
-        deadline = time.monotonic() + timeout_s
-        replies = self.replies
-        while True:
-            seq = replies.seq
-            if seq == cid:
-                self._reply_seen = cid
-                return replies.take()[1]
-            if seq not in (0, self._reply_seen):  # the answer to a call that had timed out
-                self._reply_seen = seq
-                self.stale_replies += 1
-            if time.monotonic() > deadline:
-                raise LoopTimeout(f"the loop did not answer {cmd} within {timeout_s:g} s (status.loop.cycles shows "
-                                  "whether it still cycles); the command may still take effect")
-            if self.proc is not None and not self.proc.is_alive():
-                raise LoopProcessError(f"the loop process died (exit code {self.proc.exitcode})")
-            self._publish_if_due()
-            time.sleep(REPLY_POLL_S)
+        # Rows from here on may already be this command's (a start's first, a stop's ramp): the
+        # runs get them once its reply is taken in (at the next publish outside a call).
+        self.runs.hold(self.ring.rows_written)
+        self._in_call = True
+        try:
+            self.calls.post(cid, Call(cid, str(cmd.value if isinstance(cmd, Internal) else cmd), dict(args or {})))
+            deadline = time.monotonic() + timeout_s
+            replies = self.replies
+            while True:
+                seq = replies.seq
+                if seq == cid:
+                    self._reply_seen = cid
+                    return replies.take()[1]
+                if seq not in (0, self._reply_seen):  # the answer to a call that had timed out
+                    self._reply_seen = seq
+                    self.stale_replies += 1
+                if time.monotonic() > deadline:
+                    raise LoopTimeout(f"the loop did not answer {cmd} within {timeout_s:g} s (status.loop.cycles "
+                                      "shows whether it still cycles); the command may still take effect")
+                if self.proc is not None and not self.proc.is_alive():
+                    raise LoopProcessError(f"the loop process died (exit code {self.proc.exitcode})")
+                self._publish_if_due()
+                time.sleep(REPLY_POLL_S)
+        finally:
+            self._in_call = False
 
     def _forward(self, cmd: str, args: dict | None = None) -> dict:
         """The result of a call, or its refusal raised as a ``ProtocolError``."""
         reply = self._call(cmd, args)
+        self._drain_events()  # what the loop did before it answered is taken in first, in its order
         if not reply.ok:
             raise protocol.ProtocolError(reply.code, reply.message)
         result = reply.result
@@ -291,26 +304,56 @@ class Service:
 
     def _adopt(self, result: dict) -> None:
         """Take what a loop result says about the state, the controller, the trajectory and the
-        telemetry layout."""
+        telemetry layout. A result older than an event taken in already (``state_k``: the events
+        the loop sent around its reply are drained first) says nothing of the state and fault."""
+        state_k = result.get("state_k")
+        stale = state_k is not None and 0 <= state_k < self._state_k
         if "controller" in result:
             self.controller_info = result["controller"]
         if "reference" in result:
             self._n_src = (result["reference"] or {}).get("samples", 0)
             self.reference_name = (result["reference"] or {}).get("name")
-        if "fault" in result:
+        if "fault" in result and not stale:
             self.fault_text = result["fault"]
             self.fault_cause = result.get("fault_cause")
         if "fields_from_k" in result and "fields" in result and \
                 list(result["fields"]) != (self._layouts[-1][1] if self._layouts else self.fields):
             self._layouts.append((result["fields_from_k"], list(result["fields"])))
         state = result.get("state")
-        if state is not None and state != self.last_state:
-            if state == "running" and self.last_state not in ("running", "stopping"):
-                self._runs_begun += 1
-                self._run_k_start = int(result.get("k_start", self.read_count))
-            self.last_state = state
+        if state is not None and state != self.last_state and not stale:
+            self._set_state(state, state_k)
             ctl = (result.get("controller") or {}).get("name")
             systemd.status(f"{state}: controller {ctl}" if ctl else state)
+        if "k_start" in result:  # a run began (and any run before it ended: _set_state)
+            run = self.runs.current
+            if run is not None:  # its end was never reported (cannot happen: events are drained first)
+                run.end("idle", int(result["k_start"]), None, None)
+            run = Run(k_start=int(result["k_start"]), reference=self.reference_name,
+                      controller=self.controller_info.get("name"))
+            self.runs.begin(run)
+            if stale and self.last_state in ("idle", "fault"):  # a fault event came in before this reply
+                run.end(self.last_state, self._state_k, self.fault_text, self.fault_cause)
+        if "k_stop" in result and self.runs.runs:  # the latest run's, even if a fault ended it meanwhile
+            run = self.runs.runs[-1]
+            if run.k_stop is None and run.k_start <= result["k_stop"]:
+                run.k_stop = int(result["k_stop"])
+
+    def _set_state(self, state: str, state_k: int | None) -> None:
+        """The loop is in ``state`` from cycle ``state_k`` on (None or -1: not said), as a reply
+        or an event says; an older report than the one taken in already is ignored. A run
+        that leaves running/stopping for idle or fault ends here, at ``state_k``."""
+        if state == self.last_state:
+            return
+        if state_k is not None and state_k >= 0:
+            if state_k < self._state_k:
+                return
+            self._state_k = int(state_k)
+        else:  # every row written so far precedes the new state's effect, or is its first
+            state_k = self.ring.rows_written
+        old, self.last_state = self.last_state, state
+        run = self.runs.current
+        if run is not None and old in ("running", "stopping") and state in ("idle", "fault"):
+            run.end(state, int(state_k), self.fault_text, self.fault_cause)
 
     def _on_event(self, event: Event) -> None:
         if event.kind == "fault":
@@ -327,7 +370,7 @@ class Service:
             self.job.collected = True
             self.job.aborted = event.message == "aborted"
         if event.state:
-            self.last_state = event.state
+            self._set_state(event.state, event.k)
 
     # -- requests --------------------------------------------------------------------------
 
@@ -379,6 +422,7 @@ class Service:
         result = self._forward(cmd, args)
         result.pop("fields", None)
         result.pop("fields_from_k", None)
+        result.pop("state_k", None)
         if "controller" in result:
             result["controller"] = self._public_controller(result["controller"])
         return result
@@ -397,6 +441,8 @@ class Service:
         snap = self.snapshot.read()
         if snap["controller_rev"] != self.controller_info.get("rev"):  # changed behind a timed-out call
             self.controller_info = self._forward(Internal.CONTROLLER)
+        if not self._publishing and any(run.k_end is not None for run in self.runs.runs):
+            self.publish()  # a run that ended: its rows drained, so last_run shows it with the state
         info, state = self.controller_info, snap["state"]
         n, j = snap["ref_n"], snap["ref_j"]
         reference = None
@@ -437,6 +483,7 @@ class Service:
             "amplifier": None if self.amplifier is None else self.amplifier.snapshot(),
             "daemon": self.identity,
             "recorder": None if self.recorder is None else self.recorder.snapshot(),
+            "last_run": self.last_run,
         }
 
     def _controller_values(self, info: dict) -> dict:
@@ -571,17 +618,32 @@ class Service:
 
     def publish(self) -> None:
         """Drain the ring: one ``tel`` batch per telemetry layout (a controller switch changes
-        the fields from a known cycle on), and the decimated ``tel.json`` rows. The daemon's
-        recorder, if any, gets the same batches (between runs too: it keeps the last second, so a
-        run's first rows are in its file), and a run's begin and end."""
+        the fields from a known cycle on), and the decimated ``tel.json`` rows. The runs
+        (``runs.RunLog``) get the same rows, and a run whose rows are all drained becomes
+        ``last_run``. The daemon's recorder, if any, gets the same batches (between runs too: it
+        keeps the last second, so a run's first rows are in its file), and a run's begin and end."""
+        if self._publishing:
+            return
+        self._publishing = True
+        try:
+            self._publish()
+        finally:
+            self._publishing = False
+
+    def _publish(self) -> None:
         rec = self.recorder
         if rec is not None:
             rec.poll()
-        if rec is not None and self._runs_begun != self._runs_recorded:
-            self._runs_recorded = self._runs_begun
-            rec.run_started(protocol.run_meta(self.status()), k_start=self._run_k_start)
+            for run in self.runs.runs:
+                if not run.recorded:
+                    run.recorded, self._recording_run = True, run
+                    rec.run_started(protocol.run_meta(self.status()), k_start=run.k_start)
+        runs = self.runs
+        if not self._in_call:
+            runs.release()  # the replies of the calls they waited for are taken in
         got = self.ring.read_since(self.read_count)
         self.dropped += got.dropped
+        runs.dropped(self.read_count, got.start)
         rows, k0 = got.rows, got.start
         while rows.shape[0]:
             if self._layouts and self._layouts[0][0] <= k0:
@@ -589,6 +651,7 @@ class Service:
                 continue
             cut = rows.shape[0] if not self._layouts else min(rows.shape[0], self._layouts[0][0] - k0)
             part = rows[:cut, : len(self.fields)]
+            runs.feed(k0, part, self.fields)
             for msg in protocol.encode_batch(self.seq, k0, self.dt, self.fields, part, json_decimate=self._json_every):
                 self.pub.send_multipart(msg, copy=False)
                 if rec is not None and msg[0] == protocol.TOPIC_TEL:
@@ -596,8 +659,19 @@ class Service:
             self.seq += 1
             rows, k0 = rows[cut:], k0 + cut
         self.read_count = got.start + got.rows.shape[0]
-        if rec is not None and rec.recording and self.last_state not in ("running", "stopping"):
-            rec.run_ended(self.last_state, self.read_count, self.fault_text, self.fault_cause)
+        for run in runs.complete(self.read_count):
+            self._run_completed(run)
+
+    def _run_completed(self, run: Run) -> None:
+        """A run ended and its rows are all drained: ``last_run``, the recorder's end, a log line."""
+        self.last_run = run.report()
+        if self.recorder is not None and self._recording_run is run:
+            self._recording_run = None
+            self.recorder.run_ended(run.end_state, run.k_end, run.fault, run.fault_cause)
+        last = self.last_run
+        self.log.info("run.ended", **{key: last[key] for key in (
+            "reference", "controller", "k_start", "k_end", "end_state", "fault_cause", "tracked_samples", "rows_missing",
+            "rms_error_um", "max_abs_error_um")})
 
     # -- the service loop ------------------------------------------------------------------
 
