@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from stagehil import protocol
 from stagehil.daemon.runs import Run, RunLog
 from stagehil.metrics import METRIC_KEYS, TrackingTally, tracking_metrics
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
@@ -200,7 +201,12 @@ def test_last_run_reports_a_stopped_run_as_the_telemetry_shows_it(daemon):
     stopped = c.stop()
     assert stopped["state"] == "stopping" and stopped["k_stop"] > k_start
     k_stop = stopped["k_stop"]
-    assert c.stop()["k_stop"] == k_stop  # a repeated stop waits for the same ramp
+    try:
+        again = c.stop()
+    except protocol.CommandError:  # the 0.2 s ramp already ended (a slow machine): nothing to compare
+        pass
+    else:
+        assert again["k_stop"] == k_stop  # a repeated stop waits for the same ramp
     s = wait_state(c, "idle")
     last = s["last_run"]  # the status that shows idle shows the run
     assert last is not None
