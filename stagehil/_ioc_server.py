@@ -122,6 +122,11 @@ class StageIOC(PVGroup):
                               alarm_group="tel")
     jitter_p99_us = pvproperty(value=0.0, name="Loop:JitterP99_us", units="us", precision=2, read_only=True,
                                alarm_group="loop")
+    jitter_max_us = pvproperty(value=0.0, name="Loop:JitterMax_us", units="us", precision=2, read_only=True,
+                               alarm_group="loop")
+    compute_p99_us = pvproperty(value=0.0, name="Loop:ComputeP99_us", units="us", precision=2, read_only=True,
+                                alarm_group="loop")
+    rate_hz = pvproperty(value=0.0, name="Loop:Rate_Hz", units="Hz", precision=1, read_only=True, alarm_group="loop")
     overruns = pvproperty(value=0, name="Loop:Overruns", read_only=True, alarm_group="loop")
     tel_t = pvproperty(value=[0.0], name="Tel:T_s", max_length=WAVEFORM_POINTS, units="s", read_only=True,
                        alarm_group="tel")
@@ -195,6 +200,9 @@ class StageIOC(PVGroup):
         await _write_if(self.controller_params, _params_json(s["controller"]["params"]))
         lp = s["loop"]
         await _write_if(self.jitter_p99_us, _num(lp["jitter_us"]["p99"]))
+        await _write_if(self.jitter_max_us, _num(lp["jitter_us"]["max"]))
+        await _write_if(self.compute_p99_us, _num(lp["compute_us"]["p99"]))
+        await _write_if(self.rate_hz, float(lp["rate_hz"]))
         await _write_if(self.overruns, int(lp["overruns"]))
         ref = s["reference"] or {}
         await _write_if(self.ref_name, (ref.get("name") or "")[:39])
@@ -376,6 +384,20 @@ class StageIOC(PVGroup):
         await f.dial_low_limit.write(lo)
         await f.dial_high_limit.write(hi)
 
+    @pos.fields.velocity.putter
+    async def _velo_put(fields, instance, value):
+        return _positive("pos.VELO", value, "um/s")
+
+    @pos.fields.retry_deadband.putter
+    async def _rdbd_put(fields, instance, value):
+        return _positive("pos.RDBD", value, "um")
+
+    @settle_time.putter
+    async def settle_time(self, instance, value):
+        value = _positive("pos:SettleTime", value, "s")
+        await self.accepted(instance)
+        return value
+
     @pos.fields.stop.putter
     async def _stop_put(fields, instance, value):
         ioc = fields.parent.group
@@ -480,15 +502,13 @@ class StageIOC(PVGroup):
 
     @ref_dt.putter
     async def ref_dt(self, instance, value):
-        if not (math.isfinite(value) and value > 0):
-            raise Refused(f"Ref:Dt_s must be > 0 s, got {value}", AlarmStatus.WRITE)
+        value = _positive("Ref:Dt_s", value, "s")
         await self.accepted(instance)
         return value
 
     @ref_duration.putter
     async def ref_duration(self, instance, value):
-        if not (math.isfinite(value) and value > 0):
-            raise Refused(f"Ref:Duration_s must be > 0 s, got {value}", AlarmStatus.WRITE)
+        value = _positive("Ref:Duration_s", value, "s")
         await self.accepted(instance)
         return value
 
@@ -527,6 +547,14 @@ class StageIOC(PVGroup):
         await self.accepted(instance)
         await self.refresh_status()
         return result
+
+
+def _positive(name: str, value, unit: str) -> float:
+    """A put that must be a finite number > 0 (a move's velocity, tolerance, settle time)."""
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise Refused(f"{name} must be > 0 {unit}, got {value}", AlarmStatus.WRITE)
+    return value
 
 
 def _params_json(params: dict) -> str:

@@ -178,6 +178,7 @@ def test_every_pv_reads(ioc):
     names = ["pos", "pos.VAL", "pos.RBV", "pos.DMOV", "pos.MOVN", "pos.STOP", "pos.EGU", "pos.HLM", "pos.LLM",
              "pos.PREC", "pos.VELO", "pos.RDBD", "pos.TDIR", "pos.HLS", "pos.LLS", "pos:SettleTime", "State", "Fault",
              "Fault:Cause", "ResetFault", "Estop", "Controller", "Error:RMS_nm", "Loop:JitterP99_us", "Loop:Overruns",
+             "Loop:JitterMax_us", "Loop:ComputeP99_us", "Loop:Rate_Hz",
              "Tel:T_s", "Tel:Y_um", "Tel:Yd_um", "Tel:E_nm", "Tel:U_V", "Controller:Params", "Ref:Setpoints_um",
              "Ref:Dt_s", "Ref:Builtin", "Ref:Duration_s", "Ref:Name", "Ref:Samples", "Ref:Remaining", "Ref:Start",
              "Ref:Stop", "LastRun:Reference", "LastRun:Controller", "LastRun:EndedBy", "LastRun:RMS_nm",
@@ -190,6 +191,7 @@ def test_every_pv_reads(ioc):
     wait_for(lambda: len(get("Tel:Y_um").data) > 100, "the telemetry waveforms")
     assert len(get("Tel:Y_um").data) <= 1000
     assert value("Loop:Overruns") >= 0
+    wait_for(lambda: value("Loop:Rate_Hz") == ioc["daemon"]["client"].status()["loop"]["rate_hz"], "Loop:Rate_Hz")
 
 
 def test_controller_params_read_as_json_and_are_set_while_idle(ioc):
@@ -285,6 +287,11 @@ def test_a_put_outside_the_limits_or_of_the_wrong_type_is_refused_with_an_alarm_
         put("pos.HLM", 104.5)
     assert value("pos.HLM") == 50.0
     put("pos.HLM", 104.0)
+    for name in ("pos.VELO", "pos.RDBD", "pos:SettleTime"):
+        kept = value(name)
+        with pytest.raises(ErrorResponseReceived):
+            put(name, 0.0)
+        assert value(name) == kept
     dt_before = value("Ref:Dt_s")
     with pytest.raises(ErrorResponseReceived):
         put("Ref:Dt_s", -1.0)
