@@ -6,6 +6,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -52,17 +53,36 @@ def config_file(tmp_path):
 
 
 @pytest.fixture(scope="session")
-def kp_config(tmp_path_factory):
+def kp_identified(tmp_path_factory):
+    """The real `stagehil identify --config config/sim.toml --json`, once per session, into a
+    directory of its own that nothing writes to afterwards (``kp_config`` tunes a copy).
+
+    Returns ``(identify's JSON result, the model file it wrote)``.
+    """
+    base = tmp_path_factory.getbasetemp() / "stagehil-kp-identified"
+    model_path, result_path = base / "kp.json", base / "identify-result.json"
+    if not result_path.exists():
+        base.mkdir(exist_ok=True)
+        result = run_cli_json("identify", "--config", str(SIM_CONFIG), "--out", str(model_path))
+        result_path.write_text(json.dumps(result))
+    return json.loads(result_path.read_text()), model_path
+
+
+@pytest.fixture(scope="session")
+def kp_config(kp_identified, tmp_path_factory):
     """One stage model (the real `stagehil identify`, then `stagehil tune`) and a copy of sim.toml
     pointing at it, per session.
 
     Returns ``(model_path, config_path)``.
     """
+    _, identified = kp_identified
     base = tmp_path_factory.getbasetemp() / "stagehil-kp-model"
     model_path, config_path = base / "kp.json", base / "sim.toml"
     if not config_path.exists():
         base.mkdir(exist_ok=True)
-        run_cli_json("identify", "--config", str(SIM_CONFIG), "--out", str(model_path))
+        # identify's files as it wrote them (the model and its Bode plot), then tuned in place
+        shutil.copyfile(identified, model_path)
+        shutil.copyfile(identified.with_suffix(".bode.png"), model_path.with_suffix(".bode.png"))
         text = SIM_CONFIG.read_text()
         line = 'path = "../models/sim-kp.json"'
         assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update this fixture"

@@ -49,8 +49,12 @@ def daemon_config(base_config, directory, *, cmd_port: int, pub_port: int, seed:
     text = text.replace('realtime = "auto"', 'realtime = "off"\nmax_consecutive_overruns = 1000000')
     assert text.count("seed = 0\n") == 1 and text.count("seed = 1\n") == 1
     text = text.replace("seed = 0\n", f"seed = {seed}\n")
-    # A shorter identification excitation, for the daemon-job test.
-    text = text.replace("seed = 1\n", "seed = 1\nreversals = 10\nvalidation_s = 1.0\n")
+    # A shorter identification excitation, for the daemon-job test, which the loop plays in
+    # real time: fewer reversals, a shorter validation wave, and the small-signal dynamics test
+    # at one operating point for the fewest periods (2 x 1.6 s, not 3 x 3 x 1.6 s). The KP fit and
+    # its validation use only the samples before the dynamics test.
+    text = text.replace("seed = 1\n", "seed = 1\nreversals = 10\nvalidation_s = 1.0\n"
+                        "dynamics_levels = 1\ndynamics_periods = 2\n")
     path = directory / f"daemon-{cmd_port}.toml"
     path.write_text(text)
     return path

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,9 +13,11 @@ from stagehil.hysteresis import KPModel
 
 
 @pytest.fixture(scope="module")
-def nnls_result(tmp_path_factory):
-    out = tmp_path_factory.mktemp("identify") / "kp.json"
-    return run_cli_json("identify", "--config", str(SIM_CONFIG), "--out", str(out)), out
+def nnls_result(kp_identified):
+    """`stagehil identify --config config/sim.toml --out FILE --json` (the default method, nnls):
+    the session's run of that very command (conftest.kp_identified; the stage model of the
+    other tests is a tuned copy of its file, this one stays as identify wrote it)."""
+    return kp_identified
 
 
 def test_nnls_identification_meets_the_validation_bound(nnls_result):
@@ -43,14 +46,29 @@ def test_the_model_file_reproduces_the_stage(nnls_result):
     assert 70.0 < hi - lo < 80.0
 
 
+def short_dynamics_test(config: Path, directory: Path) -> Path:
+    """A copy of ``config`` whose small-signal dynamics test (played after the KP excitation and
+    the validation wave) is at one operating point for the fewest periods. The KP fit, its lag
+    and its training and validation figures use only the samples before that test, and the
+    simulated stage is seeded: they are the same as with ``config`` itself."""
+    text = config.read_text()
+    short = "dynamics_levels = 1\ndynamics_periods = 2\n"
+    text = text.replace("[identify]\n", "[identify]\n" + short) if "[identify]\n" in text else f"{text}\n[identify]\n{short}"
+    path = directory / config.name
+    path.write_text(text)
+    return path
+
+
 def test_lms_identification_is_within_two_percent(tmp_path):
-    result = run_cli_json("identify", "--config", str(SIM_CONFIG), "--method", "lms", "--out", str(tmp_path / "lms.json"))
+    config = short_dynamics_test(SIM_CONFIG, tmp_path)
+    result = run_cli_json("identify", "--config", str(config), "--method", "lms", "--out", str(tmp_path / "lms.json"))
     assert result["method"] == "lms"
     assert result["validation"]["max_error_pct"] <= 2.0
 
 
 def test_bouc_wen_mismatch_degrades_honestly(tmp_path):
-    result = run_cli_json("identify", "--config", str(ROOT / "config" / "sim-bouc-wen.toml"), "--out", str(tmp_path / "bw.json"))
+    config = short_dynamics_test(ROOT / "config" / "sim-bouc-wen.toml", tmp_path)
+    result = run_cli_json("identify", "--config", str(config), "--out", str(tmp_path / "bw.json"))
     # A different hysteresis family than the KP kernels: worse than the Preisach stage, but a usable model.
     assert 0.8 < result["validation"]["max_error_pct"] < 10.0
 
