@@ -8,6 +8,7 @@ import os
 import socket
 import stat
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -356,25 +357,36 @@ def test_the_zap_handler_admits_allowed_keys_and_without_it_nobody_connects(tmp_
         port = rep.bind_to_random_port("tcp://127.0.0.1")
         keys = CurveKeys(*auth.load_secret_certificate(client_secret, key="k"), server_key=server_public)
 
-        def ask(keys) -> bytes | None:
-            req = ctx.socket(zmq.REQ)
-            req.setsockopt(zmq.LINGER, 0)
-            if keys is not None:
-                keys.apply(req)
-            req.connect(f"tcp://127.0.0.1:{port}")
-            req.send(b"ping")
+        def ask(*clients) -> list[bytes | None]:
+            """A ping from each client (its keys, None: no CURVE), a REQ socket each, all sent at
+            once; the server answers each ping that reaches it within NO_REPLY_S. The replies,
+            None for a client whose ping never reached the server."""
+            reqs = []
+            for i, keys in enumerate(clients):
+                req = ctx.socket(zmq.REQ)
+                req.setsockopt(zmq.LINGER, 0)
+                if keys is not None:
+                    keys.apply(req)
+                req.connect(f"tcp://127.0.0.1:{port}")
+                req.send(b"%d:ping" % i)
+                reqs.append(req)
             try:
-                if rep.poll(int(NO_REPLY_S * 1000)):
-                    rep.send(rep.recv() + b"-pong")
-                    return req.recv() if req.poll(int(RECV_S * 1000)) else None
-                return None
+                served, deadline = set(), time.monotonic() + NO_REPLY_S
+                while len(served) < len(reqs) and (left := deadline - time.monotonic()) > 0:
+                    if not rep.poll(max(1, int(left * 1000))):
+                        break
+                    msg = rep.recv()
+                    rep.send(msg + b"-pong")
+                    served.add(int(msg.split(b":", 1)[0]))
+                return [req.recv().split(b":", 1)[1] if i in served and req.poll(int(RECV_S * 1000)) else None
+                        for i, req in enumerate(reqs)]
             finally:
-                req.close(0)
+                for req in reqs:
+                    req.close(0)
 
-        assert ask(keys) == b"ping-pong"
+        assert ask(keys) == [b"ping-pong"]
         stranger = CurveKeys(*zmq.curve_keypair(), server_key=server_public)
-        assert ask(stranger) is None
-        assert ask(None) is None
+        assert ask(stranger, None) == [None, None]  # an unknown key, and no CURVE: at once
         server.drain(mon)
         refused = [kw for _, e, kw in rec.lines if e == "auth.refused"]
         assert {r["reason"] for r in refused} >= {"unknown key"}
@@ -383,7 +395,7 @@ def test_the_zap_handler_admits_allowed_keys_and_without_it_nobody_connects(tmp_
         server._auth.stop()  # the handler thread ends: libzmq must now refuse even an allowed key
         with pytest.raises(auth.AuthenticatorDied):
             server.check()
-        assert ask(keys) is None
+        assert ask(keys) == [None]
     finally:
         server.stop()
         rep.close(0)
@@ -464,13 +476,19 @@ def subscriber(d, keys: CurveKeys | None):
     return sub
 
 
-def tel_batches(sub, seconds: float) -> int:
-    """``tel`` batches received within ``seconds`` (each receive bounded)."""
-    n, end = 0, time.monotonic() + seconds
+def tel_batches(subs: dict, seconds: float) -> dict:
+    """``tel`` batches each subscriber of ``subs`` (name: socket) received within the same
+    ``seconds``, all of them polled together (each receive bounded)."""
+    poller = zmq.Poller()
+    for sub in subs.values():
+        poller.register(sub, zmq.POLLIN)
+    got, end = dict.fromkeys(subs, 0), time.monotonic() + seconds
     while time.monotonic() < end:
-        if sub.poll(100) and sub.recv_multipart()[0] == protocol.TOPIC_TEL:
-            n += 1
-    return n
+        ready = dict(poller.poll(100))
+        for name, sub in subs.items():
+            if sub in ready and sub.recv_multipart()[0] == protocol.TOPIC_TEL:
+                got[name] += 1
+    return got
 
 
 def test_an_allowed_client_commands_and_streams(curve_daemon):
@@ -496,6 +514,13 @@ def test_an_allowed_client_commands_and_streams(curve_daemon):
     assert half.returncode == 2 and "--key and --server-key go together" in half.stderr
 
 
+def refused_request(d, keys: CurveKeys | None, cmd: str, args: dict):
+    """``cmd`` from a client with ``keys`` (None: without CURVE), of its own; raises DaemonTimeout
+    when no reply comes within NO_REPLY_S, as for a refused client."""
+    with Client(d["cmd"], d["pub"], timeout_s=NO_REPLY_S, curve=keys) as bad:
+        return bad.request(cmd, args)
+
+
 def test_refused_clients_get_no_reply_and_change_nothing_while_telemetry_flows(curve_daemon):
     c, keys = curve_daemon["client"], curve_daemon["keys"]
     c.load_builtin("triangle:low=5,high=20", duration_s=2.0)
@@ -517,12 +542,19 @@ def test_refused_clients_get_no_reply_and_change_nothing_while_telemetry_flows(c
             sub.poll(100)
             drain_headers(sub, headers)
         assert headers, "the allowed subscriber got no telemetry"
-        for who, k, cmd, args in attempts:
-            with Client(curve_daemon["cmd"], curve_daemon["pub"], timeout_s=NO_REPLY_S, curve=k) as bad:
-                with pytest.raises(DaemonTimeout):
-                    bad.request(cmd, args)
-            drain_headers(sub, headers)
-            assert c.status()["state"] == "idle", who  # the allowed client is served meanwhile
+        # Every refused client at once, each in a thread of its own (a client of its own), each
+        # waiting NO_REPLY_S for the reply that must not come; the allowed client is served and
+        # the telemetry drained meanwhile.
+        with ThreadPoolExecutor(len(attempts)) as pool:
+            pending = {pool.submit(refused_request, curve_daemon, k, cmd, args): who for who, k, cmd, args in attempts}
+            while not all(f.done() for f in pending):
+                drain_headers(sub, headers)
+                assert c.status()["state"] == "idle"  # the allowed client is served meanwhile
+                time.sleep(0.05)
+        for f, who in pending.items():
+            assert isinstance(f.exception(), DaemonTimeout), (who, f.exception() or f.result())  # no reply
+        drain_headers(sub, headers)
+        assert c.status()["state"] == "idle"
         for _ in range(20):
             sub.poll(int(RECV_S * 1000))
             drain_headers(sub, headers)
@@ -552,7 +584,7 @@ def test_telemetry_only_allowed_subscribers_receive_it(curve_daemon):
             (("scope", keys["scope"]), ("lab", keys["lab"]), ("intruder", keys["intruder"]), ("plain", None),
              ("wrong_server", keys["wrong_server"]))}
     try:
-        got = {name: tel_batches(sub, NO_REPLY_S) for name, sub in subs.items()}
+        got = tel_batches(subs, NO_REPLY_S)  # every one watched for NO_REPLY_S, at the same time
     finally:
         for sub in subs.values():
             sub.close(0)
