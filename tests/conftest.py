@@ -34,6 +34,24 @@ def run_cli(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
     )
 
 
+def run_cli_at_once(*commands: tuple[str, ...], timeout: float = 300.0) -> list[subprocess.CompletedProcess]:
+    """Run each ``stagehil ARGS`` of ``commands`` as :func:`run_cli` does, all of them started
+    together (independent runs that need not wait for each other); their results, in order."""
+    procs = [subprocess.Popen([sys.executable, "-m", "stagehil.cli", *args], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, cwd=ROOT) for args in commands]
+    try:
+        done = []
+        for proc in procs:
+            out, err = proc.communicate(timeout=timeout)  # one finished or blocked on its pipe waits its turn
+            done.append(subprocess.CompletedProcess(proc.args, proc.returncode, out, err))
+        return done
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+
+
 def run_cli_json(*args: str) -> dict:
     proc = run_cli(*args, "--json")
     assert proc.returncode == 0, proc.stderr

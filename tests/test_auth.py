@@ -15,7 +15,7 @@ import pytest
 import zmq
 import zmq.auth
 
-from conftest import run_cli
+from conftest import run_cli, run_cli_at_once
 from stagehil import auth, protocol
 from stagehil.auth import AuthServer, CurveKeys, RefusalLog, ServerCurve
 from stagehil.client import Client, DaemonTimeout
@@ -285,9 +285,9 @@ def test_config_check_refuses_a_readable_secret_key_and_an_open_bind_in_one_line
     curve = open_bind.replace('bind = "tcp://0.0.0.0:5556"', 'bind = "tcp://0.0.0.0:5556"\n'
                               f'curve_secret_key = "keys/daemon.key_secret"\ncurve_allowed_clients = "{cmd_dir.name}"')
     (tmp_path / "curve.toml").write_text(curve)
-    ok = run_cli("config", "check", str(tmp_path / "curve.toml"))
+    ok, proc = run_cli_at_once(("config", "check", str(tmp_path / "curve.toml")),
+                               ("config", "check", str(tmp_path / "open.toml")))  # both at once
     assert ok.returncode == 0, ok.stderr
-    proc = run_cli("config", "check", str(tmp_path / "open.toml"))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "command.bind = 'tcp://0.0.0.0:5556' is not a loopback address" in proc.stderr
     assert "curve_secret_key" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
@@ -506,11 +506,11 @@ def test_an_allowed_client_commands_and_streams(curve_daemon):
     common = ["client", "--command", curve_daemon["cmd"], "--telemetry", curve_daemon["pub"],
               "--key", str(Path(curve_daemon["config"]).parent / "lab-pc" / "lab.key_secret"),
               "--server-key", str(Path(curve_daemon["config"]).parent / "keys" / "daemon.key")]
-    proc = run_cli(*common, "--json", "status")
-    assert proc.returncode == 0 and json.loads(proc.stdout)["state"] == "idle", proc.stderr
-    proc = run_cli(*common, "--json", "stream", "--seconds", "1")
-    assert proc.returncode == 0 and json.loads(proc.stdout)["rows"] > 0, proc.stderr
-    half = run_cli("client", "--command", curve_daemon["cmd"], "--key", common[common.index("--key") + 1], "status")
+    status, stream, half = run_cli_at_once(  # three clients at once
+        (*common, "--json", "status"), (*common, "--json", "stream", "--seconds", "1"),
+        ("client", "--command", curve_daemon["cmd"], "--key", common[common.index("--key") + 1], "status"))
+    assert status.returncode == 0 and json.loads(status.stdout)["state"] == "idle", status.stderr
+    assert stream.returncode == 0 and json.loads(stream.stdout)["rows"] > 0, stream.stderr
     assert half.returncode == 2 and "--key and --server-key go together" in half.stderr
 
 

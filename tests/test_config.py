@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from conftest import SIM_CONFIG, run_cli
+from conftest import SIM_CONFIG, run_cli_at_once
 from stagehil.config import load_config
 from stagehil.daq import create_driver
 from stagehil.errors import ConfigError
@@ -54,9 +54,10 @@ def test_relative_model_path_is_relative_to_the_config_file(config_file, tmp_pat
 
 
 def test_config_check_command(config_file, kp_config):
-    ok = run_cli("config", "check", str(kp_config[1]))  # the shipped config, with an identified model
+    ok, bad = run_cli_at_once(  # both at once
+        ("config", "check", str(kp_config[1])),  # the shipped config, with an identified model
+        ("config", "check", str(config_file("[driver.options]\nhysteresis = 'magic'\n"))))
     assert ok.returncode == 0 and "ok" in ok.stdout
-    bad = run_cli("config", "check", str(config_file("[driver.options]\nhysteresis = 'magic'\n")))
     assert bad.returncode == 2
     assert "driver.options.hysteresis" in bad.stderr
     assert bad.stdout == ""

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import zmq
 
-from conftest import ROOT, run_cli
+from conftest import ROOT, run_cli, run_cli_at_once
 from stagehil import protocol
 from stagehil.client import Client
 from stagehil.config import load_config
@@ -278,19 +278,21 @@ def test_identify_runs_as_a_job_while_status_answers_and_telemetry_flows(daemon,
 
 def test_a_second_daemon_on_the_same_stage_exits_2_naming_what_is_taken(daemon, kp_config, tmp_path):
     first_pid = daemon["proc"].pid
-    same = run_cli("run", "--config", str(daemon["config"]), timeout=120)
+    # Three would-be second daemons, started together (each is refused on its own account).
+    # The same stage on other ports: still taken (one daemon per stage, whatever its ports).
+    other_ports = daemon_config(kp_config[1], tmp_path, cmd_port=free_port(), pub_port=free_port())
+    # Another stage on the first daemon's command port: the address is what is taken.
+    cmd_port = int(daemon["cmd"].rsplit(":", 1)[1])
+    other_stage = daemon_config(kp_config[1], tmp_path, cmd_port=cmd_port, pub_port=free_port(), seed=11)
+    same, on_other_ports, on_other_stage = run_cli_at_once(
+        *(("run", "--config", str(config)) for config in (daemon["config"], other_ports, other_stage)), timeout=120)
     assert same.returncode == 2, same.stderr
     lines = [line for line in same.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "Traceback" not in same.stderr
     assert "already driven by another stagehil daemon" in lines[0] and f"pid {first_pid}" in lines[0]
-    # The same stage on other ports: still taken (one daemon per stage, whatever its ports).
-    other_ports = daemon_config(kp_config[1], tmp_path, cmd_port=free_port(), pub_port=free_port())
-    proc = run_cli("run", "--config", str(other_ports), timeout=120)
+    proc = on_other_ports
     assert proc.returncode == 2 and "already driven" in proc.stderr, proc.stderr
-    # Another stage on the first daemon's command port: the address is what is taken.
-    cmd_port = int(daemon["cmd"].rsplit(":", 1)[1])
-    other_stage = daemon_config(kp_config[1], tmp_path, cmd_port=cmd_port, pub_port=free_port(), seed=11)
-    proc = run_cli("run", "--config", str(other_stage), timeout=120)
+    proc = on_other_stage
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert f"command.bind = 'tcp://127.0.0.1:{cmd_port}': address already in use" in proc.stderr
     assert daemon["client"].status()["state"] in ("idle", "running")  # the first one never noticed
@@ -317,11 +319,11 @@ def test_config_check_and_run_reject_a_bad_config_in_one_line_with_exit_2(tmp_pa
         text = text.replace(old, new)
     config = tmp_path / "bad.toml"
     config.write_text(text)
-    for args in (("config", "check", str(config)), ("run", "--config", str(config))):
-        proc = run_cli(*args, timeout=120)
+    commands = (("config", "check", str(config)), ("run", "--config", str(config)))
+    for args, proc in zip(commands, run_cli_at_once(*commands, timeout=120)):  # both at once
         assert proc.returncode == 2, (args, proc.stderr)
         assert expected in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]  # the last: `run`'s
     assert len(lines) <= 2, proc.stderr  # `run`: the message, nothing else
 
 

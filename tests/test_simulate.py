@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import run_cli, run_cli_json
+from conftest import run_cli, run_cli_at_once, run_cli_json
 from stagehil.control import controller_class
 from stagehil.cycle import BASE_FIELDS
 from stagehil.record import read_recording
@@ -30,15 +30,16 @@ def sim_config(kp_config):
     return kp_config[1]
 
 
-def simulate(config, controller, reference, *extra, duration=DURATION, settle=SETTLE):
-    return run_cli(
-        "simulate", "--config", str(config), "--controller", controller, "--reference", str(reference),
-        "--duration", duration, "--settle", settle, *extra, "--json",
-    )
+def simulate_args(config, controller, reference, *extra, duration=DURATION, settle=SETTLE) -> tuple[str, ...]:
+    return ("simulate", "--config", str(config), "--controller", controller, "--reference", str(reference),
+            "--duration", duration, "--settle", settle, *extra, "--json")
 
 
-def simulate_json(config, controller, reference, *extra, **kw) -> dict:
-    proc = simulate(config, controller, reference, *extra, **kw)
+def simulate(config, controller, reference, *extra, **kw):
+    return run_cli(*simulate_args(config, controller, reference, *extra, **kw))
+
+
+def one_result(proc) -> dict:
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert len(lines) == 1, proc.stdout  # exactly one JSON object, nothing else on stdout
@@ -47,15 +48,20 @@ def simulate_json(config, controller, reference, *extra, **kw) -> dict:
     return result
 
 
+def simulate_json(config, controller, reference, *extra, **kw) -> dict:
+    return one_result(simulate(config, controller, reference, *extra, **kw))
+
+
 @pytest.fixture(scope="module")
 def runs(sim_config, tmp_path_factory):
-    """The recorded runs the tests below share: (result, recording path) by controller."""
+    """The recorded runs the tests below share: (result, recording path) by controller (three
+    `simulate` processes, started together)."""
     out = tmp_path_factory.mktemp("simulate")
-    done = {}
-    for controller in ("adaptive-kp-inverse", "adaptive-kp", "open-loop"):
-        rec = out / f"{controller}.h5"
-        done[controller] = simulate_json(sim_config, controller, "paper-triangle", "--record", str(rec)), rec
-    return done
+    controllers = ("adaptive-kp-inverse", "adaptive-kp", "open-loop")
+    recs = [out / f"{controller}.h5" for controller in controllers]
+    procs = run_cli_at_once(*(simulate_args(sim_config, controller, "paper-triangle", "--record", str(rec))
+                              for controller, rec in zip(controllers, recs)))
+    return {controller: (one_result(proc), rec) for controller, proc, rec in zip(controllers, procs, recs)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -90,8 +96,8 @@ def test_adaptive_kp_inverse_tracks_the_paper_triangle_and_open_loop_does_not(ru
 
 
 def test_the_same_command_twice_gives_the_same_result(sim_config):
-    a = simulate_json(sim_config, "adaptive-kp-inverse", "paper-complex", duration="1", settle="0.5")
-    b = simulate_json(sim_config, "adaptive-kp-inverse", "paper-complex", duration="1", settle="0.5")
+    args = simulate_args(sim_config, "adaptive-kp-inverse", "paper-complex", duration="1", settle="0.5")
+    a, b = (one_result(proc) for proc in run_cli_at_once(args, args))  # two processes, at the same time
     # Exact: both runs on this machine, the same code, seed and numpy (deterministic, not
     # a claim about other CPUs, where the figures agree only within rounding).
     assert a["rms_error_um"] == b["rms_error_um"]
@@ -194,15 +200,28 @@ BAD = [
 ]
 
 
+@pytest.fixture(scope="module")
+def bad_runs(sim_config, tmp_path_factory):
+    """`simulate --record` on each case of BAD, in a directory of its own, the processes all
+    started together: ``(the finished process, the recording it must not write)`` by case."""
+    cases, commands = [], []
+    for param in BAD:
+        case = param.values[0]
+        directory = tmp_path_factory.mktemp("bad-input")
+        controller, reference, duration, settle, extra_toml = case(directory)
+        config = sim_config
+        if extra_toml is not None:
+            config = directory / "bad.toml"
+            config.write_text(sim_config.read_text().replace("[loop]\n", extra_toml, 1))
+        rec = directory / "never.h5"
+        cases.append((case, rec))
+        commands.append(simulate_args(config, controller, reference, "--record", str(rec), duration=duration, settle=settle))
+    return {case: (proc, rec) for (case, rec), proc in zip(cases, run_cli_at_once(*commands))}
+
+
 @pytest.mark.parametrize(("case", "messages"), BAD)
-def test_bad_input_exits_2_with_a_message_and_writes_nothing(sim_config, tmp_path, case, messages):
-    controller, reference, duration, settle, extra_toml = case(tmp_path)
-    config = sim_config
-    if extra_toml is not None:
-        config = tmp_path / "bad.toml"
-        config.write_text(sim_config.read_text().replace("[loop]\n", extra_toml, 1))
-    rec = tmp_path / "never.h5"
-    proc = simulate(config, controller, reference, "--record", str(rec), duration=duration, settle=settle)
+def test_bad_input_exits_2_with_a_message_and_writes_nothing(bad_runs, case, messages):
+    proc, rec = bad_runs[case]
     assert proc.returncode == 2, proc.stderr
     for text in messages:
         assert text in proc.stderr, proc.stderr
