@@ -350,11 +350,13 @@ class StageIOC(PVGroup):
         if previous is not None and not previous.done():
             self.feed.stop_requested = True  # the running move stops feeding; this one goes on from its end
             await asyncio.wait([previous])
+        # The task first, with no await before it: from here on the status loop sees a move
+        # under way and leaves .DMOV alone (it would set it back to 1 in the gap otherwise).
+        self.move_task = asyncio.create_task(self._move(value))
+        self.val_synced = True
         await f.done_moving_to_value.write(0)
         await f.motor_is_moving.write(1)
         await f.direction_of_travel.write(1 if value >= f.user_readback_value.value else 0)
-        self.move_task = asyncio.create_task(self._move(value))
-        self.val_synced = True
         await self.accepted(instance)
         return value
 
