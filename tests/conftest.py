@@ -1,14 +1,17 @@
-"""Shared fixtures: the repository's own files, a way to run the real command line, and a
-guard that no test changes the test process's own scheduling."""
+"""Shared fixtures: the repository's own files, a way to run the real command line, the
+session's stage model (made in the background while the modules that do not need it run), and
+a guard that no test changes the test process's own scheduling."""
 
 from __future__ import annotations
 
 import ctypes
 import json
 import os
-import shutil
+import shlex
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -70,43 +73,134 @@ def config_file(tmp_path):
     return write
 
 
+# -- the session's stage model ----------------------------------------------------------------
+# `stagehil identify` (about 12 s) then `stagehil tune` (about 80 s) on config/sim.toml, of one
+# CPU each, which most modules need and the rest do not. So they run in the background from the
+# session's first test on (one shell, started then, runs the two commands in turn, their output
+# into files: nothing in this process runs meanwhile), and the modules run in the order of what
+# they need of it (pytest_collection_modifyitems): first those that need nothing of it, then
+# those that need only the identified model, then the others. On two cores the commands and the
+# first modules overlap. The fixtures wait for their step.
+
+STAGES = {"kp_identified": 1, "kp_config": 2}  # the fixture, and the step it waits for
+
+
+def stage_needed(item) -> int:
+    """0: the test needs nothing of the stage model; 1: the identified model; 2: the tuned one."""
+    return max((STAGES.get(name, 0) for name in getattr(item, "fixturenames", ())), default=0)
+
+
+@pytest.hookimpl(trylast=True)  # after -k, -m and --deselect have taken their items out
+def pytest_collection_modifyitems(session, config, items):
+    """Whole modules, ordered by the stage the most demanding of their tests needs; within each
+    stage the modules' order, and within a module the tests' order, unchanged."""
+    needed: dict = {}
+    for item in items:
+        needed[item.path] = max(needed.get(item.path, 0), stage_needed(item))
+    items.sort(key=lambda item: needed[item.path])  # stable
+
+
+class StageModel:
+    """The session's stage model, made by a background shell: identify into a directory of its
+    own, then tune a copy of its files (the model and its Bode plot) in another.
+
+    Each command's stdout (its one JSON object), stderr and exit code go to files of its step;
+    ``identified()`` and ``tuned()`` wait for their step's exit code and return what the fixtures
+    of the same names return, or fail in every test that needs a step that failed.
+    """
+
+    def __init__(self, base: Path, *, tune: bool = True):
+        """``tune``: tune in the background too (else only when ``tuned()`` is first called)."""
+        self.identified_dir, self.tuned_dir = base / "stagehil-kp-identified", base / "stagehil-kp-model"
+        self.identified_dir.mkdir()
+        self.tuned_dir.mkdir()
+        self.tune = tune
+        text = SIM_CONFIG.read_text()
+        line = 'path = "../models/sim-kp.json"'
+        assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update conftest.StageModel"
+        (self.tuned_dir / "sim.toml").write_text(text.replace(line, f'path = "{self.tuned_dir / "kp.json"}"'))
+        script = self._step("identify", self.identified_dir, "--config", SIM_CONFIG, "--out", self.identified_dir / "kp.json")
+        if tune:
+            script += " && " + self._tune_script()
+        self._proc = subprocess.Popen(["sh", "-c", script], cwd=ROOT, start_new_session=True)
+
+    @staticmethod
+    def _step(name: str, directory: Path, *args) -> str:
+        """The shell command of one step: ``stagehil NAME ARGS --json``, its output into files."""
+        cmd = shlex.join([sys.executable, "-m", "stagehil.cli", name, *map(str, args), "--json"])
+        out = {kind: shlex.quote(str(directory / f"{name}.{kind}")) for kind in ("json", "log", "exit")}
+        return f"{{ {cmd} > {out['json']} 2> {out['log']}; echo $? > {out['exit']}; [ \"$(cat {out['exit']})\" = 0 ]; }}"
+
+    def _tune_script(self) -> str:
+        copies = " && ".join(f"cp {shlex.quote(str(self.identified_dir / name))} {shlex.quote(str(self.tuned_dir / name))}"
+                             for name in ("kp.json", "kp.bode.png"))
+        return copies + " && " + self._step("tune", self.tuned_dir, "--config", self.tuned_dir / "sim.toml")
+
+    def _wait(self, name: str, directory: Path, timeout_s: float = 1200.0) -> dict:
+        exit_file, deadline = directory / f"{name}.exit", time.monotonic() + timeout_s  # a bound against a hang
+        while not (exit_file.exists() and exit_file.read_text().strip()):
+            if self._proc.poll() is not None and not exit_file.exists():
+                raise RuntimeError(f"the stage model's background shell ended (exit {self._proc.returncode}) "
+                                   f"before `stagehil {name}` did")
+            assert time.monotonic() < deadline, f"`stagehil {name}` for the session's stage model: no end in {timeout_s:g} s"
+            time.sleep(0.1)
+        code = int(exit_file.read_text())
+        log = (directory / f"{name}.log").read_text()
+        assert code == 0, f"`stagehil {name}` for the session's stage model: exit {code}\n{log[-4000:]}"
+        return json.loads((directory / f"{name}.json").read_text())  # exactly one JSON object
+
+    def identified(self) -> tuple[dict, Path]:
+        return self._wait("identify", self.identified_dir), self.identified_dir / "kp.json"
+
+    def tuned(self) -> tuple[Path, Path]:
+        self.identified()  # its failure, if it failed, rather than that tune never ran
+        if not self.tune:  # not tuned in the background: now, then (once)
+            self.tune = True
+            self._proc = subprocess.Popen(["sh", "-c", self._tune_script()], cwd=ROOT, start_new_session=True)
+        self._wait("tune", self.tuned_dir)
+        return self.tuned_dir / "kp.json", self.tuned_dir / "sim.toml"
+
+    def stop(self) -> None:
+        """End the shell and its command if still running (a session that ended early)."""
+        if self._proc.poll() is None:
+            os.killpg(self._proc.pid, signal.SIGKILL)
+        self._proc.wait()
+
+
 @pytest.fixture(scope="session")
-def kp_identified(tmp_path_factory):
+def _stage_model(request, tmp_path_factory):
+    # tuned in the background if a test of the session needs it (tests/test_identify.py alone: not)
+    needed = max((stage_needed(item) for item in request.session.items), default=2)
+    model = StageModel(tmp_path_factory.getbasetemp(), tune=needed >= 2)
+    yield model
+    model.stop()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _stage_model_in_the_background(request):
+    """Start making the stage model at the session's first test, if any test of it needs it."""
+    if any(stage_needed(item) for item in request.session.items):
+        request.getfixturevalue("_stage_model")
+
+
+@pytest.fixture(scope="session")
+def kp_identified(_stage_model):
     """The real `stagehil identify --config config/sim.toml --json`, once per session, into a
     directory of its own that nothing writes to afterwards (``kp_config`` tunes a copy).
 
     Returns ``(identify's JSON result, the model file it wrote)``.
     """
-    base = tmp_path_factory.getbasetemp() / "stagehil-kp-identified"
-    model_path, result_path = base / "kp.json", base / "identify-result.json"
-    if not result_path.exists():
-        base.mkdir(exist_ok=True)
-        result = run_cli_json("identify", "--config", str(SIM_CONFIG), "--out", str(model_path))
-        result_path.write_text(json.dumps(result))
-    return json.loads(result_path.read_text()), model_path
+    return _stage_model.identified()
 
 
 @pytest.fixture(scope="session")
-def kp_config(kp_identified, tmp_path_factory):
+def kp_config(_stage_model):
     """One stage model (the real `stagehil identify`, then `stagehil tune`) and a copy of sim.toml
     pointing at it, per session.
 
     Returns ``(model_path, config_path)``.
     """
-    _, identified = kp_identified
-    base = tmp_path_factory.getbasetemp() / "stagehil-kp-model"
-    model_path, config_path = base / "kp.json", base / "sim.toml"
-    if not config_path.exists():
-        base.mkdir(exist_ok=True)
-        # identify's files as it wrote them (the model and its Bode plot), then tuned in place
-        shutil.copyfile(identified, model_path)
-        shutil.copyfile(identified.with_suffix(".bode.png"), model_path.with_suffix(".bode.png"))
-        text = SIM_CONFIG.read_text()
-        line = 'path = "../models/sim-kp.json"'
-        assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update this fixture"
-        config_path.write_text(text.replace(line, f'path = "{model_path}"'))
-        run_cli_json("tune", "--config", str(config_path))  # a stage as a user has it: identified, then tuned
-    return model_path, config_path
+    return _stage_model.tuned()
 
 
 def _scheduling() -> dict:
