@@ -261,8 +261,10 @@ def test_stop_ends_a_move_where_its_loaded_part_ends_and_the_stage_holds_there(r
     while client.status()["reference"]["remaining"] > 0:  # what was loaded plays out
         assert time.monotonic() < deadline
         time.sleep(0.02)
-    fields, rows = newest_rows(client, 500)
-    yd = rows[:, fields.index("yd_um")]
+    # The status can run ahead of the telemetry: the first rows received may still be from
+    # batches published before the loaded part ended, so only the last 500 of 2000 count.
+    fields, rows = newest_rows(client, 2000)
+    yd = rows[-500:, fields.index("yd_um")]
     assert np.all(yd == yd[0]) and start_um + 1.0 < yd[0] < target_um - 5.0  # held, short of the target
     assert client.status()["state"] == "running"  # not the daemon's stop: no fall to the rest position
 
