@@ -64,14 +64,7 @@ class Cycle:
     @classmethod
     def from_config(cls, cfg, *, driver: DaqDriver, controller: ControllerBase) -> "Cycle":
         """The cycle of a loop configured by ``cfg``: its ``[io]`` scaling and ``[safety]`` limits."""
-        from stagehil.dynamics import dynamics_of
-
-        caps = driver.capabilities()
-        nominal = cfg.plant if cfg.plant is not None else dynamics_of(controller.ctx.model)  # where the band sits
-        safety = SafetyLimits(cfg.safety, cfg.period_s, resonance_hz=None if nominal is None else nominal.resonance_hz,
-                              ai_range_v=caps.ai_range_v,
-                              ai_bits=caps.ai_bits, sensor_um_per_v=cfg.io.sensor_um_per_v,
-                              sensor_offset_um=cfg.io.sensor_offset_um)
+        safety = SafetyLimits.from_config(cfg, driver.capabilities(), controller.ctx.model)
         return cls(driver=driver, controller=controller, io=cfg.io, safety=safety, dt_s=cfg.period_s)
 
     def read_position(self) -> float:

@@ -260,6 +260,18 @@ class SafetyLimits:
         s[_DECAY_R] = math.exp(-dt_s / REFERENCE_GATE_S)
         self._kernel = _supervise
 
+    @classmethod
+    def from_config(cls, cfg, caps, model=None) -> "SafetyLimits":
+        """The limits of a loop configured by ``cfg`` (a ``stagehil.config.Config``) on a driver
+        with ``caps`` (its ``Capabilities``): the oscillation band sits at ``[plant]``'s resonance,
+        else at the one identified in ``model`` (the stage model), else at its default."""
+        from stagehil.dynamics import dynamics_of
+
+        nominal = cfg.plant if cfg.plant is not None else dynamics_of(model)
+        return cls(cfg.safety, cfg.period_s, resonance_hz=None if nominal is None else nominal.resonance_hz,
+                   ai_range_v=caps.ai_range_v, ai_bits=caps.ai_bits,
+                   sensor_um_per_v=cfg.io.sensor_um_per_v, sensor_offset_um=cfg.io.sensor_offset_um)
+
     def reset(self, u_now: float) -> None:
         """A new start: the slew limit goes on from ``u_now``; the supervisor starts afresh."""
         self.u_last = u_now
@@ -304,6 +316,33 @@ class SafetyLimits:
         be written (nonzero: call :meth:`fault`). The cycle calls the kernel directly:
         ``_kernel(state, y, yd, u)``."""
         return self._kernel(self.state, y_um, yd_um, u_v)
+
+    def oscillation_peak_ratio(self, y_um, yd_um, u_v) -> float:
+        """How near a tracking run came to the oscillation limits: the largest factor ``c`` such
+        that both limits (``oscillation_v_rms``, ``oscillation_um_rms``) scaled by ``c`` would
+        have tripped it. Above 1 it tripped, and below 1 it did not. 0.25 means limits a quarter
+        as high would just have tripped it.
+
+        The kernel itself is replayed over the run's samples (y, yd, u as the cycle saw them),
+        on a fresh copy of the state: the same arithmetic, the same setpoint gate. This object
+        is left as it was. A scaled limit trips when the envelope exceeds ``c^2 x_max^2 + G r``
+        (``_supervise``), so the factor is exact, not an estimate. For benches, and for a lab that
+        wants to lower a limit against recorded runs.
+        """
+        s = self.state.copy()
+        s[_ZU:_ALPHA] = 0.0
+        s[_PRIMED] = 0.0
+        s[_ZR:_DECAY_R] = 0.0
+        s[_FE_UM], s[_RAIL_ON] = math.inf, 0.0  # only the oscillation check counts here
+        thr_u2, thr_e2 = s[_THR_U2], s[_THR_E2]
+        c2 = 0.0
+        for y, yd, u in zip(np.asarray(y_um, float), np.asarray(yd_um, float), np.asarray(u_v, float)):
+            if not (math.isfinite(y) and math.isfinite(yd) and math.isfinite(u)):
+                continue  # a fault's row
+            self._kernel(s, y, yd, u)
+            gr = REFERENCE_GATE * s[_PR]  # the gate's part of the e limit's square, and u's share of it
+            c2 = max(c2, (s[_PE] - gr) / thr_e2, (s[_PU] - gr * thr_u2 / thr_e2) / thr_u2)
+        return math.sqrt(max(c2, 0.0))
 
     def fault(self, code: int, *, k: int, ai_v: float, y_um: float, yd_um: float, ramp_from_v: float | None) -> SafetyFault:
         """The exception for a nonzero :meth:`supervise` code at cycle ``k``: what was seen, what to do."""

@@ -18,7 +18,9 @@ from stagehil.daemon.messages import Call, Internal
 from stagehil.daemon.trajectory import PAD, write_samples
 from stagehil.errors import ConfigError
 from stagehil.loop import TelemetryRing
-from stagehil.safety import FAULT_CAUSES, FollowingErrorFault, OscillationFault, SafetyFault, SensorRailFault
+from stagehil.daq import create_driver
+from stagehil.hysteresis import load_model_if_any
+from stagehil.safety import FAULT_CAUSES, FollowingErrorFault, OscillationFault, SafetyFault, SafetyLimits, SensorRailFault
 from stagehil.simulate import run_simulation
 
 # kp = 20 V/um is ~70x the proportional gain at which the default stage's resonance peak alone
@@ -116,6 +118,25 @@ def test_normal_tracking_never_trips(kp_config, controller, reference):
                                           on_fault="report")
     assert result["fault"] is None
     assert rows.shape[0] == 20_000 and np.all(rows[:, fields.index("fault_code")] == 0)
+
+
+def test_the_peak_ratio_is_the_factor_on_the_limits_at_which_a_run_would_have_tripped(sim_cfg):
+    result, rows, fields = run_simulation(sim_cfg, controller="adaptive-kp-inverse", reference="paper-triangle",
+                                          duration_s=1.0, on_fault="report")
+    assert result["fault"] is None
+    caps = create_driver(sim_cfg.driver.name, sim_cfg.driver.options).capabilities()
+    limits = SafetyLimits.from_config(sim_cfg, caps, load_model_if_any(sim_cfg.model_path))
+    before = limits.state.copy()
+    c = limits.oscillation_peak_ratio(*(rows[:, fields.index(f)] for f in ("y_um", "yd_um", "u_v")))
+    np.testing.assert_array_equal(limits.state, before)  # a replay on a copy
+    assert 0.0 < c < 1.0  # stable tracking: below the limits, but not nothing
+    v_rms, um_rms = sim_cfg.safety.oscillation_limits
+    for factor, trips in ((1.02, False), (0.98, True)):  # the same run with both limits scaled
+        cfg = with_safety(sim_cfg, safety={"oscillation_v_rms": factor * c * v_rms, "oscillation_um_rms": factor * c * um_rms})
+        scaled, _, _ = run_simulation(cfg, controller="adaptive-kp-inverse", reference="paper-triangle",
+                                      duration_s=1.0, on_fault="report")
+        assert (scaled["fault"] is not None) == trips, (factor, scaled["fault"])
+        assert trips is False or scaled["fault"]["cause"] == "oscillation"
 
 
 @pytest.mark.parametrize("reference", ["step:low=2,high=70", "chirp", "multisine"])
