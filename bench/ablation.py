@@ -4,7 +4,8 @@
 
 RMS tracking error (nm) on paper-triangle and paper-complex (5 s, errors after 1 s) and on
 the tuning reference multisine (3 s), on `config/sim.toml`. Deterministic (seeded stage),
-so one run each. The table in docs/control.md is this output.
+so one run each. The table in docs/control.md is this output. A variant the safety
+supervisor faults shows as ``fault (cause, t)``, with its RMS error null in the JSON.
 """
 
 from __future__ import annotations
@@ -41,14 +42,20 @@ def main() -> int:
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     cfg = load_config(args.config)
-    rows = {}
+    rows, faults = {}, {}
     for label, params in VARIANTS.items():
-        rows[label] = {
-            ref: 1e3 * run_simulation(cfg, controller="adaptive-kp-inverse", reference=ref, duration_s=dur, settle_s=1.0, params=params)[0]["rms_error_um"]
-            for ref, dur in CASES
-        }
-        print(f"| {label} | " + " | ".join(f"{v:.1f}" for v in rows[label].values()) + " |", file=sys.stderr)
-    emit({"benchmark": "ablation", "controller": "adaptive-kp-inverse", "rms_error_nm": rows}, args.out)
+        rows[label] = {}
+        for ref, dur in CASES:
+            # a variant that destabilises the loop is a result too: the supervisor's fault, reported
+            r, _, _ = run_simulation(cfg, controller="adaptive-kp-inverse", reference=ref, duration_s=dur, settle_s=1.0,
+                                     params=params, on_fault="report")
+            rows[label][ref] = None if r["fault"] else 1e3 * r["rms_error_um"]
+            if r["fault"]:
+                faults.setdefault(label, {})[ref] = {"cause": r["fault"]["cause"], "t_s": r["fault"]["t_s"]}
+        cells = [f"{v:.1f}" if v is not None else f"fault ({faults[label][ref]['cause']}, {faults[label][ref]['t_s']:.1f} s)"
+                 for ref, v in rows[label].items()]
+        print(f"| {label} | " + " | ".join(cells) + " |", file=sys.stderr)
+    emit({"benchmark": "ablation", "controller": "adaptive-kp-inverse", "rms_error_nm": rows, "faults": faults}, args.out)
     return 0
 
 

@@ -17,7 +17,10 @@ It checks the identified resonance (within 5 %) and damping (within 30 %) agains
 simulator's settings, that every controller was refused or stable (no fault, and its maximum
 error below 10 % of the reference's range, for the controllers with feedback), adaptive-kp-inverse's RMS error on paper-triangle
 against the measurement floor (3x at 250 Hz and above, 10x at 150 Hz), and its mean absolute
-error on paper-complex against smc's where the stage can reach that reference. The same
+error on paper-complex against smc's where the stage can reach that reference. Each run's
+``oscillation_peak_ratio`` (``SafetyLimits.oscillation_peak_ratio``: how near it came to the
+oscillation detector's limits, 1 trips) and the largest of them in the summary show how far
+the default limits sit above stable tracking. The same
 functions as the command line, called in-process, ``--jobs`` stages at a time.
 """
 
@@ -86,7 +89,10 @@ def stage_config(name: str, changes: dict, scratch: Path) -> Path:
 def run_stage(name: str, scratch: str) -> dict:
     from stagehil.config import load_config
     from stagehil.control import ControllerRefused, controller_names
+    from stagehil.daq import create_driver
+    from stagehil.hysteresis import load_model_if_any
     from stagehil.identify import run_identification
+    from stagehil.safety import SafetyLimits
     from stagehil.simulate import run_simulation
     from stagehil.tune import tune_all
 
@@ -102,16 +108,22 @@ def run_stage(name: str, scratch: str) -> dict:
     t_default = tuned["adaptive-kp-inverse"]["seconds"]
     runs: dict[str, dict] = {}
     cfg = load_config(cfg_path)
+    caps = create_driver(cfg.driver.name, cfg.driver.options).capabilities()
+    limits = SafetyLimits.from_config(cfg, caps, load_model_if_any(cfg.model_path))  # the loop's own supervisor
     for ctl in controller_names():
         runs[ctl] = {}
         for ref in REFERENCES:
             try:
-                r, _, _ = run_simulation(cfg, controller=ctl, reference=ref, duration_s=3.0, settle_s=1.0, on_fault="report")
+                r, rows, fields = run_simulation(cfg, controller=ctl, reference=ref, duration_s=3.0, settle_s=1.0,
+                                                 on_fault="report")
             except ControllerRefused as exc:
                 runs[ctl][ref] = {"refused": str(exc)}
                 continue
             runs[ctl][ref] = {k: r.get(k) for k in ("rms_error_um", "mean_abs_error_um", "max_abs_error_um",
                                                     "reference_range_um", "floor_rms_um", "fault")}
+            # how near the run came to the oscillation detector's limits (1 trips it)
+            runs[ctl][ref]["oscillation_peak_ratio"] = limits.oscillation_peak_ratio(
+                *(rows[:, fields.index(f)] for f in ("y_um", "yd_um", "u_v")))
     d = ident["dynamics"]
     return {
         "stage": name,
@@ -210,6 +222,10 @@ def main(argv=None) -> int:
         "aki_beats_smc_where_reachable": sum(bool(c["aki_beats_smc_on_complex"]) for c in checks if c["complex_reachable"]),
         "reachable": sum(c["complex_reachable"] for c in checks),
         "identify_plus_tune_default_s": {"max": max(r["seconds"]["identify"] + r["seconds"]["tune_default"] for r in results)},
+        # the nearest any run came to the oscillation detector: the headroom of its limits
+        "oscillation_peak_ratio": max(((v["oscillation_peak_ratio"], f"{r['stage']}: {c} on {ref}")
+                                       for r in results for c, refs in r["runs"].items() for ref, v in refs.items()
+                                       if "oscillation_peak_ratio" in v), default=None),
         "wall_s": time.perf_counter() - t0,
     }
     if args.table:

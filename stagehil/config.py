@@ -79,7 +79,7 @@ class IdentifyConfig(_Section):
     method: Literal["nnls", "lms"] = Field(
         "nnls", description="fit: non-negative least squares, or the paper's gradient descent (eq 11)")
     levels: int = Field(
-        40, ge=1, le=200,
+        60, ge=1, le=200,
         description="L; N = (L+1)(L+2)/2 kernels (the paper: 17; a finer mesh models small reversals, docs/identification.md)",
     )
     u_min_v: float = Field(0.0, description="model input range, piezo volts")
@@ -93,9 +93,10 @@ class IdentifyConfig(_Section):
         2.0, gt=0, le=20, description="amplitude of the binary small-signal excitation, % of the model input range"
     )
     dynamics_periods: int = Field(3, ge=2, le=50, description="measured periods (about 1.6 s each) per operating point")
-    eta_g: float = Field(
-        0.002, gt=0, le=1,
-        description="LMS learning factor (paper eq 11: 0.01 at L = 17; stable below 2 / (1 + |k|^2), so lower for more kernels)",
+    eta_g: float | None = Field(
+        None, gt=0, le=1,
+        description="LMS learning factor (paper eq 11: 0.01 at L = 17); stable below 2 / (1 + |k|^2), which falls as the "
+        "mesh grows; default: 0.85 of that bound on the training signal",
     )
     epochs: int = Field(400, ge=1, le=10_000, description="LMS passes over the (thinned) training signal")
 

@@ -785,12 +785,17 @@ def nnls_lag_residuals(
     return out
 
 
+# The LMS step when none is given, as a fraction of its stability bound: what the fixed 0.002
+# was at L = 40 (bound 0.0023), so that the step follows the mesh.
+ETA_G_OF_BOUND = 0.85
+
+
 def identify_lms(
     operator: KPOperator,
     u,
     y,
     *,
-    eta_g: float = 0.01,
+    eta_g: float | None = 0.01,
     epochs: int = 1,
     nonnegative: bool = True,
     fit_from: int = 0,
@@ -814,11 +819,12 @@ def identify_lms(
     are made at the samples ``fit_from::stride`` (those ``usable`` is true at, as for
     ``identify_nnls``). Stable
     for :math:`0 < \eta_g (1 + \|k\|^2) < 2`; with L = 17 and a few dozen kernels at 1
-    the paper's :math:`\eta_g = 0.01` is inside that.
+    the paper's :math:`\eta_g = 0.01` is inside that. ``eta_g=None``: ``ETA_G_OF_BOUND`` of
+    that bound on this signal, which falls as the mesh grows (about 2 / N with N kernels).
     """
     u, y = _check_pair(u, y)
     usable = _check_usable(usable, u.size)
-    eta = finite_scalar("eta_g", eta_g)
+    eta = 1.0 if eta_g is None else finite_scalar("eta_g", eta_g)  # None: set from the bound below
     if eta <= 0 or epochs < 1:
         raise ParameterError(f"need eta_g > 0 and epochs >= 1, got {eta}, {epochs}")
     _check_rows(u, fit_from, stride)
@@ -831,7 +837,10 @@ def identify_lms(
     regressors = np.vstack([x for _, x in blocks])
     y = y[np.concatenate([index for index, _ in blocks])]
     # Each update shrinks the error along x by eta (1 + |x|^2); beyond 2 it grows instead.
-    gain = eta * (1.0 + float(np.max(np.einsum("ij,ij->i", regressors, regressors))))
+    k2_max = float(np.max(np.einsum("ij,ij->i", regressors, regressors)))
+    if eta_g is None:
+        eta = ETA_G_OF_BOUND * 2.0 / (1.0 + k2_max)
+    gain = eta * (1.0 + k2_max)
     if gain >= 2.0:
         raise ParameterError(
             f"eta_g={eta} would make the gradient descent diverge on this signal "

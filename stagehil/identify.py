@@ -73,7 +73,7 @@ def best_lag(u: np.ndarray, y: np.ndarray, *, make_operator, fit_from: int, dt_s
 
     Identifiable because the excitation varies its slew rate (see ``excitation``). On the
     model's own mesh: a coarser one trades its resolution for lag (the paper's L = 17 picks 5
-    samples on the simulator's stage, whose loop and transport delay are 2; L = 40 picks 2).
+    samples on the simulator's stage, whose loop and transport delay are 2; L = 40 and 60 pick 2).
     Judged by the ridge fit without the sign constraint, a triangular solve per lag: it picks
     the lag the NNLS fit picks (measured on the simulated stages with transport delays 0, 1
     and 3 and on a saturating one) at a fraction of the cost.

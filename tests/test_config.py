@@ -14,7 +14,7 @@ def test_the_default_config_is_valid_and_means_what_it_says():
     cfg = load_config(SIM_CONFIG)
     assert cfg.loop.rate_hz == 10_000
     assert cfg.driver.name == "sim"
-    assert cfg.identify.levels == 40
+    assert cfg.identify.levels == 60
     assert cfg.model_path == (SIM_CONFIG.parent / "../models/sim-kp.json").resolve()
     create_driver(cfg.driver.name, cfg.driver.options)  # its [driver.options] validate too
 

@@ -332,6 +332,21 @@ def test_nnls_bad_arguments(kwargs, match):
         identify_nnls(KPOperator(0, 1, 2), [0.0, 1.0, 0.5], [0.0, 1.0, 0.7], **kwargs)
 
 
+@pytest.mark.parametrize("levels", [6, 24])
+def test_lms_without_a_step_takes_a_fraction_of_its_bound_on_any_mesh(levels):
+    # The bound 2 / (1 + |k|^2) falls as the mesh grows: one fixed step cannot suit both meshes.
+    t = np.arange(0.0, 40.0, 0.01)
+    u = 0.5 + 0.45 * np.sin(2 * np.pi * 0.5 * t) * np.sin(2 * np.pi * 0.03 * t)  # reversals of every size
+    truth = KPModel(KPOperator(0.0, 1.0, levels), np.random.default_rng(levels).uniform(0.0, 1.0, kernel_count(levels)))
+    y = truth.run(u)
+    k2_max = float(np.max(np.sum(KPOperator(0.0, 1.0, levels).run(u) ** 2, axis=1)))
+    with pytest.raises(ParameterError, match="diverge"):  # a step beyond the bound is refused, as before
+        identify_lms(KPOperator(0.0, 1.0, levels), u, y, eta_g=2.05 / (1.0 + k2_max))
+    model = identify_lms(KPOperator(0.0, 1.0, levels), u, y, eta_g=None, epochs=20)
+    err = model.run(u) - y
+    assert np.all(np.isfinite(err)) and np.sqrt(np.mean(err[-1000:] ** 2)) < 0.05 * np.ptp(y)
+
+
 def test_identification_refuses_nan_and_mismatched_lengths():
     op = KPOperator(0, 1, 2)
     with pytest.raises(ParameterError, match="y must be finite"):

@@ -23,7 +23,7 @@ def nnls_result(kp_identified):
 def test_nnls_identification_meets_the_validation_bound(nnls_result):
     result, out = nnls_result
     assert result["method"] == "nnls"
-    assert result["levels"] == 40 and result["kernels"] == 861
+    assert result["levels"] == 60 and result["kernels"] == 1891
     assert result["samples"] > 100_000
     assert result["validation"]["signal"] == "paper complex wave"
     # The paper: 1.21 % on the complex wave on a real stage; the issue asks 0.8 % here.
@@ -36,7 +36,7 @@ def test_the_model_file_reproduces_the_stage(nnls_result):
     result, out = nnls_result
     model = KPModel.load(out)
     doc = json.loads(out.read_text())
-    assert doc["mesh"] == {"u_min": 0.0, "u_max": 100.0, "levels": 40, "kernels": 861}
+    assert doc["mesh"] == {"u_min": 0.0, "u_max": 100.0, "levels": 60, "kernels": 1891}
     assert doc["fitted_on"]["driver"] == "sim"
     assert doc["fit"]["validation"]["max_error_pct"] == pytest.approx(result["validation"]["max_error_pct"])
     assert (model.weights >= 0).all()
