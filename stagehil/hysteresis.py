@@ -824,8 +824,8 @@ def identify_lms(
     """
     u, y = _check_pair(u, y)
     usable = _check_usable(usable, u.size)
-    eta = 1.0 if eta_g is None else finite_scalar("eta_g", eta_g)  # None: set from the bound below
-    if eta <= 0 or epochs < 1:
+    eta = None if eta_g is None else finite_scalar("eta_g", eta_g)  # None: from the bound, below
+    if (eta is not None and eta <= 0) or epochs < 1:
         raise ParameterError(f"need eta_g > 0 and epochs >= 1, got {eta}, {epochs}")
     _check_rows(u, fit_from, stride)
     taus = tuple(creep_time_constants_s)
@@ -838,7 +838,7 @@ def identify_lms(
     y = y[np.concatenate([index for index, _ in blocks])]
     # Each update shrinks the error along x by eta (1 + |x|^2); beyond 2 it grows instead.
     k2_max = float(np.max(np.einsum("ij,ij->i", regressors, regressors)))
-    if eta_g is None:
+    if eta is None:
         eta = ETA_G_OF_BOUND * 2.0 / (1.0 + k2_max)
     gain = eta * (1.0 + k2_max)
     if gain >= 2.0:
