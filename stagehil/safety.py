@@ -167,6 +167,14 @@ def _supervise(s, y, yd, u):
     return _OK
 
 
+def _clear_supervisor(s: np.ndarray) -> None:
+    """The oscillation check's memory back to its start: the band's filters, the envelopes and
+    the setpoint's peak-hold, unprimed (the next sample sets the offsets)."""
+    s[_ZU:_ALPHA] = 0.0
+    s[_PRIMED] = 0.0
+    s[_ZR:_DECAY_R] = 0.0
+
+
 def _section(kind: str, f_hz: float, q: float, fs_hz: float) -> tuple[float, float, float, float, float]:
     """A bilinear-transform biquad (the audio-EQ cookbook's), prewarped at ``f_hz``:
     ``(b0, b1, b2, a1, a2)`` normalised by ``a0``."""
@@ -276,11 +284,9 @@ class SafetyLimits:
         """A new start: the slew limit goes on from ``u_now``; the supervisor starts afresh."""
         self.u_last = u_now
         s = self.state
-        s[_ZU:_ALPHA] = 0.0
-        s[_PRIMED] = 0.0
+        _clear_supervisor(s)
         s[_FE_COUNT] = s[_RAIL_COUNT] = 0.0
         s[_U_OUT] = u_now
-        s[_ZR:_DECAY_R] = 0.0
 
     def warm_up(self) -> None:
         """Load the kernel now (compile it, on a fresh cache), on a copy of the state: it runs
@@ -330,9 +336,7 @@ class SafetyLimits:
         wants to lower a limit against recorded runs.
         """
         s = self.state.copy()
-        s[_ZU:_ALPHA] = 0.0
-        s[_PRIMED] = 0.0
-        s[_ZR:_DECAY_R] = 0.0
+        _clear_supervisor(s)
         s[_FE_UM], s[_RAIL_ON] = math.inf, 0.0  # only the oscillation check counts here
         thr_u2, thr_e2 = s[_THR_U2], s[_THR_E2]
         c2 = 0.0

@@ -74,7 +74,7 @@ def config_file(tmp_path):
 
 
 # -- the session's stage model ----------------------------------------------------------------
-# `stagehil identify` (about 12 s) then `stagehil tune` (about 80 s) on config/sim.toml, of one
+# `stagehil identify` (about 20 s at L = 60) then `stagehil tune` (about 80 s) on config/sim.toml, of one
 # CPU each, which most modules need and the rest do not. So they run in the background from the
 # session's first test on (one shell, started then, runs the two commands in turn, their output
 # into files: nothing in this process runs meanwhile), and the modules run in the order of what
