@@ -16,7 +16,7 @@ from pathlib import Path
 
 from _out import emit
 from stagehil.config import load_config
-from stagehil.simulate import run_simulation
+from stagehil.workflows.simulate import run_simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from _out import emit
-from stagehil.amplifier import create_amplifier
+from stagehil.runtime.amplifier import create_amplifier
 from stagehil_mdt69x import SimulatedMdt69x
 
 FAULTS = (("silent", None), ("garbled", None), ("noise", None), ("garbled", "xvoltage?"), ("cmd_not_defined", "xvoltage?"))

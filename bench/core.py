@@ -32,9 +32,9 @@ import numpy as np
 from scipy.optimize import nnls
 
 from _out import emit
-from stagehil.daq import create_driver
-from stagehil.excitation import identification_turning_points, through_points
-from stagehil.hysteresis import KPModel, KPOperator, identify_nnls
+from stagehil.runtime.daq import create_driver
+from stagehil.numerics.excitation import identification_turning_points, through_points
+from stagehil.numerics.hysteresis import KPModel, KPOperator, identify_nnls
 
 
 def per_call_us(fn, *, number: int, repeat: int) -> float:

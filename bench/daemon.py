@@ -52,8 +52,8 @@ import numpy as np
 import zmq
 
 from _out import emit
-from stagehil import protocol
-from stagehil.client import Client
+from stagehil.wire import protocol
+from stagehil.wire.client import Client
 from stagehil.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -252,7 +252,7 @@ def scenario_refused_identify(config: Path, work: Path) -> dict:
 BARE_SPIN = """
 import json, sys
 from stagehil.config import load_config
-from stagehil.loop import LoopEngine, TimingStats, realtime_restore, realtime_setup
+from stagehil.runtime.loop import LoopEngine, TimingStats, realtime_restore, realtime_setup
 cfg = load_config(sys.argv[1]); seconds = float(sys.argv[2])
 rt = realtime_setup(cfg.loop.realtime, cfg.loop.cpu, cfg.loop.priority)
 e = LoopEngine(lambda k: None, period_s=cfg.period_s, stats=TimingStats(cfg.period_s), overrun_fault_after=None)

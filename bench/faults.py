@@ -28,9 +28,9 @@ import zmq
 
 from _out import emit
 from daemon import Daemon
-from stagehil import protocol
-from stagehil.client import Client
-from stagehil.protocol import CommandError
+from stagehil.wire import protocol
+from stagehil.wire.client import Client
+from stagehil.wire.protocol import CommandError
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = {

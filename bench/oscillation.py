@@ -49,13 +49,13 @@ import numpy as np
 from _out import emit
 from stagehil.config import Config, load_config
 from stagehil.control import ControllerContext, controller_names, create_controller
-from stagehil.cycle import Cycle
-from stagehil.daq import create_driver
+from stagehil.runtime.cycle import Cycle
+from stagehil.runtime.daq import create_driver
 from stagehil.errors import StagehilError
-from stagehil.hysteresis import load_model_if_any
-from stagehil.reference import parse_reference, with_ramp_in
-from stagehil.safety import SafetyFault, SafetyLimits
-from stagehil.simulate import after_fault, run_simulation
+from stagehil.numerics.hysteresis import load_model_if_any
+from stagehil.numerics.reference import parse_reference, with_ramp_in
+from stagehil.runtime.safety import SafetyFault, SafetyLimits
+from stagehil.workflows.simulate import after_fault, run_simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGES = [(150.0, 0.02), (150.0, 0.1), (800.0, 0.02), (800.0, 0.1), (4000.0, 0.02), (4000.0, 0.1)]

@@ -61,10 +61,10 @@ def run_stage(name: str, scratch: str) -> dict:
 
     from stagehil.config import load_config
     from stagehil.control import ControllerRefused
-    from stagehil.daq import create_driver
-    from stagehil.identify import run_identification
-    from stagehil.simulate import run_simulation
-    from stagehil.tune import tune_all
+    from stagehil.runtime.daq import create_driver
+    from stagehil.workflows.identify import run_identification
+    from stagehil.workflows.simulate import run_simulation
+    from stagehil.workflows.tune import tune_all
 
     scratch_dir = Path(scratch)
     sim_path = stage_config(name, _changes(name), scratch_dir)

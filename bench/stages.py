@@ -89,12 +89,12 @@ def stage_config(name: str, changes: dict, scratch: Path) -> Path:
 def run_stage(name: str, scratch: str) -> dict:
     from stagehil.config import load_config
     from stagehil.control import ControllerRefused, controller_names
-    from stagehil.daq import create_driver
-    from stagehil.hysteresis import load_model_if_any
-    from stagehil.identify import run_identification
-    from stagehil.safety import SafetyLimits
-    from stagehil.simulate import run_simulation
-    from stagehil.tune import tune_all
+    from stagehil.runtime.daq import create_driver
+    from stagehil.numerics.hysteresis import load_model_if_any
+    from stagehil.workflows.identify import run_identification
+    from stagehil.runtime.safety import SafetyLimits
+    from stagehil.workflows.simulate import run_simulation
+    from stagehil.workflows.tune import tune_all
 
     changes = STAGES[name]
     cfg_path = stage_config(name, changes, Path(scratch))

@@ -22,7 +22,7 @@ EXIT_FAULT = 3  # the command ran and reports a safety fault (its output says wh
 
 
 class _ProgressBar:
-    """Draws ``stagehil.progress`` calls as a tqdm bar on stderr, the line cleared when the
+    """Draws ``stagehil.workflows.progress`` calls as a tqdm bar on stderr, the line cleared when the
     work is done (``leave=False``): stdout keeps exactly what the command prints. A count that
     starts again (``done`` below the last, or another ``total``) gets a fresh bar."""
 
@@ -54,7 +54,7 @@ class _ProgressBar:
 
 
 def _cmd_identify(args) -> dict:
-    from stagehil.identify import run_identification
+    from stagehil.workflows.identify import run_identification
 
     cfg = load_config(args.config)
     logger = log.get_logger("identify")
@@ -97,7 +97,7 @@ def _print_identify(result: dict) -> None:
 
 
 def _cmd_simulate(args) -> dict:
-    from stagehil.simulate import run_simulation
+    from stagehil.workflows.simulate import run_simulation
 
     cfg = load_config(args.config)
     if args.record is not None and args.record.exists() and not args.record.is_file():
@@ -132,7 +132,7 @@ def _print_simulate(r: dict) -> None:
 
 
 def _cmd_report(args) -> dict:
-    from stagehil.report import make_report
+    from stagehil.workflows.report import make_report
 
     paths = make_report(args.file, args.out, settle_s=args.settle)
     return {"figures": [str(p) for p in paths]}
@@ -140,7 +140,7 @@ def _cmd_report(args) -> dict:
 
 def _cmd_tune(args):
     from stagehil.control import controller_class
-    from stagehil.tune import tune_all
+    from stagehil.workflows.tune import tune_all
 
     cfg = load_config(args.config)
     if args.controller is not None:
@@ -165,7 +165,7 @@ def _print_tune(result) -> None:
 
 
 def _cmd_reproduce(args) -> dict:
-    from stagehil.reproduce import reproduce
+    from stagehil.workflows.reproduce import reproduce
 
     cfg = load_config(args.config)
     with _ProgressBar() as progress:
@@ -183,8 +183,8 @@ def _cmd_run(args) -> dict:
 def _cmd_safe_state(args) -> dict:
     """Open the configured driver, put its outputs in the safe state, close; then the
     amplifier's setpoints to 0 V when the config has an [amplifier] (systemd's ExecStopPost)."""
-    from stagehil.amplifier import amplifier_safe_state
-    from stagehil.daq import create_driver
+    from stagehil.runtime.amplifier import amplifier_safe_state
+    from stagehil.runtime.daq import create_driver
 
     cfg = load_config(args.config)
     driver = create_driver(cfg.driver.name, cfg.driver.options)
@@ -210,8 +210,8 @@ def _print_safe_state(r: dict) -> None:
 
 def _cmd_sim_amplifier(args) -> dict:
     """A simulated amplifier on a pseudo-terminal: its /dev/pts/N on stdout, served until
-    Ctrl-C or SIGTERM (stagehil.amplifier.run_simulator)."""
-    from stagehil.amplifier import run_simulator
+    Ctrl-C or SIGTERM (stagehil.runtime.amplifier.run_simulator)."""
+    from stagehil.runtime.amplifier import run_simulator
 
     code = run_simulator(args.amplifier, ["--echo", args.echo, "--model", args.model])
     if code:
@@ -233,7 +233,7 @@ def _cmd_daq_trace(args) -> dict:
     """One D/A write and/or one A/D read through the configured driver, its register accesses in order."""
     import math
 
-    from stagehil.daq import create_driver, trace_registers
+    from stagehil.runtime.daq import create_driver, trace_registers
 
     cfg = load_config(args.config)
     if args.ai is None and args.ao is None:
@@ -281,7 +281,7 @@ def _cmd_config_reference(args) -> dict:
     """docs/config.md: the config's keys, then the options of every driver and amplifier that
     stagehil itself ships (entry points of its own distribution: a third party's installed
     beside it does not change the page)."""
-    from stagehil import amplifier, daq
+    from stagehil.runtime import amplifier, daq
     from stagehil.config import DriverConfig, reference_markdown
 
     first = DriverConfig().name  # the default driver's options first: others refer to them
@@ -318,12 +318,12 @@ def _parse_param(text: str) -> tuple[str, object]:
 
 
 def _add_client_parser(sub) -> None:
-    """``stagehil client VERB``: a ``stagehil.client.Client`` from the command line.
+    """``stagehil client VERB``: a ``stagehil.wire.client.Client`` from the command line.
 
     Each verb sets ``run(client, args) -> dict``, the ``--json`` object (the daemon's reply;
     for stream, record and identify, their result), and ``describe(client, args, result) -> str``,
     what a person reads instead: one line saying what changed (``status``: a few lines)."""
-    from stagehil import protocol
+    from stagehil.wire import protocol
 
     p = sub.add_parser(
         "client", help="talk to a running daemon: status, load, start, stop, stream, record, identify, ...",
@@ -411,8 +411,8 @@ def _cmd_client(args) -> dict:
     """Run the verb; print its description unless ``--json``. A daemon that does not answer is
     a ``DaemonTimeout`` saying how to start one; a refusal is the daemon's ``CommandError``,
     naming the verb, in the CLI's words."""
-    from stagehil.client import Client, CurveKeys, DaemonTimeout
-    from stagehil.protocol import CommandError
+    from stagehil.wire.client import Client, CurveKeys, DaemonTimeout
+    from stagehil.wire.protocol import CommandError
 
     curve = CurveKeys.from_options(args.key, args.server_key)
     with Client(args.command, args.telemetry, timeout_s=args.timeout, curve=curve,
@@ -469,7 +469,7 @@ def _state_phrase(s: dict) -> str:
 
 def _status_lines(s: dict) -> list[str]:
     """``client status``: a line per part of the daemon (the parts it has)."""
-    from stagehil.client import JOB_ENDS
+    from stagehil.wire.client import JOB_ENDS
 
     c, ref, loop = s["controller"], s["reference"], s["loop"]
     lines = [f"state       {_state_phrase(s)}",
@@ -509,7 +509,7 @@ def _status_lines(s: dict) -> list[str]:
 def _client_load(c, args) -> dict:
     if not args.ref.endswith(".csv"):
         return c.load_builtin(args.ref, duration_s=args.duration)
-    from stagehil.reference import parse_reference
+    from stagehil.numerics.reference import parse_reference
 
     dt = args.dt or c.status()["loop"]["dt"]
     ref = parse_reference(args.ref, dt_s=dt, duration_s=1.0, base_dir=Path.cwd())
@@ -608,8 +608,8 @@ def _client_stream(c, args) -> dict:
 
     import numpy as np
 
-    from stagehil.client import DaemonTimeout
-    from stagehil.protocol import ProtocolError
+    from stagehil.wire.client import DaemonTimeout
+    from stagehil.wire.protocol import ProtocolError
 
     def say(line: str) -> None:
         if not args.json:
@@ -674,7 +674,7 @@ RECORD_STATUS_TIMEOUT_S = 1.0  # a recording does not wait longer for the run's 
 
 def _record(c, args) -> dict:
     """``client record``: telemetry into the recording format as it arrives
-    (``stagehil.record.StreamRecorder``: flushed at least every ``STREAM_FLUSH_S``, complete on
+    (``stagehil.workflows.record.StreamRecorder``: flushed at least every ``STREAM_FLUSH_S``, complete on
     Ctrl-C, gaps written into ``/gaps``), with the run's metadata from the daemon's status.
     The file is created with the first batch; none arrives within ``--wait`` s: an error
     asking whether the daemon runs, and no file."""
@@ -682,9 +682,9 @@ def _record(c, args) -> dict:
 
     from tqdm import tqdm
 
-    from stagehil.client import Client, DaemonTimeout
-    from stagehil.protocol import CommandError, ProtocolError, run_meta
-    from stagehil.record import StreamRecorder
+    from stagehil.wire.client import Client, DaemonTimeout
+    from stagehil.wire.protocol import CommandError, ProtocolError, run_meta
+    from stagehil.workflows.record import StreamRecorder
 
     if not args.force and args.file.exists():
         raise ParameterError(f"{args.file} exists; give another file name, or --force to replace it")
@@ -737,7 +737,7 @@ def _record(c, args) -> dict:
 
 
 def _add_keys_parser(sub) -> None:
-    """``stagehil keys generate``: a CURVE key pair in the ZeroMQ certificate format (stagehil.auth)."""
+    """``stagehil keys generate``: a CURVE key pair in the ZeroMQ certificate format (stagehil.wire.auth)."""
     keys = sub.add_parser("keys", help="CURVE keys for the daemon and its clients (docs/protocol.md, Authentication)")
     keys_sub = keys.add_subparsers(dest="keys_command", required=True)
     gen = keys_sub.add_parser("generate", help="write a new key pair: NAME.key (public, mode 644: give it out) and "
@@ -752,7 +752,7 @@ def _add_keys_parser(sub) -> None:
 
 
 def _cmd_keys_generate(args) -> dict:
-    from stagehil.auth import default_key_name, generate_keypair
+    from stagehil.wire.auth import default_key_name, generate_keypair
 
     return generate_keypair(args.out, args.name or default_key_name())
 
@@ -782,12 +782,12 @@ class _SimulateHelp(argparse.RawDescriptionHelpFormatter):
 
 def _registries_help() -> str:
     """The controllers (each module's first docstring line) and the built-in references (with
-    their defaults), from ``stagehil.control``'s registry and ``stagehil.reference.BUILTINS``."""
+    their defaults), from ``stagehil.control``'s registry and ``stagehil.numerics.reference.BUILTINS``."""
     import inspect
     import textwrap
 
     from stagehil.control import controller_class, controller_names
-    from stagehil.reference import BUILTINS
+    from stagehil.numerics.reference import BUILTINS
 
     NBSP = "\N{NO-BREAK SPACE}"
 
@@ -872,20 +872,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_option(run)
     run.set_defaults(func=_cmd_run, show=lambda r: None)
 
-    from stagehil.benchloop import add_bench_parser
+    from stagehil.workflows.benchloop import add_bench_parser
 
     add_bench_parser(sub)
     _add_client_parser(sub)
     _add_keys_parser(sub)
 
-    from stagehil import scope  # imports no Qt: that waits for the window (the `scope` extra)
+    from stagehil.facility import scope  # imports no Qt: that waits for the window (the `scope` extra)
 
     scope_parser = sub.add_parser("scope", help="live plots of a running daemon's telemetry, with Load/Start/Stop/"
                                                 "E-stop buttons (docs/scope.md; pip install 'stagehil[scope]')")
     scope.add_scope_arguments(scope_parser)
     scope_parser.set_defaults(func=scope.run, show=scope.print_result)
 
-    from stagehil import ioc  # imports no caproto: that waits for the server (the `epics` extra)
+    from stagehil.facility import ioc  # imports no caproto: that waits for the server (the `epics` extra)
 
     ioc_parser = sub.add_parser("ioc", help="the stage on EPICS Channel Access: a motor record and the daemon's "
                                             "state as PVs (docs/epics.md; pip install 'stagehil[epics]')")

@@ -3,8 +3,8 @@
 Every section is a frozen model with ``extra="forbid"``, so a typo is reported with its key
 path (``safety.u_max_v: ...``) before anything touches the hardware. Relative paths in a
 file are relative to that file. The driver's own options (``[driver.options]``) are
-validated by the driver's model when the driver is created (``stagehil.daq``), and so are an
-amplifier's (``[amplifier.options]``, ``stagehil.amplifier``).
+validated by the driver's model when the driver is created (``stagehil.runtime.daq``), and so are an
+amplifier's (``[amplifier.options]``, ``stagehil.runtime.amplifier``).
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ class AmplifierConfig(_Section):
 
     name: str = Field(description="an entry point in the stagehil.amplifiers group, e.g. \"mdt69x\"")
     options: dict[str, Any] = Field(
-        default_factory=dict, description="the amplifier driver's own options, validated by it (stagehil.amplifier)"
+        default_factory=dict, description="the amplifier driver's own options, validated by it (stagehil.runtime.amplifier)"
     )
 
 
@@ -144,7 +144,7 @@ class SafetyConfig(_Section):
     slew_v_per_s: float = Field(1.0e6, gt=0, description="largest piezo voltage rate, V/s")
     y_min_um: float = Field(-5.0, description="position below which the loop faults, um")
     y_max_um: float = Field(105.0, description="position above which the loop faults, um")
-    # The supervisor of a tracking loop (stagehil/safety.py, docs/safety.md): oscillation,
+    # The supervisor of a tracking loop (stagehil/runtime/safety.py, docs/safety.md): oscillation,
     # following error, sensor at the converter's rails.
     oscillation_v_rms: float | None = Field(
         None, gt=0, description="fault when the RMS of the piezo voltage in the oscillation band exceeds this (V); "
@@ -207,7 +207,7 @@ class TelemetryConfig(_Section):
     pub: str = Field("tcp://127.0.0.1:5555", description="where the PUB socket binds: tcp://HOST:PORT or ipc://PATH")
     batch_hz: float = Field(100.0, gt=0, le=10_000, description="binary batches (topic tel) per second, Hz")
     json_hz: float = Field(50.0, gt=0, le=1_000, description="decimated JSON rows (topic tel.json) per second, Hz")
-    # ZeroMQ CURVE on the telemetry socket (stagehil.auth, docs/protocol.md#authentication):
+    # ZeroMQ CURVE on the telemetry socket (stagehil.wire.auth, docs/protocol.md#authentication):
     # the server key is [command] curve_secret_key; a subscriber's key must be in this
     # allow-list or in [command] curve_allowed_clients (commanding implies reading).
     curve: bool = Field(False, description="encrypt the telemetry and accept only allow-listed subscribers")
@@ -229,7 +229,7 @@ class CommandConfig(_Section):
 
     bind: str = Field("tcp://127.0.0.1:5556", description="where the REP socket binds: tcp://HOST:PORT or ipc://PATH; "
                       "CURVE is required when it is not a loopback address")
-    # ZeroMQ CURVE on the command socket (stagehil.auth, docs/protocol.md#authentication);
+    # ZeroMQ CURVE on the command socket (stagehil.wire.auth, docs/protocol.md#authentication);
     # required when bind is not a loopback address. The files are read and their
     # permissions checked by `stagehil config check` and at start, not when the config loads.
     curve_secret_key: Path | None = Field(

@@ -1,4 +1,4 @@
-"""CURVE authentication (stagehil.auth): key files and their permissions, the loopback rule,
+"""CURVE authentication (stagehil.wire.auth): key files and their permissions, the loopback rule,
 the refusal log, and a real daemon subprocess with CURVE on both sockets, real sockets."""
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import zmq
 import zmq.auth
 
 from conftest import run_cli, run_cli_at_once
-from stagehil import auth, protocol
-from stagehil.auth import AuthServer, CurveKeys, RefusalLog, ServerCurve
-from stagehil.client import Client, DaemonTimeout
+from stagehil.wire import auth, protocol
+from stagehil.wire.auth import AuthServer, CurveKeys, RefusalLog, ServerCurve
+from stagehil.wire.client import Client, DaemonTimeout
 from stagehil.config import parse_config
 from stagehil.errors import ConfigError, ParameterError
 from test_daemon import daemon_config, drain_headers, free_port, start_daemon, stop_daemon, wait_state

@@ -1,4 +1,4 @@
-"""`bench loop`'s subscriber counts what the daemon's framing delivers (stagehil.benchloop).
+"""`bench loop`'s subscriber counts what the daemon's framing delivers (stagehil.workflows.benchloop).
 
 The publisher frames with ``protocol.encode_telemetry`` and the subscriber decodes with
 ``protocol.decode_telemetry``; these feed the subscriber's counting frames by hand, no
@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from stagehil import protocol
-from stagehil.benchloop import TOPIC_END, TOPIC_HELLO, _count_batch
+from stagehil.wire import protocol
+from stagehil.workflows.benchloop import TOPIC_END, TOPIC_HELLO, _count_batch
 
 FIELDS = ["t", "k", "y_um"]
 DT = 1e-4

@@ -1,4 +1,4 @@
-"""`stagehil.bluesky`: the ophyd-async device against a real daemon on the simulated stage, in
+"""`stagehil.facility.bluesky`: the ophyd-async device against a real daemon on the simulated stage, in
 Bluesky's RunEngine; the rows a fly collects against the daemon's own recording of the run."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from bluesky import RunEngine  # noqa: E402
 from bluesky.run_engine import call_in_bluesky_event_loop  # noqa: E402
 from ophyd_async.core import NotConnectedError, StoppedError, init_devices  # noqa: E402
 
-from stagehil.bluesky import (  # noqa: E402
+from stagehil.facility.bluesky import (  # noqa: E402
     StageFaultError,
     StageLimitError,
     StagehilStage,
@@ -32,8 +32,8 @@ from stagehil.bluesky import (  # noqa: E402
     _check_rows,
 )
 from stagehil.errors import ParameterError  # noqa: E402
-from stagehil.moves import STATES  # noqa: E402
-from stagehil.record import read_recording  # noqa: E402
+from stagehil.facility.moves import STATES  # noqa: E402
+from stagehil.workflows.record import read_recording  # noqa: E402
 
 from conftest import ROOT  # noqa: E402
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state  # noqa: E402
@@ -47,9 +47,9 @@ TIMEOUT_S = 60.0  # bounds a hang; nothing here is timed
 
 def test_the_core_imports_without_ophyd_async_and_the_extra_is_named_when_missing():
     code = ("import sys; sys.modules['ophyd_async'] = None\n"
-            "import stagehil.client, stagehil.ioc, stagehil.moves, stagehil.record, stagehil.cli\n"
-            "assert 'stagehil.bluesky' not in sys.modules\n"
-            "try:\n    import stagehil.bluesky\nexcept ImportError as exc:\n    print(exc)\n")
+            "import stagehil.wire.client, stagehil.facility.ioc, stagehil.facility.moves, stagehil.workflows.record, stagehil.cli\n"
+            "assert 'stagehil.facility.bluesky' not in sys.modules\n"
+            "try:\n    import stagehil.facility.bluesky\nexcept ImportError as exc:\n    print(exc)\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "pip install 'stagehil[bluesky]'" in proc.stdout

@@ -18,7 +18,8 @@ import pytest
 import zmq
 
 from conftest import ROOT, run_cli
-from stagehil import __version__, protocol
+from stagehil import __version__
+from stagehil.wire import protocol
 from stagehil.cli import CLIENT_VERB_OF_COMMAND, _cli_words, build_parser
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
 

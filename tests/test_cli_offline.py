@@ -19,10 +19,10 @@ import pytest
 from conftest import ROOT, run_cli, run_cli_json
 from stagehil.cli import build_parser
 from stagehil.control import controller_class, controller_names
-from stagehil.cycle import BASE_SIGNALS
-from stagehil.record import Recorder, read_recording
-from stagehil.reference import BUILTINS
-from stagehil.report import report_figures
+from stagehil.runtime.cycle import BASE_SIGNALS
+from stagehil.workflows.record import Recorder, read_recording
+from stagehil.numerics.reference import BUILTINS
+from stagehil.workflows.report import report_figures
 
 CONTROLLER = "adaptive-kp-inverse"  # one with adaptive estimates (*_hat fields) to plot
 SIMULATE = ("simulate", "--controller", CONTROLLER, "--reference", "paper-triangle", "--settle", "0.1")
@@ -180,8 +180,8 @@ def test_progress_goes_to_stderr_and_json_stdout_is_one_object(kp_config, tmp_pa
 
 def test_drive_open_loop_reports_the_samples_played():
     from stagehil.config import IoConfig
-    from stagehil.daq import create_driver
-    from stagehil.identify import PROGRESS_SAMPLES, drive_open_loop
+    from stagehil.runtime.daq import create_driver
+    from stagehil.workflows.identify import PROGRESS_SAMPLES, drive_open_loop
 
     calls = []
     n = 2 * PROGRESS_SAMPLES + 7

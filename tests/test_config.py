@@ -6,7 +6,7 @@ import pytest
 
 from conftest import SIM_CONFIG, run_cli_at_once
 from stagehil.config import load_config
-from stagehil.daq import create_driver
+from stagehil.runtime.daq import create_driver
 from stagehil.errors import ConfigError
 
 

@@ -22,8 +22,8 @@ from stagehil.config import load_config
 from stagehil.control import ControllerContext, controller_names, create_controller
 from stagehil.control._surface import SurfaceLaw, diophantine, nominal_theta, resonance_notch, surface_polynomial
 from stagehil.errors import ParameterError
-from stagehil.hysteresis import KPModel
-from stagehil.plant import discretize_resonance
+from stagehil.numerics.hysteresis import KPModel
+from stagehil.numerics.plant import discretize_resonance
 
 EXPECTED_CONTROLLERS = {
     "adaptive-kp",
@@ -488,10 +488,10 @@ def test_the_law_records_the_request_the_stage_saw_through_the_notch():
 def test_the_notch_lets_a_lightly_damped_stage_take_a_surface_it_otherwise_cannot(kp_config, tmp_path):
     """On the identified default stage, re-labelled 4 kHz / 0.02 (a lightly damped resonance
     near the Nyquist frequency), the plain law has no phase margin at a fast surface and the
-    notched one has plenty (measured by `stagehil.tune`'s margins: plain GM ~2 dB / PM ~8 deg,
+    notched one has plenty (measured by `stagehil.workflows.tune`'s margins: plain GM ~2 dB / PM ~8 deg,
     notched GM > 15 dB at surface 3 kHz)."""
-    from stagehil.dynamics import dynamics_of
-    from stagehil.tune import Stage
+    from stagehil.numerics.dynamics import dynamics_of
+    from stagehil.workflows.tune import Stage
 
     model = KPModel.load(kp_config[0])
     doc = model.to_dict()

@@ -17,10 +17,10 @@ import pytest
 import zmq
 
 from conftest import ROOT, run_cli, run_cli_at_once
-from stagehil import protocol
-from stagehil.client import Client
+from stagehil.wire import protocol
+from stagehil.wire.client import Client
 from stagehil.config import load_config
-from stagehil.simulate import run_simulation
+from stagehil.workflows.simulate import run_simulation
 
 
 def free_port() -> int:
@@ -233,7 +233,7 @@ def test_the_cli_client_loads_starts_streams_and_records(daemon, tmp_path):
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert result["rows"] > 1_000 and result["missed_rows"] == 0  # however fast a loaded machine ran the loop
-    from stagehil.record import read_recording
+    from stagehil.workflows.record import read_recording
 
     rows, meta = read_recording(rec)
     assert "e_um" in meta["fields"] and rows.size == result["rows"]
@@ -398,7 +398,7 @@ def test_a_driver_from_another_package_is_found(tmp_path):
         "class Options(pydantic.BaseModel):\n"
         "    model_config = pydantic.ConfigDict(extra='forbid')\n"
         "    gain: float = 1.0\n"
-        "from stagehil.daq import Capabilities\n"
+        "from stagehil.runtime.daq import Capabilities\n"
         "class FakeDriver:\n"
         "    Options = Options\n"
         "    def __init__(self, options): self.options = options\n"
@@ -409,7 +409,7 @@ def test_a_driver_from_another_package_is_found(tmp_path):
     config.write_text('[driver]\nname = "fake"\n\n[driver.options]\ngain = 2.0\n\n[controller]\nname = "pid"\n')
     env_code = (
         "import sys; sys.path.insert(0, %r);"
-        "from stagehil.daq import available_drivers, create_driver;"
+        "from stagehil.runtime.daq import available_drivers, create_driver;"
         "assert 'fake' in available_drivers() and 'sim' in available_drivers();"
         "d = create_driver('fake', {'gain': 2.0}); print(type(d).__name__, d.options.gain)" % str(site)
     )

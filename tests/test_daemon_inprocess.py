@@ -13,7 +13,7 @@ from collections import deque
 import numpy as np
 import pytest
 
-from stagehil import protocol
+from stagehil.wire import protocol
 from stagehil.config import load_config
 from stagehil.daemon import service as service_mod
 from stagehil.daemon.loopproc import MAX_FIELDS, LoopState
@@ -22,7 +22,7 @@ from stagehil.daemon.service import Service
 from stagehil.daemon.startup import check_config
 from stagehil.daemon.trajectory import PAD, write_samples
 from stagehil.errors import DriverError
-from stagehil.loop import TelemetryRing
+from stagehil.runtime.loop import TelemetryRing
 
 
 @pytest.fixture
@@ -339,7 +339,7 @@ def test_a_refused_identify_leaves_no_job_and_no_shared_memory(svc):
 
 
 def test_status_takes_the_percentiles_from_the_shared_histograms(svc):
-    from stagehil.loop import TimingStats
+    from stagehil.runtime.loop import TimingStats
 
     stats = TimingStats(svc.dt, buffer=svc._stats_shm.buf)  # the loop's side of the same block
     for i in range(1000):

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stagehil.record import read_recording
+from stagehil.workflows.record import read_recording
 from tests.test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
 
 FILE_TIMEOUT_S = 60.0  # bounds a hang; a loaded machine may be slow to close a file

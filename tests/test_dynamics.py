@@ -17,13 +17,13 @@ from conftest import run_cli
 from stagehil.config import IoConfig, load_config, parse_config
 from stagehil.control import ControllerContext, ControllerRefused, create_controller
 from stagehil.control._pid import notch_coefficients
-from stagehil.daq import create_driver
-from stagehil.dynamics import StageDynamics, dynamics_excitation, dynamics_of, estimate_response, identify_dynamics
+from stagehil.runtime.daq import create_driver
+from stagehil.numerics.dynamics import StageDynamics, dynamics_excitation, dynamics_of, estimate_response, identify_dynamics
 from stagehil.errors import ParameterError
-from stagehil.hysteresis import KPModel
-from stagehil.identify import drive_open_loop
-from stagehil.margins import loop_margins
-from stagehil.simulate import run_simulation
+from stagehil.numerics.hysteresis import KPModel
+from stagehil.workflows.identify import drive_open_loop
+from stagehil.numerics.margins import loop_margins
+from stagehil.workflows.simulate import run_simulation
 
 RATE_HZ = 10_000.0
 
@@ -110,7 +110,7 @@ def test_a_refused_controller_is_refused_with_its_reason_and_explicit_params_ove
 
 
 def test_tune_refuses_a_controller_that_cannot_meet_the_margins(kp_config, tmp_path):
-    from stagehil.tune import tune
+    from stagehil.workflows.tune import tune
 
     model_path, config_path = kp_config
     doc = json.loads(model_path.read_text())
@@ -178,7 +178,7 @@ def test_plant_override_and_unknown_dynamics(kp_config):
     base = {"controller": {"name": "smc"}}
     cfg = parse_config({**base, "plant": {"resonance_hz": 300.0, "damping_ratio": 0.05}})
     ctx = ControllerContext.from_config(cfg, model)
-    from stagehil.plant import discretize_resonance
+    from stagehil.numerics.plant import discretize_resonance
 
     assert ctx.plant == discretize_resonance(300.0, 0.05, cfg.period_s)
     bare = KPModel.from_dict({k: v for k, v in model.to_dict().items() if k not in ("dynamics", "controllers")})
@@ -190,7 +190,7 @@ def test_plant_override_and_unknown_dynamics(kp_config):
 
 
 def test_the_model_driver_runs_the_identified_stage_in_closed_loop(kp_config):
-    from stagehil.tune import Stage
+    from stagehil.workflows.tune import Stage
 
     model_path, config_path = kp_config
     stage = Stage(load_config(config_path))

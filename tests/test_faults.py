@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from stagehil.daq import create_driver
-from stagehil.protocol import CommandError
+from stagehil.runtime.daq import create_driver
+from stagehil.wire.protocol import CommandError
 from stagehil_sim.faults import InjectedReadError, InjectedTimeout, InjectedWriteError
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
 

@@ -25,7 +25,7 @@ import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from stagehil import protocol
+from stagehil.wire import protocol
 from test_daemon import REPLY_TIMEOUT_S, daemon_config, drain_headers, free_port, start_daemon, stop_daemon
 
 COMMANDS = sorted(protocol.COMMANDS)

@@ -1,4 +1,4 @@
-"""The KP operator, its exact inverse, identification and model files (stagehil.hysteresis)."""
+"""The KP operator, its exact inverse, identification and model files (stagehil.numerics.hysteresis)."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ from hypothesis import strategies as st
 from numba.core.dispatcher import Dispatcher
 from numpy.testing import assert_allclose, assert_array_equal
 
-from stagehil import _kpjit
+from stagehil.numerics import _kpjit
 from stagehil.errors import ModelFileError, ParameterError
-from stagehil.excitation import identification_turning_points, through_points, triangle
-from stagehil.hysteresis import CreepModel, KPModel, KPOperator, identify_lms, identify_nnls, kernel_count, nnls_lag_residuals
+from stagehil.numerics.excitation import identification_turning_points, through_points, triangle
+from stagehil.numerics.hysteresis import CreepModel, KPModel, KPOperator, identify_lms, identify_nnls, kernel_count, nnls_lag_residuals
 
 U_MIN, U_MAX, LEVELS = 0.0, 100.0, 17
 
@@ -448,7 +448,7 @@ def test_model_file_keeps_the_creep_terms(tmp_path):
 
 
 def test_the_compiled_kp_kernels_give_what_their_python_originals_give(monkeypatch):
-    """``stagehil._kpjit`` compiles the model's per-sample step, trial output and exact inverse;
+    """``stagehil.numerics._kpjit`` compiles the model's per-sample step, trial output and exact inverse;
     each kernel's ``.py_func`` is the same function as plain Python. Run both here, in one
     process, on the same model and inputs: only the kernels' code differs."""
     points = identification_turning_points(U_MIN, U_MAX, reversals=8, seed=5)

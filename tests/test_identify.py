@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, SIM_CONFIG, run_cli, run_cli_json
-from stagehil.hysteresis import KPModel
+from stagehil.numerics.hysteresis import KPModel
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +90,7 @@ def test_missing_config_is_a_clear_error(tmp_path):
 
 def test_readings_at_the_sensors_end_codes_are_not_positions():
     from stagehil.config import load_config
-    from stagehil.identify import sensor_reads
+    from stagehil.workflows.identify import sensor_reads
 
     cfg = load_config(SIM_CONFIG)  # 12-bit ADC on 0..10 V, 10 um/V: end codes below 0.012 and above 99.96 um
     y = np.array([-1.0, 0.0, 0.01, 0.05, 50.0, 99.9, 99.99, 100.0, 130.0])

@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from stagehil.client import Client
-from stagehil.ioc import client_endpoint, resample
-from stagehil.moves import ramp, settle_index
+from stagehil.wire.client import Client
+from stagehil.facility.ioc import client_endpoint, resample
+from stagehil.facility.moves import ramp, settle_index
 
 from conftest import ROOT
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon

@@ -12,9 +12,9 @@ import math
 import numpy as np
 import pytest
 
-from stagehil import protocol
+from stagehil.wire import protocol
 from stagehil.daemon.runs import Run, RunLog
-from stagehil.metrics import METRIC_KEYS, TrackingTally, tracking_metrics
+from stagehil.numerics.metrics import METRIC_KEYS, TrackingTally, tracking_metrics
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
 
 FIELDS = ("t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code")

@@ -2,7 +2,8 @@
 
 Every ``import`` and ``from ... import`` of every module of ``stagehil/`` and ``drivers/`` is
 read with ``ast`` (also the ones inside functions and under ``if TYPE_CHECKING:``, relative
-imports resolved) and checked against the layers and rules below, which are data. Nothing
+imports resolved) and checked against the layers and their whitelists below, which are data:
+each layer names what it may import, and anything else is a failure. Nothing
 is imported to do it, so a module that would fail to import is still checked. A failure
 names the file and line, the import statement, the modules and layers on both sides and the
 rule broken. Imports made by name at run time
@@ -28,109 +29,74 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "stagehil"
 
 LAYERS: dict[str, tuple[str, ...]] = {
-    "core": (
-        "stagehil",
-        "stagehil.errors",
-        "stagehil.validate",  # the numeric core's argument checks
-        "stagehil.hysteresis",
-        "stagehil._kpjit",
-        "stagehil.plant",
-        "stagehil.dynamics",  # the identified linear dynamics
-        "stagehil.margins",  # stability margins on them
-        "stagehil.excitation",
-        "stagehil.reference",
-        "stagehil.metrics",
-        "stagehil.control",
-    ),
-    "loop": ("stagehil.loop", "stagehil.cycle", "stagehil.safety", "stagehil.daq", "stagehil.amplifier"),
-    "wire": ("stagehil.protocol", "stagehil.client", "stagehil.auth"),  # auth: CURVE keys, allow-lists, ZAP
-    "offline": (
-        "stagehil.identify",
-        "stagehil.simulate",
-        "stagehil.tune",
-        "stagehil.reproduce",
-        "stagehil.record",
-        "stagehil.report",
-        "stagehil.benchloop",
-        "stagehil.progress",  # the long offline functions' progress callback
-        "stagehil.scope",  # the live plot client (Qt: the optional `scope` extra)
-        "stagehil.moves",  # point-to-point moves, shared by the positioners below
-        "stagehil.ioc",  # the EPICS IOC, a client of the daemon (caproto: the optional `epics` extra)
-        "stagehil._ioc_server",  # its PVs, imported only when it runs
-        "stagehil.bluesky",  # the ophyd-async device, a client of the daemon (the optional `bluesky` extra)
-    ),
-    "daemon": ("stagehil.daemon",),  # a module now, a package (stagehil/daemon/) later: both
-    "shell": ("stagehil.config", "stagehil.log", "stagehil.systemd"),
+    # what every layer may use: the version, the errors, the config, logging, sd_notify and the
+    # compiled kernels' decorator and cache
+    "foundation": ("stagehil", "stagehil.errors", "stagehil.config", "stagehil.log", "stagehil.systemd",
+                   "stagehil.jit"),
+    "numerics": ("stagehil.numerics",),
+    "control": ("stagehil.control",),
+    "runtime": ("stagehil.runtime",),
+    "wire": ("stagehil.wire",),
+    "workflows": ("stagehil.workflows",),
+    "daemon": ("stagehil.daemon",),
+    "facility": ("stagehil.facility",),
     "cli": ("stagehil.cli",),
+    # the public import paths of outside code (design contract, docs): re-exports only
+    "api": ("stagehil.hysteresis", "stagehil.daq", "stagehil.client", "stagehil.bluesky"),
     "drivers": ("stagehil_sim", "stagehil_pci1710", "stagehil_mdt69x"),  # each package under drivers/
 }
 
+ALLOWED: dict[str, frozenset[str]] = {
+    # Layer -> what its modules may import, as layers or modules (a module of the same layer
+    # is always allowed). A whitelist: anything not named is refused.
+    "foundation": frozenset({"stagehil", "stagehil.errors"}),
+    "numerics": frozenset({"stagehil", "stagehil.errors", "stagehil.jit"}),
+    "control": frozenset({"numerics", "stagehil", "stagehil.errors", "stagehil.jit"}),
+    "runtime": frozenset({"numerics", "control", "stagehil", "stagehil.errors", "stagehil.jit", "stagehil.config",
+                          "stagehil.log"}),
+    "wire": frozenset({"stagehil", "stagehil.errors"}),
+    "workflows": frozenset({"numerics", "control", "runtime", "wire", "foundation"}),
+    "daemon": frozenset({"numerics", "control", "runtime", "wire", "workflows", "foundation"}),
+    "facility": frozenset({"wire", "stagehil", "stagehil.errors", "stagehil.config", "stagehil.log",
+                           "stagehil.systemd"}),
+    "cli": frozenset({"numerics", "control", "runtime", "wire", "workflows", "daemon", "facility", "foundation"}),
+    "api": frozenset(),  # each alias its own target only: API_TARGETS
+    "drivers": frozenset({"numerics", "stagehil.runtime.daq", "stagehil.runtime.amplifier", "stagehil",
+                          "stagehil.errors", "stagehil.jit", "drivers"}),
+}
 
-@dataclass(frozen=True)
-class Rule:
-    """What the modules of ``applies_to`` may import (of the modules in ``LAYERS``).
+API_TARGETS: dict[str, str] = {
+    "stagehil.hysteresis": "stagehil.numerics.hysteresis",
+    "stagehil.daq": "stagehil.runtime.daq",
+    "stagehil.client": "stagehil.wire.client",
+    "stagehil.bluesky": "stagehil.facility.bluesky",
+}
+"""Each public alias and the one module it re-exports."""
 
-    Names are layers or modules. ``allowed``: a whitelist (None: anything not ``forbidden``).
-    """
+WHY: dict[str, str] = {
+    "foundation": "the foundation (errors, config, log, systemd, jit) imports only the errors",
+    "numerics": "the numeric core imports nothing of stagehil but the errors and the kernels' decorator",
+    "control": "a controller imports only the numeric core (and the errors, the kernels' decorator)",
+    "runtime": "the runtime imports the numeric core, the controllers, config and log, nothing above",
+    "wire": "the wire imports only the errors: a client of the daemon needs no numerics, runtime or config",
+    "workflows": "a workflow imports the layers below it, never the daemon, the facility or the cli",
+    "daemon": "the daemon imports the layers below it, never the facility or the cli",
+    "facility": "a facility client imports only the wire, config, errors, log and systemd: it talks to the "
+                "daemon, never to the loop",
+    "cli": "the cli imports any layer but the public aliases",
+    "api": "a public alias re-exports its own module only",
+    "drivers": "a driver imports only the numeric core, the driver and amplifier protocols, the errors and "
+               "the kernels' decorator (never the daemon, the cli or a workflow)",
+}
 
-    name: str
-    applies_to: frozenset[str]
-    allowed: frozenset[str] | None = None
-    forbidden: frozenset[str] = frozenset()
-
-
-STAGEHIL_LAYERS = frozenset(LAYERS) - {"drivers"}
-
-RULES: tuple[Rule, ...] = (
-    Rule(
-        "the numeric core imports nothing from stagehil outside the core (no loop, cycle, "
-        "safety, daq, config, protocol, client, daemon, driver, offline or shell module)",
-        applies_to=frozenset({"core"}),
-        allowed=frozenset({"core"}),
-    ),
-    Rule(
-        "the loop layer (loop, cycle, safety, daq) imports only the core, config and log",
-        applies_to=frozenset({"loop"}),
-        allowed=frozenset({"core", "loop", "stagehil.config", "stagehil.log"}),
-    ),
-    Rule(
-        "config, log and systemd import only the core (the loop imports config and log, so "
-        "they may not reach above it)",
-        applies_to=frozenset({"shell"}),
-        allowed=frozenset({"core", "shell"}),
-    ),
-    Rule(
-        "the wire (protocol, client, auth) imports no daemon, no offline tool and no cli",
-        applies_to=frozenset({"wire"}),
-        forbidden=frozenset({"daemon", "offline", "cli"}),
-    ),
-    Rule(
-        "an offline tool imports no daemon and no cli",
-        applies_to=frozenset({"offline"}),
-        forbidden=frozenset({"daemon", "cli"}),
-    ),
-    Rule(
-        "the daemon imports anything but the cli",
-        applies_to=frozenset({"daemon"}),
-        forbidden=frozenset({"cli"}),
-    ),
-    Rule(
-        "a driver imports only stagehil.errors, stagehil.daq and the core (never the daemon, "
-        "the cli or an offline tool)",
-        applies_to=frozenset({"drivers"}),
-        allowed=frozenset({"core", "stagehil.daq", "stagehil.amplifier", "drivers"}),
-    ),
-    Rule(
-        "nothing but stagehil.cli imports stagehil.cli",
-        applies_to=frozenset(LAYERS) - {"cli"},
-        forbidden=frozenset({"cli"}),
-    ),
-    Rule(
-        "stagehil finds drivers through the stagehil.drivers entry points and never imports one",
-        applies_to=STAGEHIL_LAYERS,
-        forbidden=frozenset({"drivers"}),
-    ),
-)
+# Back edges not yet removed; the list must be empty when the work of issue 22 lands.
+TRANSITIONAL: frozenset[tuple[str, str]] = frozenset({
+    ("stagehil.wire.protocol", "stagehil.control"),
+    ("stagehil.wire.protocol", "stagehil.numerics.reference"),
+    ("stagehil.facility.bluesky", "stagehil.runtime.cycle"),
+    ("stagehil.facility.bluesky", "stagehil.control"),
+    ("stagehil.facility.scope", "stagehil.numerics.reference"),
+})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -199,9 +165,23 @@ def imports_of(module: str, source: str, *, is_package: bool, known: frozenset[s
     return sorted(found, key=lambda i: i.line)
 
 
+def allowed(module: str, target: str) -> bool:
+    """Whether ``module`` may import ``target`` (both in a layer): the same layer always; else
+    ``target``, its layer or one of its packages is in the whitelist of ``module``'s layer. A
+    public alias imports its own module only, and nothing of stagehil imports an alias."""
+    layer, target_layer = layer_of(module), layer_of(target)
+    if layer == "api":
+        return target == API_TARGETS.get(module)
+    if target_layer == "api":
+        return False
+    if target_layer == layer or (module, target) in TRANSITIONAL:
+        return True
+    return bool(_names(target) & ALLOWED[layer])
+
+
 def violations(module: str, source: str, *, path: str, is_package: bool, known: frozenset[str]) -> list[str]:
-    """One message per (import, broken rule) of ``module``: the file and line, the import,
-    the module and layer on both sides, and the rule."""
+    """One message per import of ``module`` that its layer's whitelist does not allow: the
+    file and line, the import, the module and layer on both sides, and the rule."""
     layer = layer_of(module)
     if layer is None:
         return [f"{path}: module {module} is in no layer; add it to LAYERS in tests/test_layers.py"]
@@ -213,15 +193,10 @@ def violations(module: str, source: str, *, path: str, is_package: bool, known: 
         target_layer = layer_of(imp.target)
         if target_layer is None:
             out.append(f"{where} imports {imp.target}, which is in no layer (no such module, or one to add to LAYERS)")
-            continue
-        names = _names(imp.target)
-        for rule in RULES:
-            if not (_names(module) & rule.applies_to):
-                continue
-            if rule.allowed is not None and not (names & rule.allowed):
-                out.append(f"{where} imports {imp.target} ({target_layer}): breaks the rule: {rule.name}")
-            elif names & rule.forbidden:
-                out.append(f"{where} imports {imp.target} ({target_layer}): breaks the rule: {rule.name}")
+        elif not allowed(module, imp.target):
+            why = "nothing of stagehil imports a public alias (import the module it re-exports)" \
+                if target_layer == "api" and layer != "api" else WHY[layer]
+            out.append(f"{where} imports {imp.target} ({target_layer}): breaks the rule: {why}")
     return out
 
 
@@ -286,60 +261,99 @@ def _check(module: str, source: str, *, is_package: bool = False) -> list[str]:
     return violations(module, source, path=f"{module.replace('.', '/')}.py", is_package=is_package, known=KNOWN)
 
 
-def test_a_core_module_importing_the_daemon_inside_a_function_is_caught():
+def test_the_whitelists_name_layers_and_modules_that_exist():
+    assert set(ALLOWED) == set(LAYERS) == set(WHY)
+    for layer, names in ALLOWED.items():
+        for name in names:
+            assert name in LAYERS or any(_covers(name, m) for m in KNOWN), f"ALLOWED[{layer!r}] names {name}, which is nothing"
+    assert set(API_TARGETS) == set(LAYERS["api"]) and set(API_TARGETS.values()) <= KNOWN
+
+
+@pytest.mark.xfail(strict=True, reason="issue 22: the wire's and the facility's last back edges are being removed")
+def test_no_transitional_back_edge_is_left():
+    assert not TRANSITIONAL, f"back edges still allowed by TRANSITIONAL: {sorted(TRANSITIONAL)}"
+
+
+def _a_module_of(layer: str) -> str:
+    return sorted(m for m in KNOWN if layer_of(m) == layer)[-1]
+
+
+BACK_EDGES = [(layer, other) for layer in LAYERS for other in LAYERS
+              if other != layer and other not in ALLOWED[layer] and layer != "api"]
+
+
+@pytest.mark.parametrize(("layer", "other"), BACK_EDGES, ids=[f"{a}->{b}" for a, b in BACK_EDGES])
+def test_an_added_back_edge_fails(layer, other):
+    """Every pair of layers the whitelists do not allow: an import from a module of the one into a
+    module of the other, added at the top or inside a function, is reported."""
+    module, target = _a_module_of(layer), _a_module_of(other)
+    if _names(target) & ALLOWED[layer]:  # a module the whitelist names, in a layer it does not
+        pytest.skip(f"{target} is named in {layer}'s whitelist")
+    for source in (f"import {target}\n", f"def f():\n    from {target} import x\n    return x\n"):
+        (problem,) = _check(module, source)
+        assert f"{module} ({layer})" in problem and f"imports {target} ({other})" in problem, problem
+
+
+def test_a_numerics_module_importing_the_daemon_inside_a_function_is_caught():
     source = "import numpy as np\n\n\ndef f():\n    from stagehil.daemon import run_daemon\n    return run_daemon\n"
-    (problem,) = _check("stagehil.plant", source)
-    assert "stagehil/plant.py:5" in problem
+    (problem,) = _check("stagehil.numerics.plant", source)
+    assert "stagehil/numerics/plant.py:5" in problem
     assert "`from stagehil.daemon import run_daemon`" in problem
-    assert "stagehil.plant (core)" in problem and "imports stagehil.daemon (daemon)" in problem
-    assert "the numeric core imports nothing from stagehil outside the core" in problem
+    assert "stagehil.numerics.plant (numerics)" in problem and "imports stagehil.daemon (daemon)" in problem
+    assert WHY["numerics"] in problem
 
 
 def test_relative_imports_are_resolved():
-    # in stagehil/control/pid.py, ``from ..daq import x`` is stagehil.daq and ``from . import _pid``
-    # is stagehil.control._pid
-    imps = imports_of("stagehil.control.pid", "from ..daq import x\nfrom . import _pid\n", is_package=False, known=KNOWN)
-    assert [i.target for i in imps] == ["stagehil.daq", "stagehil.control._pid"]
-    (problem,) = _check("stagehil.control.pid", "from ..daq import create_driver\n")
-    assert "imports stagehil.daq (loop)" in problem
+    # in stagehil/control/pid.py, ``from ..runtime.daq import x`` is stagehil.runtime.daq and
+    # ``from . import _pid`` is stagehil.control._pid
+    imps = imports_of("stagehil.control.pid", "from ..runtime.daq import x\nfrom . import _pid\n", is_package=False,
+                      known=KNOWN)
+    assert [i.target for i in imps] == ["stagehil.runtime.daq", "stagehil.control._pid"]
+    (problem,) = _check("stagehil.control.pid", "from ..runtime.daq import create_driver\n")
+    assert "imports stagehil.runtime.daq (runtime)" in problem
     assert _check("stagehil.control", "from ._pid import PIDCore\n", is_package=True) == []
 
 
 def test_a_relative_import_beyond_the_top_package_is_an_error():
     with pytest.raises(ValueError, match="beyond the top-level package"):
-        imports_of("stagehil.cycle", "from .. import x\n", is_package=False, known=KNOWN)
+        imports_of("stagehil.cli", "from .. import x\n", is_package=False, known=KNOWN)
 
 
 def test_from_package_import_submodule_is_the_submodule():
-    (problem,) = _check("stagehil.protocol", "from stagehil import simulate, errors\n")
-    assert "imports stagehil.simulate (offline)" in problem and "no offline tool" in problem
+    (problem,) = _check("stagehil.wire.protocol", "from stagehil.workflows import simulate, progress\n")
+    assert "imports stagehil.workflows.simulate (workflows)" in problem and WHY["wire"] in problem
 
 
-def test_blacklist_rules_and_the_cli_rule():
-    assert _check("stagehil.daemon", "import stagehil.identify\nfrom stagehil.protocol import COMMANDS\n") == []
-    problems = _check("stagehil.daemon", "from stagehil.cli import main\n")  # two rules broken
-    assert [p.split(": breaks the rule: ")[1] for p in problems] == [
-        "the daemon imports anything but the cli", "nothing but stagehil.cli imports stagehil.cli"]
-    (problem,) = _check("stagehil.record", "from stagehil.daemon.jobs import x\n")
-    assert "an offline tool imports no daemon" in problem
-    assert _check("stagehil.cli", "from stagehil.daemon import run_daemon\nfrom stagehil.benchloop import x\n") == []
+def test_the_facility_talks_to_the_wire_only():
+    assert _check("stagehil.facility.moves", "from stagehil.wire import client\nfrom stagehil import config, log\n") == []
+    (problem,) = _check("stagehil.facility.scope", "from stagehil.numerics.reference import BUILTINS\n")
+    assert WHY["facility"] in problem
+    (problem,) = _check("stagehil.facility.bluesky", "from stagehil.runtime.cycle import BASE_SIGNALS\n")
+    assert "imports stagehil.runtime.cycle (runtime)" in problem
 
 
-def test_a_module_of_the_future_daemon_package_is_the_daemon_layer():
-    assert layer_of("stagehil.daemon.service") == "daemon"
-    assert _check("stagehil.daemon.service", "from .jobs import x\nfrom ..cycle import Cycle\n", is_package=False) == []
+def test_the_cli_and_the_aliases():
+    assert _check("stagehil.cli", "from stagehil.daemon import run_daemon\nfrom stagehil.workflows import benchloop\n") == []
+    problems = _check("stagehil.daemon.service", "from stagehil.cli import main\n")
+    assert [p.split(": breaks the rule: ")[1] for p in problems] == [WHY["daemon"]]
+    assert _check("stagehil.daq", "from stagehil.runtime.daq import DaqDriver\n") == []
+    (problem,) = _check("stagehil.daq", "from stagehil.runtime.loop import LoopEngine\n")
+    assert WHY["api"] in problem
+    (problem,) = _check("stagehil.workflows.simulate", "from stagehil.hysteresis import KPModel\n")
+    assert "imports a public alias" in problem
 
 
 def test_a_driver_may_use_the_driver_protocol_but_not_the_loop():
-    assert _check("stagehil_sim.driver", "from stagehil.daq import Capabilities\nfrom stagehil.plant import x\n") == []
-    (problem,) = _check("stagehil_sim.driver", "from stagehil.loop import LoopEngine\n")
-    assert "a driver imports only stagehil.errors, stagehil.daq and the core" in problem
-    problems = _check("stagehil.cycle", "import stagehil_sim\n")
-    assert any("never imports one" in p for p in problems)
+    assert _check("stagehil_sim.driver", "from stagehil.runtime.daq import Capabilities\n"
+                                         "from stagehil.numerics.plant import x\n") == []
+    (problem,) = _check("stagehil_sim.driver", "from stagehil.runtime.loop import LoopEngine\n")
+    assert WHY["drivers"] in problem
+    (problem,) = _check("stagehil.runtime.cycle", "import stagehil_sim\n")
+    assert "imports stagehil_sim (drivers)" in problem
 
 
 def test_an_unknown_module_or_one_in_no_layer_is_reported():
-    (problem,) = _check("stagehil.loop", "from stagehil.nonesuch import x\n")
+    (problem,) = _check("stagehil.runtime.loop", "from stagehil.nonesuch import x\n")
     assert "stagehil.nonesuch, which is in no layer" in problem
     (problem,) = _check("stagehil.newthing", "")
     assert "module stagehil.newthing is in no layer" in problem

@@ -1,4 +1,4 @@
-"""The loop engine (stagehil.loop) and `bench loop` (stagehil.benchloop).
+"""The loop engine (stagehil.runtime.loop) and `bench loop` (stagehil.workflows.benchloop).
 
 Timing is never asserted: deadline arithmetic, overruns and faults are tested on a FakeClock;
 the real-clock tests check only structure and consistency, and wait on the real clock only as
@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from stagehil.errors import ParameterError, StagehilError
-from stagehil.loop import (
+from stagehil.runtime.loop import (
     Clock,
     FakeClock,
     LoopEngine,
@@ -515,7 +515,7 @@ def test_realtime_off_changes_nothing_and_reports_the_os(restore_realtime):
 
 def test_realtime_auto_takes_what_it_can_and_says_so():
     child = in_a_child("""
-        from stagehil.loop import realtime_restore, realtime_setup
+        from stagehil.runtime.loop import realtime_restore, realtime_setup
         before = _os_view()
         cpu = min(os.sched_getaffinity(0))
         rep = realtime_setup("auto", cpu, 10)
@@ -537,7 +537,7 @@ def test_realtime_auto_takes_what_it_can_and_says_so():
 
 def test_realtime_require_succeeds_or_says_what_was_refused():
     child = in_a_child("""
-        from stagehil.loop import RealtimeError, realtime_restore, realtime_setup
+        from stagehil.runtime.loop import RealtimeError, realtime_restore, realtime_setup
         out = {"before": _os_view()}
         try:
             out["rep"] = realtime_setup("require", None, 10)
@@ -566,7 +566,7 @@ def test_realtime_require_succeeds_or_says_what_was_refused():
 def test_realtime_rejects_bad_arguments():
     child = in_a_child("""
         from stagehil.errors import ParameterError
-        from stagehil.loop import realtime_setup
+        from stagehil.runtime.loop import realtime_setup
         before, raised = _os_view(), []
         for args in (("sometimes",), ("auto", None, 0), ("auto", -1, 50)):
             try:
@@ -600,7 +600,7 @@ def bench_result(tmp_path_factory):
     which must never go SCHED_FIFO or be pinned (its timing is not asserted anyway; the
     figures with real-time setup are what ``stagehil bench loop`` reports, see bench/).
     """
-    from stagehil.benchloop import run_bench_loop
+    from stagehil.workflows.benchloop import run_bench_loop
     from stagehil.config import load_config
 
     from conftest import SIM_CONFIG
@@ -655,7 +655,7 @@ def test_bench_loop_returns_the_contract(bench_result):
 
 
 def test_bench_parser_and_summary(bench_result, capsys):
-    from stagehil.benchloop import add_bench_parser
+    from stagehil.workflows.benchloop import add_bench_parser
 
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="command", required=True)
@@ -669,7 +669,7 @@ def test_bench_parser_and_summary(bench_result, capsys):
 
 
 def test_bench_rejects_bad_arguments():
-    from stagehil.benchloop import run_bench_loop
+    from stagehil.workflows.benchloop import run_bench_loop
     from stagehil.config import Config
 
     with pytest.raises(ParameterError):

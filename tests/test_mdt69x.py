@@ -19,7 +19,7 @@ import pytest
 import serial
 
 from conftest import ROOT
-from stagehil.amplifier import (
+from stagehil.runtime.amplifier import (
     Amplifier, AmplifierCommandError, AmplifierError, AmplifierMismatchError, AmplifierProtocolError,
     AmplifierTimeout, AmplifierUnavailableError, RunLimits, amplifier_class, amplifier_safe_state,
     available_amplifiers, check_amplifier_config, create_amplifier,
@@ -433,9 +433,9 @@ def test_the_driver_is_found_through_its_entry_point():
 
 @pytest.mark.parametrize("echo", ["on", "off"])
 def test_the_stand_alone_simulator_prints_its_pty_and_serves_until_sigterm(echo):
-    """What `stagehil sim-amplifier --echo ...` runs (stagehil.amplifier.run_simulator), in a
+    """What `stagehil sim-amplifier --echo ...` runs (stagehil.runtime.amplifier.run_simulator), in a
     subprocess: the first stdout line is the pty, any serial client can use it."""
-    code = "import sys; from stagehil.amplifier import run_simulator; sys.exit(run_simulator('mdt69x', sys.argv[1:]))"
+    code = "import sys; from stagehil.runtime.amplifier import run_simulator; sys.exit(run_simulator('mdt69x', sys.argv[1:]))"
     proc = subprocess.Popen([sys.executable, "-c", code, "--echo", echo, "--model", "694B"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

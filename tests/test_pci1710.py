@@ -19,9 +19,9 @@ import pytest
 
 from conftest import ROOT, run_cli, run_cli_json
 from stagehil.config import load_config
-from stagehil.daq import create_driver
+from stagehil.runtime.daq import create_driver
 from stagehil.errors import ConfigError, DriverStateError, UnavailableError
-from stagehil.simulate import run_simulation
+from stagehil.workflows.simulate import run_simulation
 from stagehil_pci1710 import registers as reg
 from stagehil_pci1710.card import RegisterCard
 from stagehil_pci1710.comedi_card import ComediCard
@@ -361,7 +361,7 @@ def _without_permission(tmp_path: Path) -> None:
     drop = "os.setgid(65534); os.setuid(65534)" if os.geteuid() == 0 else f"os.chmod({str(res)!r}, 0)"
     code = (
         "import os\n"
-        "from stagehil.daq import create_driver\n"
+        "from stagehil.runtime.daq import create_driver\n"
         "import stagehil_pci1710.card, stagehil_pci1710.ports\n"
         f"drv = create_driver('pci1710', {{'backend': 'sysfs', 'sysfs_root': {str(tmp_path)!r}}})\n"
         f"{drop}\n"

@@ -1,4 +1,4 @@
-"""The wire protocol, sans-I/O: bytes fed by hand, no sockets (stagehil.protocol, docs/protocol.md)."""
+"""The wire protocol, sans-I/O: bytes fed by hand, no sockets (stagehil.wire.protocol, docs/protocol.md)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_array_equal
 
-from stagehil import protocol as p
+from stagehil.wire import protocol as p
 from stagehil.errors import StagehilError
 
 

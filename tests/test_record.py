@@ -1,4 +1,4 @@
-"""Recording files (stagehil.record) and the PNG report drawn from them (stagehil.report)."""
+"""Recording files (stagehil.workflows.record) and the PNG report drawn from them (stagehil.workflows.report)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from stagehil.errors import StagehilError
-from stagehil.record import RECORDING_FORMAT, Recorder, RecordingError, read_recording
-from stagehil.report import _minmax_indices, make_report
+from stagehil.workflows.record import RECORDING_FORMAT, Recorder, RecordingError, read_recording
+from stagehil.workflows.report import _minmax_indices, make_report
 
 FIELDS = ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v"]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -90,7 +90,7 @@ def test_nan_is_recorded(tmp_path):
 
 READER = """
 import sys, json
-from stagehil.record import read_recording
+from stagehil.workflows.record import read_recording
 data, meta = read_recording(sys.argv[1])
 print(json.dumps({"n": int(data.size), "last_k": float(data["k"][-1]) if data.size else None,
                   "controller": meta.get("controller")}))
@@ -142,7 +142,7 @@ def test_recording_left_open_by_a_dead_writer_is_readable(tmp_path):
     path = tmp_path / "crash.h5"
     code = (
         "import os, sys, numpy as np\n"
-        "from stagehil.record import Recorder\n"
+        "from stagehil.workflows.record import Recorder\n"
         "rec = Recorder(sys.argv[1], ['t', 'y_um'])\n"
         "rec.append(np.ones((7, 2)))\n"
         "os._exit(0)\n"  # no close

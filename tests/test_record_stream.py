@@ -17,8 +17,8 @@ import pytest
 import zmq
 
 from conftest import ROOT, run_cli
-from stagehil import protocol
-from stagehil.record import read_recording
+from stagehil.wire import protocol
+from stagehil.workflows.record import read_recording
 
 FIELDS = ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code"]
 N = 100  # rows per batch, as the daemon's 100 Hz batches at 10 kHz

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from stagehil.errors import ParameterError
-from stagehil.reference import BUILTINS, Reference, ReferenceFileError, parse_reference, with_ramp_in
+from stagehil.numerics.reference import BUILTINS, Reference, ReferenceFileError, parse_reference, with_ramp_in
 
 DT = 1e-4  # 10 kHz, the default loop rate
 

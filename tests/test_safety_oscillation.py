@@ -1,4 +1,4 @@
-"""The safety supervisor of a tracking loop (stagehil/safety.py): an oscillation, a following
+"""The safety supervisor of a tracking loop (stagehil/runtime/safety.py): an oscillation, a following
 error and the sensor at its rails fault the loop, with the output brought to the safe value;
 normal tracking never trips it. Through `run_simulation`, the command line and the daemon's
 ``LoopState``, on the real simulated stage."""
@@ -12,16 +12,16 @@ import pytest
 
 from conftest import SIM_CONFIG, run_cli
 from stagehil.config import Config, load_config
-from stagehil.cycle import BASE_FIELDS
+from stagehil.runtime.cycle import BASE_FIELDS
 from stagehil.daemon.loopproc import MAX_FIELDS, LoopState
 from stagehil.daemon.messages import Call, Internal
 from stagehil.daemon.trajectory import PAD, write_samples
 from stagehil.errors import ConfigError
-from stagehil.loop import TelemetryRing
-from stagehil.daq import create_driver
-from stagehil.hysteresis import load_model_if_any
-from stagehil.safety import FAULT_CAUSES, FollowingErrorFault, OscillationFault, SafetyFault, SafetyLimits, SensorRailFault
-from stagehil.simulate import run_simulation
+from stagehil.runtime.loop import TelemetryRing
+from stagehil.runtime.daq import create_driver
+from stagehil.numerics.hysteresis import load_model_if_any
+from stagehil.runtime.safety import FAULT_CAUSES, FollowingErrorFault, OscillationFault, SafetyFault, SafetyLimits, SensorRailFault
+from stagehil.workflows.simulate import run_simulation
 
 # kp = 20 V/um is ~70x the proportional gain at which the default stage's resonance peak alone
 # gives unit loop gain (2 zeta / g = 0.27 V/um): an oscillation that grows within milliseconds.

@@ -23,8 +23,9 @@ import pytest
 import zmq
 
 from conftest import ROOT
-from stagehil import protocol, scope
-from stagehil.cycle import BASE_FIELDS
+from stagehil.wire import protocol
+from stagehil.facility import scope
+from stagehil.runtime.cycle import BASE_FIELDS
 from stagehil.errors import UnavailableError
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")  # before Qt is imported (below, lazily)
@@ -428,7 +429,7 @@ def test_the_cli_needs_no_qt_to_build_its_parser():
     import sys
 
     code = ("import sys, stagehil.cli as c; p = c.build_parser(); a = p.parse_args(['scope', '--seconds-shown', '5']); "
-            "assert a.func.__module__ == 'stagehil.scope' and a.seconds_shown == 5.0; "
+            "assert a.func.__module__ == 'stagehil.facility.scope' and a.seconds_shown == 5.0; "
             "assert not [m for m in sys.modules if m.startswith(('PySide6', 'pyqtgraph'))], 'Qt imported'")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr

@@ -1,6 +1,6 @@
 """The simulated stage (``stagehil_sim``): the driver contract and the physics it claims.
 
-Everything goes through the public interface: ``stagehil.daq.create_driver("sim", ...)`` and
+Everything goes through the public interface: ``stagehil.runtime.daq.create_driver("sim", ...)`` and
 the driver's read/write, or the physics classes directly where a property is exact only for
 the hysteresis alone (wiping-out). Fixed periods, fixed seeds, no wall-clock assertions.
 """
@@ -17,7 +17,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 import stagehil_sim.driver as sim_driver
 import stagehil_sim.physics as sim_physics
-from stagehil.daq import DaqDriver, create_driver
+from stagehil.runtime.daq import DaqDriver, create_driver
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
 from stagehil_sim import SimDriver, SimOptions
 from stagehil_sim.physics import MAX_MEMORY, BoucWenHysteresis, PreisachHysteresis, major_loop

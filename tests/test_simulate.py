@@ -13,8 +13,8 @@ import pytest
 
 from conftest import run_cli, run_cli_at_once, run_cli_json
 from stagehil.control import controller_class
-from stagehil.cycle import BASE_FIELDS
-from stagehil.record import read_recording
+from stagehil.runtime.cycle import BASE_FIELDS
+from stagehil.workflows.record import read_recording
 
 DURATION, SETTLE = "2", "0.5"
 RATE_HZ = 10_000.0

@@ -26,7 +26,7 @@ What the driver does to the unit, and why (the protocol facts are in ``protocol`
     must be within ``offset_tolerance_v`` of 0 (the unit's readback is measured, 0.21-0.24 V
     with 0 V set, and includes G x EXT: the DAQ output must be at 0 V then too).
 
-Errors are typed (``stagehil.amplifier``): nothing back within ``timeout_s`` is an
+Errors are typed (``stagehil.runtime.amplifier``): nothing back within ``timeout_s`` is an
 ``AmplifierTimeout``, noise or a reply without a prompt an ``AmplifierProtocolError``,
 ``CMD_NOT_DEFINED`` or ``!`` an ``AmplifierCommandError``. ``timeout_s`` bounds a whole call,
 recovery included: the reply is awaited for ``timeout_s`` less a resynchronisation budget
@@ -46,7 +46,7 @@ from typing import ClassVar
 
 import serial
 
-from stagehil.amplifier import (
+from stagehil.runtime.amplifier import (
     AmplifierCommandError, AmplifierError, AmplifierMismatchError, AmplifierProtocolError, AmplifierTimeout,
     AmplifierUnavailableError, RunLimits,
 )

@@ -21,7 +21,7 @@ import math
 import re
 from dataclasses import dataclass
 
-from stagehil.amplifier import AmplifierCommandError, AmplifierProtocolError
+from stagehil.runtime.amplifier import AmplifierCommandError, AmplifierProtocolError
 
 PROMPT = b">"
 COMPAT_PROMPT = b"*"
@@ -98,7 +98,7 @@ def resync_complete(buf: bytes | bytearray) -> bool:
 def split_reply(raw: bytes | bytearray, command: str) -> Reply:
     """Split a complete reply to ``command`` (ending with its prompt) into payload lines.
 
-    Raises :class:`~stagehil.amplifier.AmplifierProtocolError` for bytes that are not
+    Raises :class:`~stagehil.runtime.amplifier.AmplifierProtocolError` for bytes that are not
     printable ASCII (noise: a wrong baud rate, a bad cable, another device) and for a reply
     without a prompt.
     """
@@ -122,7 +122,7 @@ def split_reply(raw: bytes | bytearray, command: str) -> Reply:
 
 
 def check_refusal(reply: Reply) -> Reply:
-    """``reply``, or :class:`~stagehil.amplifier.AmplifierCommandError` when the unit refused
+    """``reply``, or :class:`~stagehil.runtime.amplifier.AmplifierCommandError` when the unit refused
     the command (``CMD_NOT_DEFINED`` or ``!``)."""
     for line in reply.lines:
         if line.endswith("CMD_NOT_DEFINED") or line == "!":

@@ -1,4 +1,4 @@
-"""The Advantech PCI-1710 as a ``stagehil.daq.DaqDriver``.
+"""The Advantech PCI-1710 as a ``stagehil.runtime.daq.DaqDriver``.
 
 Channels are the card's: AI 0..15 single-ended (0, 2, ..., 14 differential), AO 0 and 1, 16
 DI and 16 DO lines. The opened inputs must be a contiguous ascending run (the card's MUX
@@ -31,7 +31,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from stagehil.daq import Capabilities, check_period
+from stagehil.runtime.daq import Capabilities, check_period
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
 
 from stagehil_pci1710 import registers as reg

@@ -27,9 +27,9 @@ import math
 from typing import ClassVar
 
 import numpy as np
-from numba import njit
+from stagehil.jit import kernel
 
-from stagehil.daq import Capabilities, check_period
+from stagehil.runtime.daq import Capabilities, check_period
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
 
 from stagehil_sim.faults import SimFaults
@@ -44,7 +44,7 @@ RANGE_V = (0.0, 10.0)
 NOISE_BLOCK = 256  # small: a refill costs ~10 us (4096 cost ~130-280 us, an overrun at 10 kHz); same stream either way
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def quantize(v, per_lsb, lsb_v, top_code):
     """A converter over 0..10 V: the nearest of the codes ``0 .. top_code`` (clipped), in volts."""
     code = v * per_lsb + 0.5  # round half up, after clipping below
@@ -62,7 +62,7 @@ def quantize(v, per_lsb, lsb_v, top_code):
  D_DAC_PER_LSB, D_DAC_LSB, D_DAC_TOP, D_GAIN, D_U_MAX, D_DELAY_I, D_DELAY_N, D_NOISE_I, D_HEAD) = range(18)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def delay_push(s, head, n_slot, i_slot, y):
     """The sensor's transport delay: ``y`` into the ring ``s[head : head + s[n_slot]]`` at the
     cursor ``s[i_slot]``; returns the oldest entry (delay_samples periods old), the one read now."""
@@ -76,7 +76,7 @@ def delay_push(s, head, n_slot, i_slot, y):
     return s[head + i]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _read(ds, st, hs, table):
     """One period of the stage with the held output, then the sensor through delay, noise and ADC."""
     y_um = physics_step(st, hs, table, ds[D_U_PIEZO])
@@ -88,7 +88,7 @@ def _read(ds, st, hs, table):
     return quantize(sensor_v, ds[D_ADC_PER_LSB], ds[D_ADC_LSB], ds[D_ADC_TOP])
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _write_ao0(ds, v):
     """AO 0 through the DAC and the amplifier (clipped to u_max_v); the monitor follows."""
     ao = ds[D_AO0] = quantize(v, ds[D_DAC_PER_LSB], ds[D_DAC_LSB], ds[D_DAC_TOP])
@@ -101,7 +101,7 @@ _quantize_py = quantize.py_func
 
 
 class SimDriver:
-    """Simulated piezo stage implementing ``stagehil.daq.DaqDriver``.
+    """Simulated piezo stage implementing ``stagehil.runtime.daq.DaqDriver``.
 
     Constructing it only stores the options; ``open`` builds the physics for the loop's
     period (and draws the noise from a fresh generator seeded with ``options.seed``, so

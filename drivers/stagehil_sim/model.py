@@ -11,7 +11,7 @@ own stage before the real one. Signal chain, one loop period per ``read``::
 
 with the same converter conventions as the ``sim`` driver (0..10 V, ``b``-bit codes, AI 0 the
 sensor at ``sensor_um_per_v``). Each mode ``P_i(z) = (b0 z + b1) / (z^2 + a1 z + a2)`` is the
-exact ZOH discretisation of the identified resonance (``stagehil.plant``).
+exact ZOH discretisation of the identified resonance (``stagehil.numerics.plant``).
 """
 
 from __future__ import annotations
@@ -21,15 +21,15 @@ from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
-from numba import njit
+from stagehil.jit import kernel
 from pydantic import BaseModel, ConfigDict, Field
 
-from stagehil._kpjit import model_step
-from stagehil.daq import Capabilities
-from stagehil.dynamics import dynamics_of
+from stagehil.numerics._kpjit import model_step
+from stagehil.runtime.daq import Capabilities
+from stagehil.numerics.dynamics import dynamics_of
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
-from stagehil.hysteresis import KPModel
-from stagehil.plant import discretize_resonance
+from stagehil.numerics.hysteresis import KPModel
+from stagehil.numerics.plant import discretize_resonance
 
 from stagehil_sim.driver import delay_push, quantize
 
@@ -62,7 +62,7 @@ MODE_SLOTS = 7  # w, a1, a2, b0, b1, y1, y2
 CREEP_SLOTS = 3  # decay a, weight c, lag z
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _model_read(ms, fb, noise):
     """One period with the held voltage: hysteresis + creep, the modes, delay, noise, ADC."""
     u = ms[M_U]

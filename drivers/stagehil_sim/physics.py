@@ -24,11 +24,11 @@ from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
-from numba import njit
+from stagehil.jit import kernel
 
 from stagehil.errors import ParameterError
-from stagehil.plant import resonance_state_space
-from stagehil.validate import finite_array, finite_scalar
+from stagehil.numerics.plant import resonance_state_space
+from stagehil.numerics.validate import finite_array, finite_scalar
 
 from stagehil_sim.options import SimOptions
 
@@ -142,7 +142,7 @@ BW_H, BW_A, BW_BETA, BW_GAMMA, BW_N, BW_PER_RANGE, BW_SIZE = 3, 4, 5, 6, 7, 8, 9
 BW_MAX_STEP = 1e-3
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _everett(hs, table, a, b):
     """Normalised Everett function T(a, b), 1 >= a >= b >= 0: bilinear off the diagonal, linear
     on the lower triangle of a diagonal cell (so T(a, a) = 0 exactly)."""
@@ -167,7 +167,7 @@ def _everett(hs, table, a, b):
     return lower + tb * (upper - lower)
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _preisach_reset(hs):
     hs[H_X] = 0.0
     hs[H_Y] = 0.0
@@ -177,7 +177,7 @@ def _preisach_reset(hs):
     hs[P_HEAD + MEMORY_CAP] = 0.0  # ... with nothing summed
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _preisach_step(hs, table, x):
     """See ``PreisachHysteresis``: extrema at ``hs[E:E+m]``, running sums at ``hs[S:S+m]``."""
     last = hs[H_X]
@@ -223,7 +223,7 @@ def _preisach_step(hs, table, x):
     return y
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _bouc_wen_step(hs, x):
     """See ``BoucWenHysteresis``: Euler sub-steps of at most ``BW_MAX_STEP``."""
     dx = x - hs[H_X]
@@ -240,7 +240,7 @@ def _bouc_wen_step(hs, x):
     return (x - hs[BW_H]) * hs[BW_PER_RANGE]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def hysteresis_step(hs, table, x):
     """Normalised output after the input moved (monotonically) from its last value to x in [0, 1]."""
     kind = int(hs[H_KIND])
@@ -431,7 +431,7 @@ class StagePhysics:
     ~100 s, starting at :math:`(1 - cK)\,h` and settling at ``h``: the static gain is
     unchanged, and a periodic input sees a gain lower by about ``c`` per mode slower than it.
 
-    Resonance. ``stagehil.plant.resonance_state_space`` (exact ZOH of the unit-gain
+    Resonance. ``stagehil.numerics.plant.resonance_state_space`` (exact ZOH of the unit-gain
     second-order system): :math:`[y, \dot y](k+1) = A_d [y, \dot y](k) + B_d x_c(k)`.
 
     Parameters
@@ -495,7 +495,7 @@ class StagePhysics:
  S_Y, S_V, S_HEAD) = range(14)
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def physics_step(st, hs, table, u_piezo_v):
     """``StagePhysics.step`` on the state vectors: hysteresis, creep, resonance, one period."""
     x = u_piezo_v * st[S_PER_U_MAX]

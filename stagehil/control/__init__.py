@@ -30,11 +30,11 @@ from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import pydantic
-from numba import njit
+from stagehil.jit import kernel
 
 from stagehil.errors import ParameterError, format_validation_error
-from stagehil.hysteresis import KPModel
-from stagehil.plant import DiscreteSecondOrder
+from stagehil.numerics.hysteresis import KPModel
+from stagehil.numerics.plant import DiscreteSecondOrder
 
 
 @dataclass(frozen=True)
@@ -63,8 +63,8 @@ class ControllerContext:
         the actuator range of ``[safety]``, the nominal plant (``[plant]`` if the config has
         one, else the model's identified dynamics), the model, and (from the driver's
         ``Capabilities``) the output's resolution in piezo volts."""
-        from stagehil.dynamics import dynamics_of
-        from stagehil.plant import discretize_resonance
+        from stagehil.numerics.dynamics import dynamics_of
+        from stagehil.numerics.plant import discretize_resonance
 
         dt = cfg.period_s
         u_step = 0.0
@@ -205,7 +205,7 @@ class ControllerBase:
         return u
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def guard_output(u, u_last, u_step, u_min, u_max):
     """The output contract of ``ControllerBase._guard``, compiled for controllers whose whole
     step is one kernel (``_guard`` runs the same code as Python, which is quicker to call):

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from numba import njit
+from stagehil.jit import kernel
 from pydantic import Field, model_validator
 
-from stagehil._kpjit import model_current
+from stagehil.numerics._kpjit import model_current
 from stagehil.control import ControllerBase, ControllerContext, Params, Signal
 from stagehil.control._surface import PRIMED, SurfaceLaw, law_observe, law_prime, nominal_theta, resonance_notch
 
@@ -109,7 +109,7 @@ class AdaptiveSurfaceBase(ControllerBase):
         self.model.reset()
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def observe_measurement(s, fb, y, yd0):
     """Start the histories on the first good sample (at rest, at the model's present output),
     then learn from y(k); a failed read (NaN) holds on and learns nothing."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stagehil.hysteresis import KPModel
+from stagehil.numerics.hysteresis import KPModel
 
 
 def major_loop(model: KPModel, points: int = 101) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

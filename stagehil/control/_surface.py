@@ -103,10 +103,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from stagehil.jit import kernel
 
 from stagehil.errors import ParameterError
-from stagehil.plant import DiscreteSecondOrder
+from stagehil.numerics.plant import DiscreteSecondOrder
 
 
 def surface_polynomial(bandwidth_hz: float, dt_s: float) -> tuple[float, float]:
@@ -179,7 +179,7 @@ N_SLOTS = len(_SLOTS)
 _FLAGS = frozenset({"adapt", "bias", "decorrelate", "notch", "primed"})
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def law_reset(s):
     """Estimates back to nominal, histories to zero, not primed."""
     s[F0], s[F1], s[G0], s[G1] = s[F0_NOM], s[F1_NOM], s[G0_NOM], s[G1_NOM]
@@ -187,7 +187,7 @@ def law_reset(s):
         s[i] = 0.0
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def law_prime(s, y, h, yd):
     """Fill the histories as if the loop had been at rest at (y, h, yd)."""
     s[Y1] = s[Y2] = s[Y3] = y
@@ -200,7 +200,7 @@ def law_prime(s, y, h, yd):
     s[PRIMED] = 1.0
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def law_observe(s, y, yd):
     """New measurement y(k) and setpoint yd(k): estimator update (eqs 17-22) and sigma(k)."""
     if s[PRIMED] == 0.0:
@@ -260,14 +260,14 @@ def law_observe(s, y, yd):
     s[YD2], s[YD1] = s[YD1], yd
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def law_psi(s, yd0, yd1, yd2):
     """Right-hand side of g0 H(k) = psi(k) (eq 24 with the reaching term's sign derived)."""
     cyd = yd2 + s[C1] * yd1 + s[C2] * yd0
     return cyd - s[F0] * s[Q1] - s[F1] * s[Q2] - s[G1] * s[H1] - s[D] + s[KAPPA] * s[SIGMA]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def law_notch(s, v):
     """h(k) = N(z) v(k) for the law's request v(k) (``notch_damping``); v itself without a notch.
     The notch's state advances in ``law_commit``, with the h the guard let through."""
@@ -276,7 +276,7 @@ def law_notch(s, v):
     return s[NK] * (v + s[NA1] * s[NV1] + s[NA2] * s[NV2]) - s[ND1] * s[NH1] - s[ND2] * s[NH2]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def law_realize(s, hbar_des):
     """The H(k) to ask for so that the held input the stage sees is ``hbar_des`` (see
     ``zoh_beta``), through the notch where there is one."""
@@ -285,7 +285,7 @@ def law_realize(s, hbar_des):
     return law_notch(s, h)
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def law_commit(s, h):
     """Record H(k), the KP output of the input just chosen (as the law's v, through the
     notch run backwards, where there is one)."""
@@ -299,7 +299,7 @@ def law_commit(s, h):
     s[H3], s[H2], s[H1] = s[H2], s[H1], hbar
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def law_publish(s, tel, h):
     """The adaptive laws' telemetry: f0, f1, g0, g1, d, sigma, eps and H (their ``fields``)."""
     tel[0], tel[1], tel[2], tel[3] = s[F0], s[F1], s[G0], s[G1]

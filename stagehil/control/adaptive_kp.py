@@ -14,10 +14,10 @@ surface and reaching term are in ``_surface``.
 
 from __future__ import annotations
 
-from numba import njit
+from stagehil.jit import kernel
 from pydantic import Field
 
-from stagehil._kpjit import model_current, model_step
+from stagehil.numerics._kpjit import model_current, model_step
 from stagehil.control import guard_output
 from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams, observe_measurement
 from stagehil.control._surface import G0, NOTCH, law_commit, law_notch, law_psi, law_publish
@@ -43,7 +43,7 @@ class AdaptiveKP(AdaptiveSurfaceBase):
         return u
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _step(s, fb, tel, y, yd0, yd1, yd2, u_last, eta, u_step, u_min, u_max):
     """Eq 23: u(k) = u(k-1) + eta (psi(k) - g0_hat H[u(k-1)]), then the memory and histories advance."""
     observe_measurement(s, fb, y, yd0)

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from stagehil.jit import kernel
 from pydantic import Field
 
-from stagehil._kpjit import model_inverse, model_step
+from stagehil.numerics._kpjit import model_inverse, model_step
 from stagehil.control import guard_output
 from stagehil.control._adaptive import AdaptiveSurfaceBase, SurfaceParams, observe_measurement
 from stagehil.control._surface import G0, law_commit, law_psi, law_publish, law_realize
@@ -39,7 +39,7 @@ class AdaptiveKPInverse(AdaptiveSurfaceBase):
         return u
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _step(s, fb, ib, tel, y, yd0, yd1, yd2, u_last, u_step, u_min, u_max):
     """u(k) = H^-1(psi(k) / g0_hat) for the present memory, then the memory and histories advance."""
     observe_measurement(s, fb, y, yd0)

@@ -36,7 +36,8 @@ from __future__ import annotations
 import signal
 from pathlib import Path
 
-from stagehil import kernel_cache_lock, log, systemd
+from stagehil import log, systemd
+from stagehil.jit import compile_lock
 from stagehil.config import load_config
 
 __all__ = ["run_daemon"]
@@ -49,7 +50,7 @@ def run_daemon(config_path: Path) -> int:
     logger = log.get_logger("daemon")
     cfg = load_config(config_path)
     with DeviceLock(device_of(cfg)):  # first: a second daemon on this stage exits before any heavy import
-        with kernel_cache_lock():  # builds the controllers once: their kernels compile here on a fresh cache
+        with compile_lock():  # builds the controllers once: their kernels compile here on a fresh cache
             checked = check_config(cfg)
         from stagehil.daemon.service import Service
 

@@ -29,7 +29,7 @@ import threading
 import time
 
 from stagehil import log
-from stagehil.amplifier import RunLimits, check_amplifier_config
+from stagehil.runtime.amplifier import RunLimits, check_amplifier_config
 from stagehil.config import Config
 
 #: Joining the thread, and waiting for the driver at shutdown, in units of the driver's

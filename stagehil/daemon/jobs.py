@@ -37,7 +37,7 @@ class IdentifyJob:
     ----------
     cfg : Config
         The daemon's configuration (``[identify]`` and the loop rate make the excitation).
-    signal_ : stagehil.identify.IdentificationSignal
+    signal_ : stagehil.workflows.identify.IdentificationSignal
         The piezo voltages to play.
     method : str or None
         ``nnls`` or ``lms`` (None: ``[identify] method``).
@@ -150,7 +150,7 @@ def fit_main(cfg: Config, shm_name: str, n: int, n_train: int, precondition: int
     try:
         from dataclasses import replace
 
-        from stagehil.identify import fit_identification, identification_signal
+        from stagehil.workflows.identify import fit_identification, identification_signal
 
         shm = shared_memory.SharedMemory(name=shm_name)
         try:

@@ -1,8 +1,8 @@
 """The loop process: the driver, the controller and the fixed-rate cycle, and nothing else.
 
-It runs :class:`~stagehil.loop.LoopEngine` under the real-time set-up, with no socket, no
+It runs :class:`~stagehil.runtime.loop.LoopEngine` under the real-time set-up, with no socket, no
 serialisation of telemetry, no logging and no other Python thread. Each cycle writes one row
-into the shared :class:`~stagehil.loop.TelemetryRing`; once a millisecond it looks in its
+into the shared :class:`~stagehil.runtime.loop.TelemetryRing`; once a millisecond it looks in its
 mailbox (shared memory: no system call) for a :class:`~stagehil.daemon.messages.Call` from
 the service and answers it between two cycles, into another mailbox. The timing histograms live in shared memory too, so the service reads percentiles
 without asking.
@@ -32,10 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from stagehil import kernel_cache_lock, protocol
+from stagehil.jit import compile_lock
+from stagehil.wire import protocol
 from stagehil.config import Config
 from stagehil.errors import StagehilError
-from stagehil.safety import FAULT_CAUSES, SafetyFault
+from stagehil.runtime.safety import FAULT_CAUSES, SafetyFault
 
 from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
 from stagehil.daemon.startup import die_with_parent
@@ -133,8 +134,8 @@ class LoopState:
     """
 
     def __init__(self, cfg: Config, ring, trajectory: np.ndarray, *, send_event=None):
-        from stagehil.daq import create_driver
-        from stagehil.hysteresis import load_model_if_any
+        from stagehil.runtime.daq import create_driver
+        from stagehil.numerics.hysteresis import load_model_if_any
 
         self.cfg = cfg
         self.dt = cfg.period_s
@@ -173,7 +174,7 @@ class LoopState:
         """The controller ``controller_name`` with ``controller_params``, and its cycle.
         Raises (changing nothing) when it cannot be built."""
         from stagehil.control import create_controller
-        from stagehil.cycle import Cycle
+        from stagehil.runtime.cycle import Cycle
 
         controller = create_controller(self.controller_name, self.controller_params, self._context())
         cycle = Cycle.from_config(self.cfg, driver=self.driver, controller=controller)
@@ -419,7 +420,7 @@ class LoopState:
 
     def _reload_model(self, path: str) -> dict:
         """After an identify job: the new model, and the controller rebuilt on it (idle or fault only)."""
-        from stagehil.hysteresis import KPModel
+        from stagehil.numerics.hysteresis import KPModel
 
         if self.state not in ("idle", "fault"):
             raise protocol.ProtocolError("bad_state", f"in state {self.state}: the new model is used from the next idle")
@@ -473,7 +474,7 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     serves calls between cycles until told to stop; ``conn`` then carries only events.
     """
     from stagehil.daemon.trajectory import TrajectoryBuffer
-    from stagehil.loop import (
+    from stagehil.runtime.loop import (
         LoopEngine, LoopOverrunFault, MonotonicClock, TelemetryRing, TimingStats, realtime_restore, realtime_setup,
     )
 
@@ -494,7 +495,7 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     snapshot = LoopSnapshot(box_shm[2].buf)
     st = None
     try:
-        with kernel_cache_lock():  # another daemon compiling into the same cache waits, or we do
+        with compile_lock():  # another daemon compiling into the same cache waits, or we do
             st = LoopState(cfg, ring, traj.array, send_event=conn.send)
             st.warm_up()
         # Compiling leaves a large heap behind; collect it now and move what survives out of

@@ -64,7 +64,7 @@ class Event(NamedTuple):
     kind: str
     message: str = ""
     state: str = ""
-    cause: str = ""  # a fault's cause (``stagehil.safety.FAULT_CAUSES``)
+    cause: str = ""  # a fault's cause (``stagehil.runtime.safety.FAULT_CAUSES``)
     k: int = -1  # the first cycle of ``state`` (the loop's ``state_k``); -1: not said
 
 

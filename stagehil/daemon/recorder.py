@@ -11,7 +11,7 @@ it for as long as the disk takes: so the files are written in a process of their
 in the service process, which must answer every request within milliseconds. The service's
 send never blocks: a batch the recorder has no room for is dropped, counted
 (``status.recorder.dropped``) and shows in the run's file as a gap in ``/gaps``, the same
-way a client's recording shows one (``stagehil.record.StreamRecorder``, the one writer of
+way a client's recording shows one (``stagehil.workflows.record.StreamRecorder``, the one writer of
 both). A run's file keeps recording ``tail_s`` past the run's end, so the ramp to the safe
 value after a fault is in it.
 
@@ -228,8 +228,8 @@ def recorder_main(endpoint: str, dt_s: float, tail_s: float, loop_cpu: int | Non
         return
     import zmq
 
-    from stagehil import protocol
-    from stagehil.record import RecordingError, StreamRecorder
+    from stagehil.wire import protocol
+    from stagehil.workflows.record import RecordingError, StreamRecorder
 
     try:
         os.setpriority(os.PRIO_PROCESS, 0, RECORDER_NICE)

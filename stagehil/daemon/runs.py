@@ -2,7 +2,7 @@
 
 The service feeds every published telemetry block to the runs it follows
 (:meth:`RunLog.feed`); a run keeps the tracking figures of its *tracked* rows in a
-:class:`~stagehil.metrics.TrackingTally`: the rows with ``k_start <= k``, ``k < k_stop``
+:class:`~stagehil.numerics.metrics.TrackingTally`: the rows with ``k_start <= k``, ``k < k_stop``
 once a stop was accepted, ``k < k_end``, and ``fault_code == 0`` (the stop ramp, a fault's
 rows and the hold cycles after it are the loop holding an output, not the controller
 tracking; their ``e_um`` is 0 or NaN). Nothing here runs in the loop process.
@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from stagehil.metrics import METRIC_KEYS, TrackingTally
+from stagehil.numerics.metrics import METRIC_KEYS, TrackingTally
 
 _COLUMNS = ("yd_um", "e_um", "fault_code")
 

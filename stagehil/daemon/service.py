@@ -4,7 +4,7 @@ notification, around the loop process.
 It answers every request within milliseconds and drains the telemetry ring without pause,
 whatever a request contains and whatever the loop is doing:
 
-- each request is decoded and checked here (``stagehil.protocol``) before the loop sees it;
+- each request is decoded and checked here (``stagehil.wire.protocol``) before the loop sees it;
   anything that goes wrong while handling it becomes an error reply with a code, logged once
   (:meth:`Service.handle_request` never raises);
 - a call to the loop carries an id and waits at most :data:`CALL_TIMEOUT_S`, publishing
@@ -19,7 +19,7 @@ whatever a request contains and whatever the loop is doing:
   connected and checked before the loop starts, put safe on a loop fault, an estop, a
   run's stop and at shutdown, its status polled; a silent one never delays a reply;
 - with CURVE (``[command] curve_secret_key``), pyzmq's ZAP handler runs in a thread of this
-  process (``stagehil.auth.AuthServer``), started before the sockets bind: only allow-listed
+  process (``stagehil.wire.auth.AuthServer``), started before the sockets bind: only allow-listed
   client keys complete a handshake, so a refused client's request never reaches
   :meth:`Service.handle_request`; refusals are logged once per key, rate-limited.
 
@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from stagehil import log, protocol, systemd
+from stagehil import log, systemd
+from stagehil.wire import protocol
 from stagehil.errors import ConfigError, StagehilError, UnavailableError
 
 from stagehil.daemon.jobs import IdentifyJob
@@ -76,8 +77,8 @@ class Service:
     def __init__(self, checked: CheckedConfig):
         import zmq
 
-        from stagehil.identify import identification_signal  # imported before READY, not at the first identify
-        from stagehil.loop import TimingStats
+        from stagehil.workflows.identify import identification_signal  # imported before READY, not at the first identify
+        from stagehil.runtime.loop import TimingStats
 
         self._identification_signal = identification_signal
         self._TimingStats = TimingStats
@@ -119,7 +120,7 @@ class Service:
         self._state_k = 0  # the first cycle of last_state, as the loop said (its state_k)
         self.controller_info: dict = {}  # the loop's controller description (by revision)
         self.fault_text: str | None = None  # what latched the fault, from the loop's replies and events
-        self.fault_cause: str | None = None  # and its cause (stagehil.safety.FAULT_CAUSES)
+        self.fault_cause: str | None = None  # and its cause (stagehil.runtime.safety.FAULT_CAUSES)
         self.reference_name: str | None = None
         self._n_src: int | None = 0  # samples the loop holds, as its replies said (None: ask it)
         self.job: IdentifyJob | None = None
@@ -145,7 +146,7 @@ class Service:
         self._publishing = False
         self.auth = None
         if checked.curve is not None:
-            from stagehil.auth import AuthServer
+            from stagehil.wire.auth import AuthServer
 
             self.auth = AuthServer(self.zctx, checked.curve, logger=self.log)
 
@@ -157,7 +158,7 @@ class Service:
         With CURVE, the ZAP handler starts first and the sockets are CURVE servers before they
         bind; without it, a command socket on a non-loopback address is refused
         (``ConfigError``, as ``check_config`` does), before anything binds."""
-        from stagehil import auth
+        from stagehil.wire import auth
 
         zmq = self.zmq
         auth.check_exposure(self.cfg)
@@ -188,7 +189,7 @@ class Service:
     def create_shared(self, *, max_samples: int = protocol.DEFAULT_MAX_SAMPLES) -> dict:
         """The shared memory the loop attaches to: the telemetry ring, the trajectory buffer,
         the timing histograms. Returns their names (what ``loop_main`` takes)."""
-        from stagehil.loop import TelemetryRing
+        from stagehil.runtime.loop import TelemetryRing
 
         ring_capacity = int(RING_SECONDS * self.cfg.loop.rate_hz)
         self.ring = TelemetryRing.create(capacity=ring_capacity, n_fields=MAX_FIELDS)
@@ -501,7 +502,7 @@ class Service:
         """Check the trajectory, check the loop can take it, write it to shared memory, tell
         the loop its length. Nothing changes when any step refuses."""
         from stagehil.errors import ParameterError
-        from stagehil.reference import parse_reference
+        from stagehil.numerics.reference import parse_reference
 
         s = self.cfg.safety
         limits = {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "loop_dt_s": self.dt,

@@ -21,7 +21,7 @@ from stagehil.config import Config
 from stagehil.errors import ConfigError, ParameterError, UnavailableError
 
 if TYPE_CHECKING:
-    from stagehil.auth import ServerCurve
+    from stagehil.wire.auth import ServerCurve
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ def check_config(cfg: Config) -> CheckedConfig:
     - ``[driver]``: the driver is registered and its options validate; the loop period is
       not shorter than the driver's ``min_period_s``;
     - ``[amplifier]``, if any: the amplifier driver is registered, its options validate,
-      and they fit ``[safety]`` and ``[io]`` (``stagehil.amplifier.check_amplifier_config``);
+      and they fit ``[safety]`` and ``[io]`` (``stagehil.runtime.amplifier.check_amplifier_config``);
     - ``[model]``: the model file, if there is one, loads (a defective file is an error);
     - ``[controller]``: the name is known, the parameters validate, and the controller can be
       built for this loop and model (one that inverts the model needs a model, and a
@@ -50,17 +50,17 @@ def check_config(cfg: Config) -> CheckedConfig:
     - addresses (``[command] bind``, ``[telemetry] pub``) were checked when the config loaded;
       here, first: a command socket on a non-loopback address needs CURVE, and the key files
       of ``[command]`` and ``[telemetry]`` are read and their permissions checked
-      (``stagehil.auth``: a secret key others can read is refused).
+      (``stagehil.wire.auth``: a secret key others can read is refused).
 
     Imports every controller module (numba kernels loaded or compiled), which the daemon
     needs done before it says it is ready anyway. Raises :class:`ConfigError` (or the
     driver's ``DriverNotFoundError``) naming the key and how to fix it.
     """
-    from stagehil.amplifier import check_amplifier_config
-    from stagehil.auth import check_exposure, load_server_curve
+    from stagehil.runtime.amplifier import check_amplifier_config
+    from stagehil.wire.auth import check_exposure, load_server_curve
     from stagehil.control import ControllerContext, create_controller
-    from stagehil.daq import create_driver, device_key
-    from stagehil.hysteresis import load_model_if_any
+    from stagehil.runtime.daq import create_driver, device_key
+    from stagehil.numerics.hysteresis import load_model_if_any
 
     check_exposure(cfg)
     curve = load_server_curve(cfg)
@@ -89,7 +89,7 @@ def check_config(cfg: Config) -> CheckedConfig:
 def device_of(cfg: Config) -> str:
     """The name of the stage ``cfg`` drives (``daq.device_key``), from its ``[driver]`` section
     alone: cheap, so a second daemon learns the stage is taken before any heavy import."""
-    from stagehil.daq import create_driver, device_key
+    from stagehil.runtime.daq import create_driver, device_key
 
     return device_key(cfg.driver.name, create_driver(cfg.driver.name, cfg.driver.options))
 

@@ -25,7 +25,7 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-from stagehil.reference import ramp_in_blend
+from stagehil.numerics.reference import ramp_in_blend
 
 PAD = 2
 """Copies of the last sample after the end: the two-step look-ahead window ``yd[j:j+3]``
@@ -96,7 +96,7 @@ def write_samples(array: np.ndarray, at: int, samples: np.ndarray) -> None:
 class Playback:
     """The loop's position in the source trajectory (``src``, a view of the shared buffer).
 
-    ``start(y_um)`` blends the first samples from ``y_um`` (:func:`stagehil.reference.ramp_in_blend`,
+    ``start(y_um)`` blends the first samples from ``y_um`` (:func:`stagehil.numerics.reference.ramp_in_blend`,
     the same quintic as ``with_ramp_in``) into :attr:`ramp`, a private array; :meth:`window`
     then returns ``(yd(j), yd(j+1), yd(j+2))`` from the ramp while ``j`` is inside it and
     from the source after, and holds the last setpoint at the end.

@@ -1,6 +1,6 @@
 """Point-to-point moves of the stage, for the daemon's clients that offer a positioner: the
-EPICS IOC (``stagehil ioc``, :mod:`stagehil._ioc_server`) and the ophyd-async device
-(:mod:`stagehil.bluesky`). One way for both to plan a move, to feed it to the daemon and to
+EPICS IOC (``stagehil ioc``, :mod:`stagehil.facility._ioc_server`) and the ophyd-async device
+(:mod:`stagehil.facility.bluesky`). One way for both to plan a move, to feed it to the daemon and to
 tell when it has settled; neither imports the other's framework.
 
 A move to ``y_1`` is a trajectory computed here, :func:`ramp` from where the stage is (or is
@@ -48,7 +48,7 @@ plus the settle time after the setpoint reached the target."""
 READBACK_S = 0.005
 """A positioner's readback: the mean of ``y_um`` over the last 5 ms of rows."""
 
-_log = log.get_logger("stagehil.moves")
+_log = log.get_logger("stagehil.facility.moves")
 
 
 class MoveError(StagehilError, RuntimeError):
@@ -253,7 +253,7 @@ async def wait_settled(ring: "TelemetryRing", target_um: float, since_k: float, 
 
 class TelemetryRing:
     """The last :data:`RING_S` seconds of the columns the IOC uses, filled by a thread that
-    subscribes with its own :class:`~stagehil.client.Client` (a socket is used by one thread)."""
+    subscribes with its own :class:`~stagehil.wire.client.Client` (a socket is used by one thread)."""
 
     COLUMNS = ("k", "yd_um", "y_um", "e_um", "u_v")
 
@@ -275,8 +275,8 @@ class TelemetryRing:
         self.thread.join(timeout=3.0)
 
     def _run(self) -> None:
-        from stagehil.client import Client
-        from stagehil.protocol import ProtocolError
+        from stagehil.wire.client import Client
+        from stagehil.wire.protocol import ProtocolError
 
         while not self._stop.is_set():
             with Client(self.command, self.telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=self.curve,

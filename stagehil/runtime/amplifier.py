@@ -15,7 +15,7 @@ group, as DAQ drivers do under ``stagehil.drivers``::
     [project.entry-points."stagehil.amplifiers"]
     mdt69x = "stagehil_mdt69x:Mdt69xAmplifier"
 
-Lifecycle, as for DAQ drivers (``stagehil.daq``):
+Lifecycle, as for DAQ drivers (``stagehil.runtime.daq``):
 
 - constructed from its validated ``Options``: no I/O at all; ``check_limits`` compares the
   options with the loop's limits, still without I/O (``stagehil config check`` runs it);
@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 
 import pydantic
 
-from stagehil.daq import load_registered, registered, validate_options
+from stagehil.runtime.daq import load_registered, registered, validate_options
 from stagehil.errors import DriverError, DriverNotFoundError, UnavailableError
 
 if TYPE_CHECKING:

@@ -10,10 +10,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from stagehil.jit import kernel
 
 from stagehil.config import SafetyConfig
-from stagehil.daq import ai_rails_v
+from stagehil.runtime.daq import ai_rails_v
 from stagehil.errors import StagehilError
 
 
@@ -107,7 +107,7 @@ REFERENCE_GATE = 4.0  # see _supervise: how far a setpoint's own band content ra
 REFERENCE_GATE_S = 0.02  # and the time constant of its decay (s): the loop's transient after a step
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _biquad(s, c, z, x):
     """Transposed direct form II: y = b0 x + z1; z1 = b1 x - a1 y + z2; z2 = b2 x - a2 y."""
     y = s[c] * x + s[z]
@@ -116,7 +116,7 @@ def _biquad(s, c, z, x):
     return y
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _supervise(s, y, yd, u):
     """One tracking cycle's checks; returns 0 (fine), 1 oscillation, 2 following error, 3 rail.
 
@@ -273,7 +273,7 @@ class SafetyLimits:
         """The limits of a loop configured by ``cfg`` (a ``stagehil.config.Config``) on a driver
         with ``caps`` (its ``Capabilities``): the oscillation band sits at ``[plant]``'s resonance,
         else at the one identified in ``model`` (the stage model), else at its default."""
-        from stagehil.dynamics import dynamics_of
+        from stagehil.numerics.dynamics import dynamics_of
 
         nominal = cfg.plant if cfg.plant is not None else dynamics_of(model)
         return cls(cfg.safety, cfg.period_s, resonance_hz=None if nominal is None else nominal.resonance_hz,

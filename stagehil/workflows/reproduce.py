@@ -29,13 +29,13 @@ from matplotlib.figure import Figure
 
 from stagehil.config import Config, parse_config
 from stagehil.control import controller_names
-from stagehil.excitation import paper_complex_voltage, triangle
-from stagehil.hysteresis import KPModel, KPOperator, identify_lms
-from stagehil.identify import drive_open_loop, run_identification
-from stagehil.daq import create_driver
-from stagehil.progress import Progress, report_to
-from stagehil.report import make_report
-from stagehil.simulate import run_simulation
+from stagehil.numerics.excitation import paper_complex_voltage, triangle
+from stagehil.numerics.hysteresis import KPModel, KPOperator, identify_lms
+from stagehil.workflows.identify import drive_open_loop, run_identification
+from stagehil.runtime.daq import create_driver
+from stagehil.workflows.progress import Progress, report_to
+from stagehil.workflows.report import make_report
+from stagehil.workflows.simulate import run_simulation
 
 DURATION_S, SETTLE_S = 5.0, 1.0
 REFERENCES = ("paper-triangle", "paper-complex")
@@ -118,14 +118,14 @@ def _comparison_figure(runs: dict[str, tuple[np.ndarray, tuple[str, ...]]], path
 
 def reproduce(cfg: Config, out: Path, *, progress: Progress | None = None) -> dict[str, Any]:
     """Run every experiment (module docstring) into ``out``; returns what ``results.json`` holds.
-    ``progress`` (``stagehil.progress``) hears each section's steps: identification, tuning,
+    ``progress`` (``stagehil.workflows.progress``) hears each section's steps: identification, tuning,
     every controller on both references, the figures, the robustness cases."""
     say = report_to(progress)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     ident = run_identification(cfg, out_path=out / "sim-kp.json", progress=progress)
     from stagehil.config import ModelConfig
-    from stagehil.tune import tune_all
+    from stagehil.workflows.tune import tune_all
 
     tune_all(cfg.model_copy(update={"model": ModelConfig(path=(out / "sim-kp.json").resolve())}), progress=progress)
     model = KPModel.load(out / "sim-kp.json")

@@ -3,7 +3,7 @@
 One KP step over 171 kernels is about ten numpy calls of half a microsecond each; compiled
 (numba), it is a fraction of one. These functions take plain arrays and floats, allocate
 nothing, and are the only implementation of the per-sample recursion, the output for a
-trial input and the exact inverse; ``stagehil.hysteresis`` wraps them with checks and
+trial input and the exact inverse; ``stagehil.numerics.hysteresis`` wraps them with checks and
 documents the mathematics. ``cache=True`` keeps the machine code between runs.
 
 Packed layout
@@ -20,7 +20,7 @@ and the fused controller kernels see one state.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from stagehil.jit import kernel
 
 
 # Scalar slots at the head of the float buffer.
@@ -35,7 +35,7 @@ S_N = 7  # N, the number of kernels
 HEADER = 8
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def regions(n):
     """Start offsets in the float buffer of a model with n kernels:
     ``(k, alpha/a, beta/a, weights, kinks, slopes, cell sums)``; each region is n long
@@ -49,7 +49,7 @@ def buffer_sizes(n: int, levels: int) -> tuple[int, int]:
     return HEADER + 6 * n + levels + 1, 2 * n
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _kernel(x, t, alpha_s, beta_s):
     """One kernel after t = u / a from state x: clip(min(max(x, t - beta/a), t - alpha/a), 0, 1)."""
     lo = t - beta_s
@@ -65,14 +65,14 @@ def _kernel(x, t, alpha_s, beta_s):
     return x
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def advance(k, alpha_s, beta_s, t):
     """Every kernel one step to t = u / a, in place."""
     for i in range(k.size):
         k[i] = _kernel(k[i], t, alpha_s[i], beta_s[i])
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def advance_dot(k, alpha_s, beta_s, t, w):
     """``advance`` and return w . k."""
     acc = 0.0
@@ -83,14 +83,14 @@ def advance_dot(k, alpha_s, beta_s, t, w):
     return acc
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def peek(k, alpha_s, beta_s, t, out):
     """Kernel outputs that t = u / a would give from memory k, into ``out``; k unchanged."""
     for i in range(k.size):
         out[i] = _kernel(k[i], t, alpha_s[i], beta_s[i])
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def peek_dot(k, alpha_s, beta_s, t, w):
     """w . (kernel outputs that t = u / a would give); k unchanged."""
     acc = 0.0
@@ -99,7 +99,7 @@ def peek_dot(k, alpha_s, beta_s, t, w):
     return acc
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def dot(w, k):
     acc = 0.0
     for i in range(k.size):
@@ -107,7 +107,7 @@ def dot(w, k):
     return acc
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def inverse(k, w, cell, u_lo, spacing, levels, delta, rising, cell_sum, kinks, slopes):
     """Exact input that moves the output by ``delta`` > 0 up (``rising``) or down; NaN if out of reach.
 
@@ -182,7 +182,7 @@ def inverse(k, w, cell, u_lo, spacing, levels, delta, rising, cell_sum, kinks, s
 # Model-level kernels on the packed buffers (see the module docstring)
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def model_current(fb):
     """Output for the present memory: h0 + w . k."""
     n = int(fb[S_N])
@@ -190,7 +190,7 @@ def model_current(fb):
     return fb[S_OFFSET] + dot(fb[rw : rw + n], fb[rk : rk + n])
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def model_output(fb, u):
     """Output that input u would give from the present memory (memory unchanged)."""
     n = int(fb[S_N])
@@ -199,7 +199,7 @@ def model_output(fb, u):
     return fb[S_OFFSET] + peek_dot(fb[rk : rk + n], fb[ra : ra + n], fb[rb : rb + n], t, fb[rw : rw + n])
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def model_step(fb, u):
     """Apply input u (the memory advances, eq 5) and return the output h0 + w . k."""
     n = int(fb[S_N])
@@ -209,7 +209,7 @@ def model_step(fb, u):
     return fb[S_OFFSET] + advance_dot(fb[rk : rk + n], fb[ra : ra + n], fb[rb : rb + n], t, fb[rw : rw + n])
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def model_inverse(fb, ib, h):
     """The input that makes the output h from the present memory (memory unchanged).
 

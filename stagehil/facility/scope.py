@@ -11,7 +11,7 @@ rules shape it:
   extreme of its pixel column.
 - **The GUI never waits for the daemon.** Telemetry is read on a timer with ``zmq.NOBLOCK``
   until the socket is empty; commands and the status poll go through a
-  :class:`CommandWorker` thread that owns the :class:`~stagehil.client.Client` (a REQ socket
+  :class:`CommandWorker` thread that owns the :class:`~stagehil.wire.client.Client` (a REQ socket
   belongs to one thread) and has a short timeout, so a daemon that is gone costs the GUI
   nothing and the status line says so.
 - **Qt is optional.** Nothing here imports Qt or pyqtgraph at module level: ``stagehil.cli``
@@ -37,7 +37,7 @@ from typing import Any, Callable
 import numpy as np
 import zmq
 
-from stagehil import protocol
+from stagehil.wire import protocol
 from stagehil.errors import ParameterError, StagehilError, UnavailableError
 
 DEFAULT_SECONDS_SHOWN = 10.0
@@ -303,7 +303,7 @@ def status_text(status: dict) -> str:
 
 
 class CommandWorker(threading.Thread):
-    """Owns the scope's :class:`~stagehil.client.Client` and does every request to the daemon.
+    """Owns the scope's :class:`~stagehil.wire.client.Client` and does every request to the daemon.
 
     A REQ socket belongs to one thread and blocks until its reply or its timeout; here that
     thread is not the GUI's. The GUI :meth:`submit` s a client method by name; between
@@ -331,7 +331,7 @@ class CommandWorker(threading.Thread):
         self._requests.put(None)  # wake the thread if it waits for work
 
     def run(self) -> None:
-        from stagehil.client import DaemonTimeout
+        from stagehil.wire.client import DaemonTimeout
 
         client = self._make_client()
         next_status = 0.0
@@ -433,7 +433,7 @@ class Scope:
         self._ctx = zmq.Context()
         self._sub = None
 
-        from stagehil.client import Client
+        from stagehil.wire.client import Client
 
         self.worker = CommandWorker(
             lambda: Client(command, telemetry, timeout_s=client_timeout_s, curve=curve, telemetry_curve=False),
@@ -710,7 +710,7 @@ class Scope:
             self.curves[name] = plot.plot(pen=self._pen(color))
 
     def _build_buttons(self):
-        from stagehil.reference import BUILTINS
+        from stagehil.numerics.reference import BUILTINS
 
         QtWidgets = self.QtWidgets
         row = QtWidgets.QHBoxLayout()
@@ -788,7 +788,7 @@ def add_scope_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> dict:
     """``stagehil scope``: open the window and run until it is closed; with ``--screenshot``,
     grab it after ``--after`` seconds of data and exit. Returns what the command line prints."""
-    from stagehil.client import CurveKeys
+    from stagehil.wire.client import CurveKeys
 
     curve = CurveKeys.from_options(args.key, args.server_key)
     if args.screenshot is not None and not (math.isfinite(args.after) and args.after >= 0):

@@ -34,8 +34,8 @@ from typing import Callable
 import numpy as np
 
 from stagehil.errors import ParameterError
-from stagehil.excitation import paper_complex_voltage, triangle
-from stagehil.validate import finite_array, finite_scalar
+from stagehil.numerics.excitation import paper_complex_voltage, triangle
+from stagehil.numerics.validate import finite_array, finite_scalar
 
 _GRID_TOL = 1e-9  # relative slack when counting grid points, so 1.0 / 1e-4 gives 10000
 

@@ -26,7 +26,7 @@ response is
 .. math::  G(z) = K_j\, z^{-d} \sum_i r_i\, P_i(z), \qquad \sum_i r_i = 1
 
 with :math:`P_i` the exact zero-order-hold discretisation of the unit-gain resonance
-:math:`\omega_i^2/(s^2 + 2\zeta_i\omega_i s + \omega_i^2)` (``stagehil.plant``, the paper's
+:math:`\omega_i^2/(s^2 + 2\zeta_i\omega_i s + \omega_i^2)` (``stagehil.numerics.plant``, the paper's
 second-order form eqs 1-3 and one sample of the hold), ``d`` the stage's transport delay in
 loop periods (the ``[plant] delay_samples`` of the config) and :math:`K_j` the small-signal
 gain at operating point ``j`` (um/V). Fitted by weighted nonlinear least squares
@@ -54,8 +54,8 @@ from typing import Any
 import numpy as np
 
 from stagehil.errors import ParameterError
-from stagehil.plant import DiscreteSecondOrder, discretize_resonance
-from stagehil.validate import finite_scalar
+from stagehil.numerics.plant import DiscreteSecondOrder, discretize_resonance
+from stagehil.numerics.validate import finite_scalar
 
 MAX_DELAY = 10  # transport delays tried, loop periods
 F_LO_HZ = 5.0  # lowest frequency fitted (below it: creep and drift)

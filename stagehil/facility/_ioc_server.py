@@ -1,6 +1,6 @@
 """The PVs of `stagehil ioc` (caproto's asyncio server): imported only when the IOC runs, so
 that ``stagehil`` works without the ``epics`` extra. The behaviour is described in
-:mod:`stagehil.ioc` and docs/epics.md."""
+:mod:`stagehil.facility.ioc` and docs/epics.md."""
 
 from __future__ import annotations
 
@@ -19,13 +19,13 @@ from caproto.server import (PVGroup, PvpropertyChar, PvpropertyDouble, Pvpropert
 from caproto._utils import get_server_address_list
 
 from stagehil import log, systemd
-from stagehil.client import Client, DaemonTimeout
-from stagehil.ioc import REF_MAX_POINTS, WAVEFORM_POINTS, WAVEFORM_S, resample
-from stagehil.moves import (READBACK_S, REQUEST_TIMEOUT_S, STATES, MoveError, MoveFeed, NotSettledError,
+from stagehil.wire.client import Client, DaemonTimeout
+from stagehil.facility.ioc import REF_MAX_POINTS, WAVEFORM_POINTS, WAVEFORM_S, resample
+from stagehil.facility.moves import (READBACK_S, REQUEST_TIMEOUT_S, STATES, MoveError, MoveFeed, NotSettledError,
                             TelemetryRing, move_trajectory, readback_um, wait_settled)
-from stagehil.protocol import CommandError
+from stagehil.wire.protocol import CommandError
 
-_log = log.get_logger("stagehil.ioc")
+_log = log.get_logger("stagehil.facility.ioc")
 
 
 class Refused(Exception):
@@ -422,7 +422,7 @@ class StageIOC(PVGroup):
             await f.done_moving_to_value.write(1)
 
     async def _drive(self, target: float) -> bool:
-        """Feed the move (:class:`stagehil.moves.MoveFeed`), then wait for it to settle; True
+        """Feed the move (:class:`stagehil.facility.moves.MoveFeed`), then wait for it to settle; True
         when it did. A stopped move ends where its feed stopped: VAL says so."""
         f = self.pos.field_inst
         status = await self._status_for_move()

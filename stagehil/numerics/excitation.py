@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stagehil.errors import ParameterError
-from stagehil.validate import finite_scalar
+from stagehil.numerics.validate import finite_scalar
 
 
 def through_points(points, *, slew_per_s, rate_hz: float) -> np.ndarray:

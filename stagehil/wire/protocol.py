@@ -458,7 +458,7 @@ def check_builtin(spec: str) -> None:
 
     Raises ProtocolError ``bad_value`` naming the problem and the accepted names or keys.
     """
-    from stagehil.reference import BUILTINS, _parse_params
+    from stagehil.numerics.reference import BUILTINS, _parse_params
 
     if spec.strip().lower().endswith(".csv"):
         raise ProtocolError(

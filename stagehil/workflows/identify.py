@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from stagehil import excitation
+from stagehil.numerics import excitation
 from stagehil.config import Config, IoConfig
-from stagehil.dynamics import DynamicsPlan, dynamics_excitation, estimate_response, identify_dynamics
-from stagehil.daq import DaqDriver, create_driver
+from stagehil.numerics.dynamics import DynamicsPlan, dynamics_excitation, estimate_response, identify_dynamics
+from stagehil.runtime.daq import DaqDriver, create_driver
 from stagehil.errors import ParameterError
-from stagehil.hysteresis import KPOperator, fit_stats, identify_lms, identify_nnls, nnls_lag_residuals
-from stagehil.progress import Progress, report_to
+from stagehil.numerics.hysteresis import KPOperator, fit_stats, identify_lms, identify_nnls, nnls_lag_residuals
+from stagehil.workflows.progress import Progress, report_to
 
 FIT_ROWS = 60_000  # rows the NNLS fit keeps after thinning (KP is rate independent)
 LMS_ROWS = 2_000  # rows per LMS epoch: many short epochs converge faster than a few long ones
@@ -40,7 +40,7 @@ def drive_open_loop(driver: DaqDriver, io: IoConfig, u_v: np.ndarray, *, progres
     """Apply piezo voltages ``u_v`` one per period; return the measured positions (um).
 
     ``y[k]`` is read at the start of cycle k, before ``u_v[k]`` is written. ``progress``
-    (``stagehil.progress``) hears the samples played so far, as ``what``.
+    (``stagehil.workflows.progress``) hears the samples played so far, as ``what``.
     """
     say = report_to(progress)
     ao = np.zeros(1)
@@ -117,7 +117,7 @@ def identification_signal(cfg: Config) -> IdentificationSignal:
 def run_identification(cfg: Config, *, method: str | None = None, out_path=None,
                        progress: Progress | None = None) -> dict[str, Any]:
     """Identify the configured stage; returns the `identify --json` result (design page).
-    ``progress`` (``stagehil.progress``) hears the samples played, then the fit's steps."""
+    ``progress`` (``stagehil.workflows.progress``) hears the samples played, then the fit's steps."""
     signal = identification_signal(cfg)
     what = f"identify: playing {signal.u_v.size * cfg.period_s:.0f} s of excitation and tests, samples"
     driver = create_driver(cfg.driver.name, cfg.driver.options)
@@ -190,7 +190,7 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
             "units": {"input": "piezo V", "output": "um"},
         },
     )
-    from stagehil.tune import evaluate_defaults
+    from stagehil.workflows.tune import evaluate_defaults
 
     say(2, len(FIT_STEPS), f"identify: {FIT_STEPS[2]}")
     defaults = evaluate_defaults(cfg, model)
@@ -200,7 +200,7 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
         for d in defaults
     }
     saved = model.save(path)
-    from stagehil.report import bode_figure
+    from stagehil.workflows.report import bode_figure
 
     figure = bode_figure(model.info["dynamics"], Path(saved).with_suffix(".bode.png"))
     say(len(FIT_STEPS), len(FIT_STEPS), "identify: done")
@@ -235,7 +235,7 @@ def hysteresis_width_pct(model) -> float:
 
 def fit_dynamics(signal: IdentificationSignal, y: np.ndarray, model, rate_hz: float):
     """The stage's linear dynamics from the small-signal part of the measurement
-    (``stagehil.dynamics``). The binary test measures the hysteresis's chord slope at its
+    (``stagehil.numerics.dynamics``). The binary test measures the hysteresis's chord slope at its
     amplitude, which is far below the large-signal one on a stage whose minor loops are
     flat; the DC gain reported is the large-signal one, the slope of the KP model's major
     loop, and the small-signal ones stay under ``operating_points``."""

@@ -1,12 +1,12 @@
 """`stagehil ioc`: the stage on EPICS Channel Access (docs/epics.md).
 
 A separate process and a plain client of the daemon (docs/protocol.md, through
-:class:`stagehil.client.Client`): it never touches the loop, and killing it leaves a run as it
+:class:`stagehil.wire.client.Client`): it never touches the loop, and killing it leaves a run as it
 is. It serves, under a prefix (default ``STAGEHIL:``), a motor record ``{P}pos`` that ophyd's
 ``EpicsMotor`` drives, the daemon's state, fault, e-stop, controller, the error and loop-timing
 figures, and the last second of telemetry as waveforms. The server is caproto's asyncio one.
 
-A move (a put to ``{P}pos``, i.e. ``.VAL``) is made as :mod:`stagehil.moves` makes every
+A move (a put to ``{P}pos``, i.e. ``.VAL``) is made as :mod:`stagehil.facility.moves` makes every
 positioner's: a ramp at peak velocity VELO, then a hold, fed in chunks; ``.STOP`` stops the
 feed (the stage holds where the loaded part ends; the daemon's ``stop``, which would ramp the
 output to 0 V, is not sent); ``.DMOV`` returns to 1 once ``|y - y_1| <= RDBD`` has held for
@@ -93,7 +93,7 @@ def run(args) -> dict:
         import caproto  # noqa: F401
     except ImportError as exc:
         raise UnavailableError("stagehil ioc needs caproto: pip install 'stagehil[epics]'") from exc
-    from stagehil.auth import CurveKeys
+    from stagehil.wire.auth import CurveKeys
 
     config = load_config(args.config)
     curve = CurveKeys.from_options(args.key, args.server_key)
@@ -109,7 +109,7 @@ def run(args) -> dict:
     # EPICS_CA_SERVER_PORT); caproto's server reads only the latter, so pass it on.
     if os.environ.get("EPICS_CAS_SERVER_PORT"):
         os.environ["EPICS_CA_SERVER_PORT"] = os.environ["EPICS_CAS_SERVER_PORT"]
-    from stagehil import _ioc_server
+    from stagehil.facility import _ioc_server
 
     _ioc_server.serve(
         prefix=args.prefix,

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stagehil.errors import ParameterError
-from stagehil.validate import finite_scalar
+from stagehil.numerics.validate import finite_scalar
 
 
 @dataclass(frozen=True, slots=True)

@@ -20,13 +20,13 @@ import numpy as np
 
 from stagehil.config import Config
 from stagehil.control import ControllerContext, create_controller
-from stagehil.cycle import Cycle
-from stagehil.daq import create_driver
+from stagehil.runtime.cycle import Cycle
+from stagehil.runtime.daq import create_driver
 from stagehil.errors import ConfigError, ParameterError
-from stagehil.hysteresis import KPModel, load_model_if_any
-from stagehil.metrics import measurement_floor_um, tracking_metrics
-from stagehil.reference import parse_reference, with_ramp_in
-from stagehil.safety import FAULT_CAUSES, SafetyFault
+from stagehil.numerics.hysteresis import KPModel, load_model_if_any
+from stagehil.numerics.metrics import measurement_floor_um, tracking_metrics
+from stagehil.numerics.reference import parse_reference, with_ramp_in
+from stagehil.runtime.safety import FAULT_CAUSES, SafetyFault
 
 
 def run_simulation(
@@ -70,7 +70,7 @@ def run_simulation(
             f"duration {duration_s} s with settle {settle_s} s leaves no sample to measure at {cfg.loop.rate_hz:g} Hz"
         )
     if record is not None:
-        from stagehil.record import refuse_existing
+        from stagehil.workflows.record import refuse_existing
 
         refuse_existing(record, overwrite=overwrite)
     if params is None:
@@ -135,7 +135,7 @@ def run_simulation(
         "fault": None if trip is None else {"cause": trip.cause, "message": str(trip), "t_s": k * dt, "k": k},
     }
     if record is not None:
-        from stagehil.record import Recorder
+        from stagehil.workflows.record import Recorder
 
         with Recorder(record, fields, overwrite=overwrite, meta={"kind": "simulate", **{k: v for k, v in result.items()}}) as rec:
             rec.append(rows)

@@ -17,8 +17,8 @@ import numpy as np
 
 from stagehil.config import IoConfig
 from stagehil.control import ControllerBase, Signal
-from stagehil.daq import DaqDriver
-from stagehil.safety import PositionFault, SafetyLimits
+from stagehil.runtime.daq import DaqDriver
+from stagehil.runtime.safety import PositionFault, SafetyLimits
 
 BASE_SIGNALS = (
     Signal("t", "s", "time of the cycle, k dt: from the loop's start (the daemon's) or the run's (simulate)"),
@@ -28,7 +28,7 @@ BASE_SIGNALS = (
     Signal("e_um", "um", "tracking error y - yd"),
     Signal("u_v", "V", "piezo voltage the controller commands, after the safety limits"),
     Signal("ao_v", "V", "DAQ output voltage, u / amplifier gain"),
-    Signal("fault_code", "1", "0, or the latched safety fault's code (stagehil.safety.FAULT_CAUSES)"),
+    Signal("fault_code", "1", "0, or the latched safety fault's code (stagehil.runtime.safety.FAULT_CAUSES)"),
 )
 """The columns every row starts with, before the controller's own ``signals``; ``fault_code``
 is 0, or the latched fault's code in every row from the one of the tripping cycle on."""

@@ -144,7 +144,7 @@ def loop_response(controller, dynamics, *, y0_um: float, dt_s: float, h_per_v: f
 
     Raises ``ParameterError`` when the closed loop runs away (to the actuator's limits, or
     growing from period to period): it is unstable on the identified stage."""
-    from stagehil.plant import discretize_resonance
+    from stagehil.numerics.plant import discretize_resonance
 
     probe = probe_sequence()
     n = probe.size

@@ -1,4 +1,4 @@
-"""PNG figures of a recorded closed-loop run (``stagehil.record`` files).
+"""PNG figures of a recorded closed-loop run (``stagehil.workflows.record`` files).
 
 ``report_figures(recording)`` draws them as matplotlib ``Figure`` objects and
 ``make_report(recording, out_dir)`` writes them as PNG:
@@ -15,7 +15,7 @@ Every title names the controller and the reference (from ``meta``, when the reco
 them) and the run's error figures, RMS and max |e| in nm, computed from the recording itself
 over its settled part: from ``settle_s`` after the first row on, up to a latched fault
 (``fault_code``). Every plotted signal carries its unit and meaning from where it is
-declared (``stagehil.cycle.BASE_SIGNALS`` and the controller's ``signals``). Time is from
+declared (``stagehil.runtime.cycle.BASE_SIGNALS`` and the controller's ``signals``). Time is from
 the first row: a daemon's ``t`` counts from the loop's start, not the run's, and the axis
 label says what was subtracted. The settle interval is shaded grey on the time plots and
 drawn grey in the loop.
@@ -40,9 +40,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from stagehil.control import Signal, controller_class, controller_names
-from stagehil.cycle import row_signals
+from stagehil.runtime.cycle import row_signals
 from stagehil.errors import ParameterError
-from stagehil.record import RecordingError, open_recording, recording_meta
+from stagehil.workflows.record import RecordingError, open_recording, recording_meta
 
 REQUIRED_FIELDS = ("t", "yd_um", "y_um", "e_um", "u_v")
 FIGSIZE_IN = (8.0, 5.0)
@@ -358,7 +358,7 @@ def make_report(
     Parameters
     ----------
     recording_path : str or os.PathLike
-        A file written by ``stagehil.record.Recorder`` with at least the fields
+        A file written by ``stagehil.workflows.record.Recorder`` with at least the fields
         ``t, yd_um, y_um, e_um, u_v`` (it may still be being written: the rows so far).
     out_dir : str or os.PathLike
         Directory for the figures; created if missing. Existing figures are replaced.
@@ -388,7 +388,7 @@ def make_report(
 def bode_figure(dynamics: dict[str, Any], path: Path, *, margins: dict[str, dict] | None = None) -> Path:
     """The identified stage's Bode plot: the measured response (each operating point's gain
     divided out) beside the fitted model, with the resonance, damping and delay in the title."""
-    from stagehil.dynamics import StageDynamics
+    from stagehil.numerics.dynamics import StageDynamics
 
     dyn = StageDynamics.from_dict(dynamics)
     meas = dynamics.get("measured") or {}

@@ -33,7 +33,7 @@ With pandas (one column per field)::
 
     df = pd.DataFrame(h5py.File(path, "r")["signals"][:])
 
-or, with the metadata and format checks, ``data, meta = stagehil.record.read_recording(path)``.
+or, with the metadata and format checks, ``data, meta = stagehil.workflows.record.read_recording(path)``.
 For a recording too large for memory, slice the dataset instead of reading it whole
 (``ds[i0:i1]``, or one field: ``ds["y_um"]``); ``open_recording`` opens and checks it.
 
@@ -384,7 +384,7 @@ def _check_format(f: h5py.File, path: Path) -> None:
         found = "no format attribute" if fmt is None else f"format {fmt!r}"
         raise RecordingError(
             f"{path}: not a stagehil recording ({found}, expected {RECORDING_FORMAT!r}); "
-            "recordings are written by stagehil.record.Recorder"
+            "recordings are written by stagehil.workflows.record.Recorder"
         )
     version = f.attrs.get("version")
     if version is None or int(version) > RECORDING_VERSION:
@@ -455,7 +455,7 @@ class StreamRecorder:
     path : str or os.PathLike
         The file.
     meta : dict
-        Run metadata (``stagehil.protocol.run_meta`` of the daemon's status, plus what the caller knows).
+        Run metadata (``stagehil.wire.protocol.run_meta`` of the daemon's status, plus what the caller knows).
     overwrite : bool
         Replace an existing file; False refuses it (``RecordingExistsError``) at the first batch.
     flush_s : float

@@ -4,7 +4,7 @@ The stage is the one the config's stage-model file describes: its KP hysteresis 
 dynamics `stagehil identify` measured. Every candidate is judged twice, on that model only
 (never on the simulator's truth, which a lab does not have):
 
-1. **Margins** (``stagehil.margins``): the controller's response is measured with adaptation
+1. **Margins** (``stagehil.numerics.margins``): the controller's response is measured with adaptation
    off and joined to the identified response; a candidate must have a gain margin of at
    least ``MIN_GAIN_MARGIN_DB`` and a phase margin of at least ``MIN_PHASE_MARGIN_DEG`` at
    every crossing. Checked first: it is cheap, and a candidate that misses is not simulated.
@@ -42,11 +42,11 @@ import numpy as np
 from stagehil.config import Config, DriverConfig
 from stagehil.control import ControllerContext, controller_class, controller_names, create_controller
 from stagehil.control._linear import major_loop_line
-from stagehil.dynamics import dynamics_of
+from stagehil.numerics.dynamics import dynamics_of
 from stagehil.errors import ParameterError, StagehilError
-from stagehil.hysteresis import KPModel
-from stagehil.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, Margins, loop_margins, loop_response
-from stagehil.progress import Progress, report_to
+from stagehil.numerics.hysteresis import KPModel
+from stagehil.numerics.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, Margins, loop_margins, loop_response
+from stagehil.workflows.progress import Progress, report_to
 
 TUNING_REFERENCE = "multisine"
 TUNING_DURATION_S = 3.0
@@ -103,8 +103,8 @@ class Stage:
     config that runs the model as a stage, and the nominal actuator gain."""
 
     def __init__(self, cfg: Config, model: KPModel | None = None):
-        from stagehil.daq import create_driver
-        from stagehil.hysteresis import load_model_if_any
+        from stagehil.runtime.daq import create_driver
+        from stagehil.numerics.hysteresis import load_model_if_any
 
         self.cfg = cfg
         self.model = model if model is not None else load_model_if_any(cfg.model_path)
@@ -143,7 +143,7 @@ class Stage:
 
     def tracking(self, name: str, params: dict[str, Any], *, reference: str = TUNING_REFERENCE) -> float:
         """RMS tracking error (um) on the model stage; inf if the run faults or fails."""
-        from stagehil.simulate import run_simulation
+        from stagehil.workflows.simulate import run_simulation
 
         try:
             result, _, _ = run_simulation(
@@ -182,7 +182,7 @@ def primary_candidates(name: str, stage: Stage) -> list[dict[str, Any]]:
 
 def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: Progress | None = None) -> dict[str, Any]:
     """Design ``controller`` for the identified stage; returns the `tune --json` object (not saved).
-    ``progress`` (``stagehil.progress``) hears every candidate judged: the bandwidth grid, then
+    ``progress`` (``stagehil.workflows.progress``) hears every candidate judged: the bandwidth grid, then
     the pass over the other parameters."""
     t0 = time.perf_counter()
     stage = stage or Stage(cfg)

@@ -2,21 +2,21 @@
 
 What it does, in one command:
 
-1. **Baseline** (the machine's floor): a bare spin loop, the same :class:`~stagehil.loop.LoopEngine`
+1. **Baseline** (the machine's floor): a bare spin loop, the same :class:`~stagehil.runtime.loop.LoopEngine`
    and clock with a cycle that does nothing, for the same duration, under the same real-time
    setup. Its jitter and overruns are what this machine gives an empty loop.
-2. **The real loop**: the daemon's :class:`~stagehil.cycle.Cycle`, built exactly as
+2. **The real loop**: the daemon's :class:`~stagehil.runtime.cycle.Cycle`, built exactly as
    ``stagehil simulate`` builds it (simulated driver, controller context, safety limits,
    ``paper-triangle`` with ramp-in, held after its end), paced by the engine in real time, one
-   telemetry row per cycle into a shared-memory :class:`~stagehil.loop.TelemetryRing`.
+   telemetry row per cycle into a shared-memory :class:`~stagehil.runtime.loop.TelemetryRing`.
 
 Telemetry (``subscribers > 0``): a publisher in *another process* (multiprocessing, spawn) attaches
 to the ring and publishes batches at ``[telemetry] batch_hz`` on a ZeroMQ PUB socket on a free
-port of 127.0.0.1, framed by the daemon's own :func:`stagehil.protocol.encode_telemetry` and sent
+port of 127.0.0.1, framed by the daemon's own :func:`stagehil.wire.protocol.encode_telemetry` and sent
 without a copy as the daemon sends them. ``subscribers`` SUB client processes decode each batch
-with :func:`~stagehil.protocol.decode_telemetry` (a batch it refuses counts as ``malformed``)
+with :func:`~stagehil.wire.protocol.decode_telemetry` (a batch it refuses counts as ``malformed``)
 and count the rows they receive and the gaps in ``seq`` and ``k0``
-(:func:`~stagehil.protocol.batches_missed`, :func:`~stagehil.protocol.gap_between`).
+(:func:`~stagehil.wire.protocol.batches_missed`, :func:`~stagehil.wire.protocol.gap_between`).
 ``telemetry_dropped`` = rows the publisher could not read before the loop overwrote them + rows
 published that a subscriber never received. Two control topics of the benchmark's own,
 :data:`TOPIC_HELLO` and :data:`TOPIC_END`, share the ``tel`` subscription (a prefix match);
@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from stagehil import protocol
+from stagehil.wire import protocol
 from stagehil.errors import ParameterError, StagehilError
-from stagehil.loop import (
+from stagehil.runtime.loop import (
     DEFAULT_OVERRUN_FAULT_AFTER,
     LoopEngine,
     LoopOverrunFault,
@@ -344,8 +344,8 @@ def run_bench_loop(
     overrun_fault_after : int, None or "config"
         Consecutive overruns the real loop tolerates, as the daemon would (default: the
         config's ``[loop] max_consecutive_overruns``, else
-        :data:`~stagehil.loop.DEFAULT_OVERRUN_FAULT_AFTER`); one more is a
-        :class:`~stagehil.loop.LoopOverrunFault`. The benchmark records it (``overrun_faults``,
+        :data:`~stagehil.runtime.loop.DEFAULT_OVERRUN_FAULT_AFTER`); one more is a
+        :class:`~stagehil.runtime.loop.LoopOverrunFault`. The benchmark records it (``overrun_faults``,
         the first one's message under ``fault``) and carries on with the next cycle on a new
         deadline grid, so that the figures cover the whole duration; the daemon would stop.
 
@@ -358,7 +358,7 @@ def run_bench_loop(
         ``telemetry_dropped``, ``realtime`` (what the process actually got), ``baseline`` (the
         same timing figures of the bare spin loop), plus ``max_consecutive_overruns``,
         ``overruns_late_start`` and ``overruns_long_compute`` (what made the overruns, see
-        :meth:`~stagehil.loop.TimingStats.report`; the baseline has them too),
+        :meth:`~stagehil.runtime.loop.TimingStats.report`; the baseline has them too),
         ``missed_deadlines``, ``telemetry`` (the breakdown), ``overrun_fault_after``,
         ``overrun_faults`` and ``fault``.
 
@@ -366,12 +366,12 @@ def run_bench_loop(
     top level with ``if __name__ == "__main__":`` (``python -c`` and the CLI need nothing).
     """
     from stagehil.control import create_controller
-    from stagehil.cycle import BASE_FIELDS, Cycle
-    from stagehil.daq import create_driver
+    from stagehil.runtime.cycle import BASE_FIELDS, Cycle
+    from stagehil.runtime.daq import create_driver
     from stagehil.errors import ConfigError
-    from stagehil.reference import parse_reference, with_ramp_in
+    from stagehil.numerics.reference import parse_reference, with_ramp_in
     from stagehil.control import ControllerContext
-    from stagehil.hysteresis import load_model_if_any
+    from stagehil.numerics.hysteresis import load_model_if_any
 
     rate = float(cfg.loop.rate_hz if rate_hz is None else rate_hz)
     if not (math.isfinite(rate) and 0 < rate <= 100_000):
