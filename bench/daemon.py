@@ -52,7 +52,7 @@ import numpy as np
 import zmq
 
 from _out import emit
-from stagehil.wire import protocol
+from stagehil.wire import commands, errors, telemetry
 from stagehil.wire.client import Client
 from stagehil.config import load_config
 
@@ -107,7 +107,7 @@ class Daemon:
         return (time.perf_counter() - t0) * 1e3, out
 
     def overruns(self) -> int:
-        return self.client.status()["loop"]["overruns"]
+        return self.client.status().loop.overruns
 
     def stop(self) -> None:
         if self.client is not None:
@@ -131,7 +131,7 @@ def subscriber(pub_port: int):
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.RCVHWM, 100_000)
-    sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)
+    sub.setsockopt(zmq.SUBSCRIBE, telemetry.TOPIC_TEL)
     sub.connect(f"tcp://127.0.0.1:{pub_port}")
     return sub
 
@@ -142,13 +142,13 @@ def drain(sub, headers: list) -> None:
             msg = sub.recv_multipart(flags=zmq.NOBLOCK)
         except zmq.Again:
             return
-        if msg[0] == protocol.TOPIC_TEL:
-            headers.append(protocol.decode_telemetry(msg)[0])
+        if msg[0] == telemetry.TOPIC_TEL:
+            headers.append(telemetry.decode_telemetry(msg).header)
 
 
 def gaps(headers: list) -> dict:
-    rows = sum(protocol.gap_between(a, b) for a, b in zip(headers, headers[1:]))
-    batches = sum(protocol.batches_missed(a, b) for a, b in zip(headers, headers[1:]))
+    rows = sum(telemetry.gap_between(a, b) for a, b in zip(headers, headers[1:]))
+    batches = sum(telemetry.batches_missed(a, b) for a, b in zip(headers, headers[1:]))
     return {"batches": len(headers), "rows_missing": int(rows), "batches_missing": int(batches)}
 
 
@@ -165,7 +165,7 @@ def scenario_identify(config: Path, work: Path) -> dict:
         while True:
             ms, s = d.timed(c.status)
             latencies.append(ms)
-            state = s["job_result"]["state"]
+            state = s.job_result.state
             by_phase.setdefault(state, []).append(ms)
             if not states or states[-1][0] != state:
                 states.append((state, len(latencies)))
@@ -174,7 +174,7 @@ def scenario_identify(config: Path, work: Path) -> dict:
                 break
             time.sleep(0.02)
         sub.close(0)
-        return {"job": s["job_result"]["state"], "model_loaded": s["job_result"].get("model_loaded"),
+        return {"job": s.job_result.state, "model_loaded": s.job_result.model_loaded,
                 "status_ms": percentiles_ms(latencies), "phases": [{"state": a, "from_request": b} for a, b in states],
                 "status_ms_by_phase": {k: percentiles_ms(v) for k, v in by_phase.items()},
                 "telemetry": gaps(headers)}
@@ -190,18 +190,18 @@ def _first_seconds(d: "Daemon", seconds: int = 10) -> dict:
     out["ms"]["load_reference"], _ = d.timed(c.load_builtin, "paper-triangle", duration_s=seconds + 2.0)
     out["ms"]["start"], _ = d.timed(c.start)
     out["ms"]["status"], s = d.timed(c.status)
-    marks, longest = [s["loop"]["overruns"]], []
+    marks, longest = [s.loop.overruns], []
     t_next = time.monotonic() + 1.0
     for _ in range(seconds):
         time.sleep(max(0.0, t_next - time.monotonic()))
-        loop = c.status()["loop"]
-        marks.append(loop["overruns"])
-        longest.append(loop["compute_us"]["max"])
+        loop = c.status().loop
+        marks.append(loop.overruns)
+        longest.append(loop.compute_us.max)
         t_next += 1.0
     out["overruns_per_second"] = [b - a for a, b in zip(marks, marks[1:])]
     out["longest_cycle_us_by_second_1"] = longest[0]
     c.stop()
-    while c.status()["state"] != "idle":
+    while c.status().state != "idle":
         time.sleep(0.05)
     return out
 
@@ -239,12 +239,12 @@ def scenario_refused_identify(config: Path, work: Path) -> dict:
         try:
             c.request("identify", {})
             code = None
-        except protocol.CommandError as exc:
+        except errors.CommandError as exc:
             code = exc.code
         after = shm_blocks()
         s = c.status()
         return {"code": code, "shm_before": len(before), "shm_after": len(after), "new_blocks": sorted(set(after) - set(before)),
-                "job": s["job"], "job_result": s["job_result"]}
+                "job": s.job, "job_result": s.job_result}
     finally:
         d.stop()
 
@@ -273,7 +273,7 @@ def scenario_append(config: Path, work: Path, *, chunks: int = 40, chunk: int = 
     ms = []
     try:
         c = d.client
-        dt = c.status()["loop"]["dt"]
+        dt = c.status().loop.dt
         t = np.arange(chunk) * dt
         piece = 25.0 + 10.0 * np.sin(2 * np.pi * 1.0 * t)  # whole periods: chunks join smoothly
         for _ in range(repeats):
@@ -285,14 +285,14 @@ def scenario_append(config: Path, work: Path, *, chunks: int = 40, chunk: int = 
                 took, _ = d.timed(c.load_setpoints, piece, dt, append=True)
                 ms.append(took)
             t1, o1 = time.monotonic(), d.overruns()
-            samples = c.status()["reference"]["samples"]
+            samples = c.status().reference.samples
             time.sleep(0.5)  # then a quiet window as long as the busy one
             o2a = d.overruns()
             time.sleep(t1 - t0)
             o2b = d.overruns()
             busy, quiet, window = busy + o1 - o0, quiet + o2b - o2a, window + t1 - t0
             c.stop()
-            while c.status()["state"] != "idle":
+            while c.status().state != "idle":
                 time.sleep(0.05)
     finally:
         d.stop()
@@ -314,10 +314,10 @@ def scenario_second_daemon(config: Path, work: Path) -> dict:
         time.sleep(1.0)
 
         def window(seconds: float) -> dict:
-            a = c.status()["loop"]
+            a = c.status().loop
             time.sleep(seconds)
-            b = c.status()["loop"]
-            return {"overruns_per_s": (b["overruns"] - a["overruns"]) / seconds, "jitter_p99_us_cumulative": b["jitter_us"]["p99"]}
+            b = c.status().loop
+            return {"overruns_per_s": (b.overruns - a.overruns) / seconds, "jitter_p99_us_cumulative": b.jitter_us.p99}
 
         before = window(5.0)
         t0 = time.monotonic()
@@ -376,7 +376,7 @@ def _poller_main(cmd_port: int, clients: int, rate_hz: float, seconds: float, co
         s.setsockopt(zmq.LINGER, 0)
         s.connect(f"tcp://127.0.0.1:{cmd_port}")
         socks.append([s, 0.0, None])  # socket, next send time, send time of the request in flight
-    request = protocol.encode_request("status")
+    request = commands.encode_request("status")
     period = 1.0 / rate_hz
     lat, sent = [], 0
     end = time.monotonic() + seconds
@@ -424,11 +424,11 @@ def scenario_load(config: Path, work: Path, *, seconds: float = 10.0, subscriber
         time.sleep(1.0)
 
         def window(fn) -> dict:
-            a = c.status()["loop"]
+            a = c.status().loop
             extra = fn()
-            b = c.status()["loop"]
-            return {"overruns_per_s": (b["overruns"] - a["overruns"]) / seconds, "jitter_us": b["jitter_us"],
-                    "compute_us": b["compute_us"], **extra}
+            b = c.status().loop
+            return {"overruns_per_s": (b.overruns - a.overruns) / seconds, "jitter_us": b.jitter_us,
+                    "compute_us": b.compute_us, **extra}
 
         alone = window(lambda: time.sleep(seconds) or {})
         ctx = mp.get_context("spawn")

@@ -28,9 +28,9 @@ import zmq
 
 from _out import emit
 from daemon import Daemon
-from stagehil.wire import protocol
+from stagehil.wire import telemetry
 from stagehil.wire.client import Client
-from stagehil.wire.protocol import CommandError
+from stagehil.wire.errors import CommandError
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = {
@@ -64,12 +64,11 @@ class Counter(threading.Thread):
         super().__init__(daemon=True)
         self.addr, self.rows, self.missed, self.batches = addr, 0, 0, 0
         self.last = None
-        self.fields: list[str] = []
         self.stop = False
 
     def run(self):
         sub = zmq.Context.instance().socket(zmq.SUB)
-        sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)
+        sub.setsockopt(zmq.SUBSCRIBE, telemetry.TOPIC_TEL)
         sub.setsockopt(zmq.RCVTIMEO, 200)
         sub.setsockopt(zmq.RCVHWM, 100_000)
         sub.connect(self.addr)
@@ -79,15 +78,15 @@ class Counter(threading.Thread):
                 frames = sub.recv_multipart()
             except zmq.Again:
                 continue
-            if frames[0] != protocol.TOPIC_TEL:
+            if frames[0] != telemetry.TOPIC_TEL:
                 continue
-            header, rows = protocol.decode_telemetry(frames)
+            batch = telemetry.decode_telemetry(frames)
             if prev is not None:
-                self.missed += protocol.gap_between(prev, header)
-            prev = header
-            self.rows += rows.shape[0]
+                self.missed += telemetry.gap_between(prev, batch.header)
+            prev = batch.header
+            self.rows += len(batch)
             self.batches += 1
-            self.fields, self.last = header["fields"], rows
+            self.last = batch.where(slice(None))  # a copy: the frame is not ours to keep
         sub.close(0)
 
 
@@ -107,14 +106,14 @@ def run_scenario(name: str, options: dict, cause: str, repeat: int, scratch: Pat
             pass  # latched meanwhile, while idle: that fault is the one counted
         t0 = time.monotonic()
         status = c.status()
-        while status["state"] != "fault" and time.monotonic() - t0 < 120:
+        while status.state != "fault" and time.monotonic() - t0 < 120:
             time.sleep(0.05)
             status = c.status()
-        faults.append(status["fault_cause"])
+        faults.append(status.fault_cause)
         time.sleep(0.3)  # past the ramp, a few batches
-        rows, f = counter.last, counter.fields
-        later = rows[~np.isnan(rows[:, f.index("u_v")])]
-        if len(later) and np.all(later[:, f.index("u_v")] == status["limits"]["u_min_v"]) and np.all(later[:, f.index("ao_v")] == 0.0):
+        rows = counter.last
+        later = rows.where(~np.isnan(rows["u_v"]))
+        if len(later) and np.all(later["u_v"] == status.limits.u_min_v) and np.all(later["ao_v"] == 0.0):
             safe_after += 1
         c.status()
         replies += 2

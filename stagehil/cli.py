@@ -16,6 +16,10 @@ from pathlib import Path
 from stagehil import __version__, log
 from stagehil.config import DEFAULT_CONFIG, load_config
 from stagehil.errors import ParameterError, StagehilError, restart_cannot_fix
+from stagehil.wire.replies import (CommandResult, ControllerResult, JobResult, LoadResult, Reply, StartResult,
+                                   Status, StopResult)
+from stagehil.wire.states import State
+from stagehil.wire.telemetry import Batch
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 EXIT_FAULT = 3  # the command ran and reports a safety fault (its output says which)
@@ -323,7 +327,7 @@ def _add_client_parser(sub) -> None:
     Each verb sets ``run(client, args) -> dict``, the ``--json`` object (the daemon's reply;
     for stream, record and identify, their result), and ``describe(client, args, result) -> str``,
     what a person reads instead: one line saying what changed (``status``: a few lines)."""
-    from stagehil.wire import protocol
+    from stagehil.wire import commands, telemetry
 
     p = sub.add_parser(
         "client", help="talk to a running daemon: status, load, start, stop, stream, record, identify, ...",
@@ -331,9 +335,9 @@ def _add_client_parser(sub) -> None:
                     "prints what changed, in a line; --json prints the daemon's reply as one JSON object instead.",
         epilog="e.g. stagehil client load paper-triangle; stagehil client start; stagehil client stream; "
                "stagehil client stop")
-    p.add_argument("--command", default=protocol.COMMAND_ENDPOINT, metavar="ADDR",
+    p.add_argument("--command", default=commands.COMMAND_ENDPOINT, metavar="ADDR",
                    help="the daemon's command endpoint, its [command] bind (default %(default)s)")
-    p.add_argument("--telemetry", default=protocol.TELEMETRY_ENDPOINT, metavar="ADDR",
+    p.add_argument("--telemetry", default=telemetry.TELEMETRY_ENDPOINT, metavar="ADDR",
                    help="the daemon's telemetry endpoint, its [telemetry] pub (default %(default)s)")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
                    help="how long to wait for each reply of the daemon, s (default %(default)g)")
@@ -412,7 +416,7 @@ def _cmd_client(args) -> dict:
     a ``DaemonTimeout`` saying how to start one; a refusal is the daemon's ``CommandError``,
     naming the verb, in the CLI's words."""
     from stagehil.wire.client import Client, CurveKeys, DaemonTimeout
-    from stagehil.wire.protocol import CommandError
+    from stagehil.wire.errors import CommandError
 
     curve = CurveKeys.from_options(args.key, args.server_key)
     with Client(args.command, args.telemetry, timeout_s=args.timeout, curve=curve,
@@ -452,57 +456,55 @@ def _params_text(params: dict) -> str:
     return " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={json.dumps(v)}" for k, v in params.items())
 
 
-def _state_phrase(s: dict) -> str:
+def _state_phrase(s: Status) -> str:
     """The daemon's state in a few words: ``running paper-triangle (pid)``, ``fault: ...``."""
-    ref = s["reference"]
-    if s["state"] == "fault":
-        return f"fault: {_cli_words(s['fault'] or s['fault_cause'] or 'latched')}"
-    if s["state"] == "running":
-        text = f"running {ref['name']} ({s['controller']['name']})"
-    elif s["state"] == "stopping":
+    ref = s.reference
+    if s.state == State.FAULT:
+        return f"fault: {_cli_words(s.fault or s.fault_cause or 'latched')}"
+    if s.state == State.RUNNING:
+        text = f"running {ref.name} ({s.controller.name})"
+    elif s.state == State.STOPPING:
         text = "stopping (the output ramps to its safe value)"
     else:
-        text = "idle" + (f", {ref['name']} loaded" if ref else ", no reference loaded")
-    job = s.get("job")
-    return text + (f"; identification job {job['progress']:.0%}" if job and not job["done"] else "")
+        text = "idle" + (f", {ref.name} loaded" if ref else ", no reference loaded")
+    job = s.job
+    return text + (f"; identification job {job.progress:.0%}" if job and not job.done else "")
 
 
-def _status_lines(s: dict) -> list[str]:
+def _status_lines(s: Status) -> list[str]:
     """``client status``: a line per part of the daemon (the parts it has)."""
     from stagehil.wire.client import JOB_ENDS
 
-    c, ref, loop = s["controller"], s["reference"], s["loop"]
+    c, ref, loop = s.controller, s.reference, s.loop
     lines = [f"state       {_state_phrase(s)}",
-             f"controller  {c['name']}: {_params_text(c['params'])}"
-             + (f" (safe while running: {', '.join(c['safe_keys'])})" if c["safe_keys"] else "")]
+             f"controller  {c.name}: {_params_text(c.params)}"
+             + (f" (safe while running: {', '.join(c.safe_keys)})" if c.safe_keys else "")]
     if ref:
-        lines.append(f"reference   {ref['name']}: {ref['samples']} samples, {ref['duration_s']:.1f} s "
-                     f"at {_rate(ref['dt'])}"
-                     + (f", {ref['remaining']} to go" if s["state"] == "running" else ""))
-    jitter, compute = loop["jitter_us"]["p99"], loop["compute_us"]["p99"]
+        lines.append(f"reference   {ref.name}: {ref.samples} samples, {ref.duration_s:.1f} s at {_rate(ref.dt)}"
+                     + (f", {ref.remaining} to go" if s.state == State.RUNNING else ""))
+    jitter, compute = loop.jitter_us.p99, loop.compute_us.p99
 
     def us(x):
         return "-" if x is None else f"{x:.1f} us"
 
-    lines.append(f"loop        {loop['rate_hz'] / 1e3:g} kHz, {loop['cycles']} cycles; p99 jitter {us(jitter)}, "
-                 f"compute {us(compute)}; {loop['overruns']} overruns")
-    job = s.get("job_result")
+    lines.append(f"loop        {loop.rate_hz / 1e3:g} kHz, {loop.cycles} cycles; p99 jitter {us(jitter)}, "
+                 f"compute {us(compute)}; {loop.overruns} overruns")
+    job = s.job_result
     if job:
-        lines.append(f"identify    {job['state']}"
-                     + ("" if job["state"] in JOB_ENDS else f" {job.get('progress', 0.0):.0%}")
-                     + (f": {job['error']}" if job.get("error") else "")
-                     + (f", model {job['model_path']}" if job.get("model_path") else "")
-                     + ("" if "model_loaded" not in job else " (in use)" if job["model_loaded"] else " (not loaded)"))
-    amp = s.get("amplifier")
+        lines.append(f"identify    {job.state}"
+                     + ("" if job.state in JOB_ENDS else f" {job.progress or 0.0:.0%}")
+                     + (f": {job.error}" if job.error else "")
+                     + (f", model {job.model_path}" if job.model_path else "")
+                     + ("" if job.model_loaded is None else " (in use)" if job.model_loaded else " (not loaded)"))
+    amp = s.amplifier
     if amp:
-        lines.append(f"amplifier   {amp['name']} on {amp['port']}: {amp['state']}"
-                     + (f" ({amp['error']})" if amp.get("error") else ""))
-    rec = s.get("recorder")
+        lines.append(f"amplifier   {amp.name} on {amp.port}: {amp.state}" + (f" ({amp.error})" if amp.error else ""))
+    rec = s.recorder
     if rec:
-        lines.append(f"recorder    {rec['dir']}: " + (f"recording {rec['file']}" if rec["file"] else "between runs")
-                     + f"; {rec['runs']} runs, {rec['dropped']} batches dropped"
-                     + ("" if rec["alive"] else "; restarting")
-                     + (f"; {rec['error']}" if rec.get("error") else ""))
+        lines.append(f"recorder    {rec.dir}: " + (f"recording {rec.file}" if rec.file else "between runs")
+                     + f"; {rec.runs} runs, {rec.dropped} batches dropped"
+                     + ("" if rec.alive else "; restarting")
+                     + (f"; {rec.error}" if rec.error else ""))
     return lines
 
 
@@ -511,41 +513,41 @@ def _client_load(c, args) -> dict:
         return c.load_builtin(args.ref, duration_s=args.duration)
     from stagehil.numerics.reference import parse_reference
 
-    dt = args.dt or c.status()["loop"]["dt"]
+    dt = args.dt or c.status().loop.dt
     ref = parse_reference(args.ref, dt_s=dt, duration_s=1.0, base_dir=Path.cwd())
     return c.load_setpoints(ref.yd_um, dt)
 
 
-def _describe_load(c, args, r: dict) -> str:
-    ref = r["reference"]
-    return (f"loaded {args.ref}: {ref['samples']} samples, {ref['duration_s']:.1f} s at {_rate(ref['dt'])}; "
-            f"{r['state']}, `stagehil client start` runs it")
+def _describe_load(c, args, r: LoadResult) -> str:
+    ref = r.reference
+    return (f"loaded {args.ref}: {ref.samples} samples, {ref.duration_s:.1f} s at {_rate(ref.dt)}; "
+            f"{r.state}, `stagehil client start` runs it")
 
 
-def _describe_start(c, args, r: dict) -> str:
-    return (f"started at cycle {r['k_start']} ({c.status()['controller']['name']}): {r['state']} "
-            f"{r['reference']['name']}, {r['reference']['duration_s']:.1f} s")
+def _describe_start(c, args, r: StartResult) -> str:
+    return (f"started at cycle {r.k_start} ({c.status().controller.name}): {r.state} "
+            f"{r.reference.name}, {r.reference.duration_s:.1f} s")
 
 
-def _describe_stop(c, args, r: dict) -> str:
-    return f"{r['state']}: ramping to {c.status()['limits']['u_min_v']:g} V, then idle"
+def _describe_stop(c, args, r: StopResult) -> str:
+    return f"{r.state}: ramping to {c.status().limits.u_min_v:g} V, then idle"
 
 
-def _describe_estop(c, args, r: dict) -> str:
-    return f"e-stop: {r['state']} latched (outputs safe); clear with: stagehil client reset-fault"
+def _describe_estop(c, args, r: CommandResult) -> str:
+    return f"e-stop: {r.state} latched (outputs safe); clear with: stagehil client reset-fault"
 
 
-def _describe_reset_fault(c, args, r: dict) -> str:
-    ref = r["reference"]
-    return f"fault cleared: {r['state']}" + (f", {ref['name']} still loaded" if ref else "")
+def _describe_reset_fault(c, args, r: CommandResult) -> str:
+    ref = r.reference
+    return f"fault cleared: {r.state}" + (f", {ref.name} still loaded" if ref else "")
 
 
-def _describe_controller(c, args, r: dict) -> str:
+def _describe_controller(c, args, r: ControllerResult) -> str:
     """``set-controller`` and ``set-params``: the controller and the parameters given (all of
     them after a switch), and the state."""
-    ctl = r["controller"]
-    given = ctl["params"] if args.verb == "set-controller" else {k: ctl["params"][k] for k, _ in args.params}
-    return f"{ctl['name']}: {_params_text(given)}; {r['state']}"
+    ctl = r.controller
+    given = ctl.params if args.verb == "set-controller" else {k: ctl.params[k] for k, _ in args.params}
+    return f"{ctl.name}: {_params_text(given)}; {r.state}"
 
 
 def _client_identify(c, args) -> dict:
@@ -562,22 +564,22 @@ def _client_identify(c, args) -> dict:
             raise SystemExit(130) from None
 
 
-def _job_progress(progress, status: dict) -> None:
+def _job_progress(progress, status: Status) -> None:
     """``client identify``'s progress: the excitation's samples played (``status.job``), then the fit."""
-    job, result = status["job"], status["job_result"]
-    if job is not None and result["state"] == "collecting":
-        progress(round(job["progress"] * result["samples"]), result["samples"], "identify: collecting")
+    job, result = status.job, status.job_result
+    if job is not None and result.state == "collecting":
+        progress(round(job.progress * result.samples), result.samples, "identify: collecting")
     else:
-        progress(0, 1, f"identify: {result['state']}")
+        progress(0, 1, f"identify: {result.state}")
 
 
-def _describe_identify(c, args, r: dict) -> str:
-    v, d = r["validation"], r["dynamics"]
-    use = "now in use" if r.get("model_loaded") else f"not loaded: {r.get('reload_error', 'see the daemon log')}"
-    return (f"identified: {r['method']} KP model, {r['kernels']} kernels, validation max {v['max_error_pct']:.3f} % "
-            f"rms {v['rms_error_pct']:.3f} %; {d['resonance_hz']:.1f} Hz, damping {d['damping_ratio']:.3f}; "
-            f"written to {r['model_path']} (the daemon's machine), {use}; `stagehil tune --config "
-            f"{c.status()['daemon']['config']}` designs the controllers for it")
+def _describe_identify(c, args, r: JobResult) -> str:
+    v, d = r.validation, r.dynamics
+    use = "now in use" if r.model_loaded else f"not loaded: {r.reload_error or 'see the daemon log'}"
+    return (f"identified: {r.method} KP model, {r.kernels} kernels, validation max {v.max_error_pct:.3f} % "
+            f"rms {v.rms_error_pct:.3f} %; {d['resonance_hz']:.1f} Hz, damping {d['damping_ratio']:.3f}; "
+            f"written to {r.model_path} (the daemon's machine), {use}; `stagehil tune --config "
+            f"{c.status().daemon.config}` designs the controllers for it")
 
 
 STREAM_ROW_S = 0.1  # client stream prints a row per this much loop time
@@ -586,15 +588,14 @@ STREAM_COLUMNS = ("t", "yd_um", "y_um", "e_um", "u_v")
 STREAM_FOR_SECONDS = "the time given (--seconds)"  # the ``ended_by`` of a stream that ran its course
 
 
-def _stream_rows(header: dict, rows) -> list[str]:
+def _stream_rows(batch: Batch) -> list[str]:
     """The rows ``client stream`` prints of a ``tel`` batch: those whose cycle is a multiple of
     ``STREAM_ROW_S`` (regular, whatever the batch size), error in nm."""
     import numpy as np
 
-    fields = header["fields"]
-    every = max(1, round(STREAM_ROW_S / header["dt"]))
-    picked = rows[rows[:, fields.index("k")] % every == 0]
-    cols = picked[:, [fields.index(name) for name in STREAM_COLUMNS]] * np.array([1, 1, 1, 1e3, 1])
+    every = max(1, round(STREAM_ROW_S / batch.header.dt))
+    picked = batch.where(batch["k"] % every == 0).select(STREAM_COLUMNS)
+    cols = picked.array * np.array([1, 1, 1, 1e3, 1])
     return [f"{t:12.4f} {yd:9.3f} {y:9.3f} {e:8.1f} {u:7.2f}" for t, yd, y, e, u in cols]
 
 
@@ -609,7 +610,7 @@ def _client_stream(c, args) -> dict:
     import numpy as np
 
     from stagehil.wire.client import DaemonTimeout
-    from stagehil.wire.protocol import ProtocolError
+    from stagehil.wire.errors import ProtocolError
 
     def say(line: str) -> None:
         if not args.json:
@@ -625,25 +626,25 @@ def _client_stream(c, args) -> dict:
     t_subscribed = t_first = time.monotonic()
     next_ask, started, ended = t_subscribed + STREAM_STATUS_S, False, STREAM_FOR_SECONDS
     try:
-        for header, rows, gap in c.batches():
+        for batch, gap in c.batches():
             now = time.monotonic()
             if ask_state and now >= next_ask:
                 next_ask, new = now + STREAM_STATUS_S, _state_phrase(c.status())
                 if new != state:
                     say(f"# {new}")
                     state = new
-            if header is not None:
+            if batch is not None:
                 if not started:
                     started, t_first = True, now
                 if gap:
                     say(f"# {gap} rows missed")
-                fields, rows_n, missed = header["fields"], rows_n + rows.shape[0], missed + gap
-                e = rows[:, fields.index("e_um")]
+                fields, rows_n, missed = list(batch.fields), rows_n + len(batch), missed + gap
+                e = batch["e_um"]
                 e = e[np.isfinite(e)]
                 if e.size:
                     errors_n, sum_e2 = errors_n + e.size, sum_e2 + float(e @ e)
                     max_e = max(max_e, float(np.abs(e).max()))
-                for line in _stream_rows(header, rows):
+                for line in _stream_rows(batch):
                     say(line)
             elif not started and now - t_subscribed > args.wait:
                 raise DaemonTimeout("no telemetry", endpoint=c.telemetry_addr, timeout_s=args.wait)
@@ -683,14 +684,14 @@ def _record(c, args) -> dict:
     from tqdm import tqdm
 
     from stagehil.wire.client import Client, DaemonTimeout
-    from stagehil.wire.protocol import CommandError, ProtocolError, run_meta
+    from stagehil.wire.errors import CommandError, ProtocolError
     from stagehil.workflows.record import StreamRecorder
 
     if not args.force and args.file.exists():
         raise ParameterError(f"{args.file} exists; give another file name, or --force to replace it")
     # What ran, from the daemon's status; a recording is made without it (said in its meta)
     # when the command socket is not ours to ask (a telemetry-only key) or does not answer.
-    status, no_status = {}, None
+    status, no_status = None, None
     if args.telemetry_curve:
         no_status = "recorded with a telemetry-only key, which may not ask for status"
     else:
@@ -699,7 +700,8 @@ def _record(c, args) -> dict:
                 status = probe.status()
         except (DaemonTimeout, CommandError) as exc:
             no_status = f"the daemon did not answer status: {exc}"
-    meta = {**run_meta(status), "command": c.command_addr, "telemetry": c.telemetry_addr}
+    meta = {**(status.run_meta() if status is not None else {"kind": "daemon"}), "command": c.command_addr,
+            "telemetry": c.telemetry_addr}
     if no_status:
         meta["run_meta_missing"] = no_status
     stream = StreamRecorder(args.file, meta, overwrite=args.force)
@@ -708,9 +710,9 @@ def _record(c, args) -> dict:
     bar = tqdm(total=args.seconds, unit="s", desc=f"recording {args.file.name}", leave=False,
                bar_format="{desc}: {n:.1f}/{total_fmt} s {postfix}" if args.seconds else "{desc}: {n:.1f} s {postfix}")
     try:
-        for header, rows, gap in c.batches(seconds=None if args.seconds is None else args.seconds + args.wait):
+        for batch, gap in c.batches(seconds=None if args.seconds is None else args.seconds + args.wait):
             now = time.monotonic()
-            if header is None:
+            if batch is None:
                 if not stream.started and now - t_first > args.wait:
                     raise ParameterError(f"no telemetry from {c.telemetry_addr} within {args.wait:g} s: is the daemon "
                                          "running, and is that its [telemetry] pub address? (no file written)")
@@ -718,7 +720,7 @@ def _record(c, args) -> dict:
                 continue
             if not stream.started:
                 t_first = now
-            if not stream.add(header, rows, gap):
+            if not stream.add(batch, gap):
                 ended = "the daemon's telemetry fields changed (set-controller): record again for the new ones"
                 break
             bar.update(now - t_first - bar.n)
@@ -944,7 +946,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stagehil: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_FAILURE
     if getattr(args, "json", False):
-        json.dump(result, sys.stdout)
+        json.dump(result.to_json() if isinstance(result, Reply) else result, sys.stdout)
         sys.stdout.write("\n")
     else:
         args.show(result)

@@ -494,12 +494,12 @@ def tel_batches(subs: dict, seconds: float) -> dict:
 def test_an_allowed_client_commands_and_streams(curve_daemon):
     c = curve_daemon["client"]
     s = c.status()
-    assert s["state"] == "idle" and s["telemetry"]["curve"] is True
-    assert s["auth"]["curve"] is True and s["auth"]["command_clients"] == 1 and s["auth"]["telemetry_clients"] == 2
-    assert c.load_builtin("paper-triangle", duration_s=5.0)["reference"]["name"] == "paper-triangle"
-    k_start = c.start()["k_start"]
-    fields, rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 5_000)  # curve found from status
-    assert rows.shape[0] > 1_000 and missed == 0 and "e_um" in fields
+    assert s.state == "idle" and s.telemetry.curve is True
+    assert s.auth.curve is True and s.auth.command_clients == 1 and s.auth.telemetry_clients == 2
+    assert c.load_builtin("paper-triangle", duration_s=5.0).reference.name == "paper-triangle"
+    k_start = c.start().k_start
+    rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 5_000)  # curve found from status
+    assert len(rows) > 1_000 and missed == 0 and "e_um" in rows
     c.stop()
     wait_state(c, "idle")
     # the command line, with the key files
@@ -525,7 +525,7 @@ def test_refused_clients_get_no_reply_and_change_nothing_while_telemetry_flows(c
     c, keys = curve_daemon["client"], curve_daemon["keys"]
     c.load_builtin("triangle:low=5,high=20", duration_s=2.0)
     before = c.status()
-    assert before["state"] == "idle" and before["reference"]["name"] == "triangle:low=5,high=20"
+    assert before.state == "idle" and before.reference.name == "triangle:low=5,high=20"
     sub = subscriber(curve_daemon, keys["lab"])
     headers: list = []
     attempts = [
@@ -549,21 +549,21 @@ def test_refused_clients_get_no_reply_and_change_nothing_while_telemetry_flows(c
             pending = {pool.submit(refused_request, curve_daemon, k, cmd, args): who for who, k, cmd, args in attempts}
             while not all(f.done() for f in pending):
                 drain_headers(sub, headers)
-                assert c.status()["state"] == "idle"  # the allowed client is served meanwhile
+                assert c.status().state == "idle"  # the allowed client is served meanwhile
                 time.sleep(0.05)
         for f, who in pending.items():
             assert isinstance(f.exception(), DaemonTimeout), (who, f.exception() or f.result())  # no reply
         drain_headers(sub, headers)
-        assert c.status()["state"] == "idle"
+        assert c.status().state == "idle"
         for _ in range(20):
             sub.poll(int(RECV_S * 1000))
             drain_headers(sub, headers)
     finally:
         sub.close(0)
     after = c.status()
-    assert after["state"] == "idle" and after["fault"] is None and after["fault_cause"] is None
-    assert after["reference"] == before["reference"]
-    assert after["controller"]["name"] == before["controller"]["name"]
+    assert after.state == "idle" and after.fault is None and after.fault_cause is None
+    assert after.reference == before.reference
+    assert after.controller.name == before.controller.name
     assert len(headers) > 10
     assert sum(protocol.gap_between(a, b) for a, b in zip(headers, headers[1:])) == 0  # no telemetry gap
     # each refused key is logged once, however often its client retried; the rest are counted
@@ -575,7 +575,7 @@ def test_refused_clients_get_no_reply_and_change_nothing_while_telemetry_flows(c
     assert [e["hint"] for e in refused if e.get("client_key") == scope] == [
         "only clients of [command] curve_allowed_clients may command"]
     assert {e["reason"] for e in refused} >= {"unknown key"}
-    assert after["auth"]["refused"] >= 4 and after["auth"]["refused"] >= len(refused)
+    assert after.auth.refused >= 4 and after.auth.refused >= len(refused)
 
 
 def test_telemetry_only_allowed_subscribers_receive_it(curve_daemon):
@@ -593,8 +593,8 @@ def test_telemetry_only_allowed_subscribers_receive_it(curve_daemon):
     # and the telemetry-only key through the client API: it subscribes, and asks nothing
     with Client(curve_daemon["cmd"], curve_daemon["pub"], timeout_s=NO_REPLY_S, curve=keys["scope"],
                 telemetry_curve=True) as scope:
-        fields, rows, missed = scope.telemetry(seconds=RECV_S, until_k=0)
-        assert rows.shape[0] > 0 and "y_um" in fields
+        rows, missed = scope.telemetry(seconds=RECV_S, until_k=0)
+        assert len(rows) > 0 and "y_um" in rows
     with pytest.raises(ParameterError, match="telemetry_curve=True needs curve"):
         Client(curve_daemon["cmd"], telemetry_curve=True)
 

@@ -1,7 +1,7 @@
 """`bench loop`'s subscriber counts what the daemon's framing delivers (stagehil.workflows.benchloop).
 
-The publisher frames with ``protocol.encode_telemetry`` and the subscriber decodes with
-``protocol.decode_telemetry``; these feed the subscriber's counting frames by hand, no
+The publisher frames with ``telemetry.encode_telemetry`` and the subscriber decodes with
+``telemetry.decode_telemetry``; these feed the subscriber's counting frames by hand, no
 sockets (the real run is in tests/test_loop.py).
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stagehil.wire import protocol
+from stagehil.wire import telemetry
 from stagehil.workflows.benchloop import TOPIC_END, TOPIC_HELLO, _count_batch
 
 FIELDS = ["t", "k", "y_um"]
@@ -19,7 +19,7 @@ DT = 1e-4
 def _batch(seq: int, k0: int, n: int) -> list:
     k = np.arange(k0, k0 + n, dtype=float)
     rows = np.column_stack((k * DT, k, np.sin(k)))
-    return [bytes(memoryview(f)) for f in protocol.encode_telemetry(seq, k0, DT, k0 * DT, FIELDS, rows)]
+    return [bytes(memoryview(f)) for f in telemetry.encode_telemetry(seq, k0, DT, k0 * DT, FIELDS, rows)]
 
 
 def _counts() -> dict:
@@ -68,5 +68,5 @@ def test_a_restarted_publisher_is_malformed_and_counting_starts_over():
 def test_the_bench_control_topics_are_not_telemetry_topics():
     # A subscription to b"tel" delivers them (prefix match), so they must differ from the
     # protocol's own topics and be told apart by frame 0.
-    assert TOPIC_HELLO.startswith(protocol.TOPIC_TEL) and TOPIC_END.startswith(protocol.TOPIC_TEL)
-    assert len({TOPIC_HELLO, TOPIC_END, protocol.TOPIC_TEL, protocol.TOPIC_TEL_JSON}) == 4
+    assert TOPIC_HELLO.startswith(telemetry.TOPIC_TEL) and TOPIC_END.startswith(telemetry.TOPIC_TEL)
+    assert len({TOPIC_HELLO, TOPIC_END, telemetry.TOPIC_TEL, telemetry.TOPIC_TEL_JSON}) == 4

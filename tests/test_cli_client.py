@@ -19,7 +19,7 @@ import zmq
 
 from conftest import ROOT, run_cli
 from stagehil import __version__
-from stagehil.wire import protocol
+from stagehil.wire import commands, replies, states
 from stagehil.cli import CLIENT_VERB_OF_COMMAND, _cli_words, build_parser
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
 
@@ -72,7 +72,7 @@ def test_every_client_verb_and_option_has_help_and_every_command_a_verb():
     for name, parser in [("client", client_parser), *verbs.items()]:
         for action in parser._actions:
             assert action.help, f"client {name}: {action.option_strings or action.dest} has no help"
-    assert set(verbs) == {CLIENT_VERB_OF_COMMAND.get(cmd, cmd) for cmd in protocol.COMMANDS} | {"stream", "record"}
+    assert set(verbs) == {CLIENT_VERB_OF_COMMAND.get(cmd, cmd) for cmd in states.COMMANDS} | {"stream", "record"}
 
 
 def test_a_daemon_message_is_shown_in_the_cli_verbs():
@@ -131,8 +131,8 @@ def test_set_controller_and_set_params_and_a_bad_value(daemon):
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.startswith("stagehil: bad_value: set-params refused: ") and "ki_per_s" in proc.stderr
     after = daemon["client"].status()
-    assert after["state"] == before["state"] == "idle"
-    assert after["controller"]["name"] == "pid" and after["controller"]["params"] == before["controller"]["params"]
+    assert after.state == before.state == "idle"
+    assert after.controller.name == "pid" and after.controller.params == before.controller.params
 
     result = one_object(client(daemon, "set-controller", "adaptive-kp-inverse", "--json"))  # the daemon's reply
     assert result["state"] == "idle" and result["controller"]["name"] == "adaptive-kp-inverse"
@@ -172,13 +172,18 @@ def test_stream_without_telemetry_fails_with_the_hint(daemon):
 
 DONE = {"state": "done", "method": "nnls", "levels": 40, "kernels": 861, "samples": 273859,
         "model_path": "models/stage-kp.json", "model_loaded": True,
-        "validation": {"signal": "paper complex wave", "max_error_pct": 0.435, "rms_error_pct": 0.16},
+        "validation": {"signal": "paper complex wave", "max_error_pct": 0.435, "rms_error_pct": 0.16, "samples": 30000,
+                       "max_error_um": 0.21, "rms_error_um": 0.08, "output_range_um": 48.0},
         "dynamics": {"resonance_hz": 800.0, "damping_ratio": 0.1}}
+
+
+STATUS = json.loads((ROOT / "tests" / "fixtures" / "status.json").read_text())  # a whole status result
 
 
 def job_status(job_result: dict, progress: float | None = None) -> dict:
     job = None if progress is None else {"name": "identify", "progress": progress, "done": False, "aborted": False}
-    return {"state": "idle", "job": job, "job_result": job_result, "daemon": {"config": "lab/stage.toml"}}
+    return {**STATUS, "state": "idle", "job": job, "job_result": job_result,
+            "daemon": {**STATUS["daemon"], "config": "lab/stage.toml"}}
 
 
 def collecting(progress: float) -> dict:
@@ -202,10 +207,10 @@ class ScriptedDaemon(threading.Thread):
         while not self.stop:
             if not self.sock.poll(50):
                 continue
-            cmd = protocol.decode_request(self.sock.recv_multipart()).cmd
+            cmd = commands.decode_request(self.sock.recv_multipart()).cmd
             self.commands.append(cmd)
             status = self.script.pop(0) if len(self.script) > 1 else self.script[0]
-            self.sock.send_multipart(protocol.encode_reply_ok(status))
+            self.sock.send_multipart(replies.encode_reply_ok(status))
         self.sock.close(0)
 
 

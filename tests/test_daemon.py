@@ -17,7 +17,7 @@ import pytest
 import zmq
 
 from conftest import ROOT, run_cli, run_cli_at_once
-from stagehil.wire import protocol
+from stagehil.wire import commands, errors, telemetry
 from stagehil.wire.client import Client
 from stagehil.config import load_config
 from stagehil.workflows.simulate import run_simulation
@@ -114,15 +114,15 @@ def drain_headers(sub, headers: list) -> None:
             msg = sub.recv_multipart(flags=zmq.NOBLOCK)
         except zmq.Again:
             return
-        if msg[0] == protocol.TOPIC_TEL:
-            headers.append(protocol.decode_telemetry(msg)[0])
+        if msg[0] == telemetry.TOPIC_TEL:
+            headers.append(telemetry.decode_telemetry(msg).header)
 
 
 def wait_state(client: Client, state: str, timeout_s: float = 60.0) -> dict:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         status = client.status()
-        if status["state"] == state:
+        if status.state == state:
             return status
         time.sleep(0.05)
     raise AssertionError(f"state {status['state']!r}, expected {state!r}")
@@ -130,26 +130,29 @@ def wait_state(client: Client, state: str, timeout_s: float = 60.0) -> dict:
 
 def test_status_reports_the_contract(daemon):
     s = daemon["client"].status()
-    assert s["state"] == "idle" and s["fault"] is None
-    assert s["controller"]["name"] == "adaptive-kp-inverse"
-    assert s["loop"]["dt"] == pytest.approx(1e-4)
-    assert s["telemetry"]["fields"][:7] == ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v"]
-    assert {"y_min_um", "y_max_um", "u_min_v", "u_max_v"} <= set(s["limits"])
+    assert s.state == "idle" and s.fault is None
+    assert s.controller.name == "adaptive-kp-inverse"
+    assert s.loop.dt == pytest.approx(1e-4)
+    assert s.telemetry.fields[:7] == ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v"]
+    assert s.limits.y_min_um < s.limits.y_max_um and s.limits.u_min_v < s.limits.u_max_v
+    assert s.unknown_keys() == []  # the daemon's reply has exactly the documented keys
+    assert [c.name for c in s.telemetry.columns] == s.telemetry.fields  # the schema, every column with its unit
+    assert s.telemetry.unit("y_um") == "um" and s.telemetry.unit("u_v") == "V" and "paper-triangle" in s.builtins
 
 
 def test_tracks_paper_triangle_as_simulate_does(daemon, kp_config):
     c = daemon["client"]
     c.load_builtin("paper-triangle", duration_s=10.0)
-    k_start = c.start()["k_start"]
+    k_start = c.start().k_start
     # 3 s of loop time, however long a loaded machine takes to run them (bounded, not timed).
-    fields, rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 30_000)
+    rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 30_000)
     c.stop()
     wait_state(c, "idle")
-    k = rows[:, fields.index("k")]
-    settled = rows[(k >= k_start + 10_000) & (k < k_start + 30_000)]  # after 1 s, as `--settle 1`
-    assert settled.shape[0] == 20_000
+    k = rows["k"]
+    settled = rows.where((k >= k_start + 10_000) & (k < k_start + 30_000))  # after 1 s, as `--settle 1`
+    assert len(settled) == 20_000
     assert missed == 0
-    e = settled[:, fields.index("e_um")]
+    e = settled["e_um"]
     rms_daemon = float(np.sqrt(np.mean(e * e)))
     cfg = load_config(kp_config[1])
     offline, _, _ = run_simulation(cfg, controller="adaptive-kp-inverse", reference="paper-triangle", duration_s=3.0, settle_s=1.0)
@@ -175,9 +178,9 @@ def test_bad_requests_get_error_codes_change_nothing_and_leave_no_telemetry_gap(
         ([json.dumps({"cmd": "start", "args": {"now": True}}).encode()], "bad_request"),
         ([json.dumps({"cmd": "set_params", "args": {"params": "fast"}}).encode()], "bad_request"),
         ([json.dumps({"cmd": "warp", "args": {}}).encode()], "unknown_command"),
-        (protocol.encode_request("load_reference", {"dt": 1e-4}, np.array([10.0, math.nan, 12.0])), "bad_value"),
-        (protocol.encode_request("load_reference", {"dt": 1e-4}, np.array([10.0, 500.0])), "outside_limits"),
-        ([json.dumps({"cmd": "load_reference", "args": {"dt": 1e-4}}).encode(), b"\0" * (protocol.DEFAULT_MAX_BYTES + 8)], "too_large"),
+        (commands.encode_request("load_reference", {"dt": 1e-4}, np.array([10.0, math.nan, 12.0])), "bad_value"),
+        (commands.encode_request("load_reference", {"dt": 1e-4}, np.array([10.0, 500.0])), "outside_limits"),
+        ([json.dumps({"cmd": "load_reference", "args": {"dt": 1e-4}}).encode(), b"\0" * (commands.DEFAULT_MAX_BYTES + 8)], "too_large"),
         ([json.dumps({"cmd": "reset_fault", "args": {}}).encode()], "bad_state"),
     ]
     headers = []
@@ -190,11 +193,11 @@ def test_bad_requests_get_error_codes_change_nothing_and_leave_no_telemetry_gap(
     for _ in range(20):  # and telemetry still flows (each receive bounded by REPLY_TIMEOUT_S)
         msg = sub.recv_multipart()
         if msg[0] == b"tel":
-            headers.append(protocol.decode_telemetry(msg)[0])
+            headers.append(telemetry.decode_telemetry(msg).header)
     after = daemon["client"].status()
-    assert after["state"] == before["state"] and after["reference"] == before["reference"]
+    assert after.state == before.state and after.reference == before.reference
     assert len(headers) > 5
-    assert sum(protocol.gap_between(a, b) for a, b in zip(headers, headers[1:])) == 0
+    assert sum(telemetry.gap_between(a, b) for a, b in zip(headers, headers[1:])) == 0
     req.close(0)
     sub.close(0)
 
@@ -203,11 +206,11 @@ def test_estop_latches_a_fault_until_reset(daemon):
     c = daemon["client"]
     c.estop()
     s = c.status()
-    assert s["state"] == "fault" and "estop" in s["fault"]
-    with pytest.raises(protocol.CommandError, match="fault"):
+    assert s.state == "fault" and "estop" in s.fault
+    with pytest.raises(errors.CommandError, match="fault"):
         c.start()
     c.reset_fault()
-    assert c.status()["state"] == "idle"
+    assert c.status().state == "idle"
 
 
 def test_a_client_written_from_the_protocol_doc_alone(daemon, tmp_path):
@@ -251,29 +254,29 @@ def test_identify_runs_as_a_job_while_status_answers_and_telemetry_flows(daemon,
     out = tmp_path / "job-kp.json"
     reply = c.request("identify", {"out": str(out)})
     assert reply["job"]["name"] == "identify" and reply["job_result"]["state"] == "collecting"
-    with pytest.raises(protocol.CommandError, match="identification in progress"):
+    with pytest.raises(errors.CommandError, match="identification in progress"):
         c.start()  # the stage is busy: refused, and the service stays responsive
     headers, states, latencies_ms = [], set(), []
     deadline = time.monotonic() + 300.0
     while time.monotonic() < deadline:
         t0 = time.monotonic()
-        result = c.status()["job_result"]  # answers through collecting, fitting and the model reload
+        result = c.status().job_result  # answers through collecting, fitting and the model reload
         latencies_ms.append((time.monotonic() - t0) * 1e3)
-        states.add(result["state"])
+        states.add(result.state)
         drain_headers(sub, headers)
-        if result["state"] in ("done", "failed", "aborted"):
+        if result.state in ("done", "failed", "aborted"):
             break
         time.sleep(0.02)
     sub.close(0)
     print(f"status during the job: {len(latencies_ms)} requests, max {max(latencies_ms):.1f} ms")  # reported only
-    assert result["state"] == "done", result
+    assert result.state == "done", result
     assert {"collecting", "fitting"} <= states
-    assert out.exists() and result["model_path"] == str(out) and result["model_loaded"] is True
-    assert result["validation"]["max_error_pct"] < 2.0
+    assert out.exists() and result.model_path == str(out) and result.model_loaded is True
+    assert result.validation.max_error_pct < 2.0
     assert len(headers) > 10
-    assert sum(protocol.gap_between(a, b) for a, b in zip(headers, headers[1:])) == 0  # no telemetry gap
+    assert sum(telemetry.gap_between(a, b) for a, b in zip(headers, headers[1:])) == 0  # no telemetry gap
     status = c.status()
-    assert status["state"] == "idle" and status["job"] is None and status["job_result"]["state"] == "done"
+    assert status.state == "idle" and status.job is None and status.job_result.state == "done"
 
 
 def test_a_second_daemon_on_the_same_stage_exits_2_naming_what_is_taken(daemon, kp_config, tmp_path):
@@ -295,7 +298,7 @@ def test_a_second_daemon_on_the_same_stage_exits_2_naming_what_is_taken(daemon, 
     proc = on_other_stage
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert f"command.bind = 'tcp://127.0.0.1:{cmd_port}': address already in use" in proc.stderr
-    assert daemon["client"].status()["state"] in ("idle", "running")  # the first one never noticed
+    assert daemon["client"].status().state in ("idle", "running")  # the first one never noticed
 
 
 @pytest.mark.parametrize(
@@ -340,13 +343,13 @@ def test_with_a_fresh_numba_cache_every_command_answers_and_kill_9_leaves_no_pro
     try:
         c = d["client"]
         compiled_before_ready = set(cache.rglob("*.nbi"))
-        assert c.load_builtin("paper-triangle", duration_s=3.0)["reference"]["samples"] == 30_000
-        assert c.start()["state"] == "running"
-        assert c.status()["state"] == "running"
+        assert c.load_builtin("paper-triangle", duration_s=3.0).reference.samples == 30_000
+        assert c.start().state == "running"
+        assert c.status().state == "running"
         c.stop()
         wait_state(c, "idle")
         for name in ("smc", "pid", "adaptive-kp", "adaptive-kp-inverse"):
-            assert c.set_controller(name)["controller"]["name"] == name
+            assert c.set_controller(name).controller.name == name
         assert compiled_before_ready  # it did compile into the empty cache, all of it before it was ready:
         assert set(cache.rglob("*.nbi")) == compiled_before_ready  # a run and every controller compiled nothing
         main = d["proc"].pid
@@ -438,10 +441,10 @@ def test_a_subscriber_that_never_reads_stalls_neither_the_loop_nor_the_others(da
         s.connect(daemon["pub"])
         stuck.append(s)
     c = daemon["client"]
-    before = c.status()["loop"]["cycles"]
-    fields, rows, missed = c.telemetry(seconds=120.0, until_k=before + 40_000)  # 4 s of loop time
-    assert missed == 0 and rows.shape[0] >= 30_000
-    assert c.status()["telemetry"]["dropped"] == 0  # the publisher kept up with the loop's ring
+    before = c.status().loop.cycles
+    rows, missed = c.telemetry(seconds=120.0, until_k=before + 40_000)  # 4 s of loop time
+    assert missed == 0 and len(rows) >= 30_000
+    assert c.status().telemetry.dropped == 0  # the publisher kept up with the loop's ring
     for s in stuck:
         s.close(0)
 
@@ -452,14 +455,14 @@ def test_a_client_that_leaves_mid_request_does_not_wedge_the_command_socket(daem
         gone = ctx.socket(zmq.REQ)
         gone.setsockopt(zmq.LINGER, 0)
         gone.connect(daemon["cmd"])
-        gone.send_multipart(protocol.encode_request("status"))
+        gone.send_multipart(commands.encode_request("status"))
         gone.close(0)  # before the reply: the daemon's reply has nowhere to go
-    assert daemon["client"].status()["state"] in ("idle", "running", "fault")  # the next client is served
+    assert daemon["client"].status().state in ("idle", "running", "fault")  # the next client is served
 
 
 def test_every_state_change_is_logged_once_with_its_origin(daemon):
     c = daemon["client"]
-    if c.status()["state"] == "fault":
+    if c.status().state == "fault":
         c.reset_fault()
     wait_state(c, "idle")
     marker = f"marker-{time.monotonic_ns()}"
@@ -491,11 +494,11 @@ def test_a_frame_far_past_the_size_limit_is_dropped_by_the_socket_and_the_daemon
     big.setsockopt(zmq.RCVTIMEO, 3000)
     big.connect(daemon["cmd"])
     big.send_multipart([json.dumps({"cmd": "load_reference", "args": {"dt": 1e-4}}).encode(),
-                        b"\0" * (protocol.DEFAULT_MAX_BYTES + 4 * 1024 * 1024)])
+                        b"\0" * (commands.DEFAULT_MAX_BYTES + 4 * 1024 * 1024)])
     with pytest.raises(zmq.Again):
         big.recv()  # no reply: libzmq dropped the peer before the frame was in memory whole
     big.close(0)
-    assert daemon["client"].status()["state"] in ("idle", "running", "fault")  # and the next client is served
+    assert daemon["client"].status().state in ("idle", "running", "fault")  # and the next client is served
 
 
 # Last: it ends the module's daemon.

@@ -90,16 +90,16 @@ def test_at_start_the_offset_is_0_v_the_clamp_set_and_status_shows_it(bench):
     state = sim.snapshot()
     assert all_zero(sim) and state["echo"] is False
     assert state["channels"]["x"]["max_v"] == CLAMP_V and state["channels"]["x"]["min_v"] == 0.0
-    amp = d["client"].status()["amplifier"]
-    assert amp["name"] == "mdt69x" and amp["port"] == sim.port and amp["state"] == "ok" and amp["error"] is None
-    st = amp["status"]
+    amp = d["client"].status().amplifier
+    assert amp.name == "mdt69x" and amp.port == sim.port and amp.state == "ok" and amp.error is None
+    st = amp.status
     assert st["model"] == "MDT693B" and st["limit_v"] == 100.0 and st["clamp_v"] == CLAMP_V
     assert st["echo_at_connect"] is True and st["master_scan"] is False
     assert st["channels"]["x"]["max_v"] == CLAMP_V and abs(st["channels"]["x"]["output_v"]) < 0.5
     (ready,) = log_events(d, "amplifier.ready")
     assert ready["clamp_v"] == CLAMP_V and ready["echo_at_connect"] is True
-    polls = amp["polls"]
-    until(lambda: d["client"].status()["amplifier"]["polls"] > polls + 2, "the status poll goes on")
+    polls = amp.polls
+    until(lambda: d["client"].status().amplifier.polls > polls + 2, "the status poll goes on")
 
 
 def test_an_estop_puts_the_amplifier_safe(bench):
@@ -108,11 +108,11 @@ def test_an_estop_puts_the_amplifier_safe(bench):
     unsafe(sim)
     c.estop()
     until(lambda: all_zero(sim), "setpoints at 0 V and master scan off after the estop")
-    safe = until(lambda: c.status()["amplifier"]["safe_state"], "status.amplifier.safe_state")
+    safe = until(lambda: c.status().amplifier.safe_state, "status.amplifier.safe_state")
     assert safe["reason"] == "estop" and safe["ok"] is True
     assert [e["reason"] for e in log_events(d, "amplifier.safe_state")] == ["estop"]  # once
     c.reset_fault()
-    assert c.status()["state"] == "idle"
+    assert c.status().state == "idle"
 
 
 def test_a_run_stop_puts_the_amplifier_safe(bench):
@@ -124,7 +124,7 @@ def test_a_run_stop_puts_the_amplifier_safe(bench):
     c.stop()
     wait_state(c, "idle")
     until(lambda: all_zero(sim), "setpoints at 0 V after the run's stop")
-    until(lambda: c.status()["amplifier"]["safe_state"]["reason"] == "run stopped", "the safe state's reason")
+    until(lambda: c.status().amplifier.safe_state["reason"] == "run stopped", "the safe state's reason")
 
 
 def test_a_silent_amplifier_shows_in_status_and_never_stalls_a_reply(bench):
@@ -136,25 +136,25 @@ def test_a_silent_amplifier_shows_in_status_and_never_stalls_a_reply(bench):
         until(lambda: len(sim.received) > seen, "the next status poll reaches the unit (and gets no reply)")
         # The supervisor now waits AMP_TIMEOUT_S for a reply, and as long again to resync;
         # a status reply that shows the call still in flight cannot have waited for it.
-        amp = c.status()["amplifier"]
-        assert amp["busy"] is not None and amp["busy"]["operation"] == "status", amp
-        assert c.load_builtin("paper-triangle", duration_s=1.0)["reference"]["samples"] > 0  # commands still go
-        lost = until(lambda: (a := c.status()["amplifier"])["state"] == "lost" and a, "status.amplifier.state lost")
-        assert "AmplifierTimeout" in lost["error"] and "no reply to" in lost["error"]
-        assert lost["errors"] >= 1
+        amp = c.status().amplifier
+        assert amp.busy is not None and amp.busy["operation"] == "status", amp
+        assert c.load_builtin("paper-triangle", duration_s=1.0).reference.samples > 0  # commands still go
+        lost = until(lambda: (a := c.status().amplifier).state == "lost" and a, "status.amplifier.state lost")
+        assert "AmplifierTimeout" in lost.error and "no reply to" in lost.error
+        assert lost.errors >= 1
         assert len(log_events(d, "amplifier.lost")) == 1
         # An estop with the amplifier dead: the loop faults at once, the amplifier's safe state
         # is attempted (and recorded as failed), the reply never waits for it.
         unsafe(sim)
-        assert c.estop()["state"] == "fault"
-        failed = until(lambda: (f := c.status()["amplifier"]["safe_state"])["reason"] == "estop" and not f["ok"] and f,
+        assert c.estop().state == "fault"
+        failed = until(lambda: (f := c.status().amplifier.safe_state)["reason"] == "estop" and not f["ok"] and f,
                        "the failed safe state recorded")
         assert "AmplifierTimeout" in failed["error"]
         assert log_events(d, "amplifier.safe_state_failed")[-1]["reason"] == "estop"
     finally:
         sim.set_fault(None)
-    back = until(lambda: (a := c.status()["amplifier"])["state"] == "ok" and a, "reconnected once the unit answers")
-    assert back["reconnects"] >= 1 and back["error"] is None and back["status"]["clamp_v"] == CLAMP_V
+    back = until(lambda: (a := c.status().amplifier).state == "ok" and a, "reconnected once the unit answers")
+    assert back.reconnects >= 1 and back.error is None and back.status["clamp_v"] == CLAMP_V
     assert len(log_events(d, "amplifier.reconnected")) == 1
     assert all_zero(sim)  # a reconnect is a safe state too: what the dead link could not do is done
     c.reset_fault()

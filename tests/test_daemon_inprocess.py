@@ -13,7 +13,7 @@ from collections import deque
 import numpy as np
 import pytest
 
-from stagehil.wire import protocol
+from stagehil.wire import commands, errors
 from stagehil.config import load_config
 from stagehil.daemon import service as service_mod
 from stagehil.daemon.loopproc import MAX_FIELDS, LoopState
@@ -56,7 +56,7 @@ def call(st: LoopState, cmd, args=None):
     """Dispatch one call; returns the result or raises the refusal as a ProtocolError."""
     reply = st.dispatch(Call(1, str(cmd.value if isinstance(cmd, Internal) else cmd), args or {}))
     if not reply.ok:
-        raise protocol.ProtocolError(reply.code, reply.message)
+        raise errors.ProtocolError(reply.code, reply.message)
     return reply.result
 
 
@@ -85,7 +85,7 @@ def test_the_loop_refuses_with_a_code_and_changes_nothing(loop, prepare, cmd, ar
     if prepare:
         call(loop, prepare)
     before = (loop.state, loop.fault, loop.controller_name, dict(loop.controller_params), loop.playback.n, list(loop.fields))
-    with pytest.raises(protocol.ProtocolError) as info:
+    with pytest.raises(errors.ProtocolError) as info:
         call(loop, cmd, args)
     assert info.value.code == code and info.value.message
     after = (loop.state, loop.fault, loop.controller_name, dict(loop.controller_params), loop.playback.n, list(loop.fields))
@@ -147,10 +147,10 @@ def test_set_params_while_running_takes_safe_keys_live_and_refuses_the_others(lo
     ctl = loop.controller
     result = call(loop, "set_params", {"params": {"gamma": 0.1}})
     assert loop.controller is ctl and result["controller"]["params"]["gamma"] == 0.1  # the same controller, live
-    with pytest.raises(protocol.ProtocolError) as info:
+    with pytest.raises(errors.ProtocolError) as info:
         call(loop, "set_params", {"params": {"surface_hz": 900.0}})
     assert info.value.code == "bad_state" and "surface_hz" in info.value.message
-    with pytest.raises(protocol.ProtocolError) as info:
+    with pytest.raises(errors.ProtocolError) as info:
         call(loop, "set_params", {"params": {"gamma": -1.0}})
     assert info.value.code == "bad_value"
     assert loop.controller.params.gamma == 0.1 and loop.state == "running"
@@ -244,7 +244,7 @@ def svc(cfg):
 
 
 def request(service: Service, cmd: str, args=None, setpoints=None) -> dict:
-    return json.loads(service.handle_request(protocol.encode_request(cmd, args, setpoints))[0])
+    return json.loads(service.handle_request(commands.encode_request(cmd, args, setpoints))[0])
 
 
 def shm_blocks() -> set[str]:
@@ -259,14 +259,14 @@ def shm_blocks() -> set[str]:
         ([json.dumps({"cmd": "peek", "args": {}}).encode()], "unknown_command"),  # internal commands stay internal
         ([json.dumps({"cmd": "shutdown", "args": {}}).encode()], "unknown_command"),
         ([json.dumps({"cmd": "start", "args": {}}).encode(), b"12345678"], "bad_request"),
-        (protocol.encode_request("load_reference", {"dt": 1e-4}, np.array([10.0, np.inf])), "bad_value"),
-        (protocol.encode_request("load_reference", {"dt": 2e-4}, np.array([10.0, 11.0])), "bad_value"),
-        (protocol.encode_request("load_reference", {"dt": 1e-4}, np.full(30_000, 10.0)), "too_large"),
-        (protocol.encode_request("load_reference", {"dt": 1e-4, "append": True}, np.full(10, 10.0)), "bad_state"),
-        (protocol.encode_request("load_reference", {"builtin": "triangle:low=1,high=500", "duration": 1.0}), "outside_limits"),
-        (protocol.encode_request("load_reference", {"builtin": "paper-triangle", "duration": 10.0}), "too_large"),
-        (protocol.encode_request("set_controller", {"name": "pid", "params": {"ki": 1}}), "bad_request"),
-        (protocol.encode_request("reset_fault"), "bad_state"),
+        (commands.encode_request("load_reference", {"dt": 1e-4}, np.array([10.0, np.inf])), "bad_value"),
+        (commands.encode_request("load_reference", {"dt": 2e-4}, np.array([10.0, 11.0])), "bad_value"),
+        (commands.encode_request("load_reference", {"dt": 1e-4}, np.full(30_000, 10.0)), "too_large"),
+        (commands.encode_request("load_reference", {"dt": 1e-4, "append": True}, np.full(10, 10.0)), "bad_state"),
+        (commands.encode_request("load_reference", {"builtin": "triangle:low=1,high=500", "duration": 1.0}), "outside_limits"),
+        (commands.encode_request("load_reference", {"builtin": "paper-triangle", "duration": 10.0}), "too_large"),
+        (commands.encode_request("set_controller", {"name": "pid", "params": {"ki": 1}}), "bad_request"),
+        (commands.encode_request("reset_fault"), "bad_state"),
     ],
 )
 def test_bad_requests_get_their_code_and_change_nothing(svc, frames, code):

@@ -38,9 +38,9 @@ def closed_recording(client, runs_before: int) -> tuple[np.ndarray, dict]:
     deadline = time.monotonic() + FILE_TIMEOUT_S
     path = None
     while time.monotonic() < deadline:
-        rec = client.status()["recorder"]
-        if rec["runs"] > runs_before and rec["file"] is None and path is None:
-            path = Path(sorted(Path(rec["dir"]).glob("*.h5"), key=os.path.getmtime)[-1])
+        rec = client.status().recorder
+        if rec.runs > runs_before and rec.file is None and path is None:
+            path = Path(sorted(Path(rec.dir).glob("*.h5"), key=os.path.getmtime)[-1])
         if path is not None:
             data, meta = read_recording(path)
             if "ended_by" in meta:
@@ -52,17 +52,17 @@ def closed_recording(client, runs_before: int) -> tuple[np.ndarray, dict]:
 def test_a_run_is_recorded_whole_with_what_ran(rec_daemon):
     c = rec_daemon["client"]
     status = c.status()
-    assert status["recorder"]["alive"] and status["recorder"]["runs"] == 0
+    assert status.recorder.alive and status.recorder.runs == 0
     c.load_builtin("paper-triangle", duration_s=1.0)
-    k_start = c.start()["k_start"]
-    fields, rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 12_000)
+    k_start = c.start().k_start
+    rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 12_000)
     c.stop()  # at its end the last setpoint is held until stop: the run is start to idle
     wait_state(c, "idle")
     data, meta = closed_recording(c, 0)
 
     assert meta["recorded_by"] == "daemon" and meta["kind"] == "daemon"
-    assert meta["controller"] == status["controller"]["name"]
-    assert meta["params"] == status["controller"]["params"]
+    assert meta["controller"] == status.controller.name
+    assert meta["params"] == status.controller.params
     assert meta["reference"]["name"].startswith("paper-triangle") and meta["reference"]["duration_s"] == 1.0
     assert meta["config"] == str(rec_daemon["config"]) and meta["model"] and meta["stagehil_version"]
     assert meta["end_state"] == "idle" and meta["fault"] is None
@@ -70,20 +70,20 @@ def test_a_run_is_recorded_whole_with_what_ran(rec_daemon):
     k = data["k"]
     assert k[0] <= k_start < k[0] + 1_000 and k[-1] >= k_start + 10_000 + 2_000
     assert np.all(np.diff(k) == 1) and meta["gaps"] == [] and meta["missed_rows"] == 0
-    assert meta["fields"] == fields
+    assert meta["fields"] == list(rows.fields)
     # The same rows a subscriber got, where both have them.
-    k_sub = rows[:, fields.index("k")]
+    k_sub = rows["k"]
     both = np.intersect1d(k, k_sub)
     assert both.size > 9_000
-    recorded = np.column_stack([data[f] for f in fields])[np.isin(k, both)]
-    np.testing.assert_array_equal(recorded, rows[np.isin(k_sub, both)])
+    recorded = np.column_stack([data[f] for f in rows.fields])[np.isin(k, both)]
+    np.testing.assert_array_equal(recorded, rows.where(np.isin(k_sub, both)).array)
 
 
 def test_a_fault_and_its_ramp_to_safe_are_in_the_run_file(rec_daemon):
     c = rec_daemon["client"]
-    runs = c.status()["recorder"]["runs"]
+    runs = c.status().recorder.runs
     c.load_builtin("paper-triangle", duration_s=5.0)
-    k_start = c.start()["k_start"]
+    k_start = c.start().k_start
     c.telemetry(seconds=120.0, until_k=k_start + 3_000)
     c.estop()
     wait_state(c, "fault")
@@ -97,31 +97,31 @@ def test_a_fault_and_its_ramp_to_safe_are_in_the_run_file(rec_daemon):
 
 def test_a_killed_recorder_is_shown_leaves_a_readable_file_and_is_replaced(rec_daemon):
     c = rec_daemon["client"]
-    runs = c.status()["recorder"]["runs"]
+    runs = c.status().recorder.runs
     c.load_builtin("paper-triangle", duration_s=10.0)
-    k_start = c.start()["k_start"]
+    k_start = c.start().k_start
     c.telemetry(seconds=120.0, until_k=k_start + 5_000)
-    rec = c.status()["recorder"]
+    rec = c.status().recorder
     time.sleep(0.6)  # past a flush (every 0.25 s): the file then holds rows
-    os.kill(rec["pid"], signal.SIGKILL)
+    os.kill(rec.pid, signal.SIGKILL)
     deadline = time.monotonic() + FILE_TIMEOUT_S
-    while c.status()["recorder"]["error"] is None and time.monotonic() < deadline:
+    while c.status().recorder.error is None and time.monotonic() < deadline:
         time.sleep(0.05)
     shown = c.status()
-    assert shown["state"] == "running"  # the run goes on without its recorder
-    assert "exited" in shown["recorder"]["error"] and shown["recorder"]["file"] is None
-    data, _ = read_recording(rec["file"])  # what was flushed before the kill
+    assert shown.state == "running"  # the run goes on without its recorder
+    assert "exited" in shown.recorder.error and shown.recorder.file is None
+    data, _ = read_recording(rec.file)  # what was flushed before the kill
     assert data.shape[0] > 0 and np.all(np.diff(data["k"]) == 1) and data["k"][0] <= k_start
     c.stop()
     wait_state(c, "idle")
-    while not c.status()["recorder"]["alive"] and time.monotonic() < deadline:
+    while not c.status().recorder.alive and time.monotonic() < deadline:
         time.sleep(0.05)  # a new one, started without waiting for it (the service never waits)
 
     c.load_builtin("paper-triangle", duration_s=0.5)
-    k_start = c.start()["k_start"]
+    k_start = c.start().k_start
     c.telemetry(seconds=120.0, until_k=k_start + 2_000)
     c.stop()
     wait_state(c, "idle")
     data, meta = closed_recording(c, runs + 1)
-    assert c.status()["recorder"]["alive"] and c.status()["recorder"]["pid"] != rec["pid"]
+    assert c.status().recorder.alive and c.status().recorder.pid != rec.pid
     assert meta["end_state"] == "idle" and data["k"][0] <= k_start and np.all(np.diff(data["k"]) == 1)

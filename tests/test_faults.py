@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from stagehil.runtime.daq import create_driver
-from stagehil.wire.protocol import CommandError
+from stagehil.wire.errors import CommandError
 from stagehil_sim.faults import InjectedReadError, InjectedTimeout, InjectedWriteError
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
 
@@ -129,22 +129,22 @@ def test_the_daemon_survives_the_fault_with_the_outputs_safe_and_nothing_lost(kp
             c.load_builtin("paper-triangle", duration_s=60.0)
             c.start()
         except CommandError as exc:
-            assert c.status()["state"] == "fault", exc
+            assert c.status().state == "fault", exc
         status = wait_state(c, "fault", timeout_s=120.0)
-        assert status["fault_cause"] == cause, status["fault"]
-        assert words in status["fault"]
+        assert status.fault_cause == cause, status.fault
+        assert words in status.fault
         # after the fault: the loop goes on with the output held safe, and every row arrives
-        k_now = status["loop"]["cycles"]
-        fields, rows, missed = c.telemetry(seconds=60.0, until_k=k_now + 5_000)
-        assert missed == 0 and rows.shape[0] > 1000
-        later = rows[rows[:, fields.index("k")] > k_now + 200]  # past a fault's ramp (10 ms)
-        u, ao = later[:, fields.index("u_v")], later[:, fields.index("ao_v")]
+        k_now = status.loop.cycles
+        rows, missed = c.telemetry(seconds=60.0, until_k=k_now + 5_000)
+        assert missed == 0 and len(rows) > 1000
+        later = rows.where(rows["k"] > k_now + 200)  # past a fault's ramp (10 ms)
+        u, ao = later["u_v"], later["ao_v"]
         ok = ~np.isnan(u)  # rows of cycles whose read failed are NaN but t, k, fault_code
         assert ok.sum() > 0.9 * len(u)
-        assert np.all(u[ok] == status["limits"]["u_min_v"]) and np.all(ao[ok] == 0.0)
-        assert np.all(later[:, fields.index("fault_code")] > 0)
+        assert np.all(u[ok] == status.limits.u_min_v) and np.all(ao[ok] == 0.0)
+        assert np.all(later["fault_code"] > 0)
         # and it still takes commands: a reset clears the fault (an intermittent one may come back)
         c.reset_fault()
-        assert c.status()["state"] in ("idle", "fault")
+        assert c.status().state in ("idle", "fault")
     finally:
         stop_daemon(d)

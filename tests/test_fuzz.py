@@ -25,10 +25,10 @@ import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from stagehil.wire import protocol
+from stagehil.wire import commands, errors, states, telemetry
 from test_daemon import REPLY_TIMEOUT_S, daemon_config, drain_headers, free_port, start_daemon, stop_daemon
 
-COMMANDS = sorted(protocol.COMMANDS)
+COMMANDS = sorted(states.COMMANDS)
 # Requests that would legitimately change the state are kept out of the valid ones drawn:
 # the point is that a refused request changes nothing, which needs a daemon that stays put.
 CHANGING = {"start", "stop", "estop", "reset_fault", "identify", "set_controller", "set_params", "load_reference"}
@@ -89,8 +89,8 @@ def requests(draw) -> list[bytes]:
 def is_harmless_valid(frames: list[bytes]) -> bool:
     """True for a request the daemon may accept without any state change (status)."""
     try:
-        req = protocol.decode_request(frames)
-    except protocol.ProtocolError:
+        req = commands.decode_request(frames)
+    except errors.ProtocolError:
         return False
     return req.cmd not in CHANGING
 
@@ -120,7 +120,7 @@ def test_ten_thousand_bad_requests_end_nothing_and_change_nothing(fuzz_daemon):
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.RCVHWM, 1_000_000)
-    sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)
+    sub.setsockopt(zmq.SUBSCRIBE, telemetry.TOPIC_TEL)
     sub.connect(fuzz_daemon["pub"])
     client = fuzz_daemon["client"]
     before = view(client.status())
@@ -136,9 +136,9 @@ def test_ten_thousand_bad_requests_end_nothing_and_change_nothing(fuzz_daemon):
     def one(frames):
         if not is_harmless_valid(frames):
             try:
-                if protocol.decode_request(frames).cmd in CHANGING:
+                if commands.decode_request(frames).cmd in CHANGING:
                     return  # a valid request that would change the state: not drawn (see the module)
-            except protocol.ProtocolError:
+            except errors.ProtocolError:
                 pass
         sock.send_multipart(frames)
         reply = json.loads(sock.recv())  # a reply always comes (RCVTIMEO bounds a wedge) and is JSON
@@ -148,7 +148,7 @@ def test_ten_thousand_bad_requests_end_nothing_and_change_nothing(fuzz_daemon):
         else:
             counts["error"] += 1
             code = reply["error"]["code"]
-            assert code in protocol.ERROR_CODES and reply["error"]["message"], reply
+            assert code in errors.ERROR_CODES and reply["error"]["message"], reply
             codes[code] = codes.get(code, 0) + 1
         if (counts["ok"] + counts["error"]) % 200 == 0:
             drain()
@@ -161,6 +161,6 @@ def test_ten_thousand_bad_requests_end_nothing_and_change_nothing(fuzz_daemon):
     sent = counts["ok"] + counts["error"]
     print(f"fuzz: {sent} requests, {counts['error']} refused by code {codes}, {counts['ok']} accepted (status)")
     assert sent >= 0.9 * N_REQUESTS
-    assert len(headers) > 10 and sum(protocol.gap_between(a, b) for a, b in zip(headers, headers[1:])) == 0
+    assert len(headers) > 10 and sum(telemetry.gap_between(a, b) for a, b in zip(headers, headers[1:])) == 0
     sock.close(0)
     sub.close(0)

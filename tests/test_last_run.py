@@ -12,7 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from stagehil.wire import protocol
+from stagehil.wire import errors
+from stagehil.wire.telemetry import Rows
 from stagehil.daemon.runs import Run, RunLog
 from stagehil.numerics.metrics import METRIC_KEYS, TrackingTally, tracking_metrics
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
@@ -170,95 +171,90 @@ class Telemetry:
 
     def until(self, k: int | None) -> None:
         """Take batches until one ending at or past cycle ``k`` (None: the first batch)."""
-        for header, rows, gap in self.gen:
-            if header is None:
+        for batch, gap in self.gen:
+            if batch is None:
                 continue
             self.gaps += gap
-            self.fields = header["fields"]
-            self.chunks.append(rows)
-            self.k_next = header["k0"] + header["n"]
+            self.chunks.append(batch.where(slice(None)))  # a copy: the frame is not ours to keep
+            self.k_next = batch.header.k_end
             if k is None or self.k_next >= k:
                 return
         raise AssertionError(f"no telemetry up to cycle {k} within the time allowed")
 
-    def rows(self) -> np.ndarray:
+    def rows(self) -> Rows:
         self.gen.close()
-        return np.vstack(self.chunks)
-
-    def column(self, rows, name):
-        return rows[:, self.fields.index(name)]
+        return Rows.concat(self.chunks)
 
 
 def test_last_run_reports_a_stopped_run_as_the_telemetry_shows_it(daemon):
     c = daemon["client"]
-    assert c.status()["last_run"] is None  # no run has ended yet
+    assert c.status().last_run is None  # no run has ended yet
     c.load_builtin("paper-triangle", duration_s=1.0)
     tel = Telemetry(c)
     started = c.start()
-    k_start = started["k_start"]
+    k_start = started.k_start
     tel.until(k_start + 3000)  # 0.3 s of the run
-    assert c.status()["last_run"] is None  # still running: not a completed run
+    assert c.status().last_run is None  # still running: not a completed run
     stopped = c.stop()
-    assert stopped["state"] == "stopping" and stopped["k_stop"] > k_start
-    k_stop = stopped["k_stop"]
+    assert stopped.state == "stopping" and stopped.k_stop > k_start
+    k_stop = stopped.k_stop
     try:
         again = c.stop()
-    except protocol.CommandError:  # the 0.2 s ramp already ended (a slow machine): nothing to compare
+    except errors.CommandError:  # the 0.2 s ramp already ended (a slow machine): nothing to compare
         pass
     else:
-        assert again["k_stop"] == k_stop  # a repeated stop waits for the same ramp
+        assert again.k_stop == k_stop  # a repeated stop waits for the same ramp
     s = wait_state(c, "idle")
-    last = s["last_run"]  # the status that shows idle shows the run
+    last = s.last_run  # the status that shows idle shows the run
     assert last is not None
-    tel.until(last["k_end"])
+    tel.until(last.k_end)
     rows = tel.rows()
-    assert last["reference"] == "paper-triangle" and last["controller"] == s["controller"]["name"]
-    assert last["k_start"] == k_start and last["k_stop"] == k_stop and last["k_end"] > k_stop
-    assert last["end_state"] == "idle" and last["ended_by"] == "stop" and last["fault_cause"] is None
-    assert last["tracked_samples"] + last["rows_missing"] == k_stop - k_start
-    assert isinstance(last["ended_utc"], str) and "T" in last["ended_utc"]
-    k, code = tel.column(rows, "k"), tel.column(rows, "fault_code")
-    tracked = rows[(k >= k_start) & (k < k_stop) & (code == 0)]
+    assert last.reference == "paper-triangle" and last.controller == s.controller.name
+    assert last.k_start == k_start and last.k_stop == k_stop and last.k_end > k_stop
+    assert last.end_state == "idle" and last.ended_by == "stop" and last.fault_cause is None
+    assert last.tracked_samples + last.rows_missing == k_stop - k_start
+    assert isinstance(last.ended_utc, str) and "T" in last.ended_utc
+    k, code = rows["k"], rows["fault_code"]
+    tracked = rows.where((k >= k_start) & (k < k_stop) & (code == 0))
     if tel.gaps == 0:  # the client saw every row the daemon published (the usual case)
-        assert tracked.shape[0] == last["tracked_samples"]
-        expect = tracking_metrics(tel.column(tracked, "e_um"), tel.column(tracked, "yd_um"))
+        assert len(tracked) == last.tracked_samples
+        expect = tracking_metrics(tracked["e_um"], tracked["yd_um"])
         for key in METRIC_KEYS:
-            np.testing.assert_allclose(last[key], expect[key], rtol=1e-9, err_msg=key)
+            np.testing.assert_allclose(getattr(last, key), expect[key], rtol=1e-9, err_msg=key)
     else:  # a subscriber that fell behind: at least no more rows than the daemon's
-        assert tracked.shape[0] <= last["tracked_samples"]
-    assert 0.0 < last["rms_error_um"] < 1.0 and last["max_abs_error_um"] >= last["rms_error_um"]
-    assert last["reference_range_um"] > 10.0
+        assert len(tracked) <= last.tracked_samples
+    assert 0.0 < last.rms_error_um < 1.0 and last.max_abs_error_um >= last.rms_error_um
+    assert last.reference_range_um > 10.0
     # the stop ramp's rows (after k_stop) held e = 0: not in the figures
-    ramp = rows[(k >= k_stop) & (k < last["k_end"])]
-    assert ramp.shape[0] == 0 or np.all(tel.column(ramp, "e_um") == 0.0)
+    ramp = rows.where((k >= k_stop) & (k < last.k_end))
+    assert len(ramp) == 0 or np.all(ramp["e_um"] == 0.0)
 
 
 def test_an_estop_during_a_run_ends_it_by_fault_and_a_running_run_keeps_the_last_one(daemon):
     c = daemon["client"]
     wait_state(c, "idle")
-    previous = c.status()["last_run"]
-    assert previous is not None and previous["ended_by"] == "stop"  # the test before's
+    previous = c.status().last_run
+    assert previous is not None and previous.ended_by == "stop"  # the test before's
     c.load_builtin("paper-triangle", duration_s=1.0)
     tel = Telemetry(c)
-    k_start = c.start()["k_start"]
+    k_start = c.start().k_start
     tel.until(k_start + 1000)
-    assert c.status()["last_run"] == previous  # a run in progress is not a completed one
-    assert c.estop()["state"] == "fault"
+    assert c.status().last_run == previous  # a run in progress is not a completed one
+    assert c.estop().state == "fault"
     s = c.status()
-    last = s["last_run"]
-    assert s["state"] == "fault" and last["k_start"] == k_start
-    assert last["end_state"] == "fault" and last["ended_by"] == "fault" and last["fault_cause"] == "estop"
-    assert last["k_stop"] is None and last["k_end"] > k_start + 1000
-    assert last["tracked_samples"] + last["rows_missing"] == last["k_end"] - k_start
-    tel.until(last["k_end"] + 1)
+    last = s.last_run
+    assert s.state == "fault" and last.k_start == k_start
+    assert last.end_state == "fault" and last.ended_by == "fault" and last.fault_cause == "estop"
+    assert last.k_stop is None and last.k_end > k_start + 1000
+    assert last.tracked_samples + last.rows_missing == last.k_end - k_start
+    tel.until(last.k_end + 1)
     rows = tel.rows()
-    k, code = tel.column(rows, "k"), tel.column(rows, "fault_code")
-    assert np.all(code[k >= last["k_end"]] == 5.0) and np.all(code[(k >= k_start) & (k < last["k_end"])] == 0.0)
+    k, code = rows["k"], rows["fault_code"]
+    assert np.all(code[k >= last.k_end] == 5.0) and np.all(code[(k >= k_start) & (k < last.k_end)] == 0.0)
     if tel.gaps == 0:
-        tracked = rows[(k >= k_start) & (k < last["k_end"]) & (code == 0)]
-        assert tracked.shape[0] == last["tracked_samples"]
-        np.testing.assert_allclose(last["rms_error_um"], tracking_metrics(tel.column(tracked, "e_um"),
-                                                                          tel.column(tracked, "yd_um"))["rms_error_um"],
+        tracked = rows.where((k >= k_start) & (k < last.k_end) & (code == 0))
+        assert len(tracked) == last.tracked_samples
+        np.testing.assert_allclose(last.rms_error_um, tracking_metrics(tracked["e_um"], tracked["yd_um"])["rms_error_um"],
                                    rtol=1e-9)
     c.reset_fault()
-    assert c.status()["last_run"] == last  # a reset changes nothing of it
+    assert c.status().last_run == last  # a reset changes nothing of it

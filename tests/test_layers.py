@@ -91,8 +91,6 @@ WHY: dict[str, str] = {
 
 # Back edges not yet removed; the list must be empty when the work of issue 22 lands.
 TRANSITIONAL: frozenset[tuple[str, str]] = frozenset({
-    ("stagehil.wire.protocol", "stagehil.control"),
-    ("stagehil.wire.protocol", "stagehil.numerics.reference"),
     ("stagehil.facility.bluesky", "stagehil.runtime.cycle"),
     ("stagehil.facility.bluesky", "stagehil.control"),
     ("stagehil.facility.scope", "stagehil.numerics.reference"),
@@ -269,7 +267,7 @@ def test_the_whitelists_name_layers_and_modules_that_exist():
     assert set(API_TARGETS) == set(LAYERS["api"]) and set(API_TARGETS.values()) <= KNOWN
 
 
-@pytest.mark.xfail(strict=True, reason="issue 22: the wire's and the facility's last back edges are being removed")
+@pytest.mark.xfail(strict=True, reason="issue 22: the facility's last back edges are being removed")
 def test_no_transitional_back_edge_is_left():
     assert not TRANSITIONAL, f"back edges still allowed by TRANSITIONAL: {sorted(TRANSITIONAL)}"
 
@@ -320,15 +318,17 @@ def test_a_relative_import_beyond_the_top_package_is_an_error():
 
 
 def test_from_package_import_submodule_is_the_submodule():
-    (problem,) = _check("stagehil.wire.protocol", "from stagehil.workflows import simulate, progress\n")
-    assert "imports stagehil.workflows.simulate (workflows)" in problem and WHY["wire"] in problem
+    problems = _check("stagehil.wire.commands", "from stagehil.workflows import simulate, progress\n")
+    assert [p.split(" imports ")[1].split(" ")[0] for p in problems] == ["stagehil.workflows.simulate",
+                                                                        "stagehil.workflows.progress"]
+    assert all(WHY["wire"] in p for p in problems)
 
 
 def test_the_facility_talks_to_the_wire_only():
     assert _check("stagehil.facility.moves", "from stagehil.wire import client\nfrom stagehil import config, log\n") == []
-    (problem,) = _check("stagehil.facility.scope", "from stagehil.numerics.reference import BUILTINS\n")
+    (problem,) = _check("stagehil.facility.ioc", "from stagehil.numerics.reference import BUILTINS\n")
     assert WHY["facility"] in problem
-    (problem,) = _check("stagehil.facility.bluesky", "from stagehil.runtime.cycle import BASE_SIGNALS\n")
+    (problem,) = _check("stagehil.facility.moves", "from stagehil.runtime.cycle import BASE_SIGNALS\n")
     assert "imports stagehil.runtime.cycle (runtime)" in problem
 
 

@@ -506,17 +506,17 @@ def test_the_daemon_runs_through_the_emulated_card(kp_config, tmp_path):
     try:
         c = d["client"]
         status = c.status()
-        assert status["state"] == "idle"
+        assert status.state == "idle"
         assert '"driver": "pci1710"' in d["log"].read_text()  # the daemon.ready line
         c.load_builtin("paper-triangle", duration_s=10.0)
-        k_start = c.start()["k_start"]
-        fields, rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 30_000)
+        k_start = c.start().k_start
+        rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 30_000)
         c.estop()  # the card's outputs at 0 V, the fault latched
-        assert wait_state(c, "fault")["fault_cause"] == "estop"
-        k = rows[:, fields.index("k")]
-        settled = rows[(k >= k_start + 10_000) & (k < k_start + 30_000)]
-        assert settled.shape[0] == 20_000 and missed == 0
-        e = settled[:, fields.index("e_um")]
+        assert wait_state(c, "fault").fault_cause == "estop"
+        k = rows["k"]
+        settled = rows.where((k >= k_start + 10_000) & (k < k_start + 30_000))
+        assert len(settled) == 20_000 and missed == 0
+        e = settled["e_um"]
         rms_daemon = float(np.sqrt(np.mean(e * e)))
         offline, _, _ = run_simulation(load_config(sim_config), controller="adaptive-kp-inverse", reference="paper-triangle",
                                        duration_s=3.0, settle_s=1.0)

@@ -17,7 +17,7 @@ import pytest
 import zmq
 
 from conftest import ROOT, run_cli
-from stagehil.wire import protocol
+from stagehil.wire import telemetry
 from stagehil.workflows.record import read_recording
 
 FIELDS = ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code"]
@@ -51,7 +51,7 @@ class Publisher(threading.Thread):
                 self.skipped_at, self.k, self.skip = self.k, self.k + self.skip, 0
             k = np.arange(self.k, self.k + N, dtype=float)
             rows = np.column_stack([k * DT, k] + [np.sin(k * DT)] * (len(FIELDS) - 2))
-            self.sock.send_multipart(protocol.encode_telemetry(self.seq, self.k, DT, self.k * DT, FIELDS, rows))
+            self.sock.send_multipart(telemetry.encode_telemetry(self.seq, self.k, DT, self.k * DT, FIELDS, rows))
             self.seq += 1
             self.k += N
             time.sleep(0.01)

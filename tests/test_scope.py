@@ -1,5 +1,5 @@
 """`stagehil scope` headless (Qt's offscreen platform), fed by real sockets: a PUB socket
-sending the daemon's framing (``protocol.encode_batch``, as tests/test_record_stream.py's
+sending the daemon's framing (``telemetry.encode_batch``, as tests/test_record_stream.py's
 Publisher does) and a fake command socket (REP) that records what it is asked and answers
 ``status``. The curves must hold what was received (the min/max envelope keeps every extreme,
 the last point is the newest row), be drawn where the data says, stand still while paused;
@@ -23,7 +23,7 @@ import pytest
 import zmq
 
 from conftest import ROOT
-from stagehil.wire import protocol
+from stagehil.wire import commands, replies, telemetry
 from stagehil.facility import scope
 from stagehil.runtime.cycle import BASE_FIELDS
 from stagehil.errors import UnavailableError
@@ -146,7 +146,7 @@ class Publisher:
         return np.column_stack([cols[f] for f in FIELDS])
 
     def send(self, rows: np.ndarray) -> None:
-        for frames in protocol.encode_batch(self.seq, self.k, DT, FIELDS, rows, json_decimate=200):
+        for frames in telemetry.encode_batch(self.seq, self.k, DT, FIELDS, rows, json_decimate=200):
             self.sock.send_multipart(frames)
         self.sent.append(rows)
         self.seq += 1
@@ -179,15 +179,15 @@ class FakeDaemon(threading.Thread):
                 frames = self.sock.recv_multipart()
             except zmq.Again:
                 continue
-            req = protocol.decode_request(frames)
+            req = commands.decode_request(frames)
             args = req.args.model_dump(exclude_unset=True)
             self.requests.append((req.cmd, args))
             if req.cmd in self.refuse:
-                self.sock.send_multipart(protocol.encode_reply_error(*self.refuse[req.cmd]))
+                self.sock.send_multipart(replies.encode_reply_error(*self.refuse[req.cmd]))
             elif req.cmd == "status":
-                self.sock.send_multipart(protocol.encode_reply_ok(self.status))
+                self.sock.send_multipart(replies.encode_reply_ok(self.status))
             else:
-                self.sock.send_multipart(protocol.encode_reply_ok({"state": self.status["state"]}))
+                self.sock.send_multipart(replies.encode_reply_ok({"state": self.status["state"]}))
         self.sock.close(0)
 
     def commands(self) -> list[tuple[str, dict]]:
@@ -443,8 +443,8 @@ def tel_json_series(fields) -> set[str]:
     """The series PlotJuggler's JSON parser makes of the daemon's tel.json messages on topic
     tel.json: ``tel.json/<key>`` for every key of the row object."""
     rows = np.zeros((1, len(fields)))
-    (_, (topic, payload)) = protocol.encode_batch(0, 0, DT, fields, rows, json_decimate=1)
-    obj = protocol.decode_telemetry_json([topic, payload])
+    (_, (topic, payload)) = telemetry.encode_batch(0, 0, DT, fields, rows, json_decimate=1)
+    obj = telemetry.decode_telemetry_json([topic, payload])
     return {f"{topic.decode()}/{key}" for key in obj}
 
 

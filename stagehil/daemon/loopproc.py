@@ -9,7 +9,7 @@ without asking.
 
 :class:`LoopState` is the loop's state and its command handler (:meth:`LoopState.dispatch`),
 a plain object that the tests drive in-process. The loop's states are
-``protocol.TRANSITIONS``: idle (output held) -> running (the trajectory, blended in from
+``stagehil.wire.states.TRANSITIONS``: idle (output held) -> running (the trajectory, blended in from
 where the stage is; at its end the last setpoint is held) -> stopping (a ramp to the safe
 value over ``STOP_RAMP_S``) -> idle; any -> fault on estop, a safety trip, a driver error or
 an overrun fault, latched until ``reset_fault``, the output held at the safe value.
@@ -33,10 +33,11 @@ from typing import Any
 import numpy as np
 
 from stagehil.jit import compile_lock
-from stagehil.wire import protocol
 from stagehil.config import Config
 from stagehil.errors import StagehilError
 from stagehil.runtime.safety import FAULT_CAUSES, SafetyFault
+from stagehil.wire.errors import ProtocolError
+from stagehil.wire.states import STATES, State, after_event, next_state
 
 from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
 from stagehil.daemon.startup import die_with_parent
@@ -90,7 +91,7 @@ class LoopSnapshot:
     SLOTS = ("k", "cycles", "overruns", "overruns_late_start", "max_consecutive_overruns", "jitter_max_ns",
              "compute_max_ns", "state", "job_i", "controller_rev", "ref_j", "ref_n")
     NBYTES = 8 * len(SLOTS)
-    _STATE = {s: i for i, s in enumerate(protocol.STATES)}
+    _STATE = {s: i for i, s in enumerate(STATES)}
 
     def __init__(self, buf):
         self._v = memoryview(buf)[: self.NBYTES].cast("q")
@@ -108,7 +109,7 @@ class LoopSnapshot:
 
     def read(self) -> dict:
         out = dict(zip(self.SLOTS, self._v.tolist()))
-        out["state"] = protocol.STATES[out["state"]]
+        out["state"] = STATES[out["state"]]
         return out
 
     def release(self) -> None:
@@ -196,7 +197,8 @@ class LoopState:
         ctl = self.controller
         self._controller_info = {"name": self.controller_name, "params": ctl.params.model_dump(),
                                  "fields": list(ctl.fields), "safe_keys": sorted(ctl.safe_keys),
-                                 "rev": self.controller_rev, "layout": list(self.fields), "from_k": self.fields_from_k}
+                                 "rev": self.controller_rev, "layout": list(self.fields), "from_k": self.fields_from_k,
+                                 "columns": [s._asdict() for s in self.cycle.signals]}
 
     def warm_up(self) -> None:
         """Step every controller this loop could be switched to, on copies, before the loop is
@@ -274,7 +276,7 @@ class LoopState:
             k0, n, u_from = self.ramp
             x = (k - k0) / n
             if x >= 1.0:
-                self.state, self.state_k = protocol.after_event("stopping", "done"), k
+                self.state, self.state_k = after_event("stopping", "done"), k
                 u = self.hold_u = self.u_safe
                 self.send_event(Event("done", state=self.state, k=k))
             else:
@@ -307,7 +309,7 @@ class LoopState:
             self.job.done = self.job.aborted = True
             self.send_event(Event("job_done", message="aborted", state="fault", k=self.state_k))
         if self.state != "fault":
-            self.state, self.fault, self.fault_cause = protocol.after_event(self.state, "fault"), why, cause
+            self.state, self.fault, self.fault_cause = after_event(self.state, "fault"), why, cause
             self.cycle.fault_code = float(FAULT_CAUSES.get(cause, FAULT_CAUSES["error"]))
             self.send_event(Event("fault", message=why, state="fault", cause=cause, k=self.state_k))
 
@@ -318,7 +320,7 @@ class LoopState:
         error reply and leaves the state as it was."""
         try:
             return Reply(call.id, True, self.handle(call.cmd, call.args))
-        except protocol.ProtocolError as exc:
+        except ProtocolError as exc:
             return Reply(call.id, False, code=exc.code, message=exc.message)
         except StagehilError as exc:
             return Reply(call.id, False, code="bad_value", message=str(exc))
@@ -338,13 +340,13 @@ class LoopState:
             self._close_job()
             return {"state": self.state, "state_k": self.state_k}
         if self.job is not None and not self.job.done and cmd not in _JOB_BUSY_OK:
-            raise protocol.ProtocolError(
+            raise ProtocolError(
                 "bad_state", f"identification in progress ({100 * self.job.i / self.job.n:.0f} %): "
                 f"command {cmd} must wait until it is done (status.job_result.state)")
         if cmd == Internal.RELOAD_MODEL:
             return self._reload_model(args["path"])
         append = bool(args.get("append"))
-        after = protocol.next_state(self.state, _AS_PROTOCOL.get(cmd, cmd), append=append,
+        after = next_state(self.state, _AS_PROTOCOL.get(cmd, cmd), append=append,
                                     keys=list(args.get("params", {})), safe_keys=frozenset(self.controller.safe_keys))
         result: dict[str, Any] = {}
         if cmd == Internal.LOAD:
@@ -352,7 +354,7 @@ class LoopState:
             result = {"appended": int(args["samples"])}
         elif cmd == "start":
             if self.playback.n == 0:
-                raise protocol.ProtocolError("bad_state", "no reference loaded: send load_reference first")
+                raise ProtocolError("bad_state", "no reference loaded: send load_reference first")
             self.playback.start(self.y_last)
             self.controller.reset()
             self.cycle.safety.reset(self.hold_u)
@@ -379,7 +381,7 @@ class LoopState:
             result = {"fields": list(self.fields), "fields_from_k": self.fields_from_k, "controller": self._controller_info}
         elif cmd == Internal.JOB_BEGIN:
             if self.job is not None:
-                raise protocol.ProtocolError("bad_state", "an identification job is already running")
+                raise ProtocolError("bad_state", "an identification job is already running")
             self.job = LoopJob(args["shm"], int(args["samples"]))
         if after != self.state:
             self.state, self.state_k = after, self.k_now + 1
@@ -389,9 +391,9 @@ class LoopState:
     def _load(self, args: dict, append: bool) -> None:
         if append:
             if self.playback.n == 0:
-                raise protocol.ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
+                raise ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
             if args["at"] != self.playback.n:  # the service wrote the chunk where it believed the end was
-                raise protocol.ProtocolError(
+                raise ProtocolError(
                     "bad_state", f"the trajectory changed while this chunk was on its way ({self.playback.n} samples "
                     "loaded now); send the chunk again")
             self.playback.extend(args["samples"])
@@ -405,7 +407,7 @@ class LoopState:
         try:
             self.controller.apply_live(validate_params(self.controller_name, params, where="args.params"))
         except StagehilError as exc:
-            raise protocol.ProtocolError("bad_value", str(exc)) from None
+            raise ProtocolError("bad_value", str(exc)) from None
         self.controller_params = params
         self._describe_controller()
 
@@ -416,14 +418,14 @@ class LoopState:
             self._build_controller()
         except StagehilError as exc:
             self.controller_name, self.controller_params = old
-            raise protocol.ProtocolError("bad_value", str(exc)) from None
+            raise ProtocolError("bad_value", str(exc)) from None
 
     def _reload_model(self, path: str) -> dict:
         """After an identify job: the new model, and the controller rebuilt on it (idle or fault only)."""
         from stagehil.numerics.hysteresis import KPModel
 
         if self.state not in ("idle", "fault"):
-            raise protocol.ProtocolError("bad_state", f"in state {self.state}: the new model is used from the next idle")
+            raise ProtocolError("bad_state", f"in state {self.state}: the new model is used from the next idle")
         old = self.model
         self.model = KPModel.load(path)
         try:

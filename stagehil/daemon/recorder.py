@@ -34,8 +34,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import zmq
+
 from stagehil.config import Config
 from stagehil.daemon.startup import die_with_parent, keep_off_cpus
+from stagehil.wire.telemetry import TOPIC_TEL, Batch, decode_telemetry
+from stagehil.workflows.record import RecordingError, StreamRecorder
 
 TOPIC_RUN, TOPIC_END, TOPIC_QUIT = b"run", b"end", b"quit"
 RECORDER_NICE = 5  # below the service, above batch work: its queue must keep draining
@@ -66,9 +70,6 @@ class RecorderLink:
     """
 
     def __init__(self, zctx, cfg: Config, logger):
-        import zmq
-
-        self.zmq = zmq
         self.cfg = cfg
         self.dir = cfg.recorder_dir
         self.log = logger
@@ -156,9 +157,9 @@ class RecorderLink:
 
     def _send(self, frames) -> bool:
         try:
-            self.push.send_multipart(frames, flags=self.zmq.NOBLOCK, copy=False)
+            self.push.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
             return True
-        except self.zmq.Again:
+        except zmq.Again:
             if self.file is not None:  # between runs nothing is lost: the recorder only keeps context
                 self.dropped += 1
             return False
@@ -226,10 +227,6 @@ def recorder_main(endpoint: str, dt_s: float, tail_s: float, loop_cpu: int | Non
     file with ``StreamRecorder``. SIGTERM and the parent's death close the open file."""
     if not die_with_parent(parent_pid, signal.SIGTERM):
         return
-    import zmq
-
-    from stagehil.wire import protocol
-    from stagehil.workflows.record import RecordingError, StreamRecorder
 
     try:
         os.setpriority(os.PRIO_PROCESS, 0, RECORDER_NICE)
@@ -248,23 +245,23 @@ def recorder_main(endpoint: str, dt_s: float, tail_s: float, loop_cpu: int | Non
     ready.send(("ready", None))
     tail_rows = int(round(tail_s / dt_s))
     context_rows = int(round(CONTEXT_S / dt_s))
-    recent: collections.deque = collections.deque()  # (header, rows) of the last CONTEXT_S, between runs
+    recent: collections.deque = collections.deque()  # the batches of the last CONTEXT_S, between runs
     run: StreamRecorder | None = None
     k_next = 0  # the cycle the run's next row should have
     end: dict | None = None  # how the run ended, once the service said so
 
-    def take(header: dict, rows) -> None:
+    def take(batch: Batch) -> None:
         """One batch into the run's file (the part from the run's first cycle on)."""
         nonlocal k_next
-        k0 = int(header["k0"])
-        if k0 + rows.shape[0] <= k_next:
+        k0 = batch.header.k0
+        if batch.header.k_end <= k_next:
             return  # before the run began
         if k0 < k_next:  # the run began inside this batch: keep the batch whole (context)
             k_next = k0
-        if not run.add(header, rows, gap=k0 - k_next):
+        if not run.add(batch, gap=k0 - k_next):
             finish("the telemetry fields changed")
             return
-        k_next = k0 + rows.shape[0]
+        k_next = batch.header.k_end
         if end is not None and k_next >= end["k_end"] + tail_rows:
             finish("")
 
@@ -303,16 +300,16 @@ def recorder_main(endpoint: str, dt_s: float, tail_s: float, loop_cpu: int | Non
                 continue
             frames = pull.recv_multipart()
             topic = frames[0]
-            if topic == protocol.TOPIC_TEL:
-                header, rows = protocol.decode_telemetry(frames)
+            if topic == TOPIC_TEL:
+                batch = decode_telemetry(frames)
                 if run is not None:
                     try:
-                        take(header, rows)
+                        take(batch)
                     except (OSError, RecordingError) as exc:
                         failed(exc)
                 else:
-                    recent.append((header, rows.copy()))  # the frame's buffer is reused by zmq
-                    while recent and int(recent[-1][0]["k0"]) - int(recent[0][0]["k0"]) > context_rows:
+                    recent.append(Batch(batch.header, batch.array.copy()))  # the frame's buffer is reused by zmq
+                    while recent and recent[-1].header.k0 - recent[0].header.k0 > context_rows:
                         recent.popleft()
             elif topic == TOPIC_RUN:
                 msg = json.loads(frames[1])
@@ -320,7 +317,7 @@ def recorder_main(endpoint: str, dt_s: float, tail_s: float, loop_cpu: int | Non
                 run = StreamRecorder(Path(msg["path"]), {**msg["meta"], "recorded_by": "daemon"}, overwrite=False)
                 k_next = int(msg["k_start"])
                 while recent and run is not None:
-                    take(*recent.popleft())
+                    take(recent.popleft())
                 recent.clear()
             elif topic == TOPIC_END:
                 end = json.loads(frames[1])

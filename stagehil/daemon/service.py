@@ -39,12 +39,19 @@ from typing import Any
 import numpy as np
 
 from stagehil import log, systemd
-from stagehil.wire import protocol
 from stagehil.errors import ConfigError, StagehilError, UnavailableError
+from stagehil.numerics.reference import BUILTINS
+from stagehil.wire.commands import (DEFAULT_BUILTIN_DURATION_S, DEFAULT_MAX_BYTES, DEFAULT_MAX_SAMPLES, Request,
+                                    check_trajectory, decode_request)
+from stagehil.wire.errors import ProtocolError
+from stagehil.wire.replies import RESULTS, Status, encode_reply_error, encode_reply_ok
+from stagehil.wire.states import State, next_state
+from stagehil.wire.telemetry import TOPIC_TEL, encode_batch
 
 from stagehil.daemon.jobs import IdentifyJob
 from stagehil.daemon.loopproc import MAX_FIELDS, LoopSnapshot, loop_main
 from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
+from stagehil.daemon.requests import check_request
 from stagehil.daemon.runs import Run, RunLog
 from stagehil.daemon.startup import CheckedConfig, keep_off_cpus
 from stagehil.daemon.trajectory import TrajectoryBuffer
@@ -61,6 +68,8 @@ STATUS_REUSE_S = 0.001
 MAXMSGSIZE_SLACK = 1 << 20  # bytes past the protocol's max_bytes at which libzmq drops the peer
 REPLY_POLL_S = 0.0001  # how often a waiting call looks in the reply mailbox
 _EMPTY_TIMING = {"p50": None, "p99": None, "p999": None, "max": None}
+_LOOP_BOOKKEEPING = frozenset({"fields", "fields_from_k", "state_k"})  # what a loop result tells the service only
+_BUILTIN_NAMES = list(BUILTINS)
 
 
 class LoopProcessError(StagehilError, RuntimeError):
@@ -100,7 +109,7 @@ class Service:
         self.pub.setsockopt(zmq.SNDHWM, 10_000)
         # libzmq itself refuses (and disconnects) a frame far past the protocol's limit, before
         # it is in memory whole; one just past it is still read and answered with too_large.
-        self.rep.setsockopt(zmq.MAXMSGSIZE, protocol.DEFAULT_MAX_BYTES + MAXMSGSIZE_SLACK)
+        self.rep.setsockopt(zmq.MAXMSGSIZE, DEFAULT_MAX_BYTES + MAXMSGSIZE_SLACK)
         self.dt = cfg.period_s
         self.stop_requested = False
         self.proc = None
@@ -186,7 +195,7 @@ class Service:
                     ) from None
                 raise ConfigError(f"{key} = {address!r}: cannot bind it ({exc})") from None
 
-    def create_shared(self, *, max_samples: int = protocol.DEFAULT_MAX_SAMPLES) -> dict:
+    def create_shared(self, *, max_samples: int = DEFAULT_MAX_SAMPLES) -> dict:
         """The shared memory the loop attaches to: the telemetry ring, the trajectory buffer,
         the timing histograms. Returns their names (what ``loop_main`` takes)."""
         from stagehil.runtime.loop import TelemetryRing
@@ -297,7 +306,7 @@ class Service:
         reply = self._call(cmd, args)
         self._drain_events()  # what the loop did before it answered is taken in first, in its order
         if not reply.ok:
-            raise protocol.ProtocolError(reply.code, reply.message)
+            raise ProtocolError(reply.code, reply.message)
         result = reply.result
         if isinstance(result, dict):
             self._adopt(result)
@@ -382,13 +391,13 @@ class Service:
         (``_origin``: read from the received frame then, not for every status poll)."""
         cmd = "?"
         try:
-            req = protocol.decode_request(frames)
+            req = decode_request(frames)
             cmd = req.cmd
             if cmd != "status":
                 self._status_reply = None
             elif self._status_reply is not None and time.monotonic() - self._status_reply[0] < STATUS_REUSE_S:
                 return self._status_reply[1]
-            reply = protocol.encode_reply_ok(self._dispatch(req))
+            reply = encode_reply_ok(self._dispatch(req))
             if cmd == "status":
                 self._status_reply = (time.monotonic(), reply)
             else:
@@ -396,22 +405,24 @@ class Service:
                 self.log.info("command", cmd=cmd, origin=_origin(frames[0]), args=req.args.model_dump(exclude_none=True),
                               **extra)
             return reply
-        except protocol.ProtocolError as exc:
-            return protocol.encode_reply_error(exc.code, exc.message)
+        except ProtocolError as exc:
+            return encode_reply_error(exc.code, exc.message)
         except LoopTimeout as exc:
             self.log.warning("request.timeout", cmd=cmd, error=str(exc))
-            return protocol.encode_reply_error("internal", str(exc))
+            return encode_reply_error("internal", str(exc))
         except Exception as exc:
             self.log.error("request.failed", cmd=cmd, error=f"{type(exc).__name__}: {exc}", exc_info=True)
-            return protocol.encode_reply_error("internal", f"{cmd} failed in the daemon: {type(exc).__name__}: {exc}")
+            return encode_reply_error("internal", f"{cmd} failed in the daemon: {type(exc).__name__}: {exc}")
 
-    def _dispatch(self, req: protocol.Request) -> Any:
+    def _dispatch(self, req: Request) -> Any:
+        """The result of ``req`` as its reply model (``stagehil.wire.replies.RESULTS``)."""
         cmd = req.cmd
         args = req.args.model_dump(exclude_none=True)
         if self.job is not None and cmd not in ("status", "estop"):
-            raise protocol.ProtocolError(
+            raise ProtocolError(
                 "bad_state", f"identification in progress ({self.job.state}): command {cmd} must wait until "
                 "status.job_result.state is done, failed or aborted (estop aborts it)")
+        check_request(req)
         if cmd == "status":
             return self.status()
         if cmd == "load_reference":
@@ -421,19 +432,16 @@ class Service:
         if cmd == "identify":
             return self._identify(args)
         result = self._forward(cmd, args)
-        result.pop("fields", None)
-        result.pop("fields_from_k", None)
-        result.pop("state_k", None)
         if "controller" in result:
             result["controller"] = self._public_controller(result["controller"])
-        return result
+        return RESULTS[cmd].model_validate({k: v for k, v in result.items() if k not in _LOOP_BOOKKEEPING})
 
     @staticmethod
     def _public_controller(info: dict) -> dict:
-        """``status.controller`` without the service's bookkeeping (``rev``, ``layout``)."""
+        """``status.controller`` without the service's bookkeeping (``rev``, ``layout``, ...)."""
         return {k: info[k] for k in ("name", "params", "fields", "safe_keys")}
 
-    def status(self) -> dict:
+    def status(self) -> Status:
         """The ``status`` result, built here without a call to the loop: its state and counters
         from the shared snapshot, the percentiles from the shared histograms, the controller's
         values from the newest telemetry row, and what the service keeps itself (the
@@ -449,7 +457,7 @@ class Service:
         reference = None
         if n:
             reference = {"name": self.reference_name, "samples": n, "dt": self.dt, "duration_s": n * self.dt,
-                         "remaining": max(0, n - 1 - j) if state == "running" else 0}
+                         "remaining": max(0, n - 1 - j) if state == State.RUNNING else 0}
         job = None
         if self.job is not None and snap["job_i"] >= 0:
             i = snap["job_i"]
@@ -467,25 +475,26 @@ class Service:
         else:
             job_result = self.job_result
         t, s = self.cfg.telemetry, self.cfg.safety
-        return {
+        return Status.model_validate({
             "state": state,
             "controller": {**self._public_controller(info), "values": self._controller_values(info)},
             "reference": reference,
-            "fault": self.fault_text if state == "fault" else None,
-            "fault_cause": self.fault_cause if state == "fault" else None,
+            "fault": self.fault_text if state == State.FAULT else None,
+            "fault_cause": self.fault_cause if state == State.FAULT else None,
             "job": job,
             "job_result": job_result,
             "loop": loop,
-            "telemetry": {"pub": t.pub, "fields": list(info["layout"]), "seq": self.seq, "batch_hz": t.batch_hz,
-                          "json_hz": t.json_hz, "dropped": self.dropped, "curve": t.curve},
+            "telemetry": {"pub": t.pub, "fields": list(info["layout"]), "columns": info["columns"], "seq": self.seq,
+                          "batch_hz": t.batch_hz, "json_hz": t.json_hz, "dropped": self.dropped, "curve": t.curve},
             "auth": {"curve": False} if self.auth is None else self.auth.snapshot(),
             "limits": {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "u_min_v": s.u_min_v, "u_max_v": s.u_max_v,
-                       "max_bytes": protocol.DEFAULT_MAX_BYTES, "max_samples": self.trajectory.capacity},
+                       "max_bytes": DEFAULT_MAX_BYTES, "max_samples": self.trajectory.capacity},
             "amplifier": None if self.amplifier is None else self.amplifier.snapshot(),
             "daemon": self.identity,
             "recorder": None if self.recorder is None else self.recorder.snapshot(),
             "last_run": self.last_run,
-        }
+            "builtins": _BUILTIN_NAMES,
+        })
 
     def _controller_values(self, info: dict) -> dict:
         """The controller's own telemetry values in the newest row of the ring (zeros while
@@ -498,7 +507,7 @@ class Service:
         first = len(info["layout"]) - len(names)
         return dict(zip(names, row[first : first + len(names)].tolist()))
 
-    def _load_reference(self, req: protocol.Request, args: dict) -> dict:
+    def _load_reference(self, req: Request, args: dict) -> dict:
         """Check the trajectory, check the loop can take it, write it to shared memory, tell
         the loop its length. Nothing changes when any step refuses."""
         from stagehil.errors import ParameterError
@@ -509,36 +518,36 @@ class Service:
                   "max_samples": self.trajectory.capacity}
         append = bool(args.get("append"))
         if "builtin" in args:
-            duration = args.get("duration", protocol.DEFAULT_BUILTIN_DURATION_S)
+            duration = args.get("duration", DEFAULT_BUILTIN_DURATION_S)
             if duration / self.dt > self.trajectory.capacity:
-                raise protocol.ProtocolError(
+                raise ProtocolError(
                     "too_large", f"args.duration: {duration:g} s is {duration / self.dt:.0f} samples, over the limit "
                     f"of {self.trajectory.capacity} (limits.max_samples)")
             try:
                 ref = parse_reference(args["builtin"], dt_s=self.dt, duration_s=duration)
             except ParameterError as exc:
-                raise protocol.ProtocolError("bad_value", f"args.builtin: {exc}") from None
-            yd = protocol.check_trajectory(np.asarray(ref.yd_um), self.dt, **limits)
+                raise ProtocolError("bad_value", f"args.builtin: {exc}") from None
+            yd = check_trajectory(np.asarray(ref.yd_um), self.dt, **limits)
             name = args["builtin"]
         else:
-            yd = protocol.check_trajectory(req.setpoints, args["dt"], **limits)
+            yd = check_trajectory(req.setpoints, args["dt"], **limits)
             name = "binary"
         if append and self._n_src is not None:
             # Past the last sample the loop holds, which it never reads (trajectory module doc);
             # the loop checks `at` and refuses a chunk that would not follow its last sample.
             at = self._n_src
             if at == 0:
-                raise protocol.ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
+                raise ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
         else:
             # A replacing load writes where the loop may read while it runs: ask it first. (A
             # loop that is not running cannot start without a command, and only we send those.)
             peek = self._forward(Internal.PEEK)
-            protocol.next_state(peek["state"], "load_reference", append=append)
+            next_state(peek["state"], "load_reference", append=append)
             at = peek["samples"] if append else 0
             if append and at == 0:
-                raise protocol.ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
+                raise ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
         if at + yd.size > self.trajectory.capacity:
-            raise protocol.ProtocolError(
+            raise ProtocolError(
                 "too_large", f"{at} samples loaded + {yd.size} is over the limit of {self.trajectory.capacity}")
         self.trajectory.write(at, yd)
         try:
@@ -550,13 +559,13 @@ class Service:
     def _identify(self, args: dict) -> dict:
         """Start an identification job: the loop accepts first, then the buffer is made."""
         peek = self._forward(Internal.PEEK)
-        protocol.next_state(peek["state"], "identify")
+        next_state(peek["state"], "identify")
         if peek["job"] is not None:
-            raise protocol.ProtocolError("bad_state", "an identification job is already running")
+            raise ProtocolError("bad_state", "an identification job is already running")
         out = args.get("out")
         path = Path(out) if out and Path(out).is_absolute() else (self.cfg._resolve(Path(out)) if out else self.cfg.model_path)
         if not path.parent.is_dir():
-            raise protocol.ProtocolError("bad_value", f"args.out: {path.parent} is not a directory on the daemon's machine")
+            raise ProtocolError("bad_value", f"args.out: {path.parent} is not a directory on the daemon's machine")
         if self._signal is None:
             self._signal = self._identification_signal(self.cfg)
         job = IdentifyJob(self.cfg, self._signal, args.get("method"), path)
@@ -567,7 +576,7 @@ class Service:
             raise
         if not reply.ok:
             job.close()
-            raise protocol.ProtocolError(reply.code, reply.message)
+            raise ProtocolError(reply.code, reply.message)
         self.job = job
         self.log.info("identify.start", samples=job.n, model=str(path))
         return self.status()
@@ -638,7 +647,7 @@ class Service:
             for run in self.runs.runs:
                 if not run.recorded:
                     run.recorded, self._recording_run = True, run
-                    rec.run_started(protocol.run_meta(self.status()), k_start=run.k_start)
+                    rec.run_started(self.status().run_meta(), k_start=run.k_start)
         runs = self.runs
         if not self._in_call:
             runs.release()  # the replies of the calls they waited for are taken in
@@ -653,9 +662,9 @@ class Service:
             cut = rows.shape[0] if not self._layouts else min(rows.shape[0], self._layouts[0][0] - k0)
             part = rows[:cut, : len(self.fields)]
             runs.feed(k0, part, self.fields)
-            for msg in protocol.encode_batch(self.seq, k0, self.dt, self.fields, part, json_decimate=self._json_every):
+            for msg in encode_batch(self.seq, k0, self.dt, self.fields, part, json_decimate=self._json_every):
                 self.pub.send_multipart(msg, copy=False)
-                if rec is not None and msg[0] == protocol.TOPIC_TEL:
+                if rec is not None and msg[0] == TOPIC_TEL:
                     rec.batch(msg)
             self.seq += 1
             rows, k0 = rows[cut:], k0 + cut

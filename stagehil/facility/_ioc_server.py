@@ -23,7 +23,7 @@ from stagehil.wire.client import Client, DaemonTimeout
 from stagehil.facility.ioc import REF_MAX_POINTS, WAVEFORM_POINTS, WAVEFORM_S, resample
 from stagehil.facility.moves import (READBACK_S, REQUEST_TIMEOUT_S, STATES, MoveError, MoveFeed, NotSettledError,
                             TelemetryRing, move_trajectory, readback_um, wait_settled)
-from stagehil.wire.protocol import CommandError
+from stagehil.wire.errors import CommandError
 
 _log = log.get_logger("stagehil.facility.ioc")
 

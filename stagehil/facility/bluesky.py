@@ -80,7 +80,7 @@ except ImportError as exc:  # an optional extra: say which one
     raise ImportError(f"stagehil.facility.bluesky needs ophyd-async and bluesky ({exc}): "
                       "pip install 'stagehil[bluesky]'") from exc
 
-from stagehil.wire import protocol
+from stagehil.wire import commands, errors, telemetry
 from stagehil.wire.auth import CurveKeys
 from stagehil.wire.client import Client, DaemonTimeout
 from stagehil.errors import ParameterError, StagehilError
@@ -412,8 +412,8 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
 
     def __init__(
         self,
-        command: str = protocol.COMMAND_ENDPOINT,
-        telemetry: str = protocol.TELEMETRY_ENDPOINT,
+        command: str = commands.COMMAND_ENDPOINT,
+        telemetry: str = telemetry.TELEMETRY_ENDPOINT,
         *,
         name: str = "",
         curve: CurveKeys | None = None,
@@ -780,9 +780,9 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
         else:
             lo, hi = self._limits
             try:
-                protocol.check_trajectory(value.setpoints_um, value.dt_s, y_min_um=lo, y_max_um=hi,
+                commands.check_trajectory(value.setpoints_um, value.dt_s, y_min_um=lo, y_max_um=hi,
                                           max_samples=int(status["limits"]["max_samples"]), loop_dt_s=self._dt)
-            except protocol.ProtocolError as exc:
+            except errors.ProtocolError as exc:
                 if exc.code != "outside_limits":
                     raise
                 arr = value.setpoints_um
@@ -872,7 +872,7 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
 
     def _chunk_samples(self) -> int:
         """Setpoints per ``load_reference`` request: half the daemon's request size limit."""
-        return max(1, int(self._limits_meta.get("max_bytes", protocol.DEFAULT_MAX_BYTES)) // 16)
+        return max(1, int(self._limits_meta.get("max_bytes", commands.DEFAULT_MAX_BYTES)) // 16)
 
     def _load_requests(self, trajectory: Trajectory) -> int:
         if trajectory.builtin is not None:

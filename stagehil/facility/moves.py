@@ -276,7 +276,7 @@ class TelemetryRing:
 
     def _run(self) -> None:
         from stagehil.wire.client import Client
-        from stagehil.wire.protocol import ProtocolError
+        from stagehil.wire.errors import ProtocolError
 
         while not self._stop.is_set():
             with Client(self.command, self.telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=self.curve,

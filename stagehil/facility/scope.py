@@ -37,7 +37,7 @@ from typing import Any, Callable
 import numpy as np
 import zmq
 
-from stagehil.wire import protocol
+from stagehil.wire import commands, errors, telemetry
 from stagehil.errors import ParameterError, StagehilError, UnavailableError
 
 DEFAULT_SECONDS_SHOWN = 10.0
@@ -346,7 +346,7 @@ class CommandWorker(threading.Thread):
                 method, kwargs = item
                 try:
                     reply = ("ok", method, getattr(client, method)(**kwargs))
-                except protocol.CommandError as exc:
+                except errors.CommandError as exc:
                     reply = ("refused", method, exc)
                 except DaemonTimeout as exc:
                     reply = ("timeout", method, exc)
@@ -401,8 +401,8 @@ class Scope:
 
     def __init__(
         self,
-        command: str = protocol.COMMAND_ENDPOINT,
-        telemetry: str = protocol.TELEMETRY_ENDPOINT,
+        command: str = commands.COMMAND_ENDPOINT,
+        telemetry: str = telemetry.TELEMETRY_ENDPOINT,
         *,
         seconds_shown: float = DEFAULT_SECONDS_SHOWN,
         curve=None,
@@ -449,7 +449,7 @@ class Scope:
     def _subscribe(self) -> None:
         sub = self._ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.LINGER, 0)
-        sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)  # a prefix: tel.json comes too, skipped
+        sub.setsockopt(zmq.SUBSCRIBE, telemetry.TOPIC_TEL)  # a prefix: tel.json comes too, skipped
         if self._telemetry_curve:
             self._curve.apply(sub)
         sub.connect(self.telemetry_addr)
@@ -486,11 +486,11 @@ class Scope:
                 frames = self._sub.recv_multipart(zmq.NOBLOCK, copy=True)
             except zmq.Again:
                 break
-            if frames[0] != protocol.TOPIC_TEL:
+            if frames[0] != telemetry.TOPIC_TEL:
                 continue  # a tel.json row: the binary batch has all of it
             try:
-                header, rows = protocol.decode_telemetry(frames)
-            except protocol.ProtocolError as exc:
+                header, rows = telemetry.decode_telemetry(frames)
+            except errors.ProtocolError as exc:
                 self.message(f"ignored a malformed telemetry batch: {exc.message}", error=True)
                 continue
             self._add_batch(header, rows)
@@ -503,8 +503,8 @@ class Scope:
             self._new_layout(fields, dt)  # first batch, set_controller, or another loop rate
         elif self._prev_header is not None:
             try:
-                self.missed_rows += protocol.gap_between(self._prev_header, header)
-            except protocol.ProtocolError:  # k0 or seq went back: the daemon restarted
+                self.missed_rows += telemetry.gap_between(self._prev_header, header)
+            except errors.ProtocolError:  # k0 or seq went back: the daemon restarted
                 self._new_layout(fields, dt)
         self._prev_header = header
         if rows.shape[0]:
@@ -726,7 +726,7 @@ class Scope:
         self.duration_box = QtWidgets.QDoubleSpinBox()
         self.duration_box.setRange(0.1, 100_000.0)
         self.duration_box.setDecimals(1)
-        self.duration_box.setValue(protocol.DEFAULT_BUILTIN_DURATION_S)
+        self.duration_box.setValue(commands.DEFAULT_BUILTIN_DURATION_S)
         self.duration_box.setSuffix(" s")
         row.addWidget(self.duration_box)
 
@@ -764,10 +764,10 @@ class Scope:
 
 def add_scope_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``stagehil scope`` (the client's connection options, and the scope's own)."""
-    p.add_argument("--command", default=protocol.COMMAND_ENDPOINT,
-                   help=f"the daemon's command endpoint (default {protocol.COMMAND_ENDPOINT})")
-    p.add_argument("--telemetry", default=protocol.TELEMETRY_ENDPOINT,
-                   help=f"the daemon's telemetry endpoint (default {protocol.TELEMETRY_ENDPOINT})")
+    p.add_argument("--command", default=commands.COMMAND_ENDPOINT,
+                   help=f"the daemon's command endpoint (default {commands.COMMAND_ENDPOINT})")
+    p.add_argument("--telemetry", default=telemetry.TELEMETRY_ENDPOINT,
+                   help=f"the daemon's telemetry endpoint (default {telemetry.TELEMETRY_ENDPOINT})")
     p.add_argument("--key", type=Path, metavar="FILE",
                    help="this client's secret certificate (NAME.key_secret of `stagehil keys generate`), for a daemon "
                         "with CURVE; with --server-key")

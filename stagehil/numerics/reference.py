@@ -300,7 +300,7 @@ def _grid_count(span_s: float, dt_s: float) -> int:
     return int(math.ceil(span_s / dt_s * (1.0 - _GRID_TOL)))
 
 
-def _parse_params(name: str, text: str, builtin: Builtin) -> dict:
+def parse_params(name: str, text: str, builtin: Builtin) -> dict:
     """``key=value,key=value`` -> dict of overrides, each checked against the builtin's keys."""
     out: dict = {}
     accepted = ", ".join(builtin.defaults)
@@ -394,7 +394,7 @@ def parse_reference(spec: str, *, dt_s: float, duration_s: float, base_dir: Path
     duration = finite_scalar("duration_s", duration_s)
     if duration <= 0:
         raise ParameterError(f"duration_s must be > 0 s for a built-in reference, got {duration!r}")
-    overrides = _parse_params(name, param_text, builtin)
+    overrides = parse_params(name, param_text, builtin)
     params = {**builtin.defaults, **overrides}
     nyquist = 0.5 / dt
     for key in builtin.freq_keys:

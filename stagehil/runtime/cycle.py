@@ -48,7 +48,8 @@ class Cycle:
         self.controller = controller
         self.safety = safety
         self.dt_s = dt_s
-        self.fields = BASE_FIELDS + tuple(controller.fields)
+        self.signals = BASE_SIGNALS + tuple(controller.signals)  # every column of a row: name, unit, meaning
+        self.fields = tuple(s.name for s in self.signals)
         self._ai = safety.ai_buffer  # the supervisor reads the raw input from there
         self._ao = np.zeros(1)
         self._scale, self._offset = io.sensor_um_per_v, io.sensor_offset_um

@@ -2,23 +2,25 @@
 
     with Client() as c:
         c.load_builtin("paper-triangle")
-        c.start()
-        fields, rows, missed = c.telemetry(seconds=1.0)
+        k_start = c.start().k_start
+        rows, missed = c.telemetry(seconds=1.0)
+        print(rows["e_um"].std(), c.status().state)
 
 A REQ socket with a receive timeout: a daemon that does not answer is an error
-(``DaemonTimeout``), never a hang, and the socket is rebuilt so the next call works. The
-framing, the endpoints and the error a refused request raises
-(:class:`stagehil.wire.protocol.CommandError`, with the protocol's error code) are the protocol
-module's; this module adds only the sockets. A daemon with CURVE (docs/protocol.md,
+(``DaemonTimeout``), never a hang, and the socket is rebuilt so the next call works. Every
+command returns its result as its reply model (``stagehil.wire.replies``: ``Status``,
+``StartResult``, ...), read by attribute; telemetry comes as batches whose columns are read by
+name (``stagehil.wire.telemetry``). The framing, the endpoints and the error a refused request
+raises (:class:`stagehil.wire.errors.CommandError`, with the protocol's error code) are the
+wire's; this module adds only the sockets. A daemon with CURVE (docs/protocol.md,
 Authentication) takes a client whose keys are allow-listed:
 
     keys = CurveKeys.load("keys/lab-pc.key_secret", "keys/daemon.key")
     with Client("tcp://stage-pc:5556", "tcp://stage-pc:5555", curve=keys) as c:
         c.status()
 
-The `stagehil client` command is in
-``stagehil.cli`` (its ``record`` verb writes with ``stagehil.workflows.record``, an offline tool the
-wire does not import).
+The `stagehil client` command is in ``stagehil.cli`` (its ``record`` verb writes with
+``stagehil.workflows.record``, which the wire does not import).
 """
 
 from __future__ import annotations
@@ -29,9 +31,12 @@ from typing import Any
 import numpy as np
 import zmq
 
-from stagehil.wire import protocol
-from stagehil.wire.auth import CurveKeys
 from stagehil.errors import ParameterError, StagehilError
+from stagehil.wire.auth import CurveKeys
+from stagehil.wire.commands import COMMAND_ENDPOINT, encode_request
+from stagehil.wire.replies import (CommandResult, ControllerResult, JobResult, LoadResult, StartResult, Status,
+                                   StopResult, parse_result, reply_result)
+from stagehil.wire.telemetry import TELEMETRY_ENDPOINT, TOPIC_TEL, Batch, Rows, decode_telemetry, gap_between
 
 __all__ = ["Client", "CurveKeys", "DaemonTimeout", "JobError"]
 
@@ -63,7 +68,8 @@ class Client:
     ----------
     command, telemetry : str
         The daemon's command and telemetry endpoints (defaults
-        :data:`~stagehil.wire.protocol.COMMAND_ENDPOINT`, :data:`~stagehil.wire.protocol.TELEMETRY_ENDPOINT`;
+        :data:`~stagehil.wire.commands.COMMAND_ENDPOINT`,
+        :data:`~stagehil.wire.telemetry.TELEMETRY_ENDPOINT`;
         ``[command] bind`` and ``[telemetry] pub`` in the daemon's config).
     timeout_s : float
         How long a request waits for its reply before :class:`DaemonTimeout` (s).
@@ -78,16 +84,16 @@ class Client:
         the first :meth:`telemetry`); without ``curve``, no. Give True for a client that may
         only subscribe (its key in ``[telemetry] curve_allowed_clients``: no status for it).
 
-    Every command method returns the reply's ``result`` and raises
-    :class:`~stagehil.wire.protocol.CommandError` (``code`` one of ``protocol.ERROR_CODES``) when
-    the daemon refuses it. Constructing connects (ZeroMQ connects lazily: no daemon needs to
+    Every command method returns the reply's ``result`` as its model
+    (:data:`stagehil.wire.replies.RESULTS`) and raises :class:`~stagehil.wire.errors.CommandError`
+    (``code`` one of ``stagehil.wire.errors.ERROR_CODES``) when the daemon refuses it. Constructing connects (ZeroMQ connects lazily: no daemon needs to
     be up yet); use it as a context manager, or call :meth:`close`.
     """
 
     def __init__(
         self,
-        command: str = protocol.COMMAND_ENDPOINT,
-        telemetry: str = protocol.TELEMETRY_ENDPOINT,
+        command: str = COMMAND_ENDPOINT,
+        telemetry: str = TELEMETRY_ENDPOINT,
         *,
         timeout_s: float = 5.0,
         curve: CurveKeys | None = None,
@@ -123,68 +129,74 @@ class Client:
         self.close()
 
     def request(self, cmd: str, args: dict | None = None, setpoints=None) -> Any:
-        """Send one command (``protocol.encode_request``) and return its result.
+        """Send one command (:func:`~stagehil.wire.commands.encode_request`) and return its
+        result as sent (JSON: dicts and lists); the command methods below return it typed.
 
-        Raises :class:`~stagehil.wire.protocol.CommandError` for an error reply,
-        :class:`~stagehil.wire.protocol.ProtocolError` (``bad_reply``) for a reply that does not fit
+        Raises :class:`~stagehil.wire.errors.CommandError` for an error reply,
+        :class:`~stagehil.wire.errors.ProtocolError` (``bad_reply``) for a reply that does not fit
         the protocol, and :class:`DaemonTimeout` when none comes within ``timeout_s``.
         """
-        self._req.send_multipart(protocol.encode_request(cmd, args, setpoints))
+        self._req.send_multipart(encode_request(cmd, args, setpoints))
         try:
             frames = self._req.recv_multipart()
         except zmq.Again:
             self._connect()  # a REQ socket that missed its reply cannot send again
             raise DaemonTimeout(f"no reply from {self.command_addr} within {self.timeout_s} s",
                                 endpoint=self.command_addr, timeout_s=self.timeout_s) from None
-        return protocol.reply_result(frames)
+        return reply_result(frames)
+
+    def call(self, cmd: str, args: dict | None = None, setpoints=None):
+        """:meth:`request`, its result parsed into the command's reply model
+        (ProtocolError ``bad_reply`` when it does not fit)."""
+        return parse_result(cmd, self.request(cmd, args, setpoints))
 
     # the commands
-    def status(self) -> dict:
-        """The loop's state, controller, reference, fault and timing statistics."""
-        return self.request("status")
+    def status(self) -> Status:
+        """The loop's state, controller, reference, fault, timing and telemetry schema."""
+        return self.call("status")
 
-    def load_builtin(self, ref: str, *, duration_s: float | None = None) -> dict:
+    def load_builtin(self, ref: str, *, duration_s: float | None = None) -> LoadResult:
         """Load a built-in REF (``"paper-triangle"``, ``"triangle:low=5,high=20"``), ``duration_s`` long."""
         args = {"builtin": ref} | ({"duration": duration_s} if duration_s else {})
-        return self.request("load_reference", args)
+        return self.call("load_reference", args)
 
-    def load_setpoints(self, setpoints_um, dt_s: float, *, append: bool = False) -> dict:
+    def load_setpoints(self, setpoints_um, dt_s: float, *, append: bool = False) -> LoadResult:
         """Load setpoints (um) sampled every ``dt_s`` (the loop period); ``append``: add them to
         the end of the loaded trajectory (also while running) instead of replacing it."""
-        return self.request("load_reference", {"dt": dt_s, "append": append}, setpoints_um)
+        return self.call("load_reference", {"dt": dt_s, "append": append}, setpoints_um)
 
-    def start(self) -> dict:
-        """Run the loaded reference from its first sample."""
-        return self.request("start")
+    def start(self) -> StartResult:
+        """Run the loaded reference from its first sample (``k_start``: the run's first cycle)."""
+        return self.call("start")
 
-    def stop(self) -> dict:
+    def stop(self) -> StopResult:
         """Ramp the output down; the state goes through ``stopping`` to ``idle``."""
-        return self.request("stop")
+        return self.call("stop")
 
-    def estop(self) -> dict:
+    def estop(self) -> CommandResult:
         """Outputs to the safe state at once; a fault stays latched until :meth:`reset_fault`."""
-        return self.request("estop")
+        return self.call("estop")
 
-    def reset_fault(self) -> dict:
+    def reset_fault(self) -> CommandResult:
         """Clear a latched fault (state ``idle``)."""
-        return self.request("reset_fault")
+        return self.call("reset_fault")
 
-    def set_controller(self, name: str, params: dict | None = None) -> dict:
+    def set_controller(self, name: str, params: dict | None = None) -> ControllerResult:
         """Switch to the controller ``name`` with ``params`` (while idle)."""
-        return self.request("set_controller", {"name": name, "params": params or {}})
+        return self.call("set_controller", {"name": name, "params": params or {}})
 
-    def set_params(self, params: dict) -> dict:
+    def set_params(self, params: dict) -> ControllerResult:
         """Change some parameters of the current controller (while running: its safe keys only)."""
-        return self.request("set_params", {"params": params})
+        return self.call("set_params", {"params": params})
 
-    def identify(self, *, method: str | None = None, out: str | None = None) -> dict:
+    def identify(self, *, method: str | None = None, out: str | None = None) -> Status:
         """Start the daemon's identification job (``method`` ``"nnls"`` or ``"lms"``, ``out`` the
         model file, a path on the daemon's machine; defaults: its config's). Replies at once
         with the status; follow the job with :meth:`wait_identify`."""
         args = {key: value for key, value in (("method", method), ("out", out)) if value is not None}
-        return self.request("identify", args)
+        return self.call("identify", args)
 
-    def wait_identify(self, *, poll_s: float = 0.25, on_status=None) -> dict:
+    def wait_identify(self, *, poll_s: float = 0.25, on_status=None) -> JobResult:
         """Poll ``status`` every ``poll_s`` until the identification job ends, calling
         ``on_status(status)`` after each poll; returns ``status.job_result`` when it is done
         (the ``stagehil identify --json`` object, with ``model_loaded``).
@@ -196,32 +208,33 @@ class Client:
             status = self.status()
             if on_status is not None:
                 on_status(status)
-            result = status["job_result"]
+            result = status.job_result
             if result is None:
                 raise JobError("the daemon has run no identification job: `identify` starts one")
-            if result["state"] == "done":
+            if result.state == "done":
                 return result
-            if result["state"] == "failed":
-                raise JobError(f"the identification failed in the daemon: {result.get('error', 'no reason given')}")
-            if result["state"] == "aborted":
+            if result.state == "failed":
+                raise JobError(f"the identification failed in the daemon: {result.error or 'no reason given'}")
+            if result.state == "aborted":
                 raise JobError("the identification was aborted (an estop, or a fault): no model was written, "
                                "the daemon goes on with the one it had")
             time.sleep(poll_s)
 
     def batches(self, *, seconds: float | None = None, until_k: int | None = None, idle_s: float = 1.0):
-        """Telemetry as it arrives: yields ``(header, rows, gap)`` per ``tel`` batch, ``gap`` the
-        rows missing between the previous batch and this one (``protocol.gap_between``),
-        for ``seconds`` of wall clock (None: until the caller stops), or until a row of cycle
-        ``until_k`` or later has arrived. ``tel.json`` messages are skipped. Every
-        ``idle_s`` without a batch it yields ``(None, None, 0)``, so that a caller can give up
-        or say so. A daemon that restarted (``k0`` going back) raises ``ProtocolError``
-        ``bad_telemetry``.
+        """Telemetry as it arrives: yields ``(batch, gap)`` per ``tel`` batch, ``batch`` a
+        :class:`~stagehil.wire.telemetry.Batch` (its columns by name, a view of the received
+        frame: copy what you keep) and ``gap`` the rows missing between the previous batch and
+        this one (:func:`~stagehil.wire.telemetry.gap_between`), for ``seconds`` of wall clock
+        (None: until the caller stops), or until a row of cycle ``until_k`` or later has
+        arrived. ``tel.json`` messages are skipped. Every ``idle_s`` without a batch it yields
+        ``(None, 0)``, so that a caller can give up or say so. A daemon that restarted (``k0``
+        going back) raises ``ProtocolError`` ``bad_telemetry``.
         """
         if self.telemetry_curve is None:
-            self.telemetry_curve = self.curve is not None and bool(self.status()["telemetry"].get("curve"))
+            self.telemetry_curve = self.curve is not None and self.status().telemetry.curve
         sub = self.ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.LINGER, 0)
-        sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)
+        sub.setsockopt(zmq.SUBSCRIBE, TOPIC_TEL)
         sub.setsockopt(zmq.RCVTIMEO, int(idle_s * 1000))
         if self.telemetry_curve:
             self.curve.apply(sub)
@@ -233,34 +246,34 @@ class Client:
                 try:
                     frames = sub.recv_multipart()
                 except zmq.Again:
-                    yield None, None, 0
+                    yield None, 0
                     continue
-                if frames[0] != protocol.TOPIC_TEL:  # the prefix subscription also brings tel.json
+                if frames[0] != TOPIC_TEL:  # the prefix subscription also brings tel.json
                     continue
-                header, rows = protocol.decode_telemetry(frames)
-                gap = 0 if prev is None else protocol.gap_between(prev, header)
-                prev = header
-                yield header, rows, gap
-                if until_k is not None and header["k0"] + header["n"] > until_k:
+                batch = decode_telemetry(frames)
+                gap = 0 if prev is None else gap_between(prev, batch.header)
+                prev = batch.header
+                yield batch, gap
+                if until_k is not None and batch.header.k_end > until_k:
                     return
         finally:
             sub.close(0)
 
-    def telemetry(self, *, seconds: float, until_k: int | None = None) -> tuple[list[str], np.ndarray, int]:
+    def telemetry(self, *, seconds: float, until_k: int | None = None) -> tuple[Rows, int]:
         """Subscribe for ``seconds`` (wall clock), or until a row of cycle ``until_k`` or later
-        has arrived if that comes first; returns (fields, rows, rows missed by k0 gaps).
+        has arrived if that comes first; returns (the rows, by name; rows missed by k0 gaps).
 
         The batches of :meth:`batches`, stacked. If the fields change on the way
         (``set_controller``), the rows returned are those of the newest layout.
         """
-        chunks, missed, fields = [], 0, []
-        for header, rows, gap in self.batches(seconds=seconds, until_k=until_k):
-            if header is None:
+        chunks: list[Rows] = []
+        missed, fields = 0, ()
+        for batch, gap in self.batches(seconds=seconds, until_k=until_k):
+            if batch is None:
                 continue
             missed += gap
-            if header["fields"] != fields:
+            if batch.fields != fields:
                 chunks = []
-            fields = header["fields"]
-            chunks.append(rows)
-        rows = np.vstack(chunks) if chunks else np.empty((0, len(fields)))
-        return fields, rows, missed
+            fields = batch.fields
+            chunks.append(Rows(batch.fields, np.array(batch.array)))  # a copy: the frame is not ours
+        return Rows.concat(chunks, fields), missed

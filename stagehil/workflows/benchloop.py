@@ -12,11 +12,11 @@ What it does, in one command:
 
 Telemetry (``subscribers > 0``): a publisher in *another process* (multiprocessing, spawn) attaches
 to the ring and publishes batches at ``[telemetry] batch_hz`` on a ZeroMQ PUB socket on a free
-port of 127.0.0.1, framed by the daemon's own :func:`stagehil.wire.protocol.encode_telemetry` and sent
+port of 127.0.0.1, framed by the daemon's own :func:`stagehil.wire.telemetry.encode_telemetry` and sent
 without a copy as the daemon sends them. ``subscribers`` SUB client processes decode each batch
-with :func:`~stagehil.wire.protocol.decode_telemetry` (a batch it refuses counts as ``malformed``)
+with :func:`~stagehil.wire.telemetry.decode_telemetry` (a batch it refuses counts as ``malformed``)
 and count the rows they receive and the gaps in ``seq`` and ``k0``
-(:func:`~stagehil.wire.protocol.batches_missed`, :func:`~stagehil.wire.protocol.gap_between`).
+(:func:`~stagehil.wire.telemetry.batches_missed`, :func:`~stagehil.wire.telemetry.gap_between`).
 ``telemetry_dropped`` = rows the publisher could not read before the loop overwrote them + rows
 published that a subscriber never received. Two control topics of the benchmark's own,
 :data:`TOPIC_HELLO` and :data:`TOPIC_END`, share the ``tel`` subscription (a prefix match);
@@ -39,7 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from stagehil.wire import protocol
+from stagehil.wire import errors, telemetry
+from stagehil.wire.telemetry import TelemetryHeader
 from stagehil.errors import ParameterError, StagehilError
 from stagehil.runtime.loop import (
     DEFAULT_OVERRUN_FAULT_AFTER,
@@ -95,7 +96,7 @@ def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: flo
              parent_pid: int) -> None:
     """Drain the ring at ``batch_hz`` and publish each batch on a PUB socket (a helper process).
 
-    Each batch is ``protocol.encode_batch``'s messages (the ``tel`` batch and its decimated
+    Each batch is ``telemetry.encode_batch``'s messages (the ``tel`` batch and its decimated
     ``tel.json`` rows), sent with ``copy=False``: the daemon's publisher path. Protocol with the parent over ``conn``: sends ``{"endpoint": ...}`` once
     bound; publishes :data:`TOPIC_HELLO` until the parent says ``"go"``; after the ring's
     writer finishes and every row is out, publishes :data:`TOPIC_END` and sends its counts to
@@ -128,7 +129,7 @@ def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: flo
             ring_dropped += got.dropped
             n = len(got.rows)
             if n:
-                for msg in protocol.encode_batch(seq, got.start, dt_s, fields, got.rows, json_decimate=json_decimate):
+                for msg in telemetry.encode_batch(seq, got.start, dt_s, fields, got.rows, json_decimate=json_decimate):
                     pub.send_multipart(msg, copy=False)
                 seq += 1
                 rows_out += n
@@ -154,23 +155,24 @@ def _publish(conn, ring_name: str, fields: list[str], dt_s: float, batch_hz: flo
         ring.close()
 
 
-def _count_batch(counts: dict, prev: dict | None, frames) -> dict | None:
+def _count_batch(counts: dict, prev: TelemetryHeader | None, frames) -> TelemetryHeader | None:
     """Count one ``tel`` message into a subscriber's ``counts``; returns the header the next
     batch is compared with (``prev`` again when this one is refused)."""
     try:
-        header, rows = protocol.decode_telemetry(frames)
-    except protocol.ProtocolError:
+        batch = telemetry.decode_telemetry(frames)
+    except errors.ProtocolError:
         counts["malformed"] += 1
         return prev
+    header = batch.header
     try:
         if prev is None:  # the subscription was live before the first row: k0 should be 0
-            counts["missing_rows"] += int(header["k0"])
+            counts["missing_rows"] += header.k0
         else:
-            counts["seq_gaps"] += protocol.batches_missed(prev, header)
-            counts["missing_rows"] += protocol.gap_between(prev, header)
-    except protocol.ProtocolError:  # seq or k0 went back: count it, start over from this batch
+            counts["seq_gaps"] += telemetry.batches_missed(prev, header)
+            counts["missing_rows"] += telemetry.gap_between(prev, header)
+    except errors.ProtocolError:  # seq or k0 went back: count it, start over from this batch
         counts["malformed"] += 1
-    counts["received_rows"] += rows.shape[0]
+    counts["received_rows"] += len(batch)
     counts["batches"] += 1
     return header
 
@@ -179,9 +181,9 @@ def _subscribe(conn, endpoint: str, parent_pid: int) -> None:
     """A SUB client (a helper process): decode each batch as a daemon client does, count rows
     and gaps by ``seq`` and ``k0``.
 
-    ``seq_gaps`` are batches missed (``protocol.batches_missed``), ``missing_rows`` the rows
-    before the first batch received plus those between batches (``protocol.gap_between``), and
-    ``malformed`` the batches ``protocol.decode_telemetry`` refuses or whose ``seq``/``k0`` went
+    ``seq_gaps`` are batches missed (``telemetry.batches_missed``), ``missing_rows`` the rows
+    before the first batch received plus those between batches (``telemetry.gap_between``), and
+    ``malformed`` the batches ``telemetry.decode_telemetry`` refuses or whose ``seq``/``k0`` went
     back (counting starts over from such a batch). Tells the parent ``"ready"`` on its first
     :data:`TOPIC_HELLO` (its subscription is live), and sends its counts on :data:`TOPIC_END`
     or when the parent says ``"finish"``.
@@ -193,7 +195,7 @@ def _subscribe(conn, endpoint: str, parent_pid: int) -> None:
     sub.setsockopt(zmq.RCVHWM, 100_000)
     sub.setsockopt(zmq.LINGER, 0)
     sub.connect(endpoint)
-    sub.setsockopt(zmq.SUBSCRIBE, protocol.TOPIC_TEL)  # also delivers TOPIC_HELLO and TOPIC_END
+    sub.setsockopt(zmq.SUBSCRIBE, telemetry.TOPIC_TEL)  # also delivers TOPIC_HELLO and TOPIC_END
     counts = {"received_rows": 0, "batches": 0, "seq_gaps": 0, "missing_rows": 0, "malformed": 0, "end_seen": False}
     try:
         ready = False
@@ -202,7 +204,7 @@ def _subscribe(conn, endpoint: str, parent_pid: int) -> None:
             if sub.poll(100):
                 frames = sub.recv_multipart()
                 topic = frames[0]
-                if topic == protocol.TOPIC_TEL:
+                if topic == telemetry.TOPIC_TEL:
                     prev = _count_batch(counts, prev, frames)
                 elif topic == TOPIC_HELLO:
                     if not ready:

@@ -71,6 +71,7 @@ import h5py
 import numpy as np
 
 from stagehil.errors import StagehilError
+from stagehil.wire.telemetry import Batch
 
 RECORDING_FORMAT = "stagehil.recording"
 RECORDING_VERSION = 1
@@ -455,7 +456,7 @@ class StreamRecorder:
     path : str or os.PathLike
         The file.
     meta : dict
-        Run metadata (``stagehil.wire.protocol.run_meta`` of the daemon's status, plus what the caller knows).
+        Run metadata (``Status.run_meta()`` of the daemon's status, plus what the caller knows).
     overwrite : bool
         Replace an existing file; False refuses it (``RecordingExistsError``) at the first batch.
     flush_s : float
@@ -485,24 +486,26 @@ class StreamRecorder:
         """Whether the file exists yet (a first batch came)."""
         return self.recorder is not None
 
-    def add(self, header: Mapping[str, Any], rows: np.ndarray, gap: int = 0) -> bool:
-        """Take one batch (``protocol.decode_telemetry``'s header and rows; ``gap`` the rows
-        missing before it, ``protocol.gap_between``). Returns False, taking nothing, when its
-        fields differ from the file's (the controller changed: a new recording is needed)."""
+    def add(self, batch: Batch, gap: int = 0) -> bool:
+        """Take one batch (:func:`stagehil.wire.telemetry.decode_telemetry`'s; ``gap`` the rows
+        missing before it, :func:`~stagehil.wire.telemetry.gap_between`). Returns False, taking
+        nothing, when its fields differ from the file's (the controller changed: a new
+        recording is needed)."""
+        header = batch.header
         if self.recorder is None:
-            self.fields = list(header["fields"])
+            self.fields = list(header.fields)
             self.recorder = Recorder(self.path, self.fields, overwrite=self.overwrite, meta={
-                **self.meta, "dt": header["dt"], "k_first": int(header["k0"]), "started_utc": _now_utc()})
-        elif list(header["fields"]) != self.fields:
+                **self.meta, "dt": header.dt, "k_first": header.k0, "started_utc": _now_utc()})
+        elif list(header.fields) != self.fields:
             return False
         if gap > 0:
             self.flush()
-            self.recorder.add_gap(int(header["k0"]) - gap, gap)
+            self.recorder.add_gap(header.k0 - gap, gap)
             self.missed_rows += gap
-        self.rows_received += int(rows.shape[0])
-        if rows.shape[0]:
-            self._buf.append(np.array(rows, dtype="<f8", copy=True))  # the frame's buffer is not ours to keep
-        self.k_next = int(header["k0"]) + int(rows.shape[0])
+        self.rows_received += len(batch)
+        if len(batch):
+            self._buf.append(np.array(batch.array, dtype="<f8", copy=True))  # the frame's buffer is not ours to keep
+        self.k_next = header.k_end
         self.tick()
         return True
 
