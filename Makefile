@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/sim.toml
 
-.PHONY: run test bench clean
+.PHONY: run test bench wheel-smoke clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,20 @@ run: $(STAMP) $(MODEL)
 test: $(STAMP)
 	@command -v systemd-analyze >/dev/null 2>&1 || { apt-get install -y --no-install-recommends systemd >/dev/null 2>&1 || echo "systemd-analyze not available: unit-file checks will be skipped"; }
 	$(BIN)/python -m pytest
+
+# What a lab installs: the wheel built from the committed tree (git archive HEAD), installed
+# non-editable with the epics extra into a fresh venv, run from outside the checkout
+# (.ci/wheel_smoke.py: --version, identify, config check, the daemon answering status and
+# tracking paper-triangle, the IOC's command). Everything it makes is under out/wheel-smoke.
+SMOKE := $(CURDIR)/out/wheel-smoke
+wheel-smoke:
+	rm -rf $(SMOKE) && mkdir -p $(SMOKE)/src $(SMOKE)/work
+	git archive HEAD | tar -x -C $(SMOKE)/src
+	$(PYTHON) -m venv $(SMOKE)/venv
+	$(SMOKE)/venv/bin/python -m pip install --quiet --upgrade pip
+	$(SMOKE)/venv/bin/python -m pip wheel --quiet --no-deps -w $(SMOKE)/dist $(SMOKE)/src
+	$(SMOKE)/venv/bin/python -m pip install --quiet "$$(ls $(SMOKE)/dist/stagehil-*.whl)[epics]"
+	cd $(SMOKE)/work && $(SMOKE)/venv/bin/python $(CURDIR)/.ci/wheel_smoke.py $(CURDIR) $(SMOKE)/work
 
 bench: $(STAMP)
 	$(BIN)/python bench/core.py --out bench/results/core.json
