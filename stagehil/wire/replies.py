@@ -412,8 +412,10 @@ def _jsonable(obj: Any) -> Any:
 
 
 def encode_reply_ok(result: Any = None) -> list[bytes]:
-    """``[{"ok": true, "result": result}]``: a reply model, or plain data. Non-finite floats
-    become null; numpy is unwrapped."""
+    """``[{"ok": true, "result": result}]``: a reply model (its :meth:`Reply.to_json` keys), or
+    plain data. Non-finite floats become null; numpy is unwrapped."""
+    if isinstance(result, Reply):  # pydantic's own serialiser: NaN and inf are null (ser_json_inf_nan)
+        return [b'{"ok": true, "result": ' + result.model_dump_json(exclude_unset=True).encode() + b"}"]
     return [json.dumps({"ok": True, "result": _jsonable(result)}, allow_nan=False).encode()]
 
 
