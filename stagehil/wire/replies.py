@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 import numpy as np
 import pydantic
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict
 
 from stagehil.wire.errors import ERROR_CODES, CommandError, ProtocolError, short
 from stagehil.wire.states import State
@@ -36,7 +36,7 @@ from stagehil.wire.states import State
 class Reply(BaseModel):
     """Base of every reply model: keys it does not know are kept (a newer daemon's)."""
 
-    model_config = ConfigDict(extra="allow", frozen=True)
+    model_config = ConfigDict(extra="allow", frozen=True, use_attribute_docstrings=True)
 
     def to_json(self) -> dict[str, Any]:
         """The reply as JSON data, with exactly the keys it was made or received with (a key
@@ -65,120 +65,184 @@ def _unknown_in(value: Any) -> list[str]:
 class Column(Reply):
     """One telemetry column (``status.telemetry.columns``)."""
 
-    name: str = Field(description="the column's name in the header's `fields`")
-    unit: str = Field(description='"um", "V", "s", "1" (a pure number), "cycle" for k, ...')
-    meaning: str = Field(description="what it is, in one line")
+    name: str
+    """the column's name in the header's `fields`"""
+    unit: str
+    """its unit: `um`, `V`, `s`, `1` (a pure number), ..."""
+    meaning: str
+    """what it is, in one line"""
 
 
 class ControllerInfo(Reply):
     """The loop's controller, as ``set_controller``'s and ``set_params``' results give it."""
 
-    name: str = Field(description="the controller's name (docs/control.md)")
-    params: dict[str, Any] = Field(description="all its parameters, defaults resolved")
-    fields: list[str] = Field(description="its own telemetry columns (after the loop's in `tel`)")
-    safe_keys: list[str] = Field(description="the parameters `set_params` may change while running")
+    name: str
+    """the controller's name (docs/control.md)"""
+    params: dict[str, Any]
+    """all its parameters, defaults resolved"""
+    fields: list[str]
+    """its own telemetry columns (after the loop's in `tel`)"""
+    safe_keys: list[str]
+    """the parameters `set_params` may change while running"""
 
 
 class ControllerStatus(ControllerInfo):
     """``status.controller``: as :class:`ControllerInfo`, with the controller's values now."""
 
-    values: dict[str, float | None] = Field(description="its telemetry values in the newest row (0 before its "
-                                                        "first row)")
+    values: dict[str, float | None]
+    """its telemetry values in the newest row (0 before its first row)"""
 
 
 class ReferenceInfo(Reply):
     """The loaded trajectory (``status.reference``, and in every command's result)."""
 
-    name: str | None = Field(description='the REF it was generated from, or `"binary"` (sent as setpoints)')
-    samples: int = Field(description="samples loaded, appended chunks included")
-    dt: float = Field(description="its sample period, the loop period (s)")
-    duration_s: float = Field(description="`samples` x `dt` (s)")
-    remaining: int = Field(description="samples not yet played; 0 when idle or held at the end")
+    name: str | None
+    """the REF it was generated from, or `"binary"` (sent as setpoints)"""
+    samples: int
+    """samples loaded, appended chunks included"""
+    dt: float
+    """its sample period, the loop period (s)"""
+    duration_s: float
+    """`samples` x `dt` (s)"""
+    remaining: int
+    """samples not yet played; 0 when idle or held at the end"""
 
 
 class JobProgress(Reply):
     """``status.job``: the identification excitation the loop is playing."""
 
-    name: Literal["identify"] = Field(description='"identify"')
-    progress: float = Field(description="0..1, the share of the excitation played")
-    done: bool = Field(description="the excitation is over (or was aborted)")
-    aborted: bool = Field(description="an estop or a fault ended it")
+    name: Literal["identify"]
+    """always `"identify"`"""
+    progress: float
+    """0..1, the share of the excitation played"""
+    done: bool
+    """the excitation is over (or was aborted)"""
+    aborted: bool
+    """an estop or a fault ended it"""
 
 
 class FitSummary(Reply):
     """How well the KP model fits one signal (identify's ``training`` and ``validation``)."""
 
-    signal: str = Field(description="what was fitted or predicted")
-    max_error_pct: float = Field(description="largest error, % of the output range")
-    rms_error_pct: float = Field(description="RMS error, % of the output range")
-    samples: int = Field(description="samples compared")
-    max_error_um: float = Field(description="largest error (um)")
-    rms_error_um: float = Field(description="RMS error (um)")
-    output_range_um: float = Field(description="the output's range on this signal (um)")
+    signal: str
+    """what was fitted or predicted"""
+    max_error_pct: float
+    """largest error, % of the output range"""
+    rms_error_pct: float
+    """RMS error, % of the output range"""
+    samples: int
+    """samples compared"""
+    max_error_um: float
+    """largest error (um)"""
+    rms_error_um: float
+    """RMS error (um)"""
+    output_range_um: float
+    """the output's range on this signal (um)"""
 
 
 class JobResult(Reply):
     """``status.job_result``: the running or last identification job; once done, the
     ``stagehil identify --json`` object too (its keys in docs/protocol.md, identify)."""
 
-    state: Literal["collecting", "fitting", "done", "failed", "aborted"] = Field(description="where the job is")
-    progress: float | None = Field(None, description="0..1, while it runs")
-    model_path: str | None = Field(None, description="the stage-model file it writes (on the daemon's machine)")
-    samples: int | None = Field(None, description="samples of the excitation")
-    duration_s: float | None = Field(None, description="the excitation's length (s), while collecting")
-    error: str | None = Field(None, description="why it failed")
-    model_loaded: bool | None = Field(None, description="once done: the loop switched to the new model")
-    reload_error: str | None = Field(None, description="once done: why the loop could not use the new model")
-    method: str | None = Field(None, description="identify: nnls or lms")
-    levels: int | None = Field(None, description="identify: L of the KP mesh")
-    kernels: int | None = Field(None, description="identify: N = (L+1)(L+2)/2")
-    fit_seconds: float | None = Field(None, description="identify: the fit's time (s)")
-    sensor_rail_pct: float | None = Field(None, description="identify: samples at the sensor's rails (%)")
-    lag_samples: int | None = Field(None, description="identify: the response's lag behind the input")
-    creep_weights_um: list[float] | None = Field(None, description="identify: the creep model's weights")
-    training: FitSummary | None = Field(None, description="identify: the fit on the training signal")
-    validation: FitSummary | None = Field(None, description="identify: the prediction of the held-out signal")
-    dynamics: dict[str, Any] | None = Field(None, description="identify: the measured dynamics (first mode, `modes`)")
-    hysteresis_width_pct: float | None = Field(None, description="identify: the major loop's width, % of the range")
-    travel_um: list[float] | None = Field(None, description="identify: the model's output range (um)")
-    bode_figure: str | None = Field(None, description="identify: the Bode plot it wrote")
-    controllers: Any = Field(None, description="identify: the default controllers evaluated on the new model")
+    state: Literal["collecting", "fitting", "done", "failed", "aborted"]
+    """where the job is"""
+    progress: float | None = None
+    """0..1, while it runs"""
+    model_path: str | None = None
+    """the stage-model file it writes (on the daemon's machine)"""
+    samples: int | None = None
+    """samples of the excitation"""
+    duration_s: float | None = None
+    """the excitation's length (s), while collecting"""
+    error: str | None = None
+    """why it failed"""
+    model_loaded: bool | None = None
+    """once done: the loop switched to the new model"""
+    reload_error: str | None = None
+    """once done: why the loop could not use the new model"""
+    method: str | None = None
+    """identify: nnls or lms"""
+    levels: int | None = None
+    """identify: L of the KP mesh"""
+    kernels: int | None = None
+    """identify: N = (L+1)(L+2)/2"""
+    fit_seconds: float | None = None
+    """identify: the fit's time (s)"""
+    sensor_rail_pct: float | None = None
+    """identify: samples at the sensor's rails (%)"""
+    lag_samples: int | None = None
+    """identify: the response's lag behind the input"""
+    creep_weights_um: list[float] | None = None
+    """identify: the creep model's weights"""
+    training: FitSummary | None = None
+    """identify: the fit on the training signal"""
+    validation: FitSummary | None = None
+    """identify: the prediction of the held-out signal"""
+    dynamics: dict[str, Any] | None = None
+    """identify: the measured dynamics (first mode, `modes`)"""
+    hysteresis_width_pct: float | None = None
+    """identify: the major loop's width, % of the range"""
+    travel_um: list[float] | None = None
+    """identify: the model's output range (um)"""
+    bode_figure: str | None = None
+    """identify: the Bode plot it wrote"""
+    controllers: Any = None
+    """identify: the default controllers evaluated on the new model"""
 
 
 class Percentiles(Reply):
     """Timing percentiles of the loop (us); all null before its first cycle."""
 
-    p50: float | None = Field(description="median")
-    p99: float | None = Field(description="99th percentile")
-    p999: float | None = Field(description="99.9th percentile")
-    max: float | None = Field(description="largest seen")
+    p50: float | None
+    """median"""
+    p99: float | None
+    """99th percentile"""
+    p999: float | None
+    """99.9th percentile"""
+    max: float | None
+    """largest seen"""
 
 
 class LoopStatus(Reply):
     """``status.loop``: the loop's rate and timing."""
 
-    rate_hz: float = Field(description="the loop rate (Hz)")
-    dt: float = Field(description="the loop period (s): send trajectories on this grid")
-    cycles: int = Field(description="cycles run since the daemon started")
-    overruns: int = Field(description="cycles that missed their deadline")
-    overruns_late_start: int = Field(description="of those, the cycle began late")
-    max_consecutive_overruns: int = Field(description="the longest run of overruns in a row")
-    jitter_us: Percentiles = Field(description="wake-up lateness (us)")
-    compute_us: Percentiles = Field(description="time from wake-up to the output written (us)")
+    rate_hz: float
+    """the loop rate (Hz)"""
+    dt: float
+    """the loop period (s): send trajectories on this grid"""
+    cycles: int
+    """cycles run since the daemon started"""
+    overruns: int
+    """cycles that missed their deadline"""
+    overruns_late_start: int
+    """of those, the cycle began late"""
+    max_consecutive_overruns: int
+    """the longest run of overruns in a row"""
+    jitter_us: Percentiles
+    """wake-up lateness (us)"""
+    compute_us: Percentiles
+    """time from wake-up to the output written (us)"""
 
 
 class TelemetryStatus(Reply):
     """``status.telemetry``: where the telemetry is published and what its rows hold."""
 
-    pub: str = Field(description="the PUB endpoint, as bound")
-    fields: list[str] = Field(description="the column names of `tel`, in order (they change with `set_controller`)")
-    columns: list[Column] = Field(description="the schema: every column of `fields`, in order, with its unit and "
-                                              "meaning")
-    seq: int = Field(description="the next batch's `seq`")
-    batch_hz: float = Field(description="`tel` batches a second")
-    json_hz: float = Field(description="`tel.json` rows a second")
-    dropped: int = Field(description="rows the publisher could not drain in time")
-    curve: bool = Field(description="true: subscribe with CURVE ([Authentication](#authentication))")
+    pub: str
+    """the PUB endpoint, as bound"""
+    fields: list[str]
+    """the column names of `tel`, in order (they change with `set_controller`)"""
+    columns: list[Column]
+    """the schema: every column of `fields`, in order, with its unit and meaning"""
+    seq: int
+    """the next batch's `seq`"""
+    batch_hz: float
+    """`tel` batches a second"""
+    json_hz: float
+    """`tel.json` rows a second"""
+    dropped: int
+    """rows the publisher could not drain in time"""
+    curve: bool
+    """true: subscribe with CURVE ([Authentication](#authentication))"""
 
     def unit(self, name: str) -> str:
         """The unit of column ``name`` ("" for a pure number)."""
@@ -191,125 +255,186 @@ class TelemetryStatus(Reply):
 class AuthStatus(Reply):
     """``status.auth``: the command socket's authentication."""
 
-    curve: bool = Field(description="false: the command socket has no authentication (then the other keys are null)")
-    command_clients: int | None = Field(None, description="how many keys the command socket's allow-list holds")
-    telemetry_clients: int | None = Field(None, description="how many keys the telemetry's allow-list holds; null "
-                                                            "when the telemetry has no CURVE")
-    refused: int | None = Field(None, description="connections refused since the start")
+    curve: bool
+    """false: the command socket has no authentication (then the other keys are null)"""
+    command_clients: int | None = None
+    """how many keys the command socket's allow-list holds"""
+    telemetry_clients: int | None = None
+    """how many keys the telemetry's allow-list holds; null when the telemetry has no CURVE"""
+    refused: int | None = None
+    """connections refused since the start"""
 
 
 class Limits(Reply):
     """``status.limits``: what a trajectory and a request must keep to."""
 
-    y_min_um: float = Field(description="[safety] y_min_um: the lowest setpoint accepted (um)")
-    y_max_um: float = Field(description="[safety] y_max_um: the highest setpoint accepted (um)")
-    u_min_v: float = Field(description="[safety] u_min_v: the lowest piezo voltage (V)")
-    u_max_v: float = Field(description="[safety] u_max_v: the highest piezo voltage (V)")
-    max_bytes: int = Field(description="the largest request accepted (bytes, all frames)")
-    max_samples: int = Field(description="the longest trajectory kept (samples, appended chunks included)")
+    y_min_um: float
+    """[safety] y_min_um: the lowest setpoint accepted (um)"""
+    y_max_um: float
+    """[safety] y_max_um: the highest setpoint accepted (um)"""
+    u_min_v: float
+    """[safety] u_min_v: the lowest piezo voltage (V)"""
+    u_max_v: float
+    """[safety] u_max_v: the highest piezo voltage (V)"""
+    max_bytes: int
+    """the largest request accepted (bytes, all frames)"""
+    max_samples: int
+    """the longest trajectory kept (samples, appended chunks included)"""
 
 
 class AmplifierStatus(Reply):
     """``status.amplifier``: the serial amplifier as the daemon last saw it (docs/amplifier.md)."""
 
-    name: str = Field(description="its driver (`[amplifier] name`)")
-    port: str = Field(description="its serial port")
-    state: str = Field(description="unconnected, ok, lost, closed")
-    status_hz: float = Field(description="how often it is asked for its status")
-    status: dict[str, Any] | None = Field(description="its last status (the driver's: model, channels, warnings)")
-    status_age_s: float | None = Field(description="how old that status is (s)")
-    error: str | None = Field(description="while lost: why")
-    last_error: str | None = Field(description="the last thing that went wrong")
-    last_error_age_s: float | None = Field(description="how long ago (s)")
-    safe_state: dict[str, Any] | None = Field(description="the last safe state it was put in: reason, ok, age_s")
-    busy: dict[str, Any] | None = Field(description="the serial call in flight: operation, for_s")
-    polls: int = Field(description="status polls made")
-    errors: int = Field(description="polls that failed")
-    reconnects: int = Field(description="reconnections")
-    safe_states: int = Field(description="safe states applied")
+    name: str
+    """its driver (`[amplifier] name`)"""
+    port: str
+    """its serial port"""
+    state: str
+    """unconnected, ok, lost, closed"""
+    status_hz: float
+    """how often it is asked for its status"""
+    status: dict[str, Any] | None
+    """its last status (the driver's: model, channels, warnings)"""
+    status_age_s: float | None
+    """how old that status is (s)"""
+    error: str | None
+    """while lost: why"""
+    last_error: str | None
+    """the last thing that went wrong"""
+    last_error_age_s: float | None
+    """how long ago (s)"""
+    safe_state: dict[str, Any] | None
+    """the last safe state it was put in: reason, ok, age_s"""
+    busy: dict[str, Any] | None
+    """the serial call in flight: operation, for_s"""
+    polls: int
+    """status polls made"""
+    errors: int
+    """polls that failed"""
+    reconnects: int
+    """reconnections"""
+    safe_states: int
+    """safe states applied"""
 
 
 class DaemonInfo(Reply):
     """``status.daemon``: what this daemon is, for a recording's metadata."""
 
-    version: str = Field(description="stagehil's version")
-    pid: int = Field(description="the service process's pid")
-    config: str | None = Field(description="the config file's path")
-    model: str | None = Field(description="the stage-model file's path, or null")
-    driver: str = Field(description="[driver] name")
-    started_utc: str = Field(description="when it started (ISO 8601, UTC)")
+    version: str
+    """stagehil's version"""
+    pid: int
+    """the service process's pid"""
+    config: str | None
+    """the config file's path"""
+    model: str | None
+    """the stage-model file's path, or null"""
+    driver: str
+    """[driver] name"""
+    started_utc: str
+    """when it started (ISO 8601, UTC)"""
 
 
 class RecorderStatus(Reply):
     """``status.recorder``: the daemon's own recorder (docs/safety.md, Recording)."""
 
-    dir: str = Field(description="where it writes")
-    alive: bool = Field(description="its process up and connected")
-    pid: int | None = Field(description="its process")
-    file: str | None = Field(description="the run being recorded, or null")
-    runs: int = Field(description="run files begun since the start")
-    dropped: int = Field(description="batches of a run it had no room for (each a gap in the file)")
-    error: str | None = Field(description="the last thing that went wrong, or null")
+    dir: str
+    """where it writes"""
+    alive: bool
+    """its process up and connected"""
+    pid: int | None
+    """its process"""
+    file: str | None
+    """the run being recorded, or null"""
+    runs: int
+    """run files begun since the start"""
+    dropped: int
+    """batches of a run it had no room for (each a gap in the file)"""
+    error: str | None
+    """the last thing that went wrong, or null"""
 
 
 class LastRun(Reply):
     """``status.last_run``: the last completed run (docs/protocol.md, last_run). Its figures
     are ``stagehil.numerics.metrics``' over the run's tracked rows."""
 
-    reference: str | None = Field(description='the reference\'s name at the start (the REF, or `"binary"`)')
-    controller: str | None = Field(description="the controller's name at the start")
-    k_start: int = Field(description="the run's first cycle (what `start` returned)")
-    k_stop: int | None = Field(description="the stop ramp's first cycle (what `stop` returned); null when no stop "
-                                           "was accepted (a fault ended the run)")
-    k_end: int = Field(description="the first cycle after the run: the first `idle` cycle after a stop's ramp, or "
-                                   "the first `fault` cycle (a trip's NaN row, or the cycle after an `estop`)")
-    tracked_samples: int = Field(description="the tracked rows the figures are over")
-    rows_missing: int = Field(description="rows of the tracked span (`k_start <= k < min(k_stop, k_end)`) the "
-                                          "publisher could not drain in time (as `telemetry.dropped`): not in the "
-                                          "figures. `tracked_samples + rows_missing = min(k_stop, k_end) - k_start`")
-    end_state: State = Field(description="`idle` or `fault`: the state the run ended in")
-    ended_by: Literal["stop", "fault"] = Field(description="`stop` (it ended in `idle`) or `fault` (a fault ended "
-                                                           "it, during the run or its stop ramp)")
-    fault_cause: str | None = Field(description="null unless `end_state` is `fault`; then as `status.fault_cause`")
-    mean_abs_error_um: float | None = Field(description="mean of \\|e\\| over the tracked rows, um (null with no "
-                                                        "tracked row, as every figure)")
-    rms_error_um: float | None = Field(description="root mean square of e, um")
-    max_abs_error_um: float | None = Field(description="maximum of \\|e\\|, um")
-    reference_range_um: float | None = Field(description="max yd - min yd over the tracked rows, um")
-    rms_error_pct: float | None = Field(description="100 `rms_error_um` / `reference_range_um` (null when the "
-                                                    "range is 0)")
-    ended_utc: str = Field(description="when the daemon completed the run (ISO 8601, UTC, ms)")
+    reference: str | None
+    """the reference's name at the start (the REF, or `"binary"`)"""
+    controller: str | None
+    """the controller's name at the start"""
+    k_start: int
+    """the run's first cycle (what `start` returned)"""
+    k_stop: int | None
+    """the stop ramp's first cycle (what `stop` returned); null when no stop was accepted (a fault ended the
+    run)"""
+    k_end: int
+    """the first cycle after the run: the first `idle` cycle after a stop's ramp, or the first `fault` cycle
+    (a trip's NaN row, or the cycle after an `estop`)"""
+    tracked_samples: int
+    """the tracked rows the figures are over"""
+    rows_missing: int
+    """rows of the tracked span (`k_start <= k < min(k_stop, k_end)`) the publisher could not drain in time
+    (as `telemetry.dropped`): not in the figures. `tracked_samples + rows_missing = min(k_stop, k_end) -
+    k_start`"""
+    end_state: State
+    """`idle` or `fault`: the state the run ended in"""
+    ended_by: Literal["stop", "fault"]
+    """`stop` (it ended in `idle`) or `fault` (a fault ended it, during the run or its stop ramp)"""
+    fault_cause: str | None
+    """null unless `end_state` is `fault`; then as `status.fault_cause`"""
+    mean_abs_error_um: float | None
+    """mean of \\|e\\| over the tracked rows, um (null with no tracked row, as every figure)"""
+    rms_error_um: float | None
+    """root mean square of e, um"""
+    max_abs_error_um: float | None
+    """maximum of \\|e\\|, um"""
+    reference_range_um: float | None
+    """max yd - min yd over the tracked rows, um"""
+    rms_error_pct: float | None
+    """100 `rms_error_um` / `reference_range_um` (null when the range is 0)"""
+    ended_utc: str
+    """when the daemon completed the run (ISO 8601, UTC, ms)"""
 
 
 class Status(Reply):
     """The ``status`` result: everything a client needs to know of the daemon, built without
     waiting for the loop."""
 
-    state: State = Field(description="`idle`, `running`, `stopping`, `fault` ([States](#states))")
-    controller: ControllerStatus = Field(description="the loop's controller")
-    reference: ReferenceInfo | None = Field(description="the loaded trajectory; null if none is loaded")
-    fault: str | None = Field(description="null, or what latched the fault: what was seen and what to do")
-    fault_cause: str | None = Field(
-        description="null, or the fault's cause: `position_range`, `oscillation`, `following_error`, `sensor_rail`, "
-        "`estop`, `overrun` (of `max_consecutive_overruns`), `error` (a driver error or another failure in a "
-        "cycle); the telemetry's `fault_code`")
-    job: JobProgress | None = Field(description="the identification job the loop is playing, or null")
-    job_result: JobResult | None = Field(description="the running or last identification job, or null")
-    loop: LoopStatus = Field(description="the loop's rate and timing statistics")
-    telemetry: TelemetryStatus = Field(description="the telemetry: its endpoint and its schema (every column's "
-                                                   "name and unit)")
-    auth: AuthStatus = Field(description="the command socket's authentication ([Authentication](#authentication))")
-    limits: Limits = Field(description="the safety range and the request limits")
-    amplifier: AmplifierStatus | None = Field(
-        description="null without `[amplifier]` in the config; else the serial amplifier as the daemon last saw "
-        "it, without waiting for it (every key in docs/amplifier.md)")
-    daemon: DaemonInfo = Field(description="what this daemon is, for a recording's metadata")
-    recorder: RecorderStatus | None = Field(description="null without `[recorder]`; else the daemon's own recorder "
-                                                        "(docs/safety.md, Recording)")
-    last_run: LastRun | None = Field(
-        description="null until a run has ended; else the last completed run (a run still running or stopping "
-        "is not completed: `last_run` keeps the one before)")
-    builtins: list[str] = Field(description="the built-in REF names `load_reference` generates (`builtin`)")
+    state: State
+    """`idle`, `running`, `stopping`, `fault` ([States](#states))"""
+    controller: ControllerStatus
+    """the loop's controller"""
+    reference: ReferenceInfo | None
+    """the loaded trajectory; null if none is loaded"""
+    fault: str | None
+    """null, or what latched the fault: what was seen and what to do"""
+    fault_cause: str | None
+    """null, or the fault's cause: `position_range`, `oscillation`, `following_error`, `sensor_rail`, `estop`,
+    `overrun` (of `max_consecutive_overruns`), `error` (a driver error or another failure in a cycle); the
+    telemetry's `fault_code`"""
+    job: JobProgress | None
+    """the identification job the loop is playing, or null"""
+    job_result: JobResult | None
+    """the running or last identification job, or null"""
+    loop: LoopStatus
+    """the loop's rate and timing statistics"""
+    telemetry: TelemetryStatus
+    """the telemetry: its endpoint and its schema (every column's name and unit)"""
+    auth: AuthStatus
+    """the command socket's authentication ([Authentication](#authentication))"""
+    limits: Limits
+    """the safety range and the request limits"""
+    amplifier: AmplifierStatus | None
+    """null without `[amplifier]` in the config; else the serial amplifier as the daemon last saw it, without
+    waiting for it (every key in docs/amplifier.md)"""
+    daemon: DaemonInfo
+    """what this daemon is, for a recording's metadata"""
+    recorder: RecorderStatus | None
+    """null without `[recorder]`; else the daemon's own recorder (docs/safety.md, Recording)"""
+    last_run: LastRun | None
+    """null until a run has ended; else the last completed run (a run still running or stopping is not
+    completed: `last_run` keeps the one before)"""
+    builtins: list[str]
+    """the built-in REF names `load_reference` generates (`builtin`)"""
 
     def run_meta(self) -> dict[str, Any]:
         """The metadata of a daemon run: what a reader of a recording needs to know what was
@@ -336,34 +461,42 @@ class CommandResult(Reply):
     """The result of a command that changes something: the state after it (docs/protocol.md,
     Commands)."""
 
-    state: State = Field(description="the state after the command")
-    fault: str | None = Field(description="null, or what latched the fault")
-    fault_cause: str | None = Field(description="null, or the fault's cause")
-    reference: ReferenceInfo | None = Field(description="the loaded trajectory; null if none")
+    state: State
+    """the state after the command"""
+    fault: str | None
+    """null, or what latched the fault"""
+    fault_cause: str | None
+    """null, or the fault's cause"""
+    reference: ReferenceInfo | None
+    """the loaded trajectory; null if none"""
 
 
 class LoadResult(CommandResult):
     """``load_reference``."""
 
-    appended: int = Field(description="samples this request added")
+    appended: int
+    """samples this request added"""
 
 
 class StartResult(CommandResult):
     """``start``."""
 
-    k_start: int = Field(description="the run's first cycle")
+    k_start: int
+    """the run's first cycle"""
 
 
 class StopResult(CommandResult):
     """``stop``."""
 
-    k_stop: int = Field(description="the stop ramp's first cycle")
+    k_stop: int
+    """the stop ramp's first cycle"""
 
 
 class ControllerResult(CommandResult):
     """``set_controller`` and ``set_params``."""
 
-    controller: ControllerInfo = Field(description="the controller now, its parameters resolved")
+    controller: ControllerInfo
+    """the controller now, its parameters resolved"""
 
 
 RESULTS: dict[str, type[Reply]] = {
@@ -508,7 +641,7 @@ def _type_text(annotation: Any) -> str:
 
 
 def _contents(field: Any) -> str:
-    text = field.description or ""
+    text = " ".join((field.description or "").split())
     if typing.get_origin(field.annotation) is Literal:
         values = typing.get_args(field.annotation)
         if not all(f"`{v}`" in text for v in values):
