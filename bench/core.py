@@ -32,7 +32,8 @@ import numpy as np
 from scipy.optimize import nnls
 
 from _out import emit
-from stagehil.runtime.daq import create_driver
+from stagehil.config import Config
+from stagehil.runtime.rig import Rig
 from stagehil.numerics.excitation import identification_turning_points, through_points
 from stagehil.numerics.hysteresis import KPModel, KPOperator, identify_nnls
 
@@ -138,8 +139,8 @@ def bench(repeat: int) -> dict:
     t_dense = median_s(dense_nnls, repeat=3)
     res["nnls_100k_s"] = {"median": t_nnls, "baseline_dense_scipy_nnls": t_dense, "ratio": t_nnls / t_dense}
 
-    drv = create_driver("sim", {})
-    drv.open(1e-4, (0,), (0,))
+    rig = Rig(Config()).open()  # the default config: the simulated stage's defaults at 10 kHz
+    drv = rig.driver
     ao, ai = np.zeros(1), np.zeros(1)
     volts = iter((np.clip(rng.normal(5.0, 2.0, 4096), 0.0, 10.0)).tolist() * 1000)
 
@@ -151,7 +152,7 @@ def bench(repeat: int) -> dict:
     sim = per_call_us(lambda: cycle(drv), number=4000, repeat=repeat)
     null = NullDriver()
     sim_base = per_call_us(lambda: cycle(null), number=4000, repeat=repeat)
-    drv.close()
+    rig.close()
     res["sim_step_us"] = {"median": sim, "baseline_null_driver": sim_base, "ratio": sim / sim_base}
     return res
 

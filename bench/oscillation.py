@@ -48,13 +48,12 @@ import numpy as np
 
 from _out import emit
 from stagehil.config import Config, load_config
-from stagehil.control import ControllerContext, controller_names, create_controller
-from stagehil.runtime.cycle import Cycle
-from stagehil.runtime.daq import create_driver
+from stagehil.control import controller_names
 from stagehil.errors import StagehilError
-from stagehil.numerics.hysteresis import load_model_if_any
-from stagehil.numerics.reference import parse_reference, with_ramp_in
+from stagehil.numerics.reference import parse_reference
+from stagehil.runtime.rig import Rig
 from stagehil.runtime.safety import SafetyFault, SafetyLimits
+from stagehil.runtime.stagefile import load_stage_model_if_any
 from stagehil.workflows.simulate import after_fault, run_simulation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,16 +83,14 @@ def destabilise(cfg: Config, kp_factor: float) -> dict:
     res, zeta = cfg.plant.resonance_hz, cfg.plant.damping_ratio
     ki = 0.25 * 2.0 * zeta * 2.0 * math.pi * res / g
     kp_bad = kp_factor * 2.0 * zeta / g
-    driver = create_driver(cfg.driver.name, cfg.driver.options)
-    caps = driver.capabilities()
-    ctl = create_controller("pid", {"ki_per_s": ki, "kp": 0.0, "kd_s": 0.0}, ControllerContext.from_config(cfg, None, caps))
+    # no stage model: the loop's nominal stage is [plant], the one this stage config sets
+    rig = Rig.build(cfg, "pid", {"ki_per_s": ki, "kp": 0.0, "kd_s": 0.0}, stage=None)
+    driver, ctl, cycle = rig.driver, rig.controller, rig.cycle
     n_change, n = int(round(T_CHANGE_S / dt)), int(round((T_CHANGE_S + T_AFTER_S) / dt))
     ref = parse_reference("paper-triangle", dt_s=dt, duration_s=n * dt)
     trip: SafetyFault | None = None
-    try:
-        driver.open(dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        cycle = Cycle.from_config(cfg, driver=driver, controller=ctl)
-        yd = with_ramp_in(ref, cycle.read_position()).padded(2)
+    with rig:
+        yd = rig.ramp_in(ref, n)
         rows = np.zeros((n, len(cycle.fields)))
         k = 0
         try:
@@ -106,9 +103,6 @@ def destabilise(cfg: Config, kp_factor: float) -> dict:
         if trip is not None:
             rows = after_fault(cycle, rows, k, trip, u_safe=cfg.safety.u_min_v)
         piezo_after = driver.piezo_v
-        driver.safe_state()
-    finally:
-        driver.close()
     if trip is not None and k < n_change:  # the loop it starts from is not stable on this stage
         return {"ki_per_s": ki, "kp_raised": kp_bad, "tripped": False, "tripped_before_change": str(trip)}
     eb = np.abs(band(rows[:, cycle.fields.index("e_um")], cfg))
@@ -164,7 +158,7 @@ def band(x: np.ndarray, cfg: Config) -> np.ndarray:
 def really_unstable(cfg_free: Config, controller: str, reference: str, model, duration_s: float) -> tuple[bool, str]:
     """The same run without the supervisor: is the loop unstable (or not following at all)?"""
     try:
-        _, rows, f = run_simulation(cfg_free, controller=controller, reference=reference, duration_s=duration_s, model=model)
+        _, rows, f = run_simulation(cfg_free, controller=controller, reference=reference, duration_s=duration_s, stage=model)
     except StagehilError as exc:
         return True, f"{type(exc).__name__} without the supervisor"
     e, u = rows[:, f.index("e_um")], rows[:, f.index("u_v")]
@@ -183,7 +177,7 @@ def false_trips(base: Config, model, duration_s: float) -> dict:
             for ref in REFERENCES:
                 try:
                     result, _, _ = run_simulation(cfg, controller=name, reference=ref, duration_s=duration_s,
-                                                  model=model, on_fault="report")
+                                                  stage=model, on_fault="report")
                 except StagehilError as exc:  # e.g. needs a KP model there is none of
                     counts["skipped"] += 1
                     runs.append({"resonance_hz": res, "damping_ratio": zeta, "controller": name, "reference": ref,
@@ -235,7 +229,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=3.0, help="seconds of each false-trip run")
     args = ap.parse_args()
     base = load_config(args.config)
-    model = load_model_if_any(base.model_path)
+    model = load_stage_model_if_any(base.model_path)
 
     destab = []
     limit_um = base.safety.oscillation_limits[1]

@@ -61,7 +61,7 @@ def run_stage(name: str, scratch: str) -> dict:
 
     from stagehil.config import load_config
     from stagehil.control import ControllerRefused
-    from stagehil.runtime.daq import create_driver
+    from stagehil.runtime.rig import Rig
     from stagehil.workflows.identify import run_identification
     from stagehil.workflows.simulate import run_simulation
     from stagehil.workflows.tune import tune_all
@@ -93,12 +93,8 @@ def run_stage(name: str, scratch: str) -> dict:
             runs[f"{ctl} {ref}"] = row
     out = {"stage": name, "options": _changes(name), "runs": runs}
     if name == "default":
-        drv = create_driver("pci1710", configs["card"].driver.options)
-        drv.open(configs["card"].period_s, (0,), (0,))
-        try:
-            out["io_report"] = drv.io_report(exchanges=5000)
-        finally:
-            drv.close()
+        with Rig(configs["card"]) as rig:  # the card's driver alone, opened as the loop opens it
+            out["io_report"] = rig.driver.io_report(exchanges=5000)
     return out
 
 

@@ -89,10 +89,9 @@ def stage_config(name: str, changes: dict, scratch: Path) -> Path:
 def run_stage(name: str, scratch: str) -> dict:
     from stagehil.config import load_config
     from stagehil.control import ControllerRefused, controller_names
-    from stagehil.runtime.daq import create_driver
-    from stagehil.numerics.hysteresis import load_model_if_any
+    from stagehil.runtime.rig import Rig
+    from stagehil.runtime.stagefile import load_stage_model_if_any
     from stagehil.workflows.identify import run_identification
-    from stagehil.runtime.safety import SafetyLimits
     from stagehil.workflows.simulate import run_simulation
     from stagehil.workflows.tune import tune_all
 
@@ -108,8 +107,7 @@ def run_stage(name: str, scratch: str) -> dict:
     t_default = tuned["adaptive-kp-inverse"]["seconds"]
     runs: dict[str, dict] = {}
     cfg = load_config(cfg_path)
-    caps = create_driver(cfg.driver.name, cfg.driver.options).capabilities()
-    limits = SafetyLimits.from_config(cfg, caps, load_model_if_any(cfg.model_path))  # the loop's own supervisor
+    limits = Rig(cfg, stage=load_stage_model_if_any(cfg.model_path)).safety_limits()  # the loop's own supervisor
     for ctl in controller_names():
         runs[ctl] = {}
         for ref in REFERENCES:

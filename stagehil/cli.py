@@ -188,18 +188,15 @@ def _cmd_safe_state(args) -> dict:
     """Open the configured driver, put its outputs in the safe state, close; then the
     amplifier's setpoints to 0 V when the config has an [amplifier] (systemd's ExecStopPost)."""
     from stagehil.runtime.amplifier import amplifier_safe_state
-    from stagehil.runtime.daq import create_driver
+    from stagehil.runtime.rig import Rig
 
     cfg = load_config(args.config)
-    driver = create_driver(cfg.driver.name, cfg.driver.options)
+    rig = Rig(cfg)  # the driver alone, constructed: no I/O yet
     daq_error = None
     try:
-        driver.open(cfg.period_s, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        driver.safe_state()
+        rig.open().close()  # closing puts the outputs in the safe state first
     except StagehilError as exc:  # the amplifier is still put safe; this error is raised after
         daq_error = exc
-    finally:
-        driver.close()
     amplifier = amplifier_safe_state(cfg)  # None without [amplifier]; raises if it cannot be made safe
     if daq_error is not None:
         raise daq_error
@@ -237,7 +234,8 @@ def _cmd_daq_trace(args) -> dict:
     """One D/A write and/or one A/D read through the configured driver, its register accesses in order."""
     import math
 
-    from stagehil.runtime.daq import create_driver, trace_registers
+    from stagehil.runtime.daq import trace_registers
+    from stagehil.runtime.rig import Rig
 
     cfg = load_config(args.config)
     if args.ai is None and args.ao is None:
@@ -251,7 +249,7 @@ def _cmd_daq_trace(args) -> dict:
                 f"{cfg.io.amplifier_gain:g} = {piezo_v:g} V is outside [safety] u_min_v..u_max_v "
                 f"({cfg.safety.u_min_v:g}..{cfg.safety.u_max_v:g} V)"
             )
-    driver = create_driver(cfg.driver.name, cfg.driver.options)
+    driver = Rig(cfg).driver  # constructed, not opened: the trace opens it itself, traced
     result = trace_registers(driver, cfg.period_s, ai_channel=args.ai, ao=args.ao,
                              open_ai=(cfg.io.ai_channel,), open_ao=(cfg.io.ao_channel,))
     return {"driver": cfg.driver.name, **result}

@@ -24,7 +24,9 @@ class ConfigError(StagehilError, ValueError):
 
 
 class ModelFileError(StagehilError, ValueError):
-    """A KP model file cannot be read: not JSON, wrong schema, or inconsistent kernel count."""
+    """A stage-model file cannot be read: missing, not JSON, a foreign format or an unknown
+    version, a malformed part (``stagehil.numerics.stagemodel``). The message names the file and
+    how to fix it."""
 
 
 class DriverError(StagehilError, OSError):
@@ -39,15 +41,16 @@ class DriverStateError(DriverError):
     """A driver method was called in a lifecycle state that does not allow it."""
 
 
-def format_validation_error(exc: Any, *, where: str = "") -> str:
+def format_validation_error(exc: Any, *, where: str = "", subject: str = "configuration") -> str:
     """The text of a pydantic ``ValidationError``, on one line: each problem naming its full
     key path, e.g. ``driver.options.seed``, separated by ``;``.
 
     ``exc`` is anything with pydantic's ``errors()`` method (a list of dicts with ``loc``,
     ``type``, ``msg`` and ``input``); ``where`` is the key path prefix, e.g.
-    ``"driver.options"``. The config, driver options and controller parameters word their
-    errors this way; the caller wraps the text in the error type that fits (``ConfigError``,
-    ``ParameterError``).
+    ``"driver.options"``; ``subject`` what was invalid (the first words: "invalid
+    configuration: ..."). The config, driver options, controller parameters and the stage
+    model's file word their errors this way; the caller wraps the text in the error type that
+    fits (``ConfigError``, ``ParameterError``, ``ModelFileError``).
     """
     lines = []
     for err in exc.errors():
@@ -60,7 +63,7 @@ def format_validation_error(exc: Any, *, where: str = "") -> str:
             lines.append(f"{path}: {msg}")
         else:
             lines.append(f"{path}: {msg} (got {err.get('input')!r})")
-    return "invalid configuration: " + "; ".join(lines)  # one line: what a log or a terminal shows whole
+    return f"invalid {subject}: " + "; ".join(lines)  # one line: what a log or a terminal shows whole
 
 
 class UnavailableError(StagehilError, OSError):

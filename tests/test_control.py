@@ -22,7 +22,8 @@ from stagehil.config import load_config
 from stagehil.control import ControllerContext, controller_names, create_controller
 from stagehil.control._surface import SurfaceLaw, diophantine, nominal_theta, resonance_notch, surface_polynomial
 from stagehil.errors import ParameterError
-from stagehil.numerics.hysteresis import KPModel
+from stagehil.numerics.stagemodel import StageModel
+from stagehil.runtime.stagefile import load_stage_model, save_stage_model
 from stagehil.numerics.plant import discretize_resonance
 
 EXPECTED_CONTROLLERS = {
@@ -63,7 +64,7 @@ def cfg(kp_config):
 @pytest.fixture(scope="session")
 def model_doc(cfg):
     assert cfg.model_path.is_file()
-    return KPModel.load(cfg.model_path).to_dict()
+    return load_stage_model(cfg.model_path).to_dict()
 
 
 @pytest.fixture(scope="session")
@@ -71,9 +72,9 @@ def make_ctx(cfg, model_doc):
     """A fresh context with its own copy of the model (controllers advance the model's memory)."""
 
     def make(with_model: bool = True):
-        ctx = ControllerContext.from_config(cfg, KPModel.from_dict(model_doc))
-        # without the KP model, the plant is still the identified one (as with a [plant] override)
-        return ctx if with_model else dataclasses.replace(ctx, model=None)
+        ctx = ControllerContext.from_config(cfg, StageModel.from_dict(model_doc))
+        # without the stage model, the plant is still the identified one (as with a [plant] override)
+        return ctx if with_model else dataclasses.replace(ctx, stage=None)
 
     return make
 
@@ -284,8 +285,8 @@ def test_a_controller_that_inverts_the_hysteresis_without_a_model_says_how_to_ma
 
 @pytest.mark.parametrize("name", ("adaptive-kp-inverse", "inverse-feedforward", "inverse-feedforward+pid"))
 def test_a_controller_that_inverts_refuses_a_non_monotone_model_when_built(cfg, model_doc, name):
-    doc = dict(model_doc, weights=[-0.01] + model_doc["weights"][1:])
-    ctx = ControllerContext.from_config(cfg, KPModel.from_dict(doc))
+    doc = dict(model_doc, kp=dict(model_doc["kp"], weights=[-0.01] + model_doc["kp"]["weights"][1:]))
+    ctx = ControllerContext.from_config(cfg, StageModel.from_dict(doc))
     with pytest.raises(ParameterError, match="non-negative weights") as info:
         create_controller(name, None, ctx)  # now, not at the first step inside the loop
     assert name in str(info.value)
@@ -490,20 +491,18 @@ def test_the_notch_lets_a_lightly_damped_stage_take_a_surface_it_otherwise_canno
     near the Nyquist frequency), the plain law has no phase margin at a fast surface and the
     notched one has plenty (measured by `stagehil.workflows.tune`'s margins: plain GM ~2 dB / PM ~8 deg,
     notched GM > 15 dB at surface 3 kHz)."""
-    from stagehil.numerics.dynamics import dynamics_of
     from stagehil.workflows.tune import Stage
 
-    model = KPModel.load(kp_config[0])
-    doc = model.to_dict()
+    doc = load_stage_model(kp_config[0]).to_dict()
     doc.pop("controllers", None)  # the default stage's tuning is not this stage's
     doc["dynamics"] = {**doc["dynamics"], "resonance_hz": 4000.0, "damping_ratio": 0.02,
                        "modes": [{"resonance_hz": 4000.0, "damping_ratio": 0.02, "weight": 1.0}]}
     path = tmp_path / "light.json"
-    KPModel.from_dict(doc).save(path)
+    save_stage_model(StageModel.from_dict(doc), path)
     cfg = load_config(kp_config[1])
     cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"path": path})})
     stage = Stage(cfg)
-    assert dynamics_of(stage.model).damping_ratio == 0.02
+    assert stage.model.dynamics.damping_ratio == 0.02
     base = {"surface_hz": 3000.0, "observer_gain": 1.0, "bias_gain": 0.0}
     try:
         plain = stage.margins("adaptive-kp-inverse", base)

@@ -18,9 +18,10 @@ from stagehil.config import IoConfig, load_config, parse_config
 from stagehil.control import ControllerContext, ControllerRefused, create_controller
 from stagehil.control._pid import notch_coefficients
 from stagehil.runtime.daq import create_driver
-from stagehil.numerics.dynamics import StageDynamics, dynamics_excitation, dynamics_of, estimate_response, identify_dynamics
+from stagehil.numerics.dynamics import StageDynamics, dynamics_excitation, estimate_response, identify_dynamics
 from stagehil.errors import ParameterError
-from stagehil.numerics.hysteresis import KPModel
+from stagehil.numerics.stagemodel import StageModel
+from stagehil.runtime.stagefile import load_stage_model
 from stagehil.workflows.identify import drive_open_loop
 from stagehil.numerics.margins import loop_margins
 from stagehil.workflows.simulate import run_simulation
@@ -66,7 +67,7 @@ def test_the_stage_model_file_carries_dynamics_and_each_controllers_verdict(kp_c
     assert d["resonance_hz"] == pytest.approx(800.0, rel=0.01)  # config/sim.toml's stage
     assert d["dc_gain_um_per_v"] == pytest.approx(0.75, rel=0.1)
     assert model_path.with_suffix(".bode.png").stat().st_size > 10_000
-    assert doc["version"] == 2
+    assert (doc["format"], doc["version"]) == ("stagehil.stage-model", 3)
     cfg = load_config(config_path)
     assert cfg.plant is None  # the dynamics come from the model file, not from the config
     for name, entry in doc["controllers"].items():
@@ -174,15 +175,15 @@ def test_the_notch_is_unity_away_from_its_frequency_and_deep_at_it():
 
 def test_plant_override_and_unknown_dynamics(kp_config):
     model_path, config_path = kp_config
-    model = KPModel.load(model_path)
+    model = load_stage_model(model_path)
     base = {"controller": {"name": "smc"}}
     cfg = parse_config({**base, "plant": {"resonance_hz": 300.0, "damping_ratio": 0.05}})
     ctx = ControllerContext.from_config(cfg, model)
     from stagehil.numerics.plant import discretize_resonance
 
     assert ctx.plant == discretize_resonance(300.0, 0.05, cfg.period_s)
-    bare = KPModel.from_dict({k: v for k, v in model.to_dict().items() if k not in ("dynamics", "controllers")})
-    assert dynamics_of(bare) is None
+    bare = StageModel(kp=model.kp)  # a KP model whose dynamics were never measured
+    assert bare.dynamics is None
     ctx = ControllerContext.from_config(parse_config(base), bare)
     with pytest.raises(ParameterError, match="stagehil identify"):
         create_controller("smc", {}, ctx)
@@ -200,7 +201,7 @@ def test_the_model_driver_runs_the_identified_stage_in_closed_loop(kp_config):
     assert result["rms_error_um"] < 10 * result["floor_rms_um"]
     doc = json.loads(model_path.read_text())
     doc["controllers"]["pid"]["refused"] = "test"
-    ctx = ControllerContext.from_config(stage.cfg, KPModel.from_dict(doc))
+    ctx = ControllerContext.from_config(stage.cfg, StageModel.from_dict(doc))
     with pytest.raises(ControllerRefused, match="refused on this stage: test"):
         create_controller("pid", None, ctx)
     assert math.isfinite(stage.h_per_v) and stage.h_per_v > 0

@@ -355,46 +355,36 @@ def test_identification_refuses_nan_and_mismatched_lengths():
         identify_lms(op, [0.0, 0.5, 1.0], [0.0, 1.0])
 
 
-# -- model files -------------------------------------------------------------------------
+# -- the KP model's part of the stage-model document (the file: tests/test_stagemodel.py) -------
 
 
-def test_model_file_round_trip(tmp_path):
+def _through_json(doc: dict) -> dict:
+    return json.loads(json.dumps(doc))
+
+
+def test_kp_model_document_round_trip():
     model = random_model(5)
-    model.info["fit"] = {"method": "nnls"}
-    path = model.save(tmp_path / "m.json")
-    back = KPModel.load(path)
+    back = KPModel.from_dict(_through_json(model.to_dict()))
     assert_array_equal(back.weights, model.weights)
     assert back.offset == model.offset
-    assert back.info["fit"] == {"method": "nnls"}
     u = [0.0, 90.0, 10.0, 55.0]
     # The weights came back exactly (above), so this is one computation done twice: equal up
     # to rounding at most.
     assert_allclose(back.run(u), model.run(u), rtol=0, atol=output_rounding(model))
 
 
-def test_model_file_that_is_not_json(tmp_path):
-    path = tmp_path / "m.json"
-    path.write_text("weights = [1, 2]\n")
-    with pytest.raises(ModelFileError, match="not a JSON model file"):
-        KPModel.load(path)
-
-
-def test_model_file_with_the_wrong_kernel_count(tmp_path):
+def test_kp_model_document_with_the_wrong_kernel_count():
     doc = random_model(6).to_dict()
     doc["weights"] = doc["weights"][:-1]
-    path = tmp_path / "m.json"
-    path.write_text(json.dumps(doc))
     with pytest.raises(ModelFileError, match="needs 171 kernels"):
-        KPModel.load(path)
+        KPModel.from_dict(doc, source="m.json")
 
 
-def test_model_file_missing_or_foreign(tmp_path):
-    with pytest.raises(ModelFileError, match="stagehil identify"):
-        KPModel.load(tmp_path / "absent.json")
-    path = tmp_path / "other.json"
-    path.write_text(json.dumps({"weights": [1.0]}))
-    with pytest.raises(ModelFileError, match="not a stagehil KP model"):
-        KPModel.load(path)
+def test_kp_model_document_missing_a_part():
+    doc = random_model(6).to_dict()
+    del doc["mesh"]
+    with pytest.raises(ModelFileError, match="m.json: missing or malformed field 'mesh'"):
+        KPModel.from_dict(doc, source="m.json")
 
 
 def test_inverse_does_not_walk_along_a_flat_stretch():
@@ -431,13 +421,13 @@ def test_creep_terms_are_identified_beside_the_kernels():
     assert np.abs(without.predict(u) - y).max() > 10 * err_with
 
 
-def test_model_file_keeps_the_creep_terms(tmp_path):
+def test_kp_model_document_keeps_the_creep_terms():
     model = KPModel(
         KPOperator(U_MIN, U_MAX, LEVELS),
         random_model(14).weights,
         creep=CreepModel([0.1, 1.0, 10.0], [0.2, 0.1, 0.05], dt_s=1e-4, span=U_MAX - U_MIN),
     )
-    back = KPModel.load(model.save(tmp_path / "m.json"))
+    back = KPModel.from_dict(_through_json(model.to_dict()))
     u = np.linspace(0.0, 80.0, 400)
     # Floats round-trip exactly through the JSON file: the same computation twice, equal up
     # to rounding at most (outputs up to 33: 1e-12 is ~140 ulps).

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import stagehil
 from conftest import ROOT, SIM_CONFIG, run_cli, run_cli_json
-from stagehil.numerics.hysteresis import KPModel
+from stagehil.runtime.stagefile import load_stage_model
 
 
 @pytest.fixture(scope="module")
@@ -34,11 +35,16 @@ def test_nnls_identification_meets_the_validation_bound(nnls_result):
 
 def test_the_model_file_reproduces_the_stage(nnls_result):
     result, out = nnls_result
-    model = KPModel.load(out)
+    model = load_stage_model(out).kp
     doc = json.loads(out.read_text())
-    assert doc["mesh"] == {"u_min": 0.0, "u_max": 100.0, "levels": 60, "kernels": 1891}
-    assert doc["fitted_on"]["driver"] == "sim"
-    assert doc["fit"]["validation"]["max_error_pct"] == pytest.approx(result["validation"]["max_error_pct"])
+    assert (doc["format"], doc["version"]) == ("stagehil.stage-model", 3)
+    assert doc["kp"]["mesh"] == {"u_min": 0.0, "u_max": 100.0, "levels": 60, "kernels": 1891}
+    made = doc["provenance"]
+    assert made["fitted_on"]["driver"] == "sim" and made["method"] == "nnls" and made["levels"] == 60
+    assert made["validation"]["max_error_pct"] == pytest.approx(result["validation"]["max_error_pct"])
+    assert made["config"]["driver"] == {"name": "sim", "options": made["fitted_on"]["driver_options"]}
+    assert made["config_path"] == str(SIM_CONFIG) and made["stagehil_version"] == stagehil.__version__
+    assert made["created_utc"] and made["migrated_from"] is None
     assert (model.weights >= 0).all()
     # A full stroke of the settled model spans about gain x 100 V = 75 um.
     model.run(np.linspace(0.0, 100.0, 200))

@@ -61,8 +61,9 @@ ALLOWED: dict[str, frozenset[str]] = {
                            "stagehil.systemd"}),
     "cli": frozenset({"numerics", "control", "runtime", "wire", "workflows", "daemon", "facility", "foundation"}),
     "api": frozenset(),  # each alias its own target only: API_TARGETS
-    "drivers": frozenset({"numerics", "stagehil.runtime.daq", "stagehil.runtime.amplifier", "stagehil",
-                          "stagehil.errors", "stagehil.jit", "drivers"}),
+    # (the stage-model file: the ``model`` driver is the identified model run as a stage)
+    "drivers": frozenset({"numerics", "stagehil.runtime.daq", "stagehil.runtime.amplifier", "stagehil.runtime.stagefile",
+                          "stagehil", "stagehil.errors", "stagehil.jit", "drivers"}),
 }
 
 API_TARGETS: dict[str, str] = {
@@ -85,8 +86,8 @@ WHY: dict[str, str] = {
                 "daemon, never to the loop",
     "cli": "the cli imports any layer but the public aliases",
     "api": "a public alias re-exports its own module only",
-    "drivers": "a driver imports only the numeric core, the driver and amplifier protocols, the errors and "
-               "the kernels' decorator (never the daemon, the cli or a workflow)",
+    "drivers": "a driver imports only the numeric core, the driver and amplifier protocols, the stage-model "
+               "file, the errors and the kernels' decorator (never the daemon, the cli or a workflow)",
 }
 
 # Back edges not yet removed; the list must be empty when the work of issue 22 lands.
@@ -284,8 +285,11 @@ BACK_EDGES = [(layer, other) for layer in LAYERS for other in LAYERS
 def test_an_added_back_edge_fails(layer, other):
     """Every pair of layers the whitelists do not allow: an import from a module of the one into a
     module of the other, added at the top or inside a function, is reported."""
-    module, target = _a_module_of(layer), _a_module_of(other)
-    if _names(target) & ALLOWED[layer]:  # a module the whitelist names, in a layer it does not
+    module = _a_module_of(layer)
+    # a module of the other layer that the whitelist does not name, where there is one
+    unnamed = sorted(m for m in KNOWN if layer_of(m) == other and not _names(m) & ALLOWED[layer])
+    target = unnamed[-1] if unnamed else _a_module_of(other)
+    if _names(target) & ALLOWED[layer]:  # every module of the layer is one the whitelist names
         pytest.skip(f"{target} is named in {layer}'s whitelist")
     for source in (f"import {target}\n", f"def f():\n    from {target} import x\n    return x\n"):
         (problem,) = _check(module, source)

@@ -18,9 +18,9 @@ from stagehil.daemon.messages import Call, Internal
 from stagehil.daemon.trajectory import PAD, write_samples
 from stagehil.errors import ConfigError
 from stagehil.runtime.loop import TelemetryRing
-from stagehil.runtime.daq import create_driver
-from stagehil.numerics.hysteresis import load_model_if_any
-from stagehil.runtime.safety import FAULT_CAUSES, FollowingErrorFault, OscillationFault, SafetyFault, SafetyLimits, SensorRailFault
+from stagehil.runtime.rig import Rig
+from stagehil.runtime.stagefile import load_stage_model_if_any
+from stagehil.runtime.safety import FAULT_CAUSES, FollowingErrorFault, OscillationFault, SafetyFault, SensorRailFault
 from stagehil.workflows.simulate import run_simulation
 
 # kp = 20 V/um is ~70x the proportional gain at which the default stage's resonance peak alone
@@ -124,8 +124,7 @@ def test_the_peak_ratio_is_the_factor_on_the_limits_at_which_a_run_would_have_tr
     result, rows, fields = run_simulation(sim_cfg, controller="adaptive-kp-inverse", reference="paper-triangle",
                                           duration_s=1.0, on_fault="report")
     assert result["fault"] is None
-    caps = create_driver(sim_cfg.driver.name, sim_cfg.driver.options).capabilities()
-    limits = SafetyLimits.from_config(sim_cfg, caps, load_model_if_any(sim_cfg.model_path))
+    limits = Rig(sim_cfg, stage=load_stage_model_if_any(sim_cfg.model_path)).safety_limits()  # the loop's own
     before = limits.state.copy()
     c = limits.oscillation_peak_ratio(*(rows[:, fields.index(f)] for f in ("y_um", "yd_um", "u_v")))
     np.testing.assert_array_equal(limits.state, before)  # a replay on a copy

@@ -26,9 +26,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from stagehil.numerics._kpjit import model_step
 from stagehil.runtime.daq import Capabilities
-from stagehil.numerics.dynamics import dynamics_of
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
 from stagehil.numerics.hysteresis import KPModel
+from stagehil.runtime.stagefile import load_stage_model
 from stagehil.numerics.plant import discretize_resonance
 
 from stagehil_sim.driver import delay_push, quantize
@@ -100,10 +100,11 @@ class ModelStageDriver:
         self._ms: np.ndarray | None = None
         self._model: KPModel | None = None
         try:
-            self._stage = KPModel.load(Path(options.path))
+            stage = load_stage_model(options.path)
         except Exception as exc:  # a ModelFileError with the path and what is wrong
             raise ConfigError(f"driver.options.path: {exc}") from None
-        self._dynamics = dynamics_of(self._stage)
+        self._stage: KPModel = stage.kp
+        self._dynamics = stage.dynamics
         if self._dynamics is None:
             raise ConfigError(
                 f"driver.options.path: {options.path} has no identified dynamics; run `stagehil identify` to measure them"

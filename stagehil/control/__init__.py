@@ -35,6 +35,7 @@ from stagehil.jit import kernel
 from stagehil.errors import ParameterError, format_validation_error
 from stagehil.numerics.hysteresis import KPModel
 from stagehil.numerics.plant import DiscreteSecondOrder
+from stagehil.numerics.stagemodel import StageModel, TunedController
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,8 @@ class ControllerContext:
     ``[plant]`` where the config overrides them; None when neither is known (a controller
     that needs it says so, ``require_plant``). ``delay_samples`` the samples from a written
     output to the first sample of the measurement it moves (read-then-write cycle plus the
-    stage's transport delay); ``model`` the identified stage model, piezo V -> um, or None.
+    stage's transport delay); ``stage`` the identified stage model, or None, and ``model`` its
+    KP model (piezo V -> um).
     """
 
     dt_s: float
@@ -54,23 +56,27 @@ class ControllerContext:
     u_max_v: float
     plant: DiscreteSecondOrder | None
     delay_samples: int = 2
-    model: KPModel | None = None
+    stage: StageModel | None = None
     u_step_v: float = 0.0  # the output's resolution in piezo volts (DAC step x amplifier gain), 0: none
 
+    @property
+    def model(self) -> KPModel | None:
+        """The stage model's KP model, or None (a controller takes a copy, ``require_model``)."""
+        return None if self.stage is None else self.stage.kp
+
     @classmethod
-    def from_config(cls, cfg, model: KPModel | None, caps=None) -> "ControllerContext":
+    def from_config(cls, cfg, stage: StageModel | None, caps=None) -> "ControllerContext":
         """The context for a loop configured by ``cfg`` (a ``stagehil.config.Config``): the rate,
         the actuator range of ``[safety]``, the nominal plant (``[plant]`` if the config has
-        one, else the model's identified dynamics), the model, and (from the driver's
-        ``Capabilities``) the output's resolution in piezo volts."""
-        from stagehil.numerics.dynamics import dynamics_of
+        one, else the stage model's identified dynamics), the stage model, and (from the
+        driver's ``Capabilities``) the output's resolution in piezo volts."""
         from stagehil.numerics.plant import discretize_resonance
 
         dt = cfg.period_s
         u_step = 0.0
         if caps is not None and caps.ao_bits:
             u_step = (caps.ao_range_v[1] - caps.ao_range_v[0]) / 2**caps.ao_bits * cfg.io.amplifier_gain
-        nominal = cfg.plant if cfg.plant is not None else dynamics_of(model)
+        nominal = cfg.plant if cfg.plant is not None else (None if stage is None else stage.dynamics)
         plant, delay = None, 1
         if nominal is not None:
             try:
@@ -85,7 +91,7 @@ class ControllerContext:
             u_max_v=cfg.safety.u_max_v,
             plant=plant,
             delay_samples=1 + delay,
-            model=model,
+            stage=stage,
             u_step_v=u_step,
         )
 
@@ -264,16 +270,6 @@ class ControllerRefused(ParameterError):
     on this stage, and none were given explicitly."""
 
 
-def stage_settings(model: KPModel | None, name: str) -> dict[str, Any] | None:
-    """What the stage model says about controller ``name``: ``{"params", "margins", "refused",
-    "source", "rate_hz"}`` as `stagehil tune` (or `stagehil identify`, for the defaults)
-    saved it, or None."""
-    if model is None:
-        return None
-    entry = (model.info.get("controllers") or {}).get(name)
-    return entry if isinstance(entry, dict) else None
-
-
 def resolve_params(name: str, params: dict[str, Any] | None, ctx: ControllerContext) -> dict[str, Any]:
     """The parameters controller ``name`` runs with: ``params`` (explicit, e.g.
     ``[controller.params]``) over the ones saved for this stage by `stagehil tune`.
@@ -283,10 +279,10 @@ def resolve_params(name: str, params: dict[str, Any] | None, ctx: ControllerCont
     parameters are for another loop rate.
     """
     explicit = dict(params or {})
-    entry = stage_settings(ctx.model, name)
+    entry: TunedController | None = None if ctx.stage is None else ctx.stage.tuned(name)
     if entry is None:
         return explicit
-    rate = entry.get("rate_hz")
+    rate = entry.rate_hz
     if rate is not None and abs(float(rate) * ctx.dt_s - 1.0) > 1e-9:
         if explicit:
             return explicit
@@ -294,12 +290,12 @@ def resolve_params(name: str, params: dict[str, Any] | None, ctx: ControllerCont
             f"controller {name!r}: the stage model's parameters were designed for a {float(rate):g} Hz loop, "
             f"this one runs at {1.0 / ctx.dt_s:g} Hz; run `stagehil tune` for this config"
         )
-    if entry.get("refused") and not explicit:
+    if entry.refused and not explicit:
         raise ControllerRefused(
-            f"controller {name!r} is refused on this stage: {entry['refused']}. Choose another controller "
+            f"controller {name!r} is refused on this stage: {entry.refused}. Choose another controller "
             "(`stagehil tune` lists those that meet the margins), or give [controller.params] explicitly"
         )
-    return {**dict(entry.get("params") or {}), **explicit}
+    return {**entry.params, **explicit}
 
 
 def create_controller(name: str, params: dict[str, Any] | None, ctx: ControllerContext) -> ControllerBase:

@@ -23,7 +23,6 @@ its pipe closes, or on SIGTERM, which the kernel also sends when the service pro
 from __future__ import annotations
 
 import gc
-import math
 import os
 import signal
 import time
@@ -35,6 +34,7 @@ import numpy as np
 from stagehil.jit import compile_lock
 from stagehil.config import Config
 from stagehil.errors import StagehilError
+from stagehil.runtime.cycle import SLOT
 from stagehil.runtime.safety import FAULT_CAUSES, SafetyFault
 from stagehil.wire.errors import ProtocolError
 from stagehil.wire.states import STATES, State, after_event, next_state
@@ -46,7 +46,7 @@ from stagehil.daemon.trajectory import Playback
 STOP_RAMP_S = 0.2  # from the last output to the safe value, at stop and at shutdown
 COMMAND_POLL_HZ = 1000.0
 MAX_FIELDS = 24  # ring width: the base fields plus any controller's own
-WARMUP_STEPS = 200  # steps of every controller before the loop is ready: compiled code loaded
+_U, _Y = SLOT["u_v"], SLOT["y_um"]  # what a tracking cycle leaves the loop to hold: its output, its position
 
 # What the loop accepts while it plays an identification excitation.
 _JOB_BUSY_OK = frozenset({"estop", Internal.PEEK.value, Internal.CONTROLLER.value, Internal.JOB_END.value,
@@ -135,17 +135,13 @@ class LoopState:
     """
 
     def __init__(self, cfg: Config, ring, trajectory: np.ndarray, *, send_event=None):
-        from stagehil.runtime.daq import create_driver
-        from stagehil.numerics.hysteresis import load_model_if_any
+        from stagehil.runtime.rig import Rig
 
         self.cfg = cfg
         self.dt = cfg.period_s
         self.ring = ring
         self.u_safe = cfg.safety.u_min_v
         self.send_event = send_event or (lambda event: None)
-        self.driver = create_driver(cfg.driver.name, cfg.driver.options)
-        self.caps = self.driver.capabilities()
-        self.model = load_model_if_any(cfg.model_path)
         self.controller_name = cfg.controller.name
         self.controller_params = dict(cfg.controller.params)
         self.playback = Playback(trajectory, self.dt)
@@ -160,33 +156,40 @@ class LoopState:
         self.fields_from_k = 0  # first cycle whose row has the current controller's fields
         self.job: LoopJob | None = None
         self.stats = None  # the engine's TimingStats, once it runs
-        self._build_controller()  # before open: a controller that cannot be built never opens the driver
-        self.driver.open(self.dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        self.y_last = self.cycle.read_position()
+        # Everything built before the driver is opened: a controller that cannot be built
+        # never opens it.
+        self.rig = Rig.build(cfg, self.controller_name, self.controller_params, max_fields=MAX_FIELDS)
+        self.driver, self.caps = self.rig.driver, self.rig.caps
+        self._took_controller()
+        self.rig.open()
+        try:
+            self.y_last = self.rig.read_position()
+        except BaseException:
+            self.rig.close()
+            raise
 
     # -- controller ------------------------------------------------------------------------
 
-    def _context(self):
-        from stagehil.control import ControllerContext
+    @property
+    def model(self):
+        """The stage model the controller is built on (``StageModel``), or None."""
+        return self.rig.stage
 
-        return ControllerContext.from_config(self.cfg, self.model, self.caps)
+    def _build_controller(self, new_model=None) -> None:
+        """The controller ``controller_name`` with ``controller_params`` and its cycle, on the
+        rig (``Rig.use``: the slew limit and a latched fault's code go on), on ``new_model``
+        (a ``StageModel``) if given. Raises (changing nothing) when it cannot be built."""
+        if new_model is None:
+            self.rig.use(self.controller_name, self.controller_params)
+        else:
+            self.rig.use(self.controller_name, self.controller_params, stage=new_model)
+        self._took_controller()
 
-    def _build_controller(self) -> None:
-        """The controller ``controller_name`` with ``controller_params``, and its cycle.
-        Raises (changing nothing) when it cannot be built."""
-        from stagehil.control import create_controller
-        from stagehil.runtime.cycle import Cycle
-
-        controller = create_controller(self.controller_name, self.controller_params, self._context())
-        cycle = Cycle.from_config(self.cfg, driver=self.driver, controller=controller)
-        if len(cycle.fields) > MAX_FIELDS:
-            raise StagehilError(f"controller {self.controller_name!r} has more than {MAX_FIELDS} telemetry fields")
-        if hasattr(self, "cycle"):
-            cycle.safety.reset(self.cycle.safety.u_last)  # the slew limit goes on from the output as it is
-            cycle.fault_code = self.cycle.fault_code
-        self.controller, self.cycle = controller, cycle
-        self.fields = cycle.fields
-        self.n_fields = len(cycle.fields)
+    def _took_controller(self) -> None:
+        """The rig's new controller and cycle in the loop, from the next cycle on."""
+        self.controller, self.cycle = self.rig.controller, self.rig.cycle
+        self.fields = self.cycle.fields
+        self.n_fields = len(self.fields)
         self.fields_from_k = self.k_now + 1
         self._describe_controller()
 
@@ -202,27 +205,11 @@ class LoopState:
 
     def warm_up(self) -> None:
         """Step every controller this loop could be switched to, on copies, before the loop is
-        ready: their compiled kernels are then loaded (or compiled, on a fresh cache) now,
-        not inside a timed cycle at the first ``start`` or ``set_controller``. Also the safety
-        supervisor's kernel, and two hold cycles (the driver's own kernels), which write the
-        hold value the loop would."""
-        from stagehil.control import controller_names, create_controller
-
-        y = self.y_last
-        window = np.full(3, y)
-        ctx = self._context()
-        for name in controller_names():
-            params = self.controller_params if name == self.controller_name else {}
-            try:
-                ctl = create_controller(name, params, ctx)
-            except StagehilError:  # e.g. needs a model there is none of: it cannot be chosen either
-                continue
-            for i in range(WARMUP_STEPS):
-                ctl.step(y + 0.01 * math.sin(0.05 * i), window)
-        self.cycle.safety.warm_up()
-        scratch = np.empty(self.n_fields)
-        for _ in range(2):
-            self.cycle.hold(0, self.hold_u, scratch)
+        ready (``Rig.warm_up``): their compiled kernels are then loaded (or compiled, on a fresh
+        cache) now, not inside a timed cycle at the first ``start`` or ``set_controller``. Also
+        the safety supervisor's kernel, and two hold cycles (the driver's own kernels), which
+        write the hold value the loop would."""
+        self.rig.warm_up(self.y_last, self.hold_u)
 
     # -- the cycle -------------------------------------------------------------------------
 
@@ -235,22 +222,17 @@ class LoopState:
             self._cycle(k, row)
         except SafetyFault as exc:  # a trip: outputs safe (at once, or ramped with the controller out)
             self.enter_fault(str(exc), cause=exc.cause, ramp_from_v=exc.ramp_from_v, at_k=k)
-            self._nan_row(k, row)
+            self.cycle.failed_row(k, row)
         except Exception as exc:  # a driver error, a bug: outputs safe, fault latched
             self.enter_fault(f"{type(exc).__name__}: {exc}", cause="error", at_k=k)
-            self._nan_row(k, row)
+            self.cycle.failed_row(k, row)
         self.ring.commit(k)
-
-    def _nan_row(self, k: int, row: np.ndarray) -> None:
-        """The row of a cycle that failed: NaN but ``t``, ``k`` and ``fault_code``."""
-        row[:] = np.nan
-        row[0], row[1], row[7] = k * self.dt, k, self.cycle.fault_code
 
     def _cycle(self, k: int, row: np.ndarray) -> None:
         if self.state == "running":
             self.cycle.step(k, self.playback.window(), row)
-            self.hold_u = row[5]
-            self.y_last = row[3]
+            self.hold_u = row[_U]
+            self.y_last = row[_Y]
             return
         job = self.job
         if job is not None and not job.done:
@@ -422,17 +404,11 @@ class LoopState:
 
     def _reload_model(self, path: str) -> dict:
         """After an identify job: the new model, and the controller rebuilt on it (idle or fault only)."""
-        from stagehil.numerics.hysteresis import KPModel
+        from stagehil.runtime.stagefile import load_stage_model
 
         if self.state not in ("idle", "fault"):
             raise ProtocolError("bad_state", f"in state {self.state}: the new model is used from the next idle")
-        old = self.model
-        self.model = KPModel.load(path)
-        try:
-            self._build_controller()
-        except StagehilError:
-            self.model = old
-            raise
+        self._build_controller(load_stage_model(path))  # the model stays the old one if either fails
         return {"state": self.state, "state_k": self.state_k, "fields": list(self.fields),
                 "fields_from_k": self.fields_from_k, "controller": self._controller_info}
 
@@ -460,10 +436,9 @@ class LoopState:
             pass
         finally:
             try:
-                self.driver.safe_state()
+                self.rig.close()  # the safe state, then the driver closed
             finally:
                 self._close_job()
-                self.driver.close()
 
 
 def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:

@@ -25,6 +25,7 @@ import numpy as np
 from stagehil.numerics.metrics import METRIC_KEYS, TrackingTally
 
 _COLUMNS = ("yd_um", "e_um", "fault_code")
+_YD, _E, _FAULT = (_COLUMNS.index(name) for name in ("yd_um", "e_um", "fault_code"))  # in the compact block
 
 
 class Run:
@@ -67,8 +68,8 @@ class Run:
             self.rows_missing += hi - lo
             return
         part = block[lo:hi]
-        ok = part[:, 2] == 0.0
-        self.tally.add(part[ok, 1], part[ok, 0])
+        ok = part[:, _FAULT] == 0.0
+        self.tally.add(part[ok, _E], part[ok, _YD])
 
     def report(self) -> dict:
         """The ``status.last_run`` object (figures NaN -> None, as the reply encodes them)."""

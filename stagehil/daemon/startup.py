@@ -57,41 +57,40 @@ def check_config(cfg: Config) -> CheckedConfig:
     driver's ``DriverNotFoundError``) naming the key and how to fix it.
     """
     from stagehil.runtime.amplifier import check_amplifier_config
+    from stagehil.runtime.rig import Rig
+    from stagehil.runtime.stagefile import load_stage_model_if_any
     from stagehil.wire.auth import check_exposure, load_server_curve
-    from stagehil.control import ControllerContext, create_controller
-    from stagehil.runtime.daq import create_driver, device_key
-    from stagehil.numerics.hysteresis import load_model_if_any
 
     check_exposure(cfg)
     curve = load_server_curve(cfg)
     where = f"{cfg.source}: " if cfg.source else ""
-    driver = create_driver(cfg.driver.name, cfg.driver.options)  # validates [driver.options]; no I/O
-    device = device_key(cfg.driver.name, driver)
-    caps = driver.capabilities()
+    rig = Rig(cfg)  # validates [driver.options]; no I/O
+    caps = rig.caps
     if caps.min_period_s and cfg.period_s < caps.min_period_s * (1 - 1e-9):
         raise ConfigError(
             f"{where}loop.rate_hz: {cfg.loop.rate_hz:g} Hz is faster than driver {cfg.driver.name!r} can serve "
             f"(at most {1 / caps.min_period_s:g} Hz); lower [loop] rate_hz"
         )
     check_amplifier_config(cfg)  # no I/O: the amplifier is connected when the daemon starts
-    model = load_model_if_any(cfg.model_path)
+    model = load_stage_model_if_any(cfg.model_path)
     try:
-        create_controller(cfg.controller.name, cfg.controller.params, ControllerContext.from_config(cfg, model, caps))
+        rig.use(stage=model)  # the loop process's controller and cycle, built as it builds them
     except ParameterError as exc:
         hint = ""
         if model is None and "needs a KP model" in str(exc):
             hint = f" (there is no file at {cfg.model_path})"
         raise ConfigError(f"{where}controller: {exc}{hint}") from None
-    return CheckedConfig(cfg=cfg, device=device, model_path=str(cfg.model_path) if model is not None else None,
+    return CheckedConfig(cfg=cfg, device=rig.device, model_path=str(cfg.model_path) if model is not None else None,
                          controller=cfg.controller.name, curve=curve)
 
 
 def device_of(cfg: Config) -> str:
     """The name of the stage ``cfg`` drives (``daq.device_key``), from its ``[driver]`` section
-    alone: cheap, so a second daemon learns the stage is taken before any heavy import."""
-    from stagehil.runtime.daq import create_driver, device_key
+    alone: cheap (a rig of the driver alone), so a second daemon learns the stage is taken
+    before any heavy import."""
+    from stagehil.runtime.rig import Rig
 
-    return device_key(cfg.driver.name, create_driver(cfg.driver.name, cfg.driver.options))
+    return Rig(cfg).device
 
 
 class DeviceLock:

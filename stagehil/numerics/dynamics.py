@@ -422,14 +422,3 @@ def measured_response(frf: FrequencyResponse, gains: np.ndarray) -> dict[str, li
     g = (frf.g / gains[:, None]).mean(axis=0)
     return {"f_hz": frf.f_hz.round(4).tolist(), "re": g.real.round(6).tolist(), "im": g.imag.round(6).tolist(),
             "coherence": frf.coherence.mean(axis=0).round(4).tolist()}
-
-
-def dynamics_of(model) -> StageDynamics | None:
-    """The identified dynamics saved in a stage model (``model.info["dynamics"]``), or None."""
-    doc = None if model is None else model.info.get("dynamics")
-    if not doc:
-        return None
-    try:
-        return StageDynamics.from_dict(doc)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ParameterError(f"the stage model's dynamics are malformed ({exc}); run `stagehil identify` again") from None

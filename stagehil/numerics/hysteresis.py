@@ -1,4 +1,4 @@
-r"""Krasnosel'skii-Pokrovskii (KP) hysteresis: operator, exact inverse, identification, model files.
+r"""Krasnosel'skii-Pokrovskii (KP) hysteresis: operator, exact inverse, identification.
 
 Mesh (paper eqs 6 and 8, with the spacing that agrees with the kernel count)
 ---------------------------------------------------------------------------
@@ -48,10 +48,7 @@ bisection (``_kpjit.inverse``).
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -61,10 +58,6 @@ from scipy.signal import lfilter
 from stagehil.numerics import _kpjit
 from stagehil.errors import ModelFileError, ParameterError
 from stagehil.numerics.validate import finite_array, finite_scalar
-
-MODEL_FORMAT = "stagehil.kp-model"
-MODEL_VERSION = 2  # 2: the stage model (dynamics, tuned controllers); 1 (KP only) still reads
-
 
 def kernel_count(levels: int) -> int:
     """N = (L + 1)(L + 2) / 2 (paper, below eq 8)."""
@@ -269,8 +262,9 @@ class KPModel:
         The slow linear part identified beside the hysteresis. ``output``, ``step``,
         ``run`` and ``inverse`` are the rate-independent KP part H only (what a controller
         inverts); ``predict`` adds the creep.
-    info : dict
-        Free-form provenance (fit statistics, what it was fitted on), kept in the model file.
+
+    What else is known of the stage (dynamics, tuned controllers, provenance) is the stage
+    model's (``stagehil.numerics.stagemodel``), whose document holds this one's ``to_dict``.
     """
 
     def __init__(
@@ -280,7 +274,6 @@ class KPModel:
         *,
         offset: float = 0.0,
         creep: "CreepModel | None" = None,
-        info: dict | None = None,
     ):
         w = finite_array("weights", weights)
         if w.shape != (operator.size,):
@@ -299,7 +292,6 @@ class KPModel:
         self.weights.flags.writeable = False
         self._fb[_kpjit.S_OFFSET] = finite_scalar("offset", offset)
         self.creep = creep
-        self.info = dict(info or {})
         self._monotone = bool((w >= 0.0).all())
 
     def __repr__(self) -> str:
@@ -390,47 +382,23 @@ class KPModel:
         self.require_monotone()
         return _kpjit.model_inverse(self._fb, self._ib, h)
 
-    # -- model files -------------------------------------------------------------------
+    # -- its part of the stage model's document ---------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
+        """The mesh, weights, offset and creep (the ``kp`` part of a stage-model document)."""
         op = self.operator
         return {
-            "format": MODEL_FORMAT,
-            "version": MODEL_VERSION,
             "mesh": {"u_min": op.u_min, "u_max": op.u_max, "levels": op.levels, "kernels": op.size},
             "weights": self.weights.tolist(),
             "offset": self.offset,
             "creep": None if self.creep is None else self.creep.to_dict(),
-            **self.info,
         }
-
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the model as JSON (atomically: a crash never leaves half a file)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-        os.replace(tmp, path)
-        return path
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> "KPModel":
-        """Read a model file written by ``save``; any defect is a ``ModelFileError``."""
-        path = Path(path)
-        try:
-            doc = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ModelFileError(f"{path}: no such model file; run `stagehil identify` to make one") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ModelFileError(f"{path}: not a JSON model file ({exc})") from None
-        return cls.from_dict(doc, source=str(path))
 
     @classmethod
     def from_dict(cls, doc: Any, *, source: str = "model") -> "KPModel":
-        if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
-            raise ModelFileError(f"{source}: not a stagehil KP model (expected \"format\": \"{MODEL_FORMAT}\")")
-        if doc.get("version") not in (1, MODEL_VERSION):
-            raise ModelFileError(f"{source}: model version {doc.get('version')!r} is not supported (expected {MODEL_VERSION})")
+        """From ``to_dict``'s output; any defect is a ``ModelFileError`` naming ``source``."""
+        if not isinstance(doc, dict):
+            raise ModelFileError(f"{source}: the KP model must be an object with mesh, weights, offset and creep")
         try:
             mesh = doc["mesh"]
             op = KPOperator(mesh["u_min"], mesh["u_max"], mesh["levels"])
@@ -450,24 +418,10 @@ class KPModel:
                 f"{source}: mesh levels={op.levels} needs {op.size} kernels, the file has "
                 f"kernels={mesh.get('kernels')!r} and {n} weights"
             )
-        info = {k: v for k, v in doc.items() if k not in ("format", "version", "mesh", "weights", "offset", "creep")}
         try:
-            return cls(op, weights, offset=offset, creep=creep, info=info)
+            return cls(op, weights, offset=offset, creep=creep)
         except ParameterError as exc:
             raise ModelFileError(f"{source}: {exc}") from None
-
-
-def load_model_if_any(path: str | os.PathLike) -> KPModel | None:
-    """The KP model in the file at ``path``, or None if no file is there (yet).
-
-    For the callers that can run without a model (the loop, `simulate`, `bench loop`, `tune`:
-    a controller that needs one says so when it is built); a file that is there but defective
-    is a ``ModelFileError``, never taken for a missing one. Pass ``cfg.model_path``.
-    """
-    path = Path(path)
-    if not path.exists():
-        return None
-    return KPModel.load(path)
 
 
 class CreepModel:

@@ -33,6 +33,13 @@ BASE_SIGNALS = (
 """The columns every row starts with, before the controller's own ``signals``; ``fault_code``
 is 0, or the latched fault's code in every row from the one of the tripping cycle on."""
 BASE_FIELDS = tuple(s.name for s in BASE_SIGNALS)
+SLOT: dict[str, int] = {name: i for i, name in enumerate(BASE_FIELDS)}
+"""Each base column's place in a row, derived from ``BASE_SIGNALS``: what the cycle writes
+through (and a caller that keeps a value of the row it was handed reads it by name here)."""
+# The same slots as module constants: the cycle writes eight of them every period, and a
+# global is quicker to reach than a dict entry or an attribute.
+_T, _K, _YD, _Y, _E, _U, _AO, _FAULT = (SLOT[name] for name in
+                                        ("t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code"))
 
 
 def row_signals(controller: type[ControllerBase]) -> dict[str, Signal]:
@@ -61,12 +68,6 @@ class Cycle:
         self._y_min, self._y_max = safety.y_min, safety.y_max
         self._supervise, self._sv = safety._kernel, safety.state
         self.fault_code = 0.0  # written into every row; the loop sets it while a fault is latched
-
-    @classmethod
-    def from_config(cls, cfg, *, driver: DaqDriver, controller: ControllerBase) -> "Cycle":
-        """The cycle of a loop configured by ``cfg``: its ``[io]`` scaling and ``[safety]`` limits."""
-        safety = SafetyLimits.from_config(cfg, driver.capabilities(), controller.ctx.model)
-        return cls(driver=driver, controller=controller, io=cfg.io, safety=safety, dt_s=cfg.period_s)
 
     def read_position(self) -> float:
         """One read outside the loop (e.g. where the stage is before a ramp-in)."""
@@ -113,14 +114,14 @@ class Cycle:
         ao = self._ao
         v = ao[0] = u * self._inv_gain
         self._write(ao)
-        row[0] = k * self.dt_s
-        row[1] = k
-        row[2] = yd
-        row[3] = y
-        row[4] = y - yd
-        row[5] = u
-        row[6] = v
-        row[7] = self.fault_code
+        row[_T] = k * self.dt_s
+        row[_K] = k
+        row[_YD] = yd
+        row[_Y] = y
+        row[_E] = y - yd
+        row[_U] = u
+        row[_AO] = v
+        row[_FAULT] = self.fault_code
         row[self._n_base :] = self._tel
 
     def hold(self, k: int, u_v: float, row: np.ndarray) -> float:
@@ -134,13 +135,21 @@ class Cycle:
         ao = self._ao
         v = ao[0] = u * self._inv_gain
         self._write(ao)
-        row[0] = k * self.dt_s
-        row[1] = k
-        row[2] = y
-        row[3] = y
-        row[4] = 0.0
-        row[5] = u
-        row[6] = v
-        row[7] = self.fault_code
+        row[_T] = k * self.dt_s
+        row[_K] = k
+        row[_YD] = y
+        row[_Y] = y
+        row[_E] = 0.0
+        row[_U] = u
+        row[_AO] = v
+        row[_FAULT] = self.fault_code
         row[self._n_base :] = self._tel
         return y
+
+    def failed_row(self, k: int, row: np.ndarray) -> None:
+        """The row of cycle ``k`` when it failed (a safety trip, a driver error): NaN but ``t``,
+        ``k`` and ``fault_code`` (set ``fault_code`` to the fault's first)."""
+        row[:] = np.nan
+        row[_T] = k * self.dt_s
+        row[_K] = k
+        row[_FAULT] = self.fault_code

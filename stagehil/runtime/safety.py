@@ -269,13 +269,11 @@ class SafetyLimits:
         self._kernel = _supervise
 
     @classmethod
-    def from_config(cls, cfg, caps, model=None) -> "SafetyLimits":
+    def from_config(cls, cfg, caps, stage=None) -> "SafetyLimits":
         """The limits of a loop configured by ``cfg`` (a ``stagehil.config.Config``) on a driver
         with ``caps`` (its ``Capabilities``): the oscillation band sits at ``[plant]``'s resonance,
-        else at the one identified in ``model`` (the stage model), else at its default."""
-        from stagehil.numerics.dynamics import dynamics_of
-
-        nominal = cfg.plant if cfg.plant is not None else dynamics_of(model)
+        else at the one identified in ``stage`` (the ``StageModel``), else at its default."""
+        nominal = cfg.plant if cfg.plant is not None else (None if stage is None else stage.dynamics)
         return cls(cfg.safety, cfg.period_s, resonance_hz=None if nominal is None else nominal.resonance_hz,
                    ai_range_v=caps.ai_range_v, ai_bits=caps.ai_bits,
                    sensor_um_per_v=cfg.io.sensor_um_per_v, sensor_offset_um=cfg.io.sensor_offset_um)

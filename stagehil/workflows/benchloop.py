@@ -367,13 +367,9 @@ def run_bench_loop(
     Spawns helper processes (multiprocessing, spawn): a script that calls this must guard its
     top level with ``if __name__ == "__main__":`` (``python -c`` and the CLI need nothing).
     """
-    from stagehil.control import create_controller
-    from stagehil.runtime.cycle import BASE_FIELDS, Cycle
-    from stagehil.runtime.daq import create_driver
     from stagehil.errors import ConfigError
-    from stagehil.numerics.reference import parse_reference, with_ramp_in
-    from stagehil.control import ControllerContext
-    from stagehil.numerics.hysteresis import load_model_if_any
+    from stagehil.numerics.reference import parse_reference
+    from stagehil.runtime.rig import Rig
 
     rate = float(cfg.loop.rate_hz if rate_hz is None else rate_hz)
     if not (math.isfinite(rate) and 0 < rate <= 100_000):
@@ -390,19 +386,17 @@ def run_bench_loop(
     cfg = cfg.model_copy(update={"loop": cfg.loop.model_copy(update={"rate_hz": rate})})
     dt = cfg.period_s
     name = controller or cfg.controller.name
-    params = cfg.controller.params if name == cfg.controller.name else {}
 
-    # Everything validated and built before anything runs (as `simulate` does).
+    # Everything validated and built before anything runs (as `simulate` does), by the rig
+    # builder the daemon's loop uses.
     ref = parse_reference(REFERENCE, dt_s=dt, duration_s=duration_s)
-    model = load_model_if_any(cfg.model_path)
-    driver = create_driver(cfg.driver.name, cfg.driver.options)
-    caps = driver.capabilities()
-    if not caps.simulated:
+    rig = Rig.build(cfg, name)
+    if not rig.caps.simulated:
         raise ConfigError(
             f"bench loop runs the simulated stage; [driver] name = {cfg.driver.name!r} is real hardware"
         )
-    ctl = create_controller(name, params, ControllerContext.from_config(cfg, model, caps))
-    fields = BASE_FIELDS + tuple(ctl.fields)
+    driver, cycle = rig.driver, rig.cycle
+    fields = cycle.fields
 
     ring = TelemetryRing.create(capacity=_ring_capacity(rate), n_fields=len(fields))
     helpers = None
@@ -410,13 +404,8 @@ def run_bench_loop(
     fault = None
     faults = 0
     try:
-        driver.open(dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        cycle = Cycle.from_config(cfg, driver=driver, controller=ctl)
-        y0 = cycle.read_position()
-        ref = with_ramp_in(ref, y0)
-        yd = ref.padded(2)
-        if yd.size < n + 2:  # hold the last setpoint after the end of the reference
-            yd = np.concatenate((yd, np.full(n + 2 - yd.size, yd[-1])))
+        rig.open()
+        yd = rig.ramp_in(ref, n)
         # Warm-up, unpaced: hold the start position (yd'(0) = y0) so compiled kernels are
         # loaded and caches warm before the first timed cycle.
         hold = np.full(3, yd[0])
@@ -474,7 +463,7 @@ def run_bench_loop(
         if rt_on:
             realtime_restore()
         try:
-            driver.close()
+            rig.close()
         finally:
             ring.finish()
             if helpers is not None:

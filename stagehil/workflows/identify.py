@@ -12,6 +12,7 @@ The fit does not assume ``d``: it estimates the lag that fits best.
 
 from __future__ import annotations
 
+import datetime
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,12 +20,16 @@ from typing import Any
 
 import numpy as np
 
-from stagehil.numerics import excitation
+import stagehil
 from stagehil.config import Config, IoConfig
-from stagehil.numerics.dynamics import DynamicsPlan, dynamics_excitation, estimate_response, identify_dynamics
-from stagehil.runtime.daq import DaqDriver, create_driver
 from stagehil.errors import ParameterError
+from stagehil.numerics import excitation
+from stagehil.numerics.dynamics import DynamicsPlan, dynamics_excitation, estimate_response, identify_dynamics
 from stagehil.numerics.hysteresis import KPOperator, fit_stats, identify_lms, identify_nnls, nnls_lag_residuals
+from stagehil.numerics.stagemodel import FitRecord, FittedOn, Provenance, StageModel
+from stagehil.runtime.daq import DaqDriver
+from stagehil.runtime.rig import Rig
+from stagehil.runtime.stagefile import save_stage_model
 from stagehil.workflows.progress import Progress, report_to
 
 FIT_ROWS = 60_000  # rows the NNLS fit keeps after thinning (KP is rate independent)
@@ -62,7 +67,7 @@ def sensor_reads(cfg: Config, y_um: np.ndarray) -> np.ndarray:
     """True where the position sensor read inside its range (not at its ADC's end codes,
     ``Capabilities.ai_rails_v``, in the ``[io]`` scaling): where the stage's stroke exceeds
     the sensor's, the readings at the rail are not the position."""
-    lo_v, hi_v = create_driver(cfg.driver.name, cfg.driver.options).capabilities().ai_rails_v()
+    lo_v, hi_v = Rig(cfg).caps.ai_rails_v()
     io = cfg.io
     lo, hi = sorted((lo_v * io.sensor_um_per_v + io.sensor_offset_um, hi_v * io.sensor_um_per_v + io.sensor_offset_um))
     return (y_um > lo) & (y_um < hi)
@@ -120,13 +125,8 @@ def run_identification(cfg: Config, *, method: str | None = None, out_path=None,
     ``progress`` (``stagehil.workflows.progress``) hears the samples played, then the fit's steps."""
     signal = identification_signal(cfg)
     what = f"identify: playing {signal.u_v.size * cfg.period_s:.0f} s of excitation and tests, samples"
-    driver = create_driver(cfg.driver.name, cfg.driver.options)
-    try:
-        driver.open(cfg.period_s, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        y = drive_open_loop(driver, cfg.io, signal.u_v, progress=progress, what=what)
-        driver.safe_state()
-    finally:
-        driver.close()
+    with Rig(cfg) as rig:  # the driver alone: the excitation is played open loop, no controller
+        y = drive_open_loop(rig.driver, cfg.io, signal.u_v, progress=progress, what=what)
     return fit_identification(cfg, signal, y, method=method, out_path=out_path, progress=progress)
 
 
@@ -176,33 +176,35 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
     say(1, len(FIT_STEPS), f"identify: {FIT_STEPS[1]}")
     dynamics = fit_dynamics(signal, y, model, rate)
     path = out_path or cfg.model_path
-    model.info.update(
-        dynamics=dynamics.as_dict(),
-        fit={"method": method, "fit_seconds": fit_seconds, "training": training.as_dict(), "validation": validation.as_dict()},
-        fitted_on={
-            "driver": cfg.driver.name,
-            "driver_options": dict(cfg.driver.options),
-            "rate_hz": rate,
-            "samples": int(u.size),
-            "lag_samples": lag,
-            "sensor_rail_pct": rail_pct,
-            "excitation": {"seed": idc.seed, "reversals": idc.reversals, "slew_v_per_s": idc.slew_v_per_s},
-            "units": {"input": "piezo V", "output": "um"},
-        },
-    )
-    from stagehil.workflows.tune import evaluate_defaults
+    stage = StageModel(kp=model, dynamics=dynamics, provenance=Provenance(
+        method=method,
+        levels=idc.levels,
+        fit_seconds=fit_seconds,
+        training=FitRecord.of(training),
+        validation=FitRecord.of(validation),
+        fitted_on=FittedOn(
+            driver=cfg.driver.name,
+            driver_options=dict(cfg.driver.options),
+            rate_hz=rate,
+            samples=int(u.size),
+            lag_samples=lag,
+            sensor_rail_pct=rail_pct,
+            excitation={"seed": idc.seed, "reversals": idc.reversals, "slew_v_per_s": idc.slew_v_per_s},
+        ),
+        config=cfg.model_dump(mode="json"),
+        config_path=None if cfg.source is None else str(cfg.source),
+        stagehil_version=stagehil.__version__,
+        created_utc=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    ))
+    from stagehil.workflows.tune import evaluate_defaults, tuned_controllers
 
     say(2, len(FIT_STEPS), f"identify: {FIT_STEPS[2]}")
-    defaults = evaluate_defaults(cfg, model)
-    model.info["controllers"] = {
-        d["controller"]: {"params": d["params"], "margins": d["margins"], "refused": d["refused"], "source": "identify",
-                          "rate_hz": rate}
-        for d in defaults
-    }
-    saved = model.save(path)
+    defaults = evaluate_defaults(cfg, stage)
+    stage = stage.with_controllers(tuned_controllers(defaults, source="identify", rate_hz=rate))
+    saved = save_stage_model(stage, path)
     from stagehil.workflows.report import bode_figure
 
-    figure = bode_figure(model.info["dynamics"], Path(saved).with_suffix(".bode.png"))
+    figure = bode_figure(stage.dynamics, Path(saved).with_suffix(".bode.png"))
     say(len(FIT_STEPS), len(FIT_STEPS), "identify: done")
     return {
         "method": method,

@@ -40,8 +40,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from stagehil.control import Signal, controller_class, controller_names
-from stagehil.runtime.cycle import row_signals
 from stagehil.errors import ParameterError
+from stagehil.numerics.dynamics import StageDynamics
+from stagehil.runtime.cycle import row_signals
 from stagehil.workflows.record import RecordingError, open_recording, recording_meta
 
 REQUIRED_FIELDS = ("t", "yd_um", "y_um", "e_um", "u_v")
@@ -385,13 +386,10 @@ def make_report(
     return [_save(fig, out / f"{name}.png") for name, fig in figures.items()]
 
 
-def bode_figure(dynamics: dict[str, Any], path: Path, *, margins: dict[str, dict] | None = None) -> Path:
+def bode_figure(dyn: StageDynamics, path: Path, *, margins: dict[str, dict] | None = None) -> Path:
     """The identified stage's Bode plot: the measured response (each operating point's gain
     divided out) beside the fitted model, with the resonance, damping and delay in the title."""
-    from stagehil.numerics.dynamics import StageDynamics
-
-    dyn = StageDynamics.from_dict(dynamics)
-    meas = dynamics.get("measured") or {}
+    meas = dyn.extra.get("measured") or {}
     f = np.asarray(meas.get("f_hz", []), dtype=float)
     g = np.asarray(meas.get("re", []), dtype=float) + 1j * np.asarray(meas.get("im", []), dtype=float)
     dt = 1.0 / dyn.rate_hz

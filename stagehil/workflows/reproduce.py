@@ -30,9 +30,10 @@ from matplotlib.figure import Figure
 from stagehil.config import Config, parse_config
 from stagehil.control import controller_names
 from stagehil.numerics.excitation import paper_complex_voltage, triangle
-from stagehil.numerics.hysteresis import KPModel, KPOperator, identify_lms
+from stagehil.numerics.hysteresis import KPOperator, identify_lms
+from stagehil.runtime.rig import Rig
+from stagehil.runtime.stagefile import load_stage_model
 from stagehil.workflows.identify import drive_open_loop, run_identification
-from stagehil.runtime.daq import create_driver
 from stagehil.workflows.progress import Progress, report_to
 from stagehil.workflows.report import make_report
 from stagehil.workflows.simulate import run_simulation
@@ -70,13 +71,9 @@ def paper_identification(cfg: Config, *, progress: Progress | None = None) -> di
     u_tri = triangle(t, low=0.0, high=75.0, freq_hz=1.0)
     u_cplx = paper_complex_voltage(np.arange(int(3 * rate)) / rate)
     u = np.concatenate((u_tri, u_cplx))
-    driver = create_driver(cfg.driver.name, cfg.driver.options)
-    try:
-        driver.open(cfg.period_s, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        y = drive_open_loop(driver, cfg.io, u, progress=progress,
+    with Rig(cfg) as rig:  # the driver alone: played open loop
+        y = drive_open_loop(rig.driver, cfg.io, u, progress=progress,
                             what="reproduce: the paper's identification protocol, samples")
-    finally:
-        driver.close()
     lag = 2  # read-then-write plus the stage's one-sample transport delay
     uu, yy = u[: u.size - lag], y[lag:]
     n = u_tri.size
@@ -128,14 +125,14 @@ def reproduce(cfg: Config, out: Path, *, progress: Progress | None = None) -> di
     from stagehil.workflows.tune import tune_all
 
     tune_all(cfg.model_copy(update={"model": ModelConfig(path=(out / "sim-kp.json").resolve())}), progress=progress)
-    model = KPModel.load(out / "sim-kp.json")
+    model = load_stage_model(out / "sim-kp.json")
     paper_ident = paper_identification(cfg, progress=progress)
 
     def sim(controller, reference, *, stage=cfg, record=None, on_fault="raise"):
         # each controller takes its own copy of the model (ControllerContext.require_model)
         return run_simulation(
             stage, controller=controller, reference=reference, duration_s=DURATION_S, settle_s=SETTLE_S,
-            model=model, record=record, on_fault=on_fault,
+            stage=model, record=record, on_fault=on_fault,
         )
 
     table: dict[str, dict[str, dict[str, float]]] = {}

@@ -14,19 +14,20 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from stagehil.config import Config
-from stagehil.control import ControllerContext, create_controller
-from stagehil.runtime.cycle import Cycle
-from stagehil.runtime.daq import create_driver
 from stagehil.errors import ConfigError, ParameterError
-from stagehil.numerics.hysteresis import KPModel, load_model_if_any
 from stagehil.numerics.metrics import measurement_floor_um, tracking_metrics
-from stagehil.numerics.reference import parse_reference, with_ramp_in
+from stagehil.numerics.reference import parse_reference
+from stagehil.runtime.cycle import Cycle
+from stagehil.runtime.rig import FROM_CONFIG, Rig
 from stagehil.runtime.safety import FAULT_CAUSES, SafetyFault
+
+if TYPE_CHECKING:
+    from stagehil.runtime.rig import StageGiven
 
 
 def run_simulation(
@@ -37,7 +38,7 @@ def run_simulation(
     duration_s: float,
     settle_s: float = 0.0,
     params: dict[str, Any] | None = None,
-    model: KPModel | None = None,
+    stage: "StageGiven" = FROM_CONFIG,
     record: Path | None = None,
     overwrite: bool = True,
     base_dir: Path | None = None,
@@ -45,7 +46,8 @@ def run_simulation(
 ) -> tuple[dict[str, Any], np.ndarray, tuple[str, ...]]:
     """Run one closed-loop case; returns (the `simulate --json` result, telemetry rows, fields).
 
-    ``params`` default to ``[controller.params]`` when ``controller`` is the configured one.
+    ``params`` default to ``[controller.params]`` when ``controller`` is the configured one;
+    ``stage`` is the stage model (default: the config's file, if any; ``Rig.build``).
     ``record``: a recording of the run is written there (``overwrite=False``: unless the file
     exists, ``RecordingExistsError``). Everything is validated before the driver is opened
     or a file is written.
@@ -73,26 +75,15 @@ def run_simulation(
         from stagehil.workflows.record import refuse_existing
 
         refuse_existing(record, overwrite=overwrite)
-    if params is None:
-        params = cfg.controller.params if controller == cfg.controller.name else {}
     ref = parse_reference(reference, dt_s=dt, duration_s=duration_s, base_dir=base_dir)
-    model = model if model is not None else load_model_if_any(cfg.model_path)
-    driver = create_driver(cfg.driver.name, cfg.driver.options)
-    caps = driver.capabilities()
-    ctx = ControllerContext.from_config(cfg, model, caps)
-    ctl = create_controller(controller, params, ctx)
+    rig = Rig.build(cfg, controller, params, stage=stage)
+    caps, ctl, cycle = rig.caps, rig.controller, rig.cycle
     if not caps.simulated:
         raise ConfigError(f"simulate needs a simulated driver; [driver] name = {cfg.driver.name!r} is real hardware")
 
     n = int(round(duration_s / dt))
-    try:
-        driver.open(dt, (cfg.io.ai_channel,), (cfg.io.ao_channel,))
-        cycle = Cycle.from_config(cfg, driver=driver, controller=ctl)
-        y0 = cycle.read_position()
-        ref = with_ramp_in(ref, y0)
-        yd = ref.padded(2)
-        if yd.size < n + 2:  # hold the last setpoint after the end of the reference
-            yd = np.concatenate((yd, np.full(n + 2 - yd.size, yd[-1])))
+    with rig:
+        yd = rig.ramp_in(ref, n)
         rows = np.zeros((n, len(cycle.fields)))
         step = cycle.step
         k = 0
@@ -106,9 +97,6 @@ def run_simulation(
         wall = time.perf_counter() - t0
         if trip is not None:
             rows = after_fault(cycle, rows, k, trip, u_safe=cfg.safety.u_min_v)
-        driver.safe_state()
-    finally:
-        driver.close()
 
     first = int(round(settle_s / dt))
     fields = cycle.fields
@@ -148,10 +136,8 @@ def run_simulation(
 def after_fault(cycle: Cycle, rows: np.ndarray, k: int, trip: SafetyFault, *, u_safe: float) -> np.ndarray:
     """The rows up to the tripping cycle ``k`` (NaN there but ``t``, ``k``, ``fault_code``), then
     the ramp to ``u_safe`` the fault asks for (``ramp_from_v``), controller out: hold cycles."""
-    code = float(FAULT_CAUSES[trip.cause])
-    cycle.fault_code = code
-    rows[k] = np.nan
-    rows[k, 0], rows[k, 1], rows[k, 7] = k * cycle.dt_s, k, code
+    cycle.fault_code = float(FAULT_CAUSES[trip.cause])
+    cycle.failed_row(k, rows[k])
     if trip.ramp_from_v is None:
         return rows[: k + 1]
     n_ramp = max(1, cycle.safety.fault_ramp_n)

@@ -32,7 +32,6 @@ valid for), where `simulate`, the daemon and `reproduce` take their defaults fro
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from typing import Any
@@ -40,12 +39,13 @@ from typing import Any
 import numpy as np
 
 from stagehil.config import Config, DriverConfig
-from stagehil.control import ControllerContext, controller_class, controller_names, create_controller
+from stagehil.control import controller_class, controller_names
 from stagehil.control._linear import major_loop_line
-from stagehil.numerics.dynamics import dynamics_of
 from stagehil.errors import ParameterError, StagehilError
-from stagehil.numerics.hysteresis import KPModel
 from stagehil.numerics.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, Margins, loop_margins, loop_response
+from stagehil.numerics.stagemodel import SavedMargins, StageModel, TunedController
+from stagehil.runtime.rig import Rig
+from stagehil.runtime.stagefile import load_stage_model_if_any, save_stage_model
 from stagehil.workflows.progress import Progress, report_to
 
 TUNING_REFERENCE = "multisine"
@@ -99,24 +99,23 @@ SECONDARY: dict[str, dict[str, list[Any]]] = {
 
 
 class Stage:
-    """What a tuning needs, loaded once: the config, the stage model, its dynamics, the
-    config that runs the model as a stage, and the nominal actuator gain."""
+    """What a tuning needs, loaded once: the config, the stage model, its dynamics, the rig
+    the controllers are built on, the config that runs the model as a stage, and the nominal
+    actuator gain."""
 
-    def __init__(self, cfg: Config, model: KPModel | None = None):
-        from stagehil.runtime.daq import create_driver
-        from stagehil.numerics.hysteresis import load_model_if_any
-
+    def __init__(self, cfg: Config, model: StageModel | None = None):
         self.cfg = cfg
-        self.model = model if model is not None else load_model_if_any(cfg.model_path)
+        self.model = model if model is not None else load_stage_model_if_any(cfg.model_path)
         if self.model is None:
             raise ParameterError(f"no stage model at {cfg.model_path}: run `stagehil identify --config {cfg.source or 'FILE'}` first")
-        self.dynamics = dynamics_of(self.model)
+        self.dynamics = self.model.dynamics
         if self.dynamics is None:
             raise ParameterError(
                 f"{cfg.model_path} has no identified dynamics (a model from before they were measured): "
                 "run `stagehil identify` again"
             )
-        caps = create_driver(cfg.driver.name, cfg.driver.options).capabilities()
+        self.rig = Rig(cfg, stage=self.model)  # the configured stage's context: its rate, range, DAC step
+        caps = self.caps = self.rig.caps
         options = {
             "path": str(cfg.model_path),
             "sensor_um_per_v": cfg.io.sensor_um_per_v,
@@ -125,19 +124,18 @@ class Stage:
             "dac_bits": caps.ao_bits,
         }
         self.model_cfg = cfg.model_copy(update={"driver": DriverConfig(name="model", options=options)})
-        self.caps = caps
-        self.h_per_v = float(major_loop_line(self.model)[0])
-        lo, hi = self.model.output_range
+        self.h_per_v = float(major_loop_line(self.model.kp)[0])
+        lo, hi = self.model.kp.output_range
         self.y0_um = 0.5 * (lo + hi)
 
     def margins(self, name: str, params: dict[str, Any]) -> Margins:
-        """The margins of ``name`` with ``params`` on the identified response."""
+        """The margins of ``name`` with ``params`` on the identified response (measured on the
+        controller with adaptation off and its output not rounded to the DAC's step)."""
         cls = controller_class(name)
         probe = dict(params)
         if "adapt" in cls.Params.model_fields:
             probe["adapt"] = False
-        ctx = dataclasses.replace(ControllerContext.from_config(self.cfg, self.model, self.caps), u_step_v=0.0)
-        ctl = create_controller(name, probe, ctx)
+        ctl = self.rig.make_controller(name, probe, rounded=False)
         f, loop = loop_response(ctl, self.dynamics, y0_um=self.y0_um, dt_s=self.cfg.period_s, h_per_v=self.h_per_v)
         return loop_margins(f, loop)
 
@@ -148,7 +146,7 @@ class Stage:
         try:
             result, _, _ = run_simulation(
                 self.model_cfg, controller=name, reference=reference, duration_s=TUNING_DURATION_S,
-                settle_s=TUNING_SETTLE_S, params=params, model=self.model,
+                settle_s=TUNING_SETTLE_S, params=params, stage=self.model,
             )
         except StagehilError:
             return math.inf
@@ -283,7 +281,7 @@ def tune_all(cfg: Config, controllers: list[str] | None = None, *, progress: Pro
     return results
 
 
-def evaluate_defaults(cfg: Config, model: KPModel) -> list[dict[str, Any]]:
+def evaluate_defaults(cfg: Config, model: StageModel) -> list[dict[str, Any]]:
     """Every controller's default parameters judged on the identified stage (margins only):
     what `stagehil identify` saves, so that a controller whose defaults would be unstable
     here is refused until `stagehil tune` has run."""
@@ -304,15 +302,17 @@ def evaluate_defaults(cfg: Config, model: KPModel) -> list[dict[str, Any]]:
 
 
 def save_results(stage: Stage, results: list[dict[str, Any]], *, source: str) -> None:
-    model = stage.model
-    saved = dict(model.info.get("controllers") or {})
-    for r in results:
-        saved[r["controller"]] = {
-            "params": r["params"], "margins": r["margins"], "refused": r["refused"], "source": source,
-            "rate_hz": stage.cfg.loop.rate_hz,
-        }
-    model.info["controllers"] = saved
-    model.save(stage.cfg.model_path)
+    """The results into the stage model (its other controllers kept), and the model into its file."""
+    stage.model = stage.model.with_controllers(tuned_controllers(results, source=source, rate_hz=stage.cfg.loop.rate_hz))
+    save_stage_model(stage.model, stage.cfg.model_path)
+
+
+def tuned_controllers(results: list[dict[str, Any]], *, source: str, rate_hz: float) -> dict[str, TunedController]:
+    """What the stage model keeps of `tune`'s results (or of ``evaluate_defaults``'), by
+    controller: the parameters, margins and refusal, who wrote them and the loop rate they are for."""
+    return {r["controller"]: TunedController(params=r["params"], margins=SavedMargins(**r["margins"]), refused=r["refused"],
+                                             source=source, rate_hz=rate_hz)
+            for r in results}
 
 
 def _entry(name, params, margins, refused) -> dict[str, Any]:
