@@ -129,3 +129,22 @@ def test_warm_up_steps_copies_and_leaves_the_loop_as_it_was(tmp_path):
         assert rig.controller.telemetry() == before
         row = hold_to(rig, 20.0, 1, k0=300)
         assert row[SLOT["u_v"]] == pytest.approx(20.0)
+
+
+def test_the_loop_process_builds_its_controller_before_it_opens_the_driver(tmp_path):
+    """A PCI-1710 on a sysfs tree without the card: opening it fails (no PCI-1710 there). With a
+    controller that cannot be built (one that inverts a model there is none of), the loop's
+    state fails on the controller instead: the driver was never opened."""
+    from stagehil.daemon.loopproc import MAX_FIELDS, LoopState
+    from stagehil.errors import UnavailableError
+    from stagehil.runtime.loop import TelemetryRing
+
+    def loop_config(controller: str):
+        return parse_config({"driver": {"name": "pci1710", "options": {"backend": "sysfs", "sysfs_root": str(tmp_path)}},
+                             "model": {"path": str(tmp_path / "no-model.json")}, "controller": {"name": controller}})
+
+    ring, trajectory = TelemetryRing(64, MAX_FIELDS), np.zeros(16)
+    with pytest.raises(ParameterError, match="needs a KP model"):
+        LoopState(loop_config("adaptive-kp-inverse"), ring, trajectory)
+    with pytest.raises(UnavailableError, match="no PCI-1710"):  # a controller that can be built: then it opens
+        LoopState(loop_config("open-loop"), ring, trajectory)
