@@ -27,6 +27,7 @@ from stagehil.runtime.amplifier import (
 from stagehil.config import parse_config
 from stagehil.errors import ConfigError, DriverNotFoundError, DriverStateError, ParameterError, restart_cannot_fix
 from stagehil_mdt69x import Mdt69xAmplifier, SimulatedMdt69x
+from stagehil_mdt69x.simulator import CommandSplitter
 from stagehil_mdt69x import protocol as P
 
 LIMITS = RunLimits(u_min_v=0.0, u_max_v=100.0, amplifier_gain=10.0)  # config/sim.toml's
@@ -418,6 +419,99 @@ def test_a_clamp_changed_behind_the_drivers_back_shows_as_a_warning():
         sim.set_limit_v("x", max_v=150.5)
         (warning,) = amp.status()["warnings"]
         assert "max is 150.5 V, not the clamp of 100 V" in warning
+
+
+def test_an_unplugged_unit_is_a_typed_error_the_port_closed_and_the_same_link_reconnects(tmp_path):
+    """The cable pulled mid-session (the pty closed: reads fail, the node goes away) and put
+    back (a new pty behind the same stable name, as udev's /dev/serial/by-id/ link)."""
+    link = tmp_path / "usb-Thorlabs_MDT693B-if00"
+    with unit(link=link, readback_noise_v=0.0) as sim, driver(sim, port=str(link)) as amp:
+        amp.prepare_for_run(LIMITS)
+        sim.stop()
+        assert not link.exists()
+        exc, took_s = timed(lambda: amp.status())
+        assert type(exc) is AmplifierError and took_s < HANG_BOUND * HEALTHY_TIMEOUT_S, exc
+        assert "the link failed during" in str(exc) and "the port was closed" in str(exc) and not amp.is_open
+        with pytest.raises(AmplifierError, match="no such serial device"):
+            amp.open()
+        sim.start()
+        assert os.path.realpath(link) == sim.port  # plugged back in: the stable name finds the new pty
+        amp.open()
+        assert amp.prepare_for_run(LIMITS)["channels"]["x"]["output_v"] == pytest.approx(0.24)
+
+
+# -- command endings: CR, LF or both, each one command (reference/mdt69xb.md) -------------------------
+
+
+def echoed(echo: bool, line: bytes, ending: bytes) -> bytes:
+    """What the unit sends back first for ``line`` ended by ``ending``: with echo on, the
+    line and the byte that ended it (the reply goes out at that byte, before any companion)."""
+    return line + ending[:1] if echo else b""
+
+
+@pytest.mark.parametrize("echo", ECHO, ids=["echo-on", "echo-off"])
+@pytest.mark.parametrize("ending", [b"\n\r", b"\r\n", b"\r", b"\n"], ids=["LF-CR", "CR-LF", "CR", "LF"])
+def test_a_blank_line_probe_gets_one_reply_whatever_its_ending(echo, ending):
+    """A third-party client finds the unit by sending a blank line and reading one
+    CMD_NOT_DEFINED> (with "\\n\\r" it got two, and gave up on the device)."""
+    with unit(echo=echo) as sim, serial.Serial(sim.port, 115200, timeout=HEALTHY_TIMEOUT_S) as raw:
+        raw.write(ending)
+        assert raw.read_until(b">") == echoed(echo, b"", ending) + b"CMD_NOT_DEFINED>"
+        # Nothing more was owed: the next reply is this command's (a second CMD_NOT_DEFINED
+        # would come first, the unit answering in order)
+        raw.write(b"xmax?" + ending)
+        assert raw.read_until(b">") == echoed(echo, b"xmax?", ending) + b"100.50\r>"
+        raw.write(b"xmin?\r")
+        assert raw.read_until(b">") == echoed(echo, b"xmin?", b"\r") + b"0.00\r>"
+        assert sim.received == ["", "xmax?", "xmin?"]
+
+
+@pytest.mark.parametrize("echo", ECHO, ids=["echo-on", "echo-off"])
+@pytest.mark.parametrize("pair", [b"\n\r", b"\r\n"], ids=["LF-CR", "CR-LF"])
+def test_a_terminator_pair_split_across_two_writes_is_still_one_ending(echo, pair):
+    with unit(echo=echo) as sim, serial.Serial(sim.port, 115200, timeout=HEALTHY_TIMEOUT_S) as raw:
+        raw.write(b"xmax?" + pair[:1])
+        assert raw.read_until(b">") == echoed(echo, b"xmax?", pair) + b"100.50\r>"  # answered at the first byte
+        raw.write(pair[1:])  # the companion, read by the unit on its own
+        raw.write(b"xmin?\r")
+        assert raw.read_until(b">") == echoed(echo, b"xmin?", b"\r") + b"0.00\r>"
+        assert sim.received == ["xmax?", "xmin?"]
+
+
+@pytest.mark.parametrize("echo", ECHO, ids=["echo-on", "echo-off"])
+@pytest.mark.parametrize(
+    "between, blanks",
+    [
+        (b"\r\r", [b"\r"]),  # the same byte twice: a command, then a blank line
+        (b"\n\n", [b"\n"]),
+        (b"\r\n\r\n", [b"\r"]),  # two pairs: a command and a blank line, each with its own ending
+        (b"\n\r\n\r", [b"\n"]),
+        (b"\r\n\n", [b"\n"]),  # a pair absorbs one companion, not a run of them
+        (b"\r\r\r", [b"\r", b"\r"]),
+        (b"\r\n", []),
+    ],
+    ids=["CR-CR", "LF-LF", "CRLF-CRLF", "LFCR-LFCR", "CRLF-LF", "CR-CR-CR", "CRLF"],
+)
+def test_a_blank_line_between_commands_is_a_command_of_its_own(echo, between, blanks):
+    """A blank line is how a driver resynchronises (this one sends a bare CR), so it stays a
+    command, answered CMD_NOT_DEFINED>; only the other byte right after an ending is its pair."""
+    with unit(echo=echo) as sim, serial.Serial(sim.port, 115200, timeout=HEALTHY_TIMEOUT_S) as raw:
+        raw.write(b"xmax?" + between + b"xmin?\r")
+        assert raw.read_until(b">") == echoed(echo, b"xmax?", between) + b"100.50\r>"
+        for ending in blanks:
+            assert raw.read_until(b">") == echoed(echo, b"", ending) + b"CMD_NOT_DEFINED>"
+        assert raw.read_until(b">") == echoed(echo, b"xmin?", b"\r") + b"0.00\r>"
+        assert sim.received == ["xmax?", *[""] * len(blanks), "xmin?"]
+
+
+def test_commands_are_split_the_same_however_the_bytes_arrive():
+    stream = b"id?\r\nxmax?\n\r\rxmin?\n\n\recho=0\r" + b"x" * 300 + b"\n\r"
+    whole = CommandSplitter().feed(stream)
+    assert [line for line, _ in whole] == [b"id?", b"xmax?", b"", b"xmin?", b"", b"echo=0", b"x" * 257]
+    assert [end for _, end in whole] == [b"\r", b"\n", b"\r", b"\n", b"\n", b"\r", b"\n"]
+    for size in (1, 2, 3, 7):
+        splitter = CommandSplitter()
+        assert [cmd for i in range(0, len(stream), size) for cmd in splitter.feed(stream[i : i + size])] == whole
 
 
 # -- discovery and the stand-alone simulator ---------------------------------------------------------

@@ -41,6 +41,7 @@ format_volts``).
 from __future__ import annotations
 
 import errno
+import termios
 import time
 from typing import ClassVar
 
@@ -60,6 +61,11 @@ BAUD_RATE = 115200
 READ_SLICE_S = 0.02  # one read() blocks at most this long; the reply's deadline is timeout_s
 RESYNC_MAX_S = 0.25  # of a command's timeout_s, kept for resynchronising after a bad reply (a live unit answers in ms)
 EXT_RANGE_V = (0.0, 10.0)  # the EXT input: 0-10 V into 10 kOhm, a negative input damages it [MB 5.5]
+#: What a port whose device went away raises (the cable pulled, the unit off): pyserial's
+#: errors, OSError (``in_waiting``), and ``termios.error`` from the input flush every command
+#: starts with, which a hung-up tty fails with EIO and which is not an OSError: uncaught, it
+#: escaped as an untyped error and left the dead port open, so no reconnect could succeed.
+LINK_ERRORS = (serial.SerialException, OSError, termios.error)
 EXT_GAINS = {75.0: 7.5, 100.0: 10.0, 150.0: 15.0}  # limit switch (V) -> EXT gain (V/V) [MB 5.5-5.8]
 
 
@@ -421,7 +427,7 @@ class Mdt69xAmplifier:
             raise self._recovered(exc, until=end) from None
         except AmplifierError:
             raise
-        except (serial.SerialException, OSError) as exc:  # the device vanished mid-command
+        except LINK_ERRORS as exc:  # the device vanished mid-command
             self._drop_port()
             raise self._noted(AmplifierError(
                 f"{self.options.port}: the link failed during {command!r} ({exc}); the port was closed: is the "
@@ -514,7 +520,7 @@ class Mdt69xAmplifier:
         except AmplifierError as exc:
             self._drop_port()
             raise self._noted(type(exc)(f"{exc} (waiting for the reply to {what}; the port was closed)")) from None
-        except (serial.SerialException, OSError) as exc:
+        except LINK_ERRORS as exc:
             self._drop_port()
             raise self._noted(AmplifierError(f"{self.options.port}: the link failed ({exc}); the port was closed")) from None
 
@@ -525,7 +531,7 @@ class Mdt69xAmplifier:
             return self._noted(exc)
         try:
             self._sync(self._ser, until=until)
-        except (AmplifierError, serial.SerialException, OSError):
+        except (AmplifierError, *LINK_ERRORS):
             self._drop_port()
             return self._noted(type(exc)(f"{exc} (nor a reply to a blank line after it: the port was closed; "
                                          "open() reconnects)"))

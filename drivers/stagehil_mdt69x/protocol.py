@@ -4,7 +4,8 @@ No I/O here (the driver owns the port, the simulator its pseudo-terminal), so ev
 driver relies on is written once and tested by feeding it bytes. The facts, from
 reference/mdt69xb.md (Thorlabs' manual and replies captured from real units):
 
-- a command is ASCII ended by CR (LF or CRLF also work); commands are not case-sensitive;
+- a command is ASCII ended by CR, LF or both (CR LF or LF CR is one ending, not a command
+  and a blank line); commands are not case-sensitive; the driver sends CR alone;
 - a reply is its payload lines, each ended by a bare CR, then the prompt ``>`` with no
   newline: ``xmax?`` -> ``150.50\\r>``; ``id?`` has several lines and an empty one;
 - an unknown command or a blank line gets ``CMD_NOT_DEFINED>``; the 693A (and compatibility
@@ -55,8 +56,9 @@ class Reply:
 
 
 def encode_command(command: str) -> bytes:
-    """The bytes to send for ``command``: ASCII with one CR. A CR only (not CRLF), so that
-    no terminator can be taken for a second, blank command."""
+    """The bytes to send for ``command``: ASCII with one CR. A CR only (not a pair), so that
+    no terminator can be taken for a second, blank command by a unit that reads "both"
+    differently than the simulator does (the facts do not say how it treats a pair)."""
     if any(c in command for c in "\r\n") or not command.isascii():
         raise ValueError(f"a command is one line of ASCII, got {command!r}")
     return command.encode("ascii") + TERMINATOR

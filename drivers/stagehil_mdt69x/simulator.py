@@ -6,7 +6,9 @@ minicom, picocom, ``python -m serial.tools.miniterm``) opens exactly as it would
 real unit's ``/dev/ttyACM0``. So the driver's tests go through pyserial, termios and a real
 file descriptor, and a timeout in them is a real timeout.
 
-The unit itself is :class:`DeviceModel`, without I/O: a command line in, the bytes of the
+Its input is split into commands by :class:`CommandSplitter` (CR, LF, CR LF or LF CR end
+one command; see there for a pair split across reads and for blank lines). The unit itself
+is :class:`DeviceModel`, without I/O: a command line in, the bytes of the
 reply out (echo, payload lines each ended by CR, the prompt). What it models, from
 reference/mdt69xb.md and the captured replies of real units:
 
@@ -29,6 +31,13 @@ Faults (``set_fault``), each for every command or only for some (``commands``, b
 ``garbled`` (executed, its reply replaced by noise bytes, the prompt kept), ``noise``
 (executed, noise and no prompt: a wrong baud rate), ``cmd_not_defined`` (refused:
 another firmware), ``slow`` (executed, answered after ``delay_s``).
+
+A lost link: :meth:`SimulatedMdt69x.stop` closes the pseudo-terminal, which is what a
+client sees when the USB cable is pulled (its reads fail, the device node goes away), and
+``start()`` again plugs it back in, on a new ``/dev/pts/N``, the unit's state kept (it
+stayed powered). ``link`` is a symlink kept pointing at the current pty, as udev keeps
+``/dev/serial/by-id/usb-Thorlabs_...`` pointing at the unit's ``ttyACM``: removed at
+``stop``, made again at ``start``, so a client configured with it finds the unit again.
 
 ``main(argv)`` is ``stagehil sim-amplifier``: it prints the pty path on stdout and serves
 until SIGINT or SIGTERM.
@@ -64,6 +73,57 @@ class Fault:
 
     def matches(self, line: str) -> bool:
         return self.commands is None or command_key(line) in self.commands
+
+
+class CommandSplitter:
+    """The unit's input side: bytes as they arrive in, command lines out, without I/O.
+
+    The fact sheet says a command ends in CR, LF or both [MB], and that a blank line is
+    answered ``CMD_NOT_DEFINED>``. What "both" means, as decided here:
+
+    - CR, LF, CR LF and LF CR each end exactly one command. The second byte of a pair is
+      its *companion*: the byte right after a terminator that is the other terminator byte
+      is absorbed, silently (no command, no echo, no reply). So a client that probes with
+      "\\n\\r" (echo off) gets one ``CMD_NOT_DEFINED>``, not two: "both" is one ending.
+    - The same byte twice is two terminators: "\\r\\r" is a command and a blank line, and
+      "xmax?\\r\\n\\r\\n" is ``xmax?`` and a blank line (a pair absorbs one companion, not a
+      run of them). A blank line has to stay a command: it is how a driver resynchronises
+      (this project's driver sends a bare CR).
+    - The command is answered at its first terminator byte: the unit cannot know whether a
+      companion follows, and a client that ends with CR alone must not wait for one.
+    - Pairs are a matter of byte order only, not of timing: a companion split from its
+      terminator across two reads (or two writes of the client) is still a companion. The
+      facts document no timing, and USB delivers a client's single write in packets of its
+      own choosing; the price is that a client which ends one command with LF and then
+      sends a lone CR as a blank line gets no reply to that CR, a mix no client is known
+      to use.
+
+    :meth:`feed` returns ``(line, terminator)`` per command ended, the line as received
+    (at most ``MAX_LINE + 1`` bytes kept: a longer one is refused whole), the terminator
+    the byte that ended it (the echo repeats it).
+    """
+
+    _TERMINATORS = (0x0D, 0x0A)
+
+    def __init__(self):
+        self._line = bytearray()
+        self._companion: int | None = None  # the byte that would complete the pair just ended
+
+    def feed(self, data: bytes) -> list[tuple[bytes, bytes]]:
+        out = []
+        for byte in data:
+            if byte == self._companion:
+                self._companion = None
+                continue
+            if byte in self._TERMINATORS:
+                self._companion = 0x0A if byte == 0x0D else 0x0D
+                out.append((bytes(self._line), bytes((byte,))))
+                self._line.clear()
+                continue
+            self._companion = None
+            if len(self._line) <= MAX_LINE:
+                self._line.append(byte)
+        return out
 
 
 @dataclass
@@ -288,6 +348,9 @@ class SimulatedMdt69x:
         Delay before every reply, s (a slow unit); the ``slow`` fault adds its own.
     log : callable, optional
         ``log(text)`` for each command received (``main`` prints them to stderr).
+    link : str, optional
+        A path kept as a symlink to the pty while it serves (see the module doc): the
+        stable name a client configures, as ``/dev/serial/by-id/...`` for a real unit.
     **device
         :class:`DeviceModel`'s fields: ``model`` ("693B" | "694B"), ``limit_v`` (75, 100,
         150), ``echo``, ``compat_mode``, ``prompt`` (bytes), ``offset_v``, ``master_scan``,
@@ -297,10 +360,11 @@ class SimulatedMdt69x:
     under a lock (``snapshot``, ``set_setpoint_v``, ``set_ext_v``, ...), from any thread.
     """
 
-    def __init__(self, *, reply_delay_s: float = 0.0, log=None, **device):
+    def __init__(self, *, reply_delay_s: float = 0.0, log=None, link: str | os.PathLike | None = None, **device):
         self.device = DeviceModel(**device)
         self.reply_delay_s = float(reply_delay_s)
         self._log = log
+        self.link = None if link is None else os.fspath(link)
         self._lock = threading.Lock()
         self._fault: Fault | None = None
         self._received: list[str] = []
@@ -322,15 +386,25 @@ class SimulatedMdt69x:
         self._master, self._slave = master, slave  # the slave stays open here: the pty never hangs up between clients
         self._wake_r, self._wake_w = os.pipe()
         self.port = os.ttyname(slave)
+        if self.link is not None:  # made beside and renamed over: a client never sees a half-made link
+            tmp = f"{self.link}.{os.getpid()}.tmp"
+            os.symlink(self.port, tmp)
+            os.replace(tmp, self.link)
         self._stop.clear()
         self._thread = threading.Thread(target=self._serve, name=f"sim-mdt69x {self.port}", daemon=True)
         self._thread.start()
         return self
 
     def stop(self) -> None:
-        """Stop serving and close the pseudo-terminal (a client sees the port go away)."""
+        """Stop serving and close the pseudo-terminal: a client sees the port go away, as when
+        the cable is pulled (``start()`` plugs it back in; the unit keeps its state)."""
         if self._thread is None:
             return
+        if self.link is not None:
+            try:
+                os.unlink(self.link)
+            except FileNotFoundError:
+                pass
         self._stop.set()
         os.write(self._wake_w, b"x")
         self._thread.join(5.0)
@@ -411,8 +485,7 @@ class SimulatedMdt69x:
     # -- the thread ------------------------------------------------------------------------
 
     def _serve(self) -> None:
-        line = bytearray()
-        after_cr = False
+        lines = CommandSplitter()  # a new link: no half line, no half terminator pair
         while not self._stop.is_set():
             try:
                 ready, _, _ = select.select([self._master, self._wake_r], [], [], 0.5)
@@ -427,18 +500,8 @@ class SimulatedMdt69x:
             except OSError:  # EIO: no client at the moment (cannot happen while we hold the slave)
                 self._stop.wait(0.05)
                 continue
-            for byte in data:
-                if byte in (0x0D, 0x0A):
-                    if byte == 0x0A and after_cr and not line:  # CRLF is one terminator
-                        after_cr = False
-                        continue
-                    after_cr = byte == 0x0D
-                    self._handle(bytes(line), bytes([byte]))
-                    line.clear()
-                else:
-                    after_cr = False
-                    if len(line) <= MAX_LINE:
-                        line.append(byte)
+            for raw, terminator in lines.feed(data):
+                self._handle(raw, terminator)
 
     def _handle(self, raw: bytes, terminator: bytes) -> None:
         text = raw.decode("ascii", "replace")
