@@ -125,6 +125,11 @@ class AmplifierConfig(_Section):
     options: dict[str, Any] = Field(
         default_factory=dict, description="the amplifier driver's own options, validated by it (stagehil.runtime.amplifier)"
     )
+    on_link_lost: Literal["fault", "warn"] = Field(
+        "fault", description="when the daemon loses the amplifier's link (a status read fails): \"fault\" latches a fault "
+        "(cause amplifier: the output to the safe value, reset_fault refused until the link is back), \"warn\" only logs "
+        "it and the loop goes on with the amplifier unsupervised (docs/amplifier.md)"
+    )
 
 
 class ControllerConfig(_Section):

@@ -1,6 +1,9 @@
 """The daemon with a serial amplifier: `stagehil run` in a subprocess, config/sim.toml plus an
 ``[amplifier]`` on a simulated MDT693B served on a pty by this test process.
 
+The cable pulled mid-run is the simulator's pty closed behind a stable name (``link``, as
+/dev/serial/by-id/...), the daemon configured with that name; put back, a new pty behind it.
+
 The daemon's helpers are test_daemon's. The controller is ``open-loop``, which needs no
 stage model, so this module runs without the session's identification.
 """
@@ -10,10 +13,15 @@ from __future__ import annotations
 import json
 import signal
 import time
+from contextlib import contextmanager
 
+import numpy as np
 import pytest
 
 from conftest import SIM_CONFIG, run_cli
+from stagehil.config import load_config
+from stagehil.runtime.safety import FAULT_CAUSES
+from stagehil.wire import protocol
 from stagehil_mdt69x import SimulatedMdt69x
 from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
 
@@ -22,18 +30,19 @@ CLAMP_V = 90.0  # below [safety] u_max_v = 100 V
 WAIT_S = 60.0  # bounds on "eventually"; a healthy daemon takes a fraction of a second
 
 
-def amplifier_config(directory, sim: SimulatedMdt69x, *, seed: int, **options):
+def amplifier_config(directory, sim: SimulatedMdt69x, *, seed: int, on_link_lost: str | None = None, **options):
     """config/sim.toml (open-loop, realtime off, free ports, stage ``seed``) with ``[amplifier]``
-    on ``sim``'s pty. Returns ``(path, cmd_port, pub_port)``."""
+    on ``sim``'s pty (its ``link`` if it has one). Returns ``(path, cmd_port, pub_port)``."""
     base = directory / f"base-{seed}.toml"
     text = SIM_CONFIG.read_text()
     assert text.count('name = "adaptive-kp-inverse"') == 1
     base.write_text(text.replace('name = "adaptive-kp-inverse"', 'name = "open-loop"'))
     cmd_port, pub_port = free_port(), free_port()
     path = daemon_config(base, directory, cmd_port=cmd_port, pub_port=pub_port, seed=seed)
-    opts = {"port": sim.port, "timeout_s": AMP_TIMEOUT_S, "status_hz": 5.0, "clamp_v": CLAMP_V, **options}
+    opts = {"port": sim.link or sim.port, "timeout_s": AMP_TIMEOUT_S, "status_hz": 5.0, "clamp_v": CLAMP_V, **options}
     lines = "".join(f"{key} = {json.dumps(value)}\n" for key, value in opts.items())
-    path.write_text(path.read_text() + f'\n[amplifier]\nname = "mdt69x"\n\n[amplifier.options]\n{lines}')
+    policy = "" if on_link_lost is None else f"on_link_lost = {json.dumps(on_link_lost)}\n"
+    path.write_text(path.read_text() + f'\n[amplifier]\nname = "mdt69x"\n{policy}\n[amplifier.options]\n{lines}')
     return path, cmd_port, pub_port
 
 
@@ -143,6 +152,9 @@ def test_a_silent_amplifier_shows_in_status_and_never_stalls_a_reply(bench):
         assert "AmplifierTimeout" in lost["error"] and "no reply to" in lost["error"]
         assert lost["errors"] >= 1
         assert len(log_events(d, "amplifier.lost")) == 1
+        # Lost with the loop idle, holding its output: the fault latches too (on_link_lost = "fault")
+        faulted = until(lambda: (s := c.status())["state"] == "fault" and s, "the fault latched")
+        assert faulted["fault_cause"] == "amplifier"
         # An estop with the amplifier dead: the loop faults at once, the amplifier's safe state
         # is attempted (and recorded as failed), the reply never waits for it.
         unsafe(sim)
@@ -168,6 +180,107 @@ def test_sigterm_leaves_the_amplifier_safe(bench):
     assert all_zero(sim)
     assert log_events(d, "amplifier.safe_state")[-1]["reason"] == "daemon shutdown"
     assert log_events(d, "daemon.stopped")
+
+
+# -- the link lost mid-run: the cable pulled and put back --------------------------------------------
+
+
+@contextmanager
+def unpluggable(directory, *, seed: int, on_link_lost: str | None = None):
+    """A simulated MDT693B behind a stable name (as /dev/serial/by-id/...), a daemon configured
+    with that name, and the loop running paper-triangle. ``sim.stop()`` pulls the cable (the
+    pty closes: the daemon's reads fail and the node goes away), ``sim.start()`` puts it back
+    on a new pty behind the same name."""
+    sim = SimulatedMdt69x(model="693B", limit_v=100.0, link=directory / "usb-Thorlabs_MDT693B-if00").start()
+    config, cmd_port, pub_port = amplifier_config(directory, sim, seed=seed, on_link_lost=on_link_lost)
+    d = start_daemon(config, cmd_port, pub_port)
+    try:
+        c = d["client"]
+        c.load_builtin("paper-triangle", duration_s=60.0)
+        c.start()
+        wait_state(c, "running")
+        yield sim, d, load_config(config)
+    finally:
+        stop_daemon(d)
+        sim.stop()
+
+
+def rows_after(c, status: dict, n: int):
+    """``(fields, rows)`` of telemetry, from a subscription made now until ``n`` rows past the
+    cycle ``status`` was built at."""
+    fields, rows, _ = c.telemetry(seconds=WAIT_S, until_k=status["loop"]["cycles"] + n)
+    return fields, rows
+
+
+def test_the_link_lost_mid_run_latches_fault_amplifier_until_a_reset_once_it_is_back(tmp_path):
+    with unpluggable(tmp_path, seed=44) as (sim, d, cfg):
+        c = d["client"]
+        assert c.status()["amplifier"]["on_link_lost"] == "fault"  # the default
+        sim.stop()
+        s = until(lambda: (s := c.status())["state"] == "fault" and s, "the fault latched after the cable was pulled")
+        assert s["fault_cause"] == "amplifier" and "the link to mdt69x" in s["fault"] and "reset_fault" in s["fault"]
+        assert s["amplifier"]["state"] == "lost" and s["amplifier"]["error"]
+        last = until(lambda: c.status()["last_run"], "the run ended by the fault")
+        assert last["end_state"] == "fault" and last["fault_cause"] == "amplifier"
+
+        # The telemetry: the fault's code from its first row on, and past the ramp
+        # ([safety] fault_ramp_s) the output at the safe value
+        fields, rows = rows_after(c, s, 3000)
+        code = rows[:, fields.index("fault_code")]
+        assert code.any(), "no row of the fault"
+        first = int(np.argmax(code != 0))
+        assert np.all(code[first:] == FAULT_CAUSES["amplifier"])
+        ramp_rows = int(round(cfg.safety.fault_ramp_s / cfg.period_s))
+        settled = rows[first + ramp_rows :]
+        assert settled.shape[0] > 1000
+        assert np.all(settled[:, fields.index("u_v")] == cfg.safety.u_min_v)
+        assert np.all(settled[:, fields.index("ao_v")] == 0.0)
+
+        # reset_fault while the link is down: refused, the fault stays
+        with pytest.raises(protocol.CommandError, match="the amplifier's link is still lost") as info:
+            c.reset_fault()
+        assert info.value.code == "bad_state"
+        assert c.status()["state"] == "fault"
+
+        # The cable back: reconnected (and zeroed), but the fault stays latched until reset_fault
+        sim.start()
+        back = until(lambda: (a := c.status()["amplifier"])["state"] == "ok" and a, "reconnected through the same name")
+        assert back["reconnects"] == 1 and back["error"] is None
+        s = c.status()
+        assert s["state"] == "fault" and s["fault_cause"] == "amplifier"
+        assert all_zero(sim)
+        c.reset_fault()
+        assert c.status()["state"] == "idle"
+        c.start()  # and it runs again
+        wait_state(c, "running")
+
+        (lost,) = log_events(d, "amplifier.lost")
+        assert lost["on_link_lost"] == "fault" and "reset_fault" in lost["hint"]
+        assert [f["cause"] for f in log_events(d, "loop.fault")] == ["amplifier"]
+        assert len(log_events(d, "amplifier.reconnected")) == 1
+
+
+def test_with_on_link_lost_warn_the_run_goes_on_and_the_loss_is_logged(tmp_path):
+    with unpluggable(tmp_path, seed=45, on_link_lost="warn") as (sim, d, cfg):
+        c = d["client"]
+        sim.stop()
+        amp = until(lambda: (a := c.status()["amplifier"])["state"] == "lost" and a, "status.amplifier.state lost")
+        assert amp["on_link_lost"] == "warn" and amp["error"]
+        (lost,) = until(lambda: log_events(d, "amplifier.lost"), "amplifier.lost in the log")
+        assert lost["on_link_lost"] == "warn" and "nobody supervising the amplifier" in lost["hint"]
+        errors = amp["errors"]
+        until(lambda: c.status()["amplifier"]["errors"] > errors + 2, "reconnects tried, and failing, meanwhile")
+        s = c.status()
+        assert s["state"] == "running" and s["fault"] is None and s["amplifier"]["state"] == "lost"
+        fields, rows = rows_after(c, s, 3000)
+        assert rows.shape[0] > 1000 and np.all(rows[:, fields.index("fault_code")] == 0)
+        assert np.ptp(rows[:, fields.index("u_v")]) > 1.0  # the controller still drives the stage
+        sim.start()
+        until(lambda: c.status()["amplifier"]["state"] == "ok", "reconnected through the same name")
+        assert c.status()["state"] == "running"
+        c.stop()
+        wait_state(c, "idle")
+        assert log_events(d, "loop.fault") == []
 
 
 # -- start-up failures: one line, the right exit code, before the loop drives anything --------------

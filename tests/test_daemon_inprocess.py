@@ -180,6 +180,36 @@ def test_a_driver_error_latches_a_fault_with_the_output_safe_and_the_loop_keeps_
     assert loop.state == "idle"
 
 
+def test_a_fault_the_service_latches_ramps_the_output_out_and_keeps_its_first_cause(loop):
+    """Internal.LATCH_FAULT, what the service sends when the amplifier's link is lost."""
+    from stagehil.runtime.cycle import BASE_FIELDS
+    from stagehil.runtime.safety import FAULT_CAUSES
+
+    load(loop, np.full(5000, 30.0))
+    call(loop, "start")
+    run(loop, 1000)
+    u_from = loop.cycle.safety.u_last
+    assert u_from > 10.0
+    with pytest.raises(protocol.ProtocolError) as info:  # a cause that does not exist changes nothing
+        call(loop, Internal.LATCH_FAULT, {"cause": "no-such-cause", "message": "x"})
+    assert info.value.code == "bad_value" and loop.state == "running"
+    result = call(loop, Internal.LATCH_FAULT, {"cause": "amplifier", "message": "amplifier: the link was lost"})
+    assert result["state"] == "fault" and result["fault_cause"] == "amplifier" and result["state_k"] == loop.k_now + 1
+    assert [(e.kind, e.cause) for e in loop.events] == [("fault", "amplifier")]
+    k_first, n_ramp = loop.k_now + 1, loop.cycle.safety.fault_ramp_n
+    run(loop, n_ramp + 50)
+    rows = np.array([loop.ring.row(k)[: loop.n_fields] for k in range(k_first, loop.k_now + 1)])
+    assert np.all(rows[:, BASE_FIELDS.index("fault_code")] == FAULT_CAUSES["amplifier"])
+    u = rows[:, BASE_FIELDS.index("u_v")]
+    assert u[0] < u_from and np.all(np.diff(u) <= 1e-9)  # a ramp down from where the output was, not a step
+    assert u[0] > u_from - 2 * u_from / n_ramp and np.all(u[n_ramp - 1 :] == 0.0)
+    assert loop.driver.piezo_v == pytest.approx(0.0)
+    call(loop, "estop")  # a later fault: the first cause stays
+    assert loop.fault_cause == "amplifier" and loop.fault == "amplifier: the link was lost"
+    call(loop, "reset_fault")
+    assert loop.state == "idle" and loop.fault_cause is None
+
+
 # -- Service.handle_request, with the loop in this process -----------------------------------
 
 

@@ -13,6 +13,12 @@ owns the amplifier driver and the only thread that talks to it:
   ``lost``, and each later poll tries a full reconnect until one succeeds), and the safe
   state whenever :meth:`~AmplifierSupervisor.request_safe_state` asks (a loop fault, an
   estop, a run's stop), before the next poll;
+- a link lost (the first failure after it was ``ok``: a status read or a safe state that
+  failed, after the driver's own recovery within its ``timeout_s``) is counted, and with
+  ``[amplifier] on_link_lost = "fault"`` (the default) the service, which alone talks to
+  the loop, latches fault ``amplifier`` when it sees the count grow
+  (:meth:`~AmplifierSupervisor.link_losses`) and refuses ``reset_fault`` while the state is
+  ``lost`` (:meth:`~AmplifierSupervisor.link_down`); with ``"warn"`` it is only logged;
 - at shutdown (:meth:`~AmplifierSupervisor.close`): the thread stopped, the safe state, the
   port closed, each bounded in time.
 
@@ -20,7 +26,7 @@ The service reads :meth:`~AmplifierSupervisor.snapshot` for ``status``: a copy u
 that no serial call holds, so a silent amplifier shows there (``busy`` names the call in
 flight) and never delays a reply. Each event is logged once: ``amplifier.ready``,
 ``amplifier.safe_state`` (with its reason) or ``amplifier.safe_state_failed``,
-``amplifier.lost``, ``amplifier.reconnected``, ``amplifier.warning``.
+``amplifier.lost`` (with ``on_link_lost``), ``amplifier.reconnected``, ``amplifier.warning``.
 """
 
 from __future__ import annotations
@@ -35,6 +41,11 @@ from stagehil.config import Config
 #: Joining the thread, and waiting for the driver at shutdown, in units of the driver's
 #: timeout: a call in flight takes at most its timeout and one more to resynchronise.
 SHUTDOWN_TIMEOUTS = 3.0
+_LOST_HINT = {
+    "fault": "the loop latches fault amplifier; reset_fault is accepted once the link is back (amplifier.reconnected)",
+    "warn": "the loop goes on with nobody supervising the amplifier until it reconnects ([amplifier] on_link_lost = "
+            "\"warn\")",
+}
 
 
 class AmplifierSupervisor:
@@ -46,6 +57,7 @@ class AmplifierSupervisor:
 
     def __init__(self, cfg: Config, *, logger=None):
         self.name = cfg.amplifier.name
+        self.on_link_lost = cfg.amplifier.on_link_lost
         self.amp = check_amplifier_config(cfg)
         self.limits = RunLimits.from_config(cfg)
         options = getattr(self.amp, "options", None)
@@ -67,6 +79,8 @@ class AmplifierSupervisor:
         self._safe: dict | None = None
         self._busy: tuple[str, float] | None = None
         self._counts = {"polls": 0, "errors": 0, "reconnects": 0, "safe_states": 0}
+        self._losses = 0  # times the link went from ok to lost
+        self._loss_error: str | None = None  # the failure that lost it the last time (not a later reconnect's)
         self._warned: set[str] = set()
 
     # -- the service's calls ---------------------------------------------------------------
@@ -106,6 +120,19 @@ class AmplifierSupervisor:
                 self._pending_safe = reason
         self._wake.set()
 
+    def link_losses(self) -> tuple[int, str | None]:
+        """``(losses, error)``: how many times the link was lost so far, and the failure that
+        lost it the last time. The service compares the count with the one it last acted on
+        (a loss is never missed, even when the link came back before the service looked); no
+        I/O, no wait."""
+        with self._lock:
+            return self._losses, self._loss_error
+
+    def link_down(self) -> str | None:
+        """The error while the link is lost (the thread is reconnecting), else None."""
+        with self._lock:
+            return self._error if self._state == "lost" else None
+
     def snapshot(self) -> dict:
         """``status.amplifier``: what the thread last saw, without waiting for it."""
         now = time.monotonic()
@@ -117,6 +144,7 @@ class AmplifierSupervisor:
             busy = None if self._busy is None else {"operation": self._busy[0], "for_s": age(self._busy[1])}
             return {
                 "name": self.name, "port": self.amp.device_id(), "state": self._state, "status_hz": self.status_hz,
+                "on_link_lost": self.on_link_lost,
                 "status": self._status, "status_age_s": age(self._status_t),
                 "error": self._error if self._state == "lost" else None,
                 "last_error": self._error, "last_error_age_s": age(self._error_t),
@@ -232,5 +260,8 @@ class AmplifierSupervisor:
             first = self._state != "lost"
             self._state, self._error, self._error_t = "lost", error, time.monotonic()
             self._counts["errors"] += 1
-        if first and not quiet:
-            self.log.warning("amplifier.lost", port=self.amp.device_id(), error=error)
+            if first:
+                self._losses, self._loss_error = self._losses + 1, error
+        if first and not quiet:  # quiet: amplifier.safe_state_failed said it already
+            self.log.warning("amplifier.lost", port=self.amp.device_id(), error=error, on_link_lost=self.on_link_lost,
+                             hint=_LOST_HINT[self.on_link_lost])

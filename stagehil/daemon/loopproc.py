@@ -48,8 +48,8 @@ MAX_FIELDS = 24  # ring width: the base fields plus any controller's own
 WARMUP_STEPS = 200  # steps of every controller before the loop is ready: compiled code loaded
 
 # What the loop accepts while it plays an identification excitation.
-_JOB_BUSY_OK = frozenset({"estop", Internal.PEEK.value, Internal.CONTROLLER.value, Internal.JOB_END.value,
-                          Internal.SHUTDOWN.value})
+_JOB_BUSY_OK = frozenset({"estop", Internal.LATCH_FAULT.value, Internal.PEEK.value, Internal.CONTROLLER.value,
+                          Internal.JOB_END.value, Internal.SHUTDOWN.value})
 # Internal commands that stand for a protocol command in the state table.
 _AS_PROTOCOL = {Internal.LOAD.value: "load_reference", Internal.JOB_BEGIN.value: "identify"}
 
@@ -311,6 +311,17 @@ class LoopState:
             self.cycle.fault_code = float(FAULT_CAUSES.get(cause, FAULT_CAUSES["error"]))
             self.send_event(Event("fault", message=why, state="fault", cause=cause, k=self.state_k))
 
+    def _latch_from_service(self, why: str, cause: str) -> None:
+        """A fault the service saw outside the loop (the amplifier's link lost): latched as a
+        supervisor's trip is, the controller out and the output ramped from where it is to the
+        safe value over ``[safety] fault_ramp_s`` (cut at once when that is 0). Not cut as an
+        estop is: the DAQ's path to the piezo still works, the fault was seen a status poll
+        late anyway, and a step of tens of volts would ring the stage."""
+        if cause not in FAULT_CAUSES:
+            raise StagehilError(f"unknown fault cause {cause!r} (stagehil.runtime.safety.FAULT_CAUSES)")
+        safety = self.cycle.safety
+        self.enter_fault(why, cause=cause, ramp_from_v=safety.u_last if safety.fault_ramp_n > 0 else None)
+
     # -- commands --------------------------------------------------------------------------
 
     def dispatch(self, call: Call) -> Reply:
@@ -337,6 +348,9 @@ class LoopState:
         if cmd == Internal.JOB_END:
             self._close_job()
             return {"state": self.state, "state_k": self.state_k}
+        if cmd == Internal.LATCH_FAULT:  # in any state, as estop; a fault already latched keeps its first cause
+            self._latch_from_service(args["message"], args["cause"])
+            return {"state": self.state, "state_k": self.state_k, "fault": self.fault, "fault_cause": self.fault_cause}
         if self.job is not None and not self.job.done and cmd not in _JOB_BUSY_OK:
             raise protocol.ProtocolError(
                 "bad_state", f"identification in progress ({100 * self.job.i / self.job.n:.0f} %): "

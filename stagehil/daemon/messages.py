@@ -34,6 +34,7 @@ class Internal(str, Enum):
     JOB_BEGIN = "job_begin"  # an identification excitation is in the job's shared memory: play it
     JOB_END = "job_end"  # let go of the job's shared memory
     RELOAD_MODEL = "reload_model"  # the identify job wrote a model: rebuild the controller on it
+    LATCH_FAULT = "latch_fault"  # a fault the service saw (the amplifier's link lost): args cause, message
     SHUTDOWN = "shutdown"  # ramp the outputs to the safe value and end
 
 

@@ -17,7 +17,9 @@ whatever a request contains and whatever the loop is doing:
 - the identification fit runs in a worker process (``jobs``);
 - a serial amplifier (``[amplifier]``) is talked to from its own thread (``amplifier``):
   connected and checked before the loop starts, put safe on a loop fault, an estop, a
-  run's stop and at shutdown, its status polled; a silent one never delays a reply;
+  run's stop and at shutdown, its status polled; a silent one never delays a reply; its
+  link lost latches fault ``amplifier`` in the loop (``[amplifier] on_link_lost``, default
+  ``"fault"``: :meth:`Service._watch_amplifier`);
 - with CURVE (``[command] curve_secret_key``), pyzmq's ZAP handler runs in a thread of this
   process (``stagehil.wire.auth.AuthServer``), started before the sockets bind: only allow-listed
   client keys complete a handshake, so a refused client's request never reaches
@@ -134,6 +136,7 @@ class Service:
         self._next_wd = time.monotonic()
         self._wd_rows = -1
         self.amplifier = None
+        self._amp_losses_latched = 0  # the supervisor's link losses the loop has latched a fault for
         if cfg.amplifier is not None:
             from stagehil.daemon.amplifier import AmplifierSupervisor
 
@@ -356,12 +359,34 @@ class Service:
         if run is not None and old in ("running", "stopping") and state in ("idle", "fault"):
             run.end(state, int(state_k), self.fault_text, self.fault_cause)
 
+    def _watch_amplifier(self) -> None:
+        """With ``[amplifier] on_link_lost = "fault"``: a link loss the supervisor counted and
+        the loop has not latched yet becomes fault ``amplifier`` (``Internal.LATCH_FAULT``). Reads a
+        counter under a lock no serial call holds; the call to the loop is one like any other.
+        A loop that does not answer is asked again at the next turn of the service loop."""
+        amp = self.amplifier
+        if amp is None or amp.on_link_lost != "fault":
+            return
+        losses, error = amp.link_losses()
+        if losses <= self._amp_losses_latched:
+            return
+        message = (f"amplifier: the link to {amp.name} on {amp.amp.device_id()} was lost ({error}); the outputs went to "
+                   "the safe state. Reconnect it (status.amplifier.state ok), then send reset_fault")
+        try:
+            self._forward(Internal.LATCH_FAULT, {"cause": "amplifier", "message": message})
+        except LoopTimeout as exc:
+            self.log.warning("amplifier.fault_not_latched", error=str(exc), hint="asked again at the service's next turn")
+            return
+        self._amp_losses_latched = losses
+
     def _on_event(self, event: Event) -> None:
         if event.kind == "fault":
             self.fault_text, self.fault_cause = event.message, event.cause or "error"
             self.log.warning("loop.fault", fault=event.message, cause=self.fault_cause)
             systemd.status(f"fault: {event.message}")
-            if self.amplifier is not None and self.fault_cause != "estop":  # an estop asked already
+            # An estop asked already; a lost link is put safe by the reconnect (open() zeroes the
+            # setpoints), and asking now would only time out on it.
+            if self.amplifier is not None and self.fault_cause not in ("estop", "amplifier"):
                 self.amplifier.request_safe_state(f"loop fault ({self.fault_cause})")
         elif event.kind == "done":
             self.log.info("loop.stopped")
@@ -414,6 +439,18 @@ class Service:
                 "status.job_result.state is done, failed or aborted (estop aborts it)")
         if cmd == "status":
             return self.status()
+        if self.amplifier is not None:
+            if cmd != "estop":  # a link lost is latched before the command; an estop never waits for that
+                self._watch_amplifier()
+            down = self.amplifier.link_down() if self.amplifier.on_link_lost == "fault" else None
+            if cmd == "reset_fault" and down is not None:
+                # Refused rather than let through and latched again at the next turn: the state
+                # stays fault throughout (no idle in between for a client to act on or a run to
+                # start in), and the reply says what to do.
+                raise protocol.ProtocolError(
+                    "bad_state", f"the amplifier's link is still lost ({down}): reset_fault is accepted once it "
+                    "reconnects (status.amplifier.state ok; the daemon retries at every status poll); or set "
+                    "[amplifier] on_link_lost = \"warn\" to run without it supervised")
         if cmd == "load_reference":
             return self._load_reference(req, args)
         if cmd == "estop" and self.amplifier is not None:  # first, whatever the loop answers
@@ -697,6 +734,7 @@ class Service:
                 self.auth.check()
             self._publish_if_due()
             self._drain_events()
+            self._watch_amplifier()
             now = time.monotonic()
             if self.job is not None and now >= self._next_job:
                 try:

@@ -58,7 +58,8 @@ class SensorRailFault(SafetyFault):
 
 
 # Every cause a latched fault can have, with its code in telemetry (the ``fault_code`` field;
-# 0 = no fault). The first four come from here; the loop adds the others.
+# 0 = no fault). The first four come from here; the loop adds the others. A new cause takes the
+# next code: recorded runs keep their meaning.
 FAULT_CAUSES: dict[str, int] = {
     "position_range": 1,
     "oscillation": 2,
@@ -67,6 +68,7 @@ FAULT_CAUSES: dict[str, int] = {
     "estop": 5,
     "overrun": 6,
     "error": 7,  # a driver error or any other failure inside a cycle
+    "amplifier": 8,  # the daemon lost the amplifier's serial link ([amplifier] on_link_lost = "fault")
 }
 
 # -- the supervisor's kernel ------------------------------------------------------------------
