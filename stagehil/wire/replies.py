@@ -289,6 +289,8 @@ class AmplifierStatus(Reply):
     """its driver (`[amplifier] name`)"""
     port: str
     """its serial port"""
+    on_link_lost: str | None = None
+    """what losing its serial link does: `fault` (latch fault `amplifier`, the default) or `warn`"""
     state: str
     """unconnected, ok, lost, closed"""
     status_hz: float
@@ -409,8 +411,8 @@ class Status(Reply):
     """null, or what latched the fault: what was seen and what to do"""
     fault_cause: str | None
     """null, or the fault's cause: `position_range`, `oscillation`, `following_error`, `sensor_rail`, `estop`,
-    `overrun` (of `max_consecutive_overruns`), `error` (a driver error or another failure in a cycle); the
-    telemetry's `fault_code`"""
+    `overrun` (of `max_consecutive_overruns`), `error` (a driver error or another failure in a cycle), `amplifier` (the amplifier's serial
+    link lost, docs/amplifier.md); the telemetry's `fault_code`"""
     job: JobProgress | None
     """the identification job the loop is playing, or null"""
     job_result: JobResult | None
