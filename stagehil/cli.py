@@ -603,12 +603,12 @@ def _client_stream(c, args) -> dict:
     """``client stream``: unless ``--json``, the rows of :func:`_stream_rows` as they come, and a
     ``#`` line for each change of the daemon's state (asked every ``STREAM_STATUS_S``; not
     with a telemetry-only key); returns the summary: rows, missed rows, RMS and largest
-    tracking error (NaN rows, a tripping cycle's, left out). The printed text loads with
+    tracking error over the tracked rows (``stagehil.numerics.metrics.TrackingTally``: finite
+    ``e_um`` and ``yd_um``, ``fault_code`` 0; a fault's rows left out). The printed text loads with
     ``numpy.loadtxt``: all but the rows are comments. ``--seconds`` count from the first batch."""
     import time
 
-    import numpy as np
-
+    from stagehil.numerics.metrics import TrackingTally
     from stagehil.wire.client import DaemonTimeout
     from stagehil.wire.errors import ProtocolError
 
@@ -620,8 +620,8 @@ def _client_stream(c, args) -> dict:
     state = _state_phrase(c.status()) if ask_state else "(a telemetry-only key: no state shown)"
     say(f"# {state}")
     say("#" + " ".join(f"{name:>{w}}" for name, w in zip(("t s", "yd um", "y um", "e nm", "u V"), (11, 9, 9, 8, 7))))
-    rows_n = missed = errors_n = 0
-    sum_e2 = max_e = 0.0
+    rows_n = missed = 0
+    tally = TrackingTally()
     fields: list[str] = []
     t_subscribed = t_first = time.monotonic()
     next_ask, started, ended = t_subscribed + STREAM_STATUS_S, False, STREAM_FOR_SECONDS
@@ -639,11 +639,7 @@ def _client_stream(c, args) -> dict:
                 if gap:
                     say(f"# {gap} rows missed")
                 fields, rows_n, missed = list(batch.fields), rows_n + len(batch), missed + gap
-                e = batch["e_um"]
-                e = e[np.isfinite(e)]
-                if e.size:
-                    errors_n, sum_e2 = errors_n + e.size, sum_e2 + float(e @ e)
-                    max_e = max(max_e, float(np.abs(e).max()))
+                tally.add(batch["e_um"], batch["yd_um"], fault_code=batch["fault_code"])
                 for line in _stream_rows(batch):
                     say(line)
             elif not started and now - t_subscribed > args.wait:
@@ -654,9 +650,10 @@ def _client_stream(c, args) -> dict:
         ended = "Ctrl-C"
     except ProtocolError as exc:  # k0 went back: the daemon restarted
         ended = f"the telemetry stream restarted ({exc.message})"
-    rms = float(np.sqrt(sum_e2 / errors_n)) if errors_n else None
-    return {"rows": rows_n, "missed_rows": missed, "fields": fields, "rms_error_um": rms,
-            "max_abs_error_um": max_e if errors_n else None, "ended_by": ended}
+    m = tally.metrics()  # NaN figures with no tracked row: null
+    rms, peak = (m[key] if m["samples"] else None for key in ("rms_error_um", "max_abs_error_um"))
+    return {"rows": rows_n, "missed_rows": missed, "fields": fields, "rms_error_um": rms, "max_abs_error_um": peak,
+            "ended_by": ended}
 
 
 def _describe_stream(c, args, r: dict) -> str:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from stagehil.facility.bluesky import (  # noqa: E402
 )
 from stagehil.errors import ParameterError  # noqa: E402
 from stagehil.facility.moves import STATES  # noqa: E402
+from stagehil.wire.telemetry import Rows  # noqa: E402
 from stagehil.workflows.record import read_recording  # noqa: E402
 
 from conftest import ROOT  # noqa: E402
@@ -126,18 +128,17 @@ def closed_recording(path: Path) -> tuple[np.ndarray, dict]:
     raise AssertionError(f"the recorder did not close {path}")
 
 
-def newest_rows(client, n: int) -> tuple[list[str], np.ndarray]:
-    """The next ``n`` rows the daemon publishes (contiguous)."""
-    chunks, fields = [], None
-    for header, rows, gap in client.batches(seconds=TIMEOUT_S):
-        if header is None:
+def newest_rows(client, n: int) -> Rows:
+    """The next ``n`` rows the daemon publishes (contiguous), by name."""
+    chunks = []
+    for batch, gap in client.batches(seconds=TIMEOUT_S):
+        if batch is None:
             continue
         assert gap == 0 or not chunks
-        fields = header["fields"]
-        chunks.append(rows.copy())
+        chunks.append(batch.select(batch.fields))  # a copy: the frame is not ours
         if sum(len(c) for c in chunks) >= n:
             break
-    return fields, np.vstack(chunks)[:n]
+    return Rows.concat(chunks).where(slice(0, n))
 
 
 def test_a_plan_flies_paper_triangle_and_collects_every_row_of_the_run(rig):
@@ -158,7 +159,7 @@ def test_a_plan_flies_paper_triangle_and_collects_every_row_of_the_run(rig):
     descriptor = next(doc for name, doc in docs if name == "descriptor")
     assert descriptor["name"] == "stage_telemetry"
     keys = descriptor["data_keys"]
-    fields = client.status()["telemetry"]["fields"]
+    fields = client.status().telemetry.fields
     assert list(keys) == [f"stage-{f}" for f in fields]  # every field of the rows, in their order
     assert keys["stage-y_um"]["units"] == "um" and keys["stage-u_v"]["units"] == "V" and keys["stage-t"]["units"] == "s"
     assert keys["stage-k"]["dtype"] == "integer" and "units" not in keys["stage-k"]
@@ -169,12 +170,14 @@ def test_a_plan_flies_paper_triangle_and_collects_every_row_of_the_run(rig):
     collected = {key: np.concatenate([page["data"][key] for page in pages]) for key in keys}
     stamps = np.concatenate([page["timestamps"]["stage-y_um"] for page in pages])
     k = collected["stage-k"]
-    dt = client.status()["loop"]["dt"]
+    dt = client.status().loop.dt
     samples = int(round(FLY_S / dt))
     assert len(k) == samples and np.all(np.diff(k) == 1)  # the whole trajectory, each cycle once
     np.testing.assert_allclose(np.diff(stamps), dt, atol=1e-6)  # stamped on the loop's clock
     assert abs(collected["stage-yd_um"][-1] - 50.0) < 0.5 and np.all(collected["stage-fault_code"] == 0)
     assert wait_state(client, "idle")  # hold_at_end=False: the run ended with the trajectory
+    # the fly's rows came through the device's one telemetry tap: no subscriber of its own
+    assert [t.name for t in threading.enumerate() if t.name.endswith("-telemetry")] == ["stagehil-bluesky-stage-telemetry"]
 
     # The daemon's own recording of that run holds exactly these rows, by k.
     data, meta = closed_recording(Path(run_file))
@@ -188,11 +191,11 @@ def test_a_plan_flies_paper_triangle_and_collects_every_row_of_the_run(rig):
 def test_mv_settles_within_tolerance_and_the_daemon_telemetry_agrees(rig):
     RE, stage, client = rig["RE"], rig["stage"], rig["client"]
     RE(bps.mv(stage, 20.0))
-    fields, rows = newest_rows(client, 500)
-    y, yd = rows[:, fields.index("y_um")], rows[:, fields.index("yd_um")]
+    rows = newest_rows(client, 500)
+    y, yd = rows["y_um"], rows["yd_um"]
     assert np.all(yd == 20.0)  # the daemon holds the target (still running)
     assert np.all(np.abs(y - 20.0) <= TOLERANCE_UM)
-    assert client.status()["state"] == "running"
+    assert client.status().state == "running"
     location = call_in_bluesky_event_loop(stage.locate())
     assert location["setpoint"] == 20.0 and abs(location["readback"] - 20.0) <= TOLERANCE_UM
 
@@ -208,7 +211,7 @@ def test_mv_settles_within_tolerance_and_the_daemon_telemetry_agrees(rig):
 
 def test_setpoints_fly_as_loaded_and_ones_outside_the_limits_are_refused_at_prepare(rig):
     RE, stage, client = rig["RE"], rig["stage"], rig["client"]
-    dt = client.status()["loop"]["dt"]
+    dt = client.status().loop.dt
     n = 500  # 50 ms: one period of a 20 Hz sine
     setpoints = 10.0 + 5.0 * np.sin(2 * np.pi * 20.0 * dt * np.arange(n))
     high = call_in_bluesky_event_loop(stage.high_limit_um.get_value())
@@ -234,7 +237,17 @@ def test_setpoints_fly_as_loaded_and_ones_outside_the_limits_are_refused_at_prep
     # trajectory); from there on the loop followed the setpoints as sent.
     np.testing.assert_array_equal(yd[n // 2:], setpoints[n // 2:])
     status = client.status()
-    assert status["state"] == "running" and status["reference"]["remaining"] == 0  # held at the end
+    assert status.state == "running" and status.reference.remaining == 0  # held at the end
+
+
+def test_a_builtin_the_daemon_does_not_have_is_refused_at_prepare(rig):
+    RE, stage, client = rig["RE"], rig["stage"], rig["client"]
+    before = client.status()
+    with pytest.raises(Exception) as info:
+        RE(bpp.stage_wrapper(bps.prepare(stage, Trajectory("no-such-wave:freq=2"), wait=True), [stage]))
+    error = _cause(info.value, ParameterError)
+    assert error and "'no-such-wave'" in str(error) and all(name in str(error) for name in before.builtins)
+    assert same_reference(client.status(), before)  # nothing was sent
 
 
 def test_stop_ends_a_move_where_its_loaded_part_ends_and_the_stage_holds_there(rig):
@@ -258,28 +271,27 @@ def test_stop_ends_a_move_where_its_loaded_part_ends_and_the_stage_holds_there(r
 
     call_in_bluesky_event_loop(move_and_stop())
     deadline = time.monotonic() + TIMEOUT_S
-    while client.status()["reference"]["remaining"] > 0:  # what was loaded plays out
+    while client.status().reference.remaining > 0:  # what was loaded plays out
         assert time.monotonic() < deadline
         time.sleep(0.02)
     # The status can run ahead of the telemetry: the first rows received may still be from
     # batches published before the loaded part ended, so only the last 500 of 2000 count.
-    fields, rows = newest_rows(client, 2000)
-    yd = rows[-500:, fields.index("yd_um")]
+    yd = newest_rows(client, 2000).last(500)["yd_um"]
     assert np.all(yd == yd[0]) and start_um + 1.0 < yd[0] < target_um - 5.0  # held, short of the target
-    assert client.status()["state"] == "running"  # not the daemon's stop: no fall to the rest position
+    assert client.status().state == "running"  # not the daemon's stop: no fall to the rest position
 
 
 def test_a_move_outside_the_limits_or_in_fault_raises_and_changes_nothing(rig):
     RE, stage, client = rig["RE"], rig["stage"], rig["client"]
     before = client.status()
-    limits = before["limits"]
+    limits = before.limits
     high = call_in_bluesky_event_loop(stage.high_limit_um.get_value())
-    assert high == limits["y_max_um"] - 1.0  # the daemon's [safety] range, 1 um inside
+    assert high == limits.y_max_um - 1.0  # the daemon's [safety] range, 1 um inside
     with pytest.raises(Exception) as info:
         RE(bps.mv(stage, high + 0.5))
     assert _cause(info.value, StageLimitError), info.value
     after = client.status()
-    assert after["state"] == before["state"] and same_reference(after, before)
+    assert after.state == before.state and same_reference(after, before)
 
     client.estop()
     try:
@@ -292,7 +304,7 @@ def test_a_move_outside_the_limits_or_in_fault_raises_and_changes_nothing(rig):
             RE(bpp.stage_wrapper(bps.prepare(stage, Trajectory("paper-triangle"), wait=True), [stage]))
         assert _cause(info.value, StageFaultError)
         still = client.status()
-        assert still["state"] == "fault" and same_reference(still, faulted)
+        assert still.state == "fault" and same_reference(still, faulted)
     finally:
         client.reset_fault()
     wait_state(client, "idle")
@@ -300,9 +312,9 @@ def test_a_move_outside_the_limits_or_in_fault_raises_and_changes_nothing(rig):
     assert abs(call_in_bluesky_event_loop(stage.y_um.get_value()) - 5.0) <= TOLERANCE_UM
 
 
-def same_reference(a: dict, b: dict) -> bool:
+def same_reference(a, b) -> bool:
     """The same trajectory loaded (``remaining`` aside: a move's hold may still be playing)."""
-    return all((a["reference"] or {}).get(key) == (b["reference"] or {}).get(key) for key in ("name", "samples"))
+    return all(getattr(a.reference, key, None) == getattr(b.reference, key, None) for key in ("name", "samples"))
 
 
 def _cause(exc: BaseException, kind: type) -> BaseException | None:

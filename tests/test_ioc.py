@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from stagehil.wire.client import Client
+from stagehil.wire.telemetry import Rows
 from stagehil.facility.ioc import client_endpoint, resample
 from stagehil.facility.moves import ramp, settle_index
 
@@ -191,7 +192,7 @@ def test_every_pv_reads(ioc):
     wait_for(lambda: len(get("Tel:Y_um").data) > 100, "the telemetry waveforms")
     assert len(get("Tel:Y_um").data) <= 1000
     assert value("Loop:Overruns") >= 0
-    wait_for(lambda: value("Loop:Rate_Hz") == ioc["daemon"]["client"].status()["loop"]["rate_hz"], "Loop:Rate_Hz")
+    wait_for(lambda: value("Loop:Rate_Hz") == ioc["daemon"]["client"].status().loop.rate_hz, "Loop:Rate_Hz")
 
 
 def test_controller_params_read_as_json_and_are_set_while_idle(ioc):
@@ -199,10 +200,10 @@ def test_controller_params_read_as_json_and_are_set_while_idle(ioc):
 
     client = ioc["daemon"]["client"]
     params = json.loads(text("Controller:Params"))
-    assert params == client.status()["controller"]["params"]
+    assert params == client.status().controller.params
     key = next(k for k, v in params.items() if isinstance(v, float) and v > 0)
     put("Controller:Params", json.dumps({key: params[key] * 0.9}).encode())
-    assert client.status()["controller"]["params"][key] == pytest.approx(params[key] * 0.9)
+    assert client.status().controller.params[key] == pytest.approx(params[key] * 0.9)
     wait_for(lambda: json.loads(text("Controller:Params"))[key] == pytest.approx(params[key] * 0.9),
              "Controller:Params to show the new value")
     assert alarm("Controller:Params")[1] == 0
@@ -210,21 +211,21 @@ def test_controller_params_read_as_json_and_are_set_while_idle(ioc):
         with pytest.raises(ErrorResponseReceived):
             put("Controller:Params", bad.encode())
         assert alarm("Controller:Params")[1] != 0
-        assert client.status()["controller"]["params"][key] == pytest.approx(params[key] * 0.9)
+        assert client.status().controller.params[key] == pytest.approx(params[key] * 0.9)
     put("Controller:Params", json.dumps({key: params[key]}).encode())  # back as it was; the alarm goes
     assert alarm("Controller:Params")[1] == 0
 
 
 def test_a_reference_waveform_at_its_own_dt_loads_plays_and_reports_its_run(ioc):
     client = ioc["daemon"]["client"]
-    loop_dt = client.status()["loop"]["dt"]
+    loop_dt = client.status().loop.dt
     # 0.3 s of a 5 -> 15 um ramp, 1 ms apart: the IOC resamples it to the loop's period
     put("Ref:Dt_s", 1e-3)
     waveform = np.linspace(5.0, 15.0, 301)
     put("Ref:Setpoints_um", waveform)
-    ref = client.status()["reference"]
-    assert ref["name"] == "binary" and ref["samples"] == round(0.3 / loop_dt) + 1
-    wait_for(lambda: value("Ref:Samples") == ref["samples"], "Ref:Samples")
+    ref = client.status().reference
+    assert ref.name == "binary" and ref.samples == round(0.3 / loop_dt) + 1
+    wait_for(lambda: value("Ref:Samples") == ref.samples, "Ref:Samples")
     put("Ref:Start", 1)
     wait_for(lambda: state() == "running", "State running")
     assert value("pos.DMOV") == 0 and value("pos.MOVN") == 1  # a trajectory plays: the positioner moves
@@ -232,18 +233,18 @@ def test_a_reference_waveform_at_its_own_dt_loads_plays_and_reports_its_run(ioc)
     wait_for(lambda: value("pos.DMOV") == 1, "DMOV=1 once held")
     put("Ref:Stop", 1)
     wait_for(lambda: state() == "idle", "State idle after Ref:Stop")
-    last = client.status()["last_run"]
-    assert last["ended_by"] == "stop" and last["reference"] == "binary"
-    wait_for(lambda: value("LastRun:Samples") == last["tracked_samples"], "LastRun:Samples")
+    last = client.status().last_run
+    assert last.ended_by == "stop" and last.reference == "binary"
+    wait_for(lambda: value("LastRun:Samples") == last.tracked_samples, "LastRun:Samples")
     assert value("LastRun:EndedBy") == b"stop"
-    assert value("LastRun:RMS_nm") == pytest.approx(last["rms_error_um"] * 1000.0)
-    assert value("LastRun:MaxAbs_nm") == pytest.approx(last["max_abs_error_um"] * 1000.0)
-    assert json.loads(text("LastRun:Json"))["k_start"] == last["k_start"]
+    assert value("LastRun:RMS_nm") == pytest.approx(last.rms_error_um * 1000.0)
+    assert value("LastRun:MaxAbs_nm") == pytest.approx(last.max_abs_error_um * 1000.0)
+    assert json.loads(text("LastRun:Json"))["k_start"] == last.k_start
     # a built-in by name, its duration from Ref:Duration_s
     put("Ref:Duration_s", 0.5)
     put("Ref:Builtin", "paper-triangle")
-    ref = client.status()["reference"]
-    assert ref["name"] == "paper-triangle" and ref["duration_s"] == pytest.approx(0.5)
+    ref = client.status().reference
+    assert ref.name == "paper-triangle" and ref.duration_s == pytest.approx(0.5)
 
 
 def test_a_move_settles_within_tolerance_and_the_daemon_agrees(ioc):
@@ -257,9 +258,9 @@ def test_a_move_settles_within_tolerance_and_the_daemon_agrees(ioc):
     from caproto import ChannelType
 
     assert get("pos.RBV", data_type=ChannelType.TIME_DOUBLE).metadata.severity == 0
-    fields, rows, _ = ioc["daemon"]["client"].telemetry(seconds=0.3)
-    y = rows[:, fields.index("y_um")]
-    assert abs(np.mean(y) - 30.0) <= TOLERANCE_UM and np.all(rows[:, fields.index("yd_um")] == 30.0)
+    rows, _ = ioc["daemon"]["client"].telemetry(seconds=0.3)
+    y = rows["y_um"]
+    assert abs(np.mean(y) - 30.0) <= TOLERANCE_UM and np.all(rows["yd_um"] == 30.0)
     assert abs(np.mean(y) - rbv) <= TOLERANCE_UM
 
 
@@ -268,7 +269,7 @@ def test_a_put_outside_the_limits_or_of_the_wrong_type_is_refused_with_an_alarm_
 
     client = ioc["daemon"]["client"]
     before = value("pos")
-    reference = client.status()["reference"]
+    reference = client.status().reference
     with pytest.raises(ErrorResponseReceived):
         put("pos", 104.5)
     assert value("pos") == before and value("pos.DMOV") == 1
@@ -299,8 +300,8 @@ def test_a_put_outside_the_limits_or_of_the_wrong_type_is_refused_with_an_alarm_
     with pytest.raises(ErrorResponseReceived):
         put("Ref:Setpoints_um", np.full(10, 20.0))  # running: only this IOC's moves append
     assert alarm("Ref:Setpoints_um")[1] != 0
-    assert client.status()["reference"]["samples"] == reference["samples"]
-    assert client.status()["state"] == "running"
+    assert client.status().reference.samples == reference.samples
+    assert client.status().state == "running"
 
 
 def test_estop_faults_refuses_a_move_and_reset_clears_it(ioc):
@@ -312,14 +313,14 @@ def test_estop_faults_refuses_a_move_and_reset_clears_it(ioc):
     with pytest.raises(ErrorResponseReceived):
         put("pos", 20.0)
     assert get("pos", data_type=ChannelType.TIME_DOUBLE).metadata.severity != 0
-    params = ioc["daemon"]["client"].status()["controller"]["params"]
+    params = ioc["daemon"]["client"].status().controller.params
     key = next(iter(params))
     with pytest.raises(ErrorResponseReceived):
         put("Controller:Params", json.dumps({key: params[key]}).encode())
     assert alarm("Controller:Params")[1] != 0
     with pytest.raises(ErrorResponseReceived):
         put("Ref:Start", 1)
-    assert ioc["daemon"]["client"].status()["state"] == "fault"
+    assert ioc["daemon"]["client"].status().state == "fault"
     put("ResetFault", 1)
     wait_for(lambda: state() == "idle", "State idle after ResetFault")
     put("pos", 10.0)
@@ -334,11 +335,11 @@ def test_killing_the_ioc_mid_move_leaves_the_stage_holding_and_a_new_ioc_shows_t
     wait_for(lambda: value("pos.RBV") > 15.0, "the move under way")
     ioc["proc"].kill()
     ioc["proc"].wait(10)
-    wait_for(lambda: client.status()["reference"]["remaining"] == 0, "the loaded chunks played out")
-    assert client.status()["state"] == "running"  # the run goes on: the daemon holds the last setpoint
+    wait_for(lambda: client.status().reference.remaining == 0, "the loaded chunks played out")
+    assert client.status().state == "running"  # the run goes on: the daemon holds the last setpoint
     time.sleep(0.1)
-    fields, rows, _ = client.telemetry(seconds=0.3)
-    yd, y = rows[:, fields.index("yd_um")], rows[:, fields.index("y_um")]
+    rows, _ = client.telemetry(seconds=0.3)
+    yd, y = rows["yd_um"], rows["y_um"]
     held = yd[-1]
     assert 15.0 < held < 40.0 and np.all(yd == held)  # stopped where the feed stopped, not at 0 V
     assert abs(np.mean(y) - held) <= TOLERANCE_UM
@@ -397,11 +398,11 @@ def test_a_bluesky_scan_with_ophyd_epicsmotor_settles_at_every_point(ioc):
 
     def subscribe():
         with Client(ioc["daemon"]["cmd"], ioc["daemon"]["pub"], timeout_s=5.0) as sub:
-            for header, rows, _gap in sub.batches(idle_s=0.2):
+            for batch, _gap in sub.batches(idle_s=0.2):
                 if done.is_set():
                     return
-                if header is not None:
-                    rows_seen.append((header["fields"], rows))
+                if batch is not None:
+                    rows_seen.append(batch.select(batch.fields))  # a copy: the frame is not ours
 
     thread = threading.Thread(target=subscribe, daemon=True)
     thread.start()
@@ -423,9 +424,9 @@ def test_a_bluesky_scan_with_ophyd_epicsmotor_settles_at_every_point(ioc):
     readbacks = np.array([doc["data"]["stage"] for doc in events])
     np.testing.assert_allclose(readbacks, np.linspace(10, 40, 7), atol=TOLERANCE_UM)
     # Each readback is what the daemon's telemetry shows while it held that point
-    fields = rows_seen[-1][0]
-    tel = np.vstack([rows for f, rows in rows_seen if f == fields])
-    yd, y = tel[:, fields.index("yd_um")], tel[:, fields.index("y_um")]
+    fields = rows_seen[-1].fields
+    tel = Rows.concat([rows for rows in rows_seen if rows.fields == fields])
+    yd, y = tel["yd_um"], tel["y_um"]
     for doc, rbv in zip(events, readbacks):
         target = doc["data"]["stage_user_setpoint"]
         held = y[yd == target]
@@ -434,5 +435,5 @@ def test_a_bluesky_scan_with_ophyd_epicsmotor_settles_at_every_point(ioc):
         assert abs(rbv - np.mean(held)) <= TOLERANCE_UM
         assert held.min() - TOLERANCE_UM <= rbv <= held.max() + TOLERANCE_UM
     # the daemon holds the last point: its own telemetry agrees with the last readback
-    fields, rows, _ = ioc["daemon"]["client"].telemetry(seconds=0.3)
-    assert abs(np.mean(rows[:, fields.index("y_um")]) - 40.0) <= TOLERANCE_UM
+    rows, _ = ioc["daemon"]["client"].telemetry(seconds=0.3)
+    assert abs(np.mean(rows["y_um"]) - 40.0) <= TOLERANCE_UM

@@ -57,8 +57,10 @@ ALLOWED: dict[str, frozenset[str]] = {
     "wire": frozenset({"stagehil", "stagehil.errors"}),
     "workflows": frozenset({"numerics", "control", "runtime", "wire", "foundation"}),
     "daemon": frozenset({"numerics", "control", "runtime", "wire", "workflows", "foundation"}),
+    # ... and the tracking metrics, so that the IOC's and the Bluesky device's error figures are
+    # the daemon's (one TrackingTally, one sample mask): a pure numpy module, no loop
     "facility": frozenset({"wire", "stagehil", "stagehil.errors", "stagehil.config", "stagehil.log",
-                           "stagehil.systemd"}),
+                           "stagehil.systemd", "stagehil.numerics.metrics"}),
     "cli": frozenset({"numerics", "control", "runtime", "wire", "workflows", "daemon", "facility", "foundation"}),
     "api": frozenset(),  # each alias its own target only: API_TARGETS
     "drivers": frozenset({"numerics", "stagehil.runtime.daq", "stagehil.runtime.amplifier", "stagehil",
@@ -81,20 +83,16 @@ WHY: dict[str, str] = {
     "wire": "the wire imports only the errors: a client of the daemon needs no numerics, runtime or config",
     "workflows": "a workflow imports the layers below it, never the daemon, the facility or the cli",
     "daemon": "the daemon imports the layers below it, never the facility or the cli",
-    "facility": "a facility client imports only the wire, config, errors, log and systemd: it talks to the "
-                "daemon, never to the loop",
+    "facility": "a facility client imports only the wire, config, errors, log, systemd and the tracking "
+                "metrics: it talks to the daemon, never to the loop",
     "cli": "the cli imports any layer but the public aliases",
     "api": "a public alias re-exports its own module only",
     "drivers": "a driver imports only the numeric core, the driver and amplifier protocols, the errors and "
                "the kernels' decorator (never the daemon, the cli or a workflow)",
 }
 
-# Back edges not yet removed; the list must be empty when the work of issue 22 lands.
-TRANSITIONAL: frozenset[tuple[str, str]] = frozenset({
-    ("stagehil.facility.bluesky", "stagehil.runtime.cycle"),
-    ("stagehil.facility.bluesky", "stagehil.control"),
-    ("stagehil.facility.scope", "stagehil.numerics.reference"),
-})
+# Back edges not yet removed (module, target): none is left; a new one needs a reason here.
+TRANSITIONAL: frozenset[tuple[str, str]] = frozenset()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -267,7 +265,6 @@ def test_the_whitelists_name_layers_and_modules_that_exist():
     assert set(API_TARGETS) == set(LAYERS["api"]) and set(API_TARGETS.values()) <= KNOWN
 
 
-@pytest.mark.xfail(strict=True, reason="issue 22: the facility's last back edges are being removed")
 def test_no_transitional_back_edge_is_left():
     assert not TRANSITIONAL, f"back edges still allowed by TRANSITIONAL: {sorted(TRANSITIONAL)}"
 

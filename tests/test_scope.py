@@ -11,6 +11,7 @@ No test asserts a time: waits are bounded loops that fail instead of hanging.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import socket
@@ -25,17 +26,29 @@ import zmq
 from conftest import ROOT
 from stagehil.wire import commands, replies, telemetry
 from stagehil.facility import scope
-from stagehil.runtime.cycle import BASE_FIELDS
+from stagehil.runtime.cycle import BASE_FIELDS, BASE_SIGNALS
 from stagehil.errors import UnavailableError
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")  # before Qt is imported (below, lazily)
 
 CONTROLLER = ("f0_hat", "sigma_um", "p_i_v")
 FIELDS = [*BASE_FIELDS, *CONTROLLER]
+UNITS = {s.name: s.unit for s in BASE_SIGNALS} | {"f0_hat": "1", "sigma_um": "um", "p_i_v": "V"}
 DT = 1e-4
 N = 100  # rows per batch, as the daemon's 100 Hz batches at 10 kHz
 BOUND_S = 30.0  # bounds a wait against a hang; never a timing claim
 LAYOUT = ROOT / "config" / "plotjuggler" / "stagehil-tel-json.xml"
+
+
+def daemon_status(**changes) -> dict:
+    """A whole ``status`` result (tests/fixtures/status.json) with these rows' schema and ``changes``."""
+    status = json.loads((ROOT / "tests" / "fixtures" / "status.json").read_text())
+    status["telemetry"] |= {"fields": FIELDS, "columns": [{"name": f, "unit": UNITS[f], "meaning": f} for f in FIELDS]}
+    status |= {"state": "running", "reference": {"name": "paper-triangle", "samples": 100_000, "dt": DT,
+                                                 "duration_s": 10.0, "remaining": 50_000},
+               "builtins": ["paper-triangle", "paper-complex", "sine", "triangle"]}
+    status["loop"] |= {"overruns": 7, "jitter_us": {"p50": 3.0, "p99": 21.5, "p999": 30.0, "max": 40.0}}
+    return status | changes
 
 
 def free_port() -> int:
@@ -63,10 +76,11 @@ def test_the_standard_fields_are_the_cycles():
     assert scope.controller_fields(FIELDS) == list(CONTROLLER)
 
 
-@pytest.mark.parametrize("field, unit", [("sigma_um", "µm"), ("p_i_v", "V"), ("f0_hat", ""), ("rate_hz", "Hz"),
-                                         ("jitter_us", "µs"), ("gain_um_per_v", "µm/V"), ("um", "")])
-def test_unit_of_reads_the_name(field, unit):
-    assert scope.unit_of(field) == unit
+def test_the_units_are_the_daemons_schema_written_with_the_micro_sign():
+    units = scope.column_units(replies.Status.model_validate(daemon_status()))
+    assert units["sigma_um"] == units["y_um"] == "µm" and units["p_i_v"] == "V" and units["t"] == "s"
+    assert units["f0_hat"] == units["k"] == ""  # a pure number shows no unit
+    assert [scope.display_unit(u) for u in ("um", "us", "V", "um/V", "")] == ["µm", "µs", "V", "µm/V", ""]
 
 
 def test_the_ring_keeps_every_row_in_order():
@@ -115,9 +129,10 @@ def test_stride_decimation_keeps_the_newest_point():
 
 
 def test_status_text_says_state_controller_timing_and_fault():
-    status = {"state": "fault", "controller": {"name": "pid"}, "reference": {"name": "sine"},
-              "loop": {"jitter_us": {"p99": 12.34}, "overruns": 3}, "fault": "estop: outputs safe; reset_fault"}
-    text = scope.status_text(status)
+    status = daemon_status(state="fault", fault="estop: outputs safe; reset_fault")
+    status["controller"]["name"], status["reference"]["name"] = "pid", "sine"
+    status["loop"] |= {"overruns": 3, "jitter_us": {**status["loop"]["jitter_us"], "p99": 12.34}}
+    text = scope.status_text(replies.Status.model_validate(status))
     for part in ("state fault", "controller pid", "reference sine", "jitter p99 12.3 µs", "overruns 3",
                  "FAULT: estop: outputs safe; reset_fault"):
         assert part in text
@@ -158,7 +173,8 @@ class Publisher:
 
 class FakeDaemon(threading.Thread):
     """A REP socket answering like the daemon: ``status`` with :attr:`status`, any other
-    command ok (or the error in :attr:`refuse`), every request recorded in :attr:`requests`."""
+    command ok with the state (or the error in :attr:`refuse`), every request recorded in
+    :attr:`requests`."""
 
     def __init__(self, port: int):
         super().__init__(daemon=True)
@@ -168,9 +184,7 @@ class FakeDaemon(threading.Thread):
         self.sock.bind(f"tcp://127.0.0.1:{port}")
         self.requests: list[tuple[str, dict]] = []
         self.refuse: dict[str, tuple[str, str]] = {}
-        self.status = {"state": "running", "controller": {"name": "adaptive-kp-inverse"},
-                       "reference": {"name": "paper-triangle"}, "fault": None,
-                       "loop": {"overruns": 7, "jitter_us": {"p99": 21.5}}, "telemetry": {"curve": False, "dropped": 0}}
+        self.status = daemon_status()
         self.stop = False
 
     def run(self):
@@ -187,7 +201,10 @@ class FakeDaemon(threading.Thread):
             elif req.cmd == "status":
                 self.sock.send_multipart(replies.encode_reply_ok(self.status))
             else:
-                self.sock.send_multipart(replies.encode_reply_ok({"state": self.status["state"]}))
+                result = {key: self.status[key] for key in ("state", "fault", "fault_cause", "reference")}
+                result |= {"start": {"k_start": 10_000}, "stop": {"k_stop": 20_000},
+                           "load_reference": {"appended": 1000}}.get(req.cmd, {})
+                self.sock.send_multipart(replies.encode_reply_ok(result))
         self.sock.close(0)
 
     def commands(self) -> list[tuple[str, dict]]:
@@ -341,10 +358,12 @@ def test_the_buttons_send_their_commands(rig):
     for button in (sc.load_button, sc.start_button, sc.stop_button, sc.estop_button, sc.reset_button):
         button.click()
     wait_for(lambda: len(fake.commands()) >= 5, app, "five commands")
-    assert fake.commands() == [
+    # the e-stop has a socket of its own (it never queues behind a command): the others in order
+    assert [c for c in fake.commands() if c[0] != "estop"] == [
         ("load_reference", {"builtin": "triangle:low=5,high=20", "duration": 3.5}),
-        ("start", {}), ("stop", {}), ("estop", {}), ("reset_fault", {}),
+        ("start", {}), ("stop", {}), ("reset_fault", {}),
     ]
+    assert fake.commands().count(("estop", {})) == 1
     wait_for(lambda: "reset_fault: ok" in sc.message_label.text(), app, "the last command's reply")
 
 
@@ -364,6 +383,16 @@ def test_the_status_line_shows_the_daemons_state(rig):
     fake.status = {**fake.status, "state": "fault", "fault": "position 107 um outside [-5, 105] um"}
     wait_for(lambda: "state fault" in sc.status_label.text(), app, "the fault in the status")
     assert "FAULT: position 107 um outside [-5, 105] um" in sc.status_label.text()
+
+
+def test_the_reference_list_and_the_units_come_from_the_daemons_status(rig):
+    sc, _, fake, app = rig
+    builtins = fake.status["builtins"]
+    wait_for(lambda: sc.reference_box.count() == len(builtins), app, "the daemon's builtins in the box")
+    assert [sc.reference_box.itemText(i) for i in range(len(builtins))] == builtins
+    assert sc.reference_box.currentText() == "paper-triangle"  # what was there stays
+    titles = {name: plot.titleLabel.text for name, plot in sc._controller_plots.items()}
+    assert titles == {"f0_hat": "f0_hat", "sigma_um": "sigma_um (µm)", "p_i_v": "p_i_v (V)"}
 
 
 def test_no_daemon_is_said_so(app):

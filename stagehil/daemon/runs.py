@@ -3,7 +3,8 @@
 The service feeds every published telemetry block to the runs it follows
 (:meth:`RunLog.feed`); a run keeps the tracking figures of its *tracked* rows in a
 :class:`~stagehil.numerics.metrics.TrackingTally`: the rows with ``k_start <= k``, ``k < k_stop``
-once a stop was accepted, ``k < k_end``, and ``fault_code == 0`` (the stop ramp, a fault's
+once a stop was accepted, ``k < k_end``, and ``fault_code == 0``, finite ``e_um`` and ``yd_um``
+(the tally's mask, :func:`~stagehil.numerics.metrics.tracked`; the stop ramp, a fault's
 rows and the hold cycles after it are the loop holding an output, not the controller
 tracking; their ``e_um`` is 0 or NaN). Nothing here runs in the loop process.
 
@@ -66,9 +67,10 @@ class Run:
         if isinstance(block, int):
             self.rows_missing += hi - lo
             return
-        part = block[lo:hi]
-        ok = part[:, 2] == 0.0
-        self.tally.add(part[ok, 1], part[ok, 0])
+        # The tally's own mask (stagehil.numerics.metrics.tracked) picks the tracked rows:
+        # this run's span, fault_code 0, finite e and yd.
+        self.tally.add(block[:, 1], block[:, 0], fault_code=block[:, 2], k=k0 + np.arange(n),
+                       k_start=self.k_start, k_stop=None if end == math.inf else end)
 
     def report(self) -> dict:
         """The ``status.last_run`` object (figures NaN -> None, as the reply encodes them)."""

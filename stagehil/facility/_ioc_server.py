@@ -7,8 +7,8 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-from concurrent.futures import ThreadPoolExecutor
-from functools import partial
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 from caproto import AlarmSeverity, AlarmStatus, ChannelType
@@ -19,13 +19,20 @@ from caproto.server import (PVGroup, PvpropertyChar, PvpropertyDouble, Pvpropert
 from caproto._utils import get_server_address_list
 
 from stagehil import log, systemd
-from stagehil.wire.client import Client, DaemonTimeout
 from stagehil.facility.ioc import REF_MAX_POINTS, WAVEFORM_POINTS, WAVEFORM_S, resample
-from stagehil.facility.moves import (READBACK_S, REQUEST_TIMEOUT_S, STATES, MoveError, MoveFeed, NotSettledError,
-                            TelemetryRing, move_trajectory, readback_um, wait_settled)
+from stagehil.facility.moves import (ERROR_RMS_S, READBACK_S, STATES, MoveFeed, NotSettledError, error_rms_nm,
+                                     move_trajectory, readback_um, wait_settled)
+from stagehil.facility.session import Session
+from stagehil.wire.client import Client, DaemonTimeout
 from stagehil.wire.errors import CommandError
+from stagehil.wire.replies import Status
+from stagehil.wire.states import State
 
 _log = log.get_logger("stagehil.facility.ioc")
+T = TypeVar("T")
+
+REQUEST_TIMEOUT_S = 1.0
+"""How long one request waits for the daemon (s): a put that waits longer is refused (COMM)."""
 
 
 class Refused(Exception):
@@ -145,12 +152,9 @@ class StageIOC(PVGroup):
         self.command_addr, self.telemetry_addr, self.curve = command, telemetry, curve
         self.limits, self.velocity0, self.tolerance0, self.settle0 = limits, velocity, tolerance, settle_s
         self.limits0 = limits  # from [safety] and --margin: .HLM/.LLM may narrow, never widen past these
-        self.client = Client(command, telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=curve)
-        self.estop_client = Client(command, telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=curve)
-        self.pool = ThreadPoolExecutor(1, thread_name_prefix="stagehil-ioc-cmd")
-        self.estop_pool = ThreadPoolExecutor(1, thread_name_prefix="stagehil-ioc-estop")
-        self.ring = TelemetryRing(command, telemetry, curve)
-        self.status: dict | None = None
+        # The daemon link: the command and e-stop threads, the status cache and the telemetry
+        # tap (connected at startup, in the server's event loop).
+        self.session = Session(command, telemetry, curve=curve, timeout_s=REQUEST_TIMEOUT_S, name="stagehil-ioc")
         self.connected = False
         self.move_task: asyncio.Task | None = None
         self.feed = MoveFeed()  # what this IOC loaded for its moves, and the feeding of one
@@ -159,26 +163,24 @@ class StageIOC(PVGroup):
         self.put_alarm: tuple | None = None
         self.val_synced = False  # VAL set from the daemon since the last (re)connection
 
-    # -- daemon requests, off the event loop ---------------------------------------------------
-    async def in_thread(self, fn):
-        """``fn()`` in the worker thread that owns the command socket."""
-        return await asyncio.get_running_loop().run_in_executor(self.pool, fn)
+    # -- the daemon's status ---------------------------------------------------------------------
+    @property
+    def status(self) -> Status | None:
+        """The newest status the session has seen (None while the daemon is silent)."""
+        return self.session.status
 
-    async def call(self, method: str, *args, estop: bool = False, **kwargs):
-        """``Client.method(*args, **kwargs)`` in the worker thread (``estop``: e-stop's own)."""
-        client, pool = (self.estop_client, self.estop_pool) if estop else (self.client, self.pool)
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(pool, partial(getattr(client, method), *args, **kwargs))
-
-    async def refresh_status(self) -> dict | None:
+    async def refresh_status(self) -> Status | None:
+        """A fresh status, shown in the PVs; None when the daemon does not answer."""
         try:
-            self.status = await self.call("status")
+            await self.session.refresh()
         except DaemonTimeout:
-            self.status = None
+            pass
         await self.show_status()
         return self.status
 
     async def show_status(self) -> None:
+        """The PVs of the newest status (a reply never overwrites a newer one's: the cache is by
+        request order)."""
         s = self.status
         if s is None:
             if self.connected or self.state.value != "disconnected":
@@ -188,39 +190,39 @@ class StageIOC(PVGroup):
             await self.state.write("disconnected", status=AlarmStatus.COMM, severity=AlarmSeverity.INVALID_ALARM)
             return
         if not self.connected:
-            _log.info("ioc.connected", command=self.command_addr, state=s["state"])
-            systemd.status(f"serving {self.prefix}pos; daemon at {self.command_addr} {s['state']}")
+            _log.info("ioc.connected", command=self.command_addr, state=s.state.value)
+            systemd.status(f"serving {self.prefix}pos; daemon at {self.command_addr} {s.state}")
         self.connected = True
-        fault = s["state"] == "fault"
-        await _write_if(self.state, s["state"], status=AlarmStatus.STATE if fault else AlarmStatus.NO_ALARM,
+        fault = s.state == State.FAULT
+        await _write_if(self.state, s.state.value, status=AlarmStatus.STATE if fault else AlarmStatus.NO_ALARM,
                         severity=AlarmSeverity.MAJOR_ALARM if fault else AlarmSeverity.NO_ALARM)
-        await _write_if(self.fault, s["fault"] or "")
-        await _write_if(self.fault_cause, (s.get("fault_cause") or "")[:39])
-        await _write_if(self.controller, s["controller"]["name"][:39])
-        await _write_if(self.controller_params, _params_json(s["controller"]["params"]))
-        lp = s["loop"]
-        await _write_if(self.jitter_p99_us, _num(lp["jitter_us"]["p99"]))
-        await _write_if(self.jitter_max_us, _num(lp["jitter_us"]["max"]))
-        await _write_if(self.compute_p99_us, _num(lp["compute_us"]["p99"]))
-        await _write_if(self.rate_hz, float(lp["rate_hz"]))
-        await _write_if(self.overruns, int(lp["overruns"]))
-        ref = s["reference"] or {}
-        await _write_if(self.ref_name, (ref.get("name") or "")[:39])
-        await _write_if(self.ref_samples, int(ref.get("samples", 0)))
-        await _write_if(self.ref_remaining, int(ref.get("remaining", 0)))
+        await _write_if(self.fault, s.fault or "")
+        await _write_if(self.fault_cause, (s.fault_cause or "")[:39])
+        await _write_if(self.controller, s.controller.name[:39])
+        await _write_if(self.controller_params, _params_json(s.controller.params))
+        lp = s.loop
+        await _write_if(self.jitter_p99_us, _num(lp.jitter_us.p99))
+        await _write_if(self.jitter_max_us, _num(lp.jitter_us.max))
+        await _write_if(self.compute_p99_us, _num(lp.compute_us.p99))
+        await _write_if(self.rate_hz, float(lp.rate_hz))
+        await _write_if(self.overruns, int(lp.overruns))
+        ref = s.reference
+        await _write_if(self.ref_name, ((ref.name if ref else None) or "")[:39])
+        await _write_if(self.ref_samples, ref.samples if ref else 0)
+        await _write_if(self.ref_remaining, ref.remaining if ref else 0)
         await self._show_motion(s)
-        last = s.get("last_run")
+        last = s.last_run
         if last is not None:
-            await _write_if(self.last_reference, (last.get("reference") or "")[:39])
-            await _write_if(self.last_controller, (last.get("controller") or "")[:39])
-            await _write_if(self.last_ended_by, last["ended_by"] if last["end_state"] != "fault"
-                            else f"fault: {last.get('fault_cause')}"[:39])
-            await _write_if(self.last_rms_nm, _num(last.get("rms_error_um")) * 1000.0)
-            await _write_if(self.last_max_nm, _num(last.get("max_abs_error_um")) * 1000.0)
-            await _write_if(self.last_samples, int(last.get("tracked_samples", 0)))
-            await _write_if(self.last_json, json.dumps(last, sort_keys=True)[:4095])
+            await _write_if(self.last_reference, (last.reference or "")[:39])
+            await _write_if(self.last_controller, (last.controller or "")[:39])
+            await _write_if(self.last_ended_by, last.ended_by if last.end_state != State.FAULT
+                            else f"fault: {last.fault_cause}"[:39])
+            await _write_if(self.last_rms_nm, _num(last.rms_error_um) * 1000.0)
+            await _write_if(self.last_max_nm, _num(last.max_abs_error_um) * 1000.0)
+            await _write_if(self.last_samples, last.tracked_samples)
+            await _write_if(self.last_json, json.dumps(last.to_json(), sort_keys=True)[:4095])
 
-    async def _show_motion(self, s: dict) -> None:
+    async def _show_motion(self, s: Status) -> None:
         """.DMOV/.MOVN while no move of this IOC runs: moving while the daemon plays a trajectory
         of another origin, done otherwise (what a restarted IOC shows of a run it did not start)."""
         if self.move_task is not None and not self.move_task.done():
@@ -245,34 +247,32 @@ class StageIOC(PVGroup):
                              (f.motor_step_size, 1e-4)):
             await field.write(value)
         await self.settle_time.write(self.settle0)
-        self.ring.start()
+        self.session.connect()
         systemd.ready(status=f"serving {self.prefix}pos; connecting to the daemon at {self.command_addr}")
         asyncio.create_task(self._status_loop())
         asyncio.create_task(self._readback_loop())
         asyncio.create_task(self._waveform_loop())
 
     async def _status_loop(self):
-        while True:
-            await self.refresh_status()
-            await asyncio.sleep(0.2 if self.connected else 1.0)
+        """Every status the session's poll brings (5 a second; once a second while the daemon
+        is silent), into the PVs."""
+        async for _ in self.session.statuses():
+            await self.show_status()
 
     async def _readback_loop(self):
         """RBV (the mean of the last 5 ms of y) at 20 Hz, and its alarm: COMM while the daemon
         is silent, STATE in fault."""
-        f = self.pos.field_inst
         while True:
             await asyncio.sleep(0.05)
-            rows = self.ring.rows(last_s=READBACK_S)
+            rows = self.session.tap.last(READBACK_S)
             rbv = readback_um(rows) if self.connected else None
             if rbv is not None:
-                if rbv != f.user_readback_value.value:
-                    await f.user_readback_value.write(rbv)
-                    await f.dial_readback_value.write(rbv)
+                await self._show_readback(rbv)
                 if not self.val_synced and self.status is not None:
                     # (Re)connected: VAL shows where the stage is sent (the setpoint it holds,
                     # or where it rests when idle), not this IOC's last put or its default.
-                    running = self.status["state"] in ("running", "stopping")
-                    await self.pos.write(float(rows[-1, 1]) if running else rbv, verify_value=False)
+                    running = self.status.state in (State.RUNNING, State.STOPPING)
+                    await self.pos.write(float(rows["yd_um"][-1]) if running else rbv, verify_value=False)
                     self.val_synced = True
             elif not self.connected:
                 self.val_synced = False
@@ -280,7 +280,7 @@ class StageIOC(PVGroup):
             status = AlarmStatus.NO_ALARM
             if not self.connected:
                 severity, status = AlarmSeverity.INVALID_ALARM, AlarmStatus.COMM
-            elif self.status and self.status["state"] == "fault":
+            elif self.status and self.status.state == State.FAULT:
                 severity, status = AlarmSeverity.MAJOR_ALARM, AlarmStatus.STATE
             elif self.put_alarm is not None:
                 status, severity = self.put_alarm
@@ -288,23 +288,32 @@ class StageIOC(PVGroup):
             if (alarm.severity, alarm.status) != (severity, status):
                 await alarm.write(status=status, severity=severity)
 
+    async def _show_readback(self, rbv: float | None) -> None:
+        """.RBV and .DRBV (what ophyd's EpicsMotor reads)."""
+        f = self.pos.field_inst
+        if rbv is not None and rbv != f.user_readback_value.value:
+            await f.user_readback_value.write(rbv)
+            await f.dial_readback_value.write(rbv)
+
     async def _waveform_loop(self):
+        """The last second of telemetry as waveforms at 5 Hz, and Error:RMS_nm (0 while no row
+        of the last second is tracked: a fault's)."""
+        tap = self.session.tap
         while True:
             await asyncio.sleep(0.2)
-            rows = self.ring.rows(last_s=WAVEFORM_S)
+            rows = tap.last(max(WAVEFORM_S, ERROR_RMS_S))
             if len(rows) == 0:
                 continue
-            step = max(1, int(math.ceil(len(rows) / WAVEFORM_POINTS)))
-            d = rows[::step][-WAVEFORM_POINTS:]
-            dt = self.ring.dt or 0.0
-            await self.tel_t.write((d[:, 0] * dt).tolist())
-            await self.tel_yd.write(d[:, 1].tolist())
-            await self.tel_y.write(d[:, 2].tolist())
-            await self.tel_e.write((d[:, 3] * 1000.0).tolist())
-            await self.tel_u.write(d[:, 4].tolist())
-            e = rows[:, 3]
-            e = e[np.isfinite(e)]
-            await self.error_rms_nm.write(float(np.sqrt(np.mean(e ** 2)) * 1000.0) if len(e) else 0.0)
+            shown = rows.last(round(WAVEFORM_S / tap.dt))
+            step = max(1, int(math.ceil(len(shown) / WAVEFORM_POINTS)))
+            d = shown.where(slice(None, None, step)).last(WAVEFORM_POINTS)
+            await self.tel_t.write(d["t"].tolist())
+            await self.tel_yd.write(d["yd_um"].tolist())
+            await self.tel_y.write(d["y_um"].tolist())
+            await self.tel_e.write((d["e_um"] * 1000.0).tolist())
+            await self.tel_u.write(d["u_v"].tolist())
+            rms_nm = error_rms_nm(rows.last(round(ERROR_RMS_S / tap.dt)))
+            await self.error_rms_nm.write(rms_nm if math.isfinite(rms_nm) else 0.0)
 
     # -- refused and accepted puts ---------------------------------------------------------------
     async def refused(self, instance, exc: Exception) -> None:
@@ -339,9 +348,9 @@ class StageIOC(PVGroup):
         status = await self.refresh_status()
         if status is None:
             raise Refused(f"no daemon answers at {self.command_addr}", AlarmStatus.COMM)
-        if status["state"] == "fault":
-            raise Refused(f"the daemon is in fault ({status['fault']}): put 1 to ResetFault first")
-        if status["state"] == "stopping":
+        if status.state == State.FAULT:
+            raise Refused(f"the daemon is in fault ({status.fault}): put 1 to ResetFault first")
+        if status.state == State.STOPPING:
             raise Refused("the daemon is stopping: wait for idle")
         if self.feed.foreign_motion(status):
             raise Refused("the daemon is playing a trajectory this IOC did not load: wait for its end, "
@@ -423,39 +432,34 @@ class StageIOC(PVGroup):
 
     async def _drive(self, target: float) -> bool:
         """Feed the move (:class:`stagehil.facility.moves.MoveFeed`), then wait for it to settle; True
-        when it did. A stopped move ends where its feed stopped: VAL says so."""
+        when it did. A stopped move ends where its feed stopped: VAL says so. Before .DMOV goes
+        back to 1, .RBV shows the rows that settled it (the readback loop goes on from newer ones)."""
         f = self.pos.field_inst
-        status = await self._status_for_move()
-        dt = status["loop"]["dt"]
-        last = self.ring.rows(last_s=READBACK_S)
+        status = await self.session.refresh()
+        dt = status.loop.dt
+        last = self.session.tap.last(READBACK_S)
         start_um = self.feed.start_um(status, last)
         settle_s = float(self.settle_time.value)
         trajectory = move_trajectory(start_um, target, velocity_um_s=float(f.velocity.value), settle_s=settle_s, dt=dt)
-        since_k = float(last[-1, 0]) if len(last) else -1.0
-        end_um = await self.feed.feed(trajectory, dt, idle=status["state"] == "idle", client=self.client,
-                                      in_thread=self.in_thread, refresh_status=self._status_for_move)
+        since_k = float(last["k"][-1]) if len(last) else -1.0
+        end_um = await self.feed.feed(trajectory, dt, idle=status.state == State.IDLE, session=self.session)
         if end_um != target:
             await self.pos.write(end_um, verify_value=False)
         try:
-            await wait_settled(self.ring, end_um, since_k, dt=dt, tolerance_um=float(f.retry_deadband.value),
-                               settle_s=settle_s, refresh_status=self._status_for_move)
+            settled = await wait_settled(self.session, end_um, since_k, dt=dt,
+                                         tolerance_um=float(f.retry_deadband.value), settle_s=settle_s)
         except NotSettledError as exc:
             _log.warning("ioc.not_settled", target=end_um, why=str(exc))
             return False
+        await self._show_readback(readback_um(settled.last(round(READBACK_S / dt))))
         return True
-
-    async def _status_for_move(self) -> dict:
-        status = await self.refresh_status()
-        if status is None:
-            raise MoveError(f"no daemon answers at {self.command_addr}")
-        return status
 
     # -- the daemon's other verbs ----------------------------------------------------------------
     @estop.putter
     async def estop(self, instance, value):
         if value:
             try:
-                await self.call("estop", estop=True)
+                await self.session.estop()
             except DaemonTimeout as exc:
                 raise Refused(str(exc), AlarmStatus.COMM) from None
             self.feed.stop_requested = True
@@ -466,13 +470,13 @@ class StageIOC(PVGroup):
     @reset_fault.putter
     async def reset_fault(self, instance, value):
         if value:
-            await self._command(instance, "reset_fault")
+            await self._command(instance, lambda c: c.reset_fault())
             self.feed.forget()  # the daemon is idle, at its safe output
         return 0
 
     @controller.putter
     async def controller(self, instance, value):
-        await self._command(instance, "set_controller", str(value))
+        await self._command(instance, lambda c: c.set_controller(str(value)))
         return str(value)
 
     @controller_params.putter
@@ -484,8 +488,8 @@ class StageIOC(PVGroup):
                           AlarmStatus.WRITE) from None
         if not isinstance(params, dict) or not params:
             raise Refused("Controller:Params takes a JSON object of at least one parameter", AlarmStatus.WRITE)
-        result = await self._command(instance, "set_params", params)
-        return _params_json(result["controller"]["params"])
+        result = await self._command(instance, lambda c: c.set_params(params))
+        return _params_json(result.controller.params)
 
     @ref_setpoints.putter
     async def ref_setpoints(self, instance, value):
@@ -493,12 +497,12 @@ class StageIOC(PVGroup):
         status = self.status
         if status is None:
             raise Refused(f"no daemon answers at {self.command_addr}", AlarmStatus.COMM)
-        loop_dt = float(status["loop"]["dt"])
+        loop_dt = float(status.loop.dt)
         try:
             setpoints = resample(y_um, dt_s=float(self.ref_dt.value), to_dt_s=loop_dt)
         except ValueError as exc:
             raise Refused(str(exc), AlarmStatus.WRITE) from None
-        await self._command(instance, "load_setpoints", setpoints, loop_dt)
+        await self._command(instance, lambda c: c.load_setpoints(setpoints, loop_dt))
         self.feed.forget()  # a trajectory, not a move of this IOC
         return value
 
@@ -516,7 +520,8 @@ class StageIOC(PVGroup):
 
     @ref_builtin.putter
     async def ref_builtin(self, instance, value):
-        await self._command(instance, "load_builtin", str(value), duration_s=float(self.ref_duration.value))
+        duration_s = float(self.ref_duration.value)
+        await self._command(instance, lambda c: c.load_builtin(str(value), duration_s=duration_s))
         self.feed.forget()
         return str(value)
 
@@ -525,7 +530,7 @@ class StageIOC(PVGroup):
         if value:
             if self.move_task is not None and not self.move_task.done():
                 raise Refused("a move of {P}pos is under way: wait for .DMOV=1, or put 1 to .STOP")
-            await self._command(instance, "start")
+            await self._command(instance, lambda c: c.start())
             self.feed.forget()
         return 0
 
@@ -533,15 +538,16 @@ class StageIOC(PVGroup):
     async def ref_stop(self, instance, value):
         if value:
             self.feed.stop_requested = True  # a move of this IOC stops feeding too
-            await self._command(instance, "stop")
+            await self._command(instance, lambda c: c.stop())
             self.feed.forget()
         return 0
 
-    async def _command(self, instance, method: str, *args, **kwargs):
-        """``Client.method(...)`` for a put to ``instance``: a refusal (the daemon's error, or no
-        daemon) is a :class:`Refused` with the daemon's message; then the status is read anew."""
+    async def _command(self, instance, request: Callable[[Client], T]) -> T:
+        """``request(client)`` in the session's command thread, for a put to ``instance``: a
+        refusal (the daemon's error, or no daemon) is a :class:`Refused` with the daemon's
+        message; then the status is read anew."""
         try:
-            result = await self.call(method, *args, **kwargs)
+            result = await self.session.run(request)
         except CommandError as exc:
             raise Refused(str(exc)) from None
         except DaemonTimeout as exc:
@@ -584,6 +590,4 @@ def serve(*, prefix: str, command: str, telemetry: str, curve, limits, velocity:
     except KeyboardInterrupt:
         pass
     finally:
-        ioc.ring.close()
-        ioc.pool.shutdown(wait=False, cancel_futures=True)
-        ioc.estop_pool.shutdown(wait=False, cancel_futures=True)
+        ioc.session.close()

@@ -19,8 +19,13 @@ without EPICS (docs/bluesky.md).
 
     RE(fly_triangle())
 
-A plain client of the daemon (docs/protocol.md, through :class:`stagehil.wire.client.Client`), the
-same as ``stagehil ioc`` but without Channel Access: it never touches the loop.
+A plain client of the daemon (docs/protocol.md), the same as ``stagehil ioc`` but without
+Channel Access: it never touches the loop. As ophyd-async devices are, it is declarative: its
+signals, and a connector (:class:`_StagehilConnector`) that connects a
+:class:`~stagehil.facility.session.Session` (the command and e-stop threads, the status cache,
+the telemetry tap) and keeps the signals in step with it; what a move, a fly and a stop do is
+the logic's (:class:`StagehilLogic`, the ``MovableLogic`` and ``FlyableLogic`` that
+``StandardMovable`` and ``StandardFlyable`` drive).
 
 **Moves** are made as :mod:`stagehil.facility.moves` makes every positioner's (the IOC's too): a
 ramp at peak velocity ``velocity_um_s`` and a hold of the target, fed in chunks one ahead of
@@ -37,18 +42,17 @@ skipped); ``collect_pages()`` gives those rows as event pages, every field of th
 topic, stamped ``t_start + (k - k_start) dt`` (``t_start``: the wall clock at the ``start``
 reply).
 
-Every request to the daemon runs in one worker thread (a REQ socket is used by one thread),
-with the client's receive timeout, so the RunEngine's event loop never waits on the daemon.
+Every request to the daemon runs in the session's command thread (a REQ socket is used by one
+thread), with the client's receive timeout, so the RunEngine's event loop never waits on the
+daemon.
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
-import threading
 import time
 from collections.abc import AsyncGenerator, AsyncIterator, Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cached_property, partial
 from typing import Any
@@ -65,6 +69,8 @@ try:
         FlyableLogic,
         MovableLogic,
         NotConnectedError,
+        SignalR,
+        SignalRW,
         StandardFlyable,
         StandardMovable,
         StandardReadable,
@@ -80,37 +86,40 @@ except ImportError as exc:  # an optional extra: say which one
     raise ImportError(f"stagehil.facility.bluesky needs ophyd-async and bluesky ({exc}): "
                       "pip install 'stagehil[bluesky]'") from exc
 
+from stagehil.errors import ParameterError, StagehilError
+from stagehil.facility.moves import (ERROR_RMS_S, READBACK_S, SETTLE_GIVE_UP_S, MoveError, MoveFeed, NotSettledError,
+                                     error_rms_nm, move_trajectory, readback_um, remaining, wait_settled)
+from stagehil.facility.session import Session, StateTimeout, Subscription
 from stagehil.wire import commands, errors, telemetry
 from stagehil.wire.auth import CurveKeys
 from stagehil.wire.client import Client, DaemonTimeout
-from stagehil.errors import ParameterError, StagehilError
-from stagehil.facility.moves import (READBACK_S, SETTLE_GIVE_UP_S, MoveError, MoveFeed, NotSettledError, TelemetryRing,
-                            move_trajectory, wait_settled)
+from stagehil.wire.replies import Status
+from stagehil.wire.states import State
+from stagehil.wire.telemetry import INTEGER_FIELDS, Rows
 
 __all__ = ["FlyError", "MoveError", "NotSettledError", "StageFaultError", "StageLimitError", "StageState",
-           "StagehilStage", "TelemetryGapError", "Trajectory"]
+           "StagehilLogic", "StagehilStage", "TelemetryGapError", "Trajectory"]
 
 REQUEST_TIMEOUT_S = 2.0
 """How long one request waits for the daemon's reply (s); then :class:`~stagehil.wire.client.DaemonTimeout`."""
 STATUS_POLL_S = 0.2
 """How often the state, fault and controller signals are refreshed from ``status`` (s)."""
 READBACK_POLL_S = 0.05
-ERROR_RMS_S = 1.0
-"""``error_rms_nm`` is the RMS of ``e_um`` over the last second of rows (the IOC's Error:RMS_nm)."""
+"""How often the readback is refreshed from the telemetry (s); ``error_rms_nm`` every fourth time."""
 SUBSCRIBE_TIMEOUT_S = 5.0
-"""How long ``kickoff()`` waits for the first telemetry batch of its subscription (s)."""
+"""How long ``kickoff()`` waits for a telemetry batch after it subscribed (s)."""
 FLY_STALL_S = 5.0
 """``complete()`` fails when no new row of the run has arrived for this long (wall clock): the
 telemetry stopped. A loop slower than its rate (no real-time scheduling on a loaded machine)
 plays the trajectory slower than the wall clock, so there is no bound on the whole."""
+FLY_PROGRESS_S = 0.05
+"""``complete()`` reports its progress at least this often (s), and at every batch."""
 STATE_WAIT_S = 5.0
 """The longest a ``stop`` (the output's ramp to the safe value) may take to reach ``idle`` (s)."""
 RUN_FILE_WAIT_S = 2.0
 """How long ``kickoff()`` waits for the daemon's recorder to name the run's file (s)."""
 PAGE_ROWS = 10_000
 """Rows per event page of ``collect_pages()`` (1 s at 10 kHz)."""
-INT_FIELDS = frozenset({"k", "fault_code"})
-"""Telemetry fields that hold integers (as float64 on the wire): integers in the event pages."""
 
 
 # -- errors ----------------------------------------------------------------------------------
@@ -143,16 +152,11 @@ class TelemetryGapError(FlyError):
         self.missing = missing
 
 
-class StageState(StrictEnum):
-    """The daemon's state (docs/protocol.md, States), or ``disconnected`` while it does not
-    answer: the five of the IOC's ``{P}State`` (``stagehil.facility.moves.STATES``)."""
-
-    IDLE = "idle"
-    RUNNING = "running"
-    STOPPING = "stopping"
-    FAULT = "fault"
-    DISCONNECTED = "disconnected"
-
+StageState = StrictEnum("StageState", {state.name: state.value for state in State} | {"DISCONNECTED": "disconnected"},
+                        module=__name__)
+StageState.__doc__ = """The daemon's state (``stagehil.wire.states.State``: docs/protocol.md, States), or
+``disconnected`` while it does not answer: the five of the IOC's ``{P}State``
+(``stagehil.facility.moves.STATES``)."""
 
 
 # -- what to fly -----------------------------------------------------------------------------
@@ -214,70 +218,7 @@ class _FlightPlan:
     dt_s: float
 
 
-# -- telemetry -------------------------------------------------------------------------------
-
-class _TelemetryTap:
-    """Every ``tel`` batch from its subscription on, kept whole (all fields), for one fly.
-
-    A thread, not a ``zmq.asyncio`` socket in the RunEngine's loop: it drains the SUB socket
-    while the event loop is busy elsewhere (a plan's callbacks, other devices), so a fly's
-    100 batches a second never pile up behind them to the socket's high-water mark, where they
-    would be dropped; and it reuses :meth:`Client.batches` (decoding, gaps) as it is. Its own
-    :class:`~stagehil.wire.client.Client`: a ZeroMQ socket is used by one thread.
-    """
-
-    def __init__(self, command: str, telemetry: str, curve: CurveKeys | None):
-        self.command, self.telemetry, self.curve = command, telemetry, curve
-        self.lock = threading.Lock()
-        self.chunks: list[np.ndarray] = []  # rows, in arrival order
-        self.fields: list[str] | None = None
-        self.k_next: int | None = None  # the cycle after the newest row
-        self.fault_k: int | None = None  # the first row with a fault_code (a trip, an estop)
-        self.error: BaseException | None = None
-        self.subscribed = threading.Event()  # a first batch came: the subscription is live
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="stagehil-bluesky-fly", daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        try:
-            with Client(self.command, self.telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=self.curve,
-                        telemetry_curve=False if self.curve is None else None) as client:
-                for header, rows, _gap in client.batches(idle_s=0.2):
-                    if self._stop.is_set():
-                        return
-                    if header is None:
-                        continue
-                    with self.lock:
-                        if self.fields is None:
-                            self.fields = list(header["fields"])
-                        elif list(header["fields"]) != self.fields:
-                            raise FlyError(f"the telemetry fields changed during the fly ({self.fields} -> "
-                                           f"{header['fields']}): the controller was switched; fly again")
-                        # The gap is seen again in k at the end (_check_rows); rows are copied:
-                        # the frame's buffer is not ours to keep.
-                        block = np.array(rows, dtype=np.float64, copy=True)
-                        self.chunks.append(block)
-                        self.k_next = int(header["k0"]) + int(header["n"])
-                        if self.fault_k is None and "fault_code" in self.fields and len(block):
-                            tripped = np.flatnonzero(block[:, self.fields.index("fault_code")] != 0)
-                            if len(tripped):
-                                self.fault_k = int(block[tripped[0], self.fields.index("k")])
-                    self.subscribed.set()
-        except BaseException as exc:  # noqa: BLE001 - handed to the fly, which raises it
-            self.error = exc
-            self.subscribed.set()
-
-    def close(self) -> None:
-        """End the subscription without waiting: the thread sees it within 0.2 s, closes its
-        socket and ends (the event loop must not wait on it)."""
-        self._stop.set()
-
-    def rows(self) -> np.ndarray:
-        with self.lock:
-            chunks, width = list(self.chunks), len(self.fields or ())
-        return np.vstack(chunks) if chunks else np.empty((0, width))
-
+# -- the rows of a fly ------------------------------------------------------------------------
 
 def _check_rows(k: np.ndarray, k_first: int, k_last: int) -> None:
     """Raise :class:`TelemetryGapError` unless ``k`` is exactly ``k_first .. k_last``, each once, in order."""
@@ -297,14 +238,19 @@ def _check_rows(k: np.ndarray, k_first: int, k_last: int) -> None:
 
 @dataclass
 class _Flight:
-    """One kicked-off trajectory: its tap and the rows that belong to it."""
+    """One kicked-off trajectory: its subscription to the session's telemetry tap and the rows
+    that belong to it (every field), taken from the subscription as they come."""
 
-    tap: _TelemetryTap
+    subscription: Subscription
     k_start: int
     samples: int
     dt_s: float
     t_start: float  # wall clock (s since the epoch) at the start reply: the row stamps' origin
-    fields: list[str] = field(default_factory=list)
+    units: dict[str, str]  # each field's unit, from the daemon's schema at the start
+    fields: tuple[str, ...] = ()
+    chunks: list[Rows] = field(default_factory=list)
+    k_next: int | None = None  # the cycle after the newest row received
+    fault_k: int | None = None  # the first row of the run with a fault_code (a trip, an estop)
     playing: bool = True  # kicked off, not yet finished: stop() must end the daemon's run
     collected_to_k: int = -1  # the last cycle collect_pages() gave out
 
@@ -313,47 +259,373 @@ class _Flight:
         """The cycle of the trajectory's last sample."""
         return self.k_start + self.samples - 1
 
-    def run_rows(self) -> np.ndarray:
+    def take(self) -> None:
+        """The batches the subscription brought since: the run's rows kept, the progress and
+        the first faulted row noted. The columns changing (``set_controller``) or the telemetry
+        starting over (a daemon that restarted) is a :class:`FlyError`."""
+        for arrival in self.subscription.take():
+            batch = arrival.batch
+            if self.fields and batch.fields != self.fields:
+                raise FlyError(f"the telemetry fields changed during the fly ({list(self.fields)} -> "
+                               f"{list(batch.fields)}): the controller was switched; fly again")
+            if self.fields and arrival.restarted:
+                raise FlyError("the telemetry started over during the fly (the daemon restarted?); fly again")
+            self.fields = batch.fields
+            self.k_next = batch.header.k_end
+            k = batch["k"]
+            mine = (k >= self.k_start) & (k <= self.k_end)
+            if not mine.any():
+                continue
+            rows = batch.where(mine)
+            self.chunks.append(rows)
+            if self.fault_k is None:
+                tripped = np.flatnonzero(rows["fault_code"] != 0)
+                if len(tripped):
+                    self.fault_k = int(rows["k"][tripped[0]])
+
+    def run_rows(self) -> Rows:
         """The rows received so far that belong to the trajectory (``k_start .. k_end``)."""
-        rows = self.tap.rows()
-        if not self.fields and self.tap.fields:
-            self.fields = list(self.tap.fields)
-        if not len(rows):
-            return rows
-        k = rows[:, self.fields.index("k")]
-        return rows[(k >= self.k_start) & (k <= self.k_end)]
+        self.take()
+        return Rows.concat(self.chunks, self.fields)
+
+    def close(self) -> None:
+        """Receive no more (what was received is kept, for ``collect_pages()``)."""
+        self.subscription.close()
+
+
+def _data_keys(name: str, source: str, fields, units: dict[str, str]) -> dict[str, dict]:
+    """The event-page data keys of the telemetry ``fields``: ``<name>-<field>``, integers for
+    ``k`` and ``fault_code``, each field's unit from the daemon's schema."""
+    keys = {}
+    for f in fields:
+        integer = f in INTEGER_FIELDS
+        key: dict[str, Any] = {"source": f"stagehil:{source}/tel/{f}", "dtype": "integer" if integer else "number",
+                               "shape": [], "dtype_numpy": "<i8" if integer else "<f8"}
+        if units.get(f):
+            key["units"] = units[f]
+        keys[f"{name}-{f}"] = key
+    return keys
+
+
+def _schema_units(status: Status | None) -> dict[str, str]:
+    """Each telemetry field's unit, as the daemon's ``status.telemetry.columns`` says ("" for a pure number)."""
+    return {} if status is None else {f: status.telemetry.unit(f) for f in status.telemetry.fields}
 
 
 # -- the logic that StandardMovable and StandardFlyable drive ---------------------------------
 
 @dataclass
 class StagehilLogic(MovableLogic[float], FlyableLogic[Trajectory, _FlightPlan]):
-    """How :class:`StagehilStage` moves, flies and stops: each hook is the device's."""
+    """How :class:`StagehilStage` moves, flies and stops, over its session.
 
-    device: StagehilStage = field(repr=False, default=None)  # type: ignore[assignment]
+    A move is :mod:`stagehil.facility.moves`' (the IOC's too), fed through the session's
+    command thread and judged settled on its telemetry tap; a fly subscribes to the tap,
+    loads and starts the trajectory and takes every row of it. The signals are the device's;
+    what the logic shows of its own (the setpoint, the readback at the end of a move, the
+    run's file) goes through their setters.
+    """
 
-    async def ensure_stopped(self) -> None:
-        await self.device._ensure_stopped()
+    session: Session = field(repr=False)
+    velocity_um_s: SignalRW[float] = field(repr=False)
+    tolerance_um: SignalRW[float] = field(repr=False)
+    settle_s: SignalRW[float] = field(repr=False)
+    low_limit_um: SignalR[float] = field(repr=False)
+    high_limit_um: SignalR[float] = field(repr=False)
+    dt_s: SignalR[float] = field(repr=False)
+    set_setpoint: Callable[[float], None] = field(repr=False)
+    set_readback: Callable[[float], None] = field(repr=False)
+    set_run_file: Callable[[str], None] = field(repr=False)
+    margin_um: float = 1.0
+    own_limits: tuple[float, float] | None = None
+    mock: bool = False  # connected with mock=True: no daemon
+    moves: MoveFeed = field(default_factory=MoveFeed, repr=False)
+    flight: _Flight | None = field(default=None, repr=False)
+    move_lock: asyncio.Lock = field(default_factory=asyncio.Lock, repr=False)
 
+    @property
+    def name(self) -> str:
+        """The device's name (its readback's, as StandardMovable names it)."""
+        return self.readback.name
+
+    # -- the status --------------------------------------------------------------------------
+    def _fault_error(self, status: Status, what: str) -> StageFaultError:
+        """The error for the daemon found in fault; ``what`` says what that stopped."""
+        return StageFaultError(f"{self.name}: {what}: the daemon is in fault ({status.fault}); see what "
+                               "tripped it, then clear it with Client.reset_fault() or `stagehil client reset-fault`",
+                               fault=status.fault, fault_cause=status.fault_cause)
+
+    def _check_running(self, what: str, status: Status) -> None:
+        if status.state == State.FAULT:
+            raise self._fault_error(status, f"{what} failed")
+
+    async def _wait_state(self, state: State) -> Status:
+        try:
+            return await self.session.wait_state(state, timeout_s=STATE_WAIT_S,
+                                                 fault=partial(self._check_running, f"waiting for {state}"))
+        except StateTimeout as exc:
+            raise MoveError(f"{self.name}: {exc}") from None
+
+    # -- moves -----------------------------------------------------------------------------------
     async def check_move(self, new_position: float) -> None:
-        await self.device._check_move(new_position)
+        lo, hi = await self.low_limit_um.get_value(), await self.high_limit_um.get_value()
+        if not (isinstance(new_position, (int, float, np.floating, np.integer)) and math.isfinite(new_position)):
+            raise StageLimitError(f"{self.name}: the target must be a finite number of um, got {new_position!r}")
+        if not lo <= new_position <= hi:
+            raise StageLimitError(
+                f"{self.name}: {new_position} um is outside the soft limits {lo:g}..{hi:g} um (the daemon's [safety] "
+                f"y_min_um..y_max_um, {self.margin_um:g} um inside{', and limits_um' if self.own_limits else ''}); "
+                "nothing was sent: choose a target inside them")
+        if self.mock:
+            return
+        status = await self.session.refresh()
+        if status.state == State.FAULT:
+            raise self._fault_error(status, f"the move to {new_position} um was refused, nothing was sent")
 
-    async def calculate_timeout(self, old_position: float, new_position: float) -> float | None:
-        return await self.device._move_timeout_s(old_position, new_position)
+    async def calculate_timeout(self, old_position: float, new_position: float) -> float:
+        """The bound of a ``set()`` without a timeout of its own: the ramp, the settle time and
+        the settle check's give-up, plus ophyd-async's default timeout for everything else."""
+        velocity, settle = await self.velocity_um_s.get_value(), await self.settle_s.get_value()
+        lo, hi = await self.low_limit_um.get_value(), await self.high_limit_um.get_value()
+        distance = abs(new_position - old_position) if math.isfinite(old_position) else abs(hi - lo)
+        if not math.isfinite(distance):
+            distance = 0.0
+        return 2.0 * distance / velocity + settle + SETTLE_GIVE_UP_S + DEFAULT_TIMEOUT
 
     async def get_units_precision(self) -> tuple[str | None, int | None]:
         return "um", 4
 
     async def move(self, new_position: float, timeout: TimeoutCalculator) -> None:
-        await self.device._move(new_position, timeout)
+        """Feed the move, then wait until it has settled; the readback then shows the rows
+        that settled it (so that a read right after ``set()`` agrees with the telemetry that
+        ended it; the readback's poll goes on from newer rows)."""
+        target = float(new_position)
+        velocity, settle = await self.velocity_um_s.get_value(), await self.settle_s.get_value()
+        tolerance = await self.tolerance_um.get_value()
+        for what, value in (("velocity_um_s", velocity), ("tolerance_um", tolerance), ("settle_s", settle)):
+            if not (math.isfinite(value) and value > 0):
+                raise ParameterError(f"{self.name}-{what} must be > 0, got {value!r}: set it again")
+        self.set_setpoint(target)
+        if self.mock:
+            self.set_readback(target)
+            return
+        limit_s = timeout()
+        try:
+            async with asyncio.timeout(limit_s):
+                async with self.move_lock:
+                    end_um, since_k = await self._feed_move(target, velocity, settle)
+                settled = await self._settle(end_um, since_k, tolerance_um=tolerance, settle_s=settle)
+        except TimeoutError as exc:
+            if isinstance(exc, StagehilError):
+                raise
+            raise NotSettledError(f"{self.name}: the move to {target} um did not settle within {limit_s:g} s "
+                                  "(the set()'s timeout)") from None
+        rbv = readback_um(settled.last(round(READBACK_S / await self.dt_s.get_value())))
+        if rbv is not None:
+            self.set_readback(rbv)
 
+    async def _feed_move(self, target: float, velocity_um_s: float, settle_s: float) -> tuple[float, float]:
+        """Send the move in chunks (:class:`stagehil.facility.moves.MoveFeed`), one ahead of the loop;
+        returns where it ends (``target``, or where a ``stop()`` left it) and the newest cycle
+        before it was sent."""
+        dt = await self.dt_s.get_value()
+        status = await self.session.refresh()
+        if status.state == State.STOPPING:
+            status = await self._wait_state(State.IDLE)
+        if status.state == State.FAULT:
+            raise self._fault_error(status, f"the move to {target} um was not sent")
+        if self.flight is not None and self.flight.playing:
+            raise MoveError(f"{self.name}: a fly is playing; wait for complete(), or stop() it, before a move")
+        last = self.session.tap.last(READBACK_S)
+        if not len(last):
+            raise MoveError(f"{self.name}: no telemetry from {self.session.telemetry_addr} lately: the position is "
+                            "not known")
+        try:
+            start_um = self.moves.start_um(status, last)
+            trajectory = move_trajectory(start_um, target, velocity_um_s=velocity_um_s, settle_s=settle_s, dt=dt)
+            end_um = await self.moves.feed(trajectory, dt, idle=status.state == State.IDLE, session=self.session,
+                                           check=partial(self._check_running, f"the move to {target} um"))
+        except MoveError as exc:
+            raise MoveError(f"{self.name}: {exc}") from None
+        return end_um, float(last["k"][-1])
+
+    async def _settle(self, target: float, since_k: float, *, tolerance_um: float, settle_s: float) -> Rows:
+        """Wait until the setpoint has reached ``target`` and ``y`` has stayed within
+        ``tolerance_um`` of it for ``settle_s`` of loop time (:func:`stagehil.facility.moves.wait_settled`)."""
+        try:
+            return await wait_settled(self.session, target, since_k, dt=await self.dt_s.get_value(),
+                                      tolerance_um=tolerance_um, settle_s=settle_s,
+                                      check=partial(self._check_running, f"the move to {target} um"))
+        except NotSettledError as exc:
+            raise NotSettledError(f"{self.name}: {exc}") from None
+        except MoveError as exc:
+            raise MoveError(f"{self.name}: {exc}") from None
+
+    async def ensure_stopped(self) -> None:
+        """What ``stop()`` (and ``unstage()``) does to the hardware: a playing fly ends (the
+        daemon's ``stop``); a move is fed no further and the stage holds where the loaded part
+        ends; a stage that is holding stays as it is (bluesky calls stop() at every run's end)."""
+        if self.mock or not self.session.connected:
+            return
+        flight = self.flight
+        if flight is not None and flight.playing:
+            flight.playing = False
+            status = await self.session.refresh()
+            if status.state in (State.RUNNING, State.STOPPING):
+                await self.session.run(lambda client: client.stop())
+                await self._wait_state(State.IDLE)
+            return
+        if self.moves.feeding:
+            await self.moves.halt(STATE_WAIT_S)
+            try:  # what was sent plays out (at most two chunks) and is held
+                await self.session.wait_for(lambda s: s.state != State.RUNNING or remaining(s) == 0,
+                                            timeout_s=STATE_WAIT_S, what="the loaded part played out")
+            except StateTimeout:
+                pass
+
+    # -- flying ----------------------------------------------------------------------------------
     async def prepare_to_fly(self, name: str, value: Trajectory | str, previous_ctx: _FlightPlan | None
                              ) -> AsyncGenerator[_FlightPlan | WatcherUpdate, None]:
-        yield await self.device._plan_flight(value)
+        """Check what is to be flown against the daemon; nothing is sent."""
+        if isinstance(value, str):
+            value = Trajectory(builtin=value)
+        if not isinstance(value, Trajectory):
+            raise ParameterError(f"{self.name}: prepare() takes a Trajectory (or a builtin REF such as "
+                                 f"'paper-triangle'), got {type(value).__name__}")
+        if self.mock:
+            raise NotConnectedError(f"{self.name}: connected with mock=True: there is no daemon to fly")
+        status = await self.session.refresh()
+        if status.state == State.FAULT:
+            raise self._fault_error(status, "prepare() was refused")
+        dt = await self.dt_s.get_value()
+        if value.builtin is not None:
+            # The name here; its parameters and range are the daemon's to check, when it loads it.
+            builtin = value.builtin.split(":", 1)[0].strip()
+            if builtin not in status.builtins:
+                raise ParameterError(f"{self.name}: the daemon has no built-in reference {builtin!r}; it has "
+                                     f"{', '.join(status.builtins)} (or fly setpoints: Trajectory(setpoints_um=..., "
+                                     "dt_s=...))")
+        else:
+            lo, hi = await self.low_limit_um.get_value(), await self.high_limit_um.get_value()
+            try:
+                commands.check_trajectory(value.setpoints_um, value.dt_s, y_min_um=lo, y_max_um=hi,
+                                          max_samples=status.limits.max_samples, loop_dt_s=dt)
+            except errors.ProtocolError as exc:
+                if exc.code != "outside_limits":
+                    raise
+                arr = value.setpoints_um
+                i = int(np.flatnonzero((arr < lo) | (arr > hi))[0])
+                raise StageLimitError(f"{self.name}: setpoint {i} (t = {i * value.dt_s:g} s) is {arr[i]:g} um, outside "
+                                      f"the soft limits {lo:g}..{hi:g} um; scale or clip the trajectory") from None
+        yield _FlightPlan(value, dt)
 
     async def fly(self, ctx: _FlightPlan) -> AsyncGenerator[Any, None]:
-        async for update in self.device._fly_run(ctx):
-            yield update
+        """``kickoff()`` up to the KICKED_OFF (the run started), then ``complete()`` (every row
+        of the trajectory arrived)."""
+        trajectory = ctx.trajectory
+        tap = self.session.tap
+        async with self.move_lock:
+            status = await self.session.refresh()
+            if status.state == State.FAULT:
+                raise self._fault_error(status, "kickoff() was refused, nothing was sent")
+            if status.state == State.RUNNING:
+                if remaining(status) > 0 and not self.moves.ours(status):
+                    reference = status.reference
+                    raise MoveError(f"{self.name}: the daemon is playing a trajectory this device did not load "
+                                    f"({reference.name if reference else None}, {remaining(status)} samples left): "
+                                    "wait for its end, or stop it")
+                await self.session.run(lambda client: client.stop())  # held: a new run begins from idle
+            if status.state in (State.RUNNING, State.STOPPING):
+                await self._wait_state(State.IDLE)
+            if self.flight is not None:
+                self.flight.close()
+            # Subscribe BEFORE start, and see a batch come after: the tap's subscription is
+            # live, so every row of the run reaches this one.
+            version = tap.changes.version
+            subscription = tap.subscribe()
+            try:
+                if not await tap.changes.wait_async(version, SUBSCRIBE_TIMEOUT_S):
+                    raise FlyError(f"{self.name}: no telemetry from {self.session.telemetry_addr} within "
+                                   f"{SUBSCRIBE_TIMEOUT_S:g} s of subscribing; nothing was started")
+                chunk = max(1, status.limits.max_bytes // 16)  # setpoints per request: half the size limit
+                requests = 2 if trajectory.builtin is not None else 1 + math.ceil(trajectory.setpoints_um.size / chunk)
+                k_start, samples, t_start = await self.session.run(
+                    partial(self._load_and_start, trajectory=trajectory, dt_s=ctx.dt_s, chunk=chunk), requests=requests)
+            except BaseException:
+                subscription.close()
+                raise
+            flight = self.flight = _Flight(subscription=subscription, k_start=k_start, samples=samples,
+                                           dt_s=ctx.dt_s, t_start=t_start, units=_schema_units(status))
+        await self._show_run_file()
+        yield KICKED_OFF
+
+        duration_s = samples * ctx.dt_s
+        t0 = time.monotonic()
+        progress_k, progress_t = -1, t0
+        try:
+            while True:
+                version = tap.changes.version
+                flight.take()
+                k_next = flight.k_next or k_start
+                if k_next != progress_k:
+                    progress_k, progress_t = k_next, time.monotonic()
+                if flight.fault_k is not None:
+                    status = await self.session.refresh()
+                    raise self._fault_error(status, f"the fly of {trajectory.name} tripped at cycle {flight.fault_k}")
+                if k_next > flight.k_end:
+                    break
+                status = self.session.status  # the cache: polled, and newer than the start's
+                if status is None:
+                    raise DaemonTimeout(f"{self.name}: no daemon answers at {self.session.command_addr} during the fly",
+                                        endpoint=self.session.command_addr, timeout_s=self.session.timeout_s)
+                if status.state == State.FAULT:
+                    raise self._fault_error(status, f"the fly of {trajectory.name} failed")
+                if status.state != State.RUNNING:
+                    raise FlyError(f"{self.name}: the daemon went {status.state} at cycle ~{k_next}, before the "
+                                   f"trajectory's last sample (cycle {flight.k_end}): a stop from elsewhere?")
+                if time.monotonic() - progress_t > FLY_STALL_S:
+                    raise FlyError(f"{self.name}: no telemetry from {self.session.telemetry_addr} for {FLY_STALL_S:g} s "
+                                   f"during the fly (rows up to cycle {k_next - 1}, the last sample's is {flight.k_end})")
+                played_s = min(duration_s, max(0.0, (k_next - k_start) * ctx.dt_s))
+                yield WatcherUpdate(current=played_s, initial=0.0, target=duration_s, name=self.name, unit="s",
+                                    precision=2, fraction=played_s / duration_s if duration_s else 1.0,
+                                    time_elapsed=time.monotonic() - t0)
+                await tap.changes.wait_async(version, FLY_PROGRESS_S)
+            _check_rows(flight.run_rows()["k"].astype(np.int64), flight.k_start, flight.k_end)
+            flight.playing = False
+            if not trajectory.hold_at_end:
+                await self.session.run(lambda client: client.stop())
+                await self._wait_state(State.IDLE)
+        finally:
+            flight.close()
+
+    def _load_and_start(self, client: Client, *, trajectory: Trajectory, dt_s: float, chunk: int
+                        ) -> tuple[int, int, float]:
+        """In the session's command thread: load the trajectory (in chunks under the daemon's
+        size limit), start it; returns ``(k_start, samples, wall clock at the start reply)``."""
+        if trajectory.builtin is not None:
+            result = client.load_builtin(trajectory.builtin, duration_s=trajectory.duration_s)
+        else:
+            arr = trajectory.setpoints_um
+            result = client.load_setpoints(arr[:chunk], dt_s)
+            for i in range(chunk, arr.size, chunk):
+                result = client.load_setpoints(arr[i:i + chunk], dt_s, append=True)
+        samples = result.reference.samples
+        self.moves.forget()  # not a move's: a move after it starts from the hold
+        started = client.start()
+        return started.k_start, samples, time.time()
+
+    async def _show_run_file(self) -> None:
+        """``run_file``: the daemon's recording of the run just started. The daemon names it at
+        its next drain of the loop's rows, a few ms after the ``start`` reply; without
+        ``[recorder]`` (or with a recorder that is down) there is none."""
+        try:
+            status = await self.session.wait_for(
+                lambda s: s.recorder is None or bool(s.recorder.file) or not s.recorder.alive,
+                timeout_s=RUN_FILE_WAIT_S, what="the recorder naming the run's file")
+        except StateTimeout as exc:
+            status = exc.status
+        recorder = status.recorder if status is not None else None
+        self.set_run_file((recorder.file if recorder is not None else None) or "")
 
 
 class _StagehilMock(DeviceMock["StagehilStage"]):
@@ -361,17 +633,98 @@ class _StagehilMock(DeviceMock["StagehilStage"]):
 
 
 class _StagehilConnector(DeviceConnector):
-    """Connects the soft signals, then the daemon (real) or nothing (mock)."""
+    """Connects the soft signals, then the session (real) or nothing (mock), and keeps the
+    signals in step with the session: the state, fault and controller with each status the
+    session polls; the readback and the error figure from its telemetry tap."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._tasks: list[asyncio.Task] = []
 
     async def connect_mock(self, device: StagehilStage, mock: DeviceMock) -> None:
         await super().connect_mock(device, mock)
-        await device._disconnect()
-        device._connect_mock()
+        await self.disconnect(device)
+        logic = device.logic
+        logic.mock = True
+        lo, hi = logic.own_limits or (-math.inf, math.inf)
+        device._set_low_limit_um(float(lo))
+        device._set_high_limit_um(float(hi))
+        device._set_state(StageState.IDLE)
+        device._set_y_um(0.0)
 
     async def connect_real(self, device: StagehilStage, timeout: float, force_reconnect: bool) -> None:
         await super().connect_real(device, timeout, force_reconnect)
-        await device._disconnect()
-        await device._connect_daemon(timeout)
+        await self.disconnect(device)
+        logic, session = device.logic, device.logic.session
+        logic.mock = False
+        session.connect()
+        try:
+            status = await session.refresh()
+        except DaemonTimeout as exc:
+            await self.disconnect(device)
+            raise NotConnectedError(f"{device.name}: no stagehil daemon answers at {session.command_addr} ({exc}); "
+                                    "start one (`stagehil run --config ...`) or give its [command] bind") from None
+        device._set_dt_s(float(status.loop.dt))
+        limits = status.limits
+        lo, hi = limits.y_min_um + logic.margin_um, limits.y_max_um - logic.margin_um
+        if logic.own_limits is not None:
+            lo, hi = max(lo, float(logic.own_limits[0])), min(hi, float(logic.own_limits[1]))
+        if not lo < hi:
+            await self.disconnect(device)
+            raise NotConnectedError(f"{device.name}: no travel is left inside the soft limits: the daemon's [safety] "
+                                    f"{limits.y_min_um}..{limits.y_max_um} um, margin_um={logic.margin_um}, "
+                                    f"limits_um={logic.own_limits}; give a smaller margin or wider limits_um")
+        device._set_low_limit_um(lo)
+        device._set_high_limit_um(hi)
+        if not await session.tap.wait_live(timeout):
+            await self.disconnect(device)
+            raise NotConnectedError(f"{device.name}: the daemon at {session.command_addr} answers, but no telemetry "
+                                    f"came from {session.telemetry_addr} within {timeout:g} s; check its [telemetry] pub")
+        self._show_rows(device, error_rms=True)
+        self._tasks = [asyncio.create_task(self._follow_status(device)),
+                       asyncio.create_task(self._follow_rows(device))]
+
+    async def disconnect(self, device: StagehilStage) -> None:
+        """End the tasks, the fly's subscription and the session (its threads end in an executor:
+        the event loop does not wait on them)."""
+        for task in self._tasks:
+            task.cancel()
+        self._tasks = []
+        logic = device.logic
+        if logic.flight is not None:
+            logic.flight.close()
+        if logic.session.connected:
+            await asyncio.get_running_loop().run_in_executor(None, logic.session.close)
+
+    @staticmethod
+    def _show_status(device: StagehilStage, status: Status | None) -> None:
+        if status is None:
+            device._set_state(StageState.DISCONNECTED)
+            return
+        device._set_state(StageState(status.state.value))
+        device._set_fault(status.fault or "")
+        device._set_controller(status.controller.name)
+
+    async def _follow_status(self, device: StagehilStage) -> None:
+        async for status in device.logic.session.statuses():
+            self._show_status(device, status)
+
+    @staticmethod
+    def _show_rows(device: StagehilStage, *, error_rms: bool) -> None:
+        tap = device.logic.session.tap
+        rbv = readback_um(tap.last(READBACK_S))
+        if rbv is not None:
+            device._set_y_um(rbv)
+        if error_rms:
+            device._set_error_rms_nm(error_rms_nm(tap.last(ERROR_RMS_S)))
+
+    async def _follow_rows(self, device: StagehilStage) -> None:
+        """The readback 20 times a second, the error figure 5 times."""
+        polls = 0
+        while True:
+            await asyncio.sleep(READBACK_POLL_S)
+            polls += 1
+            self._show_rows(device, error_rms=polls % 4 == 0)
 
 
 # -- the device ------------------------------------------------------------------------------
@@ -386,7 +739,7 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
     ----------
     command, telemetry : str
         The daemon's command and telemetry endpoints (``[command] bind``, ``[telemetry] pub``
-        of its config; defaults those of :mod:`stagehil.wire.protocol`).
+        of its config; defaults those of :mod:`stagehil.wire.commands` and :mod:`stagehil.wire.telemetry`).
     name : str
         The device's name (``init_devices()`` gives the variable's).
     curve : CurveKeys, optional
@@ -408,6 +761,9 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
     ``-fault``, ``-error_rms_nm``. Configuration: ``-velocity_um_s``, ``-tolerance_um``,
     ``-settle_s``, ``-low_limit_um``, ``-high_limit_um``, ``-dt_s`` (the loop period),
     ``-run_file`` (the daemon's recording of the last flown run, if it records).
+
+    Constructing it does no I/O (the session is made, not connected); ``connect()`` connects,
+    :meth:`close` lets go.
     """
 
     def __init__(
@@ -433,9 +789,9 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
             raise ParameterError(f"margin_um must be >= 0, got {margin_um!r}")
         if limits_um is not None and not (len(limits_um) == 2 and limits_um[0] < limits_um[1]):
             raise ParameterError(f"limits_um must be (low, high) with low < high, got {limits_um!r}")
-        self._command, self._telemetry, self._curve = command, telemetry, curve
+        self._session = Session(command, telemetry, curve=curve, timeout_s=request_timeout_s, poll_s=STATUS_POLL_S,
+                                name=f"stagehil-bluesky-{name or 'stage'}")
         self._margin_um, self._own_limits = float(margin_um), limits_um
-        self._request_timeout_s = float(request_timeout_s)
         self._stream_name = stream_name
         with self.add_children_as_readables(Format.HINTED_SIGNAL):
             self.y_um, self._set_y_um = soft_signal_r_and_setter(float, math.nan, units="um", precision=4)
@@ -457,456 +813,22 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
                                                                                    precision=4)
             self.dt_s, self._set_dt_s = soft_signal_r_and_setter(float, math.nan, units="s")
             self.run_file, self._set_run_file = soft_signal_r_and_setter(str, "")
-        # The daemon link (set by connect): the command client, its one thread, the ring.
-        self._client: Client | None = None
-        self._pool: ThreadPoolExecutor | None = None
-        self._ring: TelemetryRing | None = None
-        self._tasks: list[asyncio.Task] = []
-        self._mock_mode = False
-        self._status: dict | None = None
-        self._status_seq = 0  # numbered in the worker thread: an older reply never overwrites a newer one
-        self._status_applied = -1
-        self._limits: tuple[float, float] = (-math.inf, math.inf)
-        self._dt: float | None = None
-        self._limits_meta: dict = {}
-        self._moves = MoveFeed()  # what this device last loaded for a move, and the feeding of one
-        self._move_lock = asyncio.Lock()
-        self._flight: _Flight | None = None
         super().__init__(name=name, connector=_StagehilConnector())
 
     @cached_property
     def logic(self) -> StagehilLogic:
-        return StagehilLogic(setpoint=self.setpoint_um, readback=self.y_um, device=self)  # type: ignore[arg-type]
-
-    # -- connecting --------------------------------------------------------------------------
-
-    def _connect_mock(self) -> None:
-        self._mock_mode = True
-        lo, hi = self._own_limits or (-math.inf, math.inf)
-        self._limits = (float(lo), float(hi))
-        self._set_low_limit_um(self._limits[0])
-        self._set_high_limit_um(self._limits[1])
-        self._set_state(StageState.IDLE)
-        self._set_y_um(0.0)
-
-    async def _connect_daemon(self, timeout: float) -> None:
-        self._mock_mode = False
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"stagehil-bluesky-{self.name or 'stage'}")
-        self._client = Client(self._command, self._telemetry, timeout_s=self._request_timeout_s, curve=self._curve)
-        try:
-            status = await self._refresh_status()
-        except DaemonTimeout as exc:
-            await self._disconnect()
-            raise NotConnectedError(f"{self.name}: no stagehil daemon answers at {self._command} ({exc}); start one "
-                                    "(`stagehil run --config ...`) or give its [command] bind") from None
-        self._dt = float(status["loop"]["dt"])
-        self._set_dt_s(self._dt)
-        limits = status["limits"]
-        lo, hi = limits["y_min_um"] + self._margin_um, limits["y_max_um"] - self._margin_um
-        if self._own_limits is not None:
-            lo, hi = max(lo, float(self._own_limits[0])), min(hi, float(self._own_limits[1]))
-        if not lo < hi:
-            await self._disconnect()
-            raise NotConnectedError(f"{self.name}: no travel is left inside the soft limits: the daemon's [safety] "
-                                    f"{limits['y_min_um']}..{limits['y_max_um']} um, margin_um={self._margin_um}, "
-                                    f"limits_um={self._own_limits}; give a smaller margin or wider limits_um")
-        self._limits, self._limits_meta = (lo, hi), limits
-        self._set_low_limit_um(lo)
-        self._set_high_limit_um(hi)
-        self._ring = TelemetryRing(self._command, self._telemetry, self._curve)
-        self._ring.start()
-        deadline = time.monotonic() + timeout
-        while not len(self._ring.rows(last_s=READBACK_S)):
-            if time.monotonic() > deadline:
-                await self._disconnect()
-                raise NotConnectedError(f"{self.name}: the daemon at {self._command} answers, but no telemetry came "
-                                        f"from {self._telemetry} within {timeout:g} s; check its [telemetry] pub")
-            await asyncio.sleep(0.02)
-        self._update_readback()
-        self._tasks = [asyncio.create_task(self._poll_status()), asyncio.create_task(self._poll_readback())]
-
-    async def _disconnect(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        self._tasks = []
-        if self._ring is not None:
-            ring, self._ring = self._ring, None
-            await asyncio.get_running_loop().run_in_executor(None, ring.close)
-        if self._flight is not None:
-            self._flight.tap.close()
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
-        if self._client is not None:
-            client, self._client = self._client, None
-            client.close()
+        return StagehilLogic(
+            setpoint=self.setpoint_um, readback=self.y_um,  # type: ignore[arg-type]  # set through its setter
+            session=self._session, velocity_um_s=self.velocity_um_s, tolerance_um=self.tolerance_um,
+            settle_s=self.settle_s, low_limit_um=self.low_limit_um, high_limit_um=self.high_limit_um, dt_s=self.dt_s,
+            set_setpoint=self._set_setpoint_um, set_readback=self._set_y_um, set_run_file=self._set_run_file,
+            margin_um=self._margin_um, own_limits=self._own_limits)
 
     async def close(self) -> None:
         """Let go of the daemon: the threads and sockets end, the stage stays as it is (a move
         or a fly in progress goes on in the daemon). ``connect()`` again to use it."""
-        await self._disconnect()
+        await self._connector.disconnect(self)
         self._set_state(StageState.DISCONNECTED)
-
-    # -- requests, off the event loop ----------------------------------------------------------
-
-    async def _in_thread(self, fn: Callable[[], Any], *, requests: int = 1) -> Any:
-        """``fn()`` in the worker thread that owns the command socket. The client's receive
-        timeout bounds each of its ``requests``; a second bound here, should the thread be stuck
-        (cancelling the wait cannot stop the thread: its late reply is dropped)."""
-        if self._client is None or self._pool is None:
-            raise NotConnectedError(f"{self.name}: not connected to a daemon: connect() first (mock=True has none)")
-        future = asyncio.get_running_loop().run_in_executor(self._pool, fn)
-        try:
-            return await asyncio.wait_for(future, self._request_timeout_s * (requests + 1) + 1.0)
-        except asyncio.TimeoutError:
-            raise DaemonTimeout(f"{self.name}: the request to {self._command} did not come back",
-                                endpoint=self._command, timeout_s=self._request_timeout_s) from None
-
-    async def _call(self, method: str, *args, **kwargs) -> Any:
-        """``Client.method(*args, **kwargs)`` in the worker thread."""
-        client = self._client
-        return await self._in_thread(lambda: getattr(client, method)(*args, **kwargs))
-
-    async def _refresh_status(self) -> dict:
-        """A fresh ``status`` (shown in the signals); raises ``DaemonTimeout``."""
-        client = self._client
-
-        def ask() -> tuple[int, dict]:
-            status = client.status()
-            self._status_seq += 1
-            return self._status_seq, status
-
-        seq, status = await self._in_thread(ask)
-        if seq > self._status_applied:
-            self._status_applied, self._status = seq, status
-            self._show_status(status)
-        return status
-
-    def _show_status(self, status: dict | None) -> None:
-        if status is None:
-            self._set_state(StageState.DISCONNECTED)
-            return
-        self._set_state(StageState(status["state"]))
-        self._set_fault(status.get("fault") or "")
-        self._set_controller((status.get("controller") or {}).get("name", ""))
-
-    async def _poll_status(self) -> None:
-        while True:
-            try:
-                await self._refresh_status()
-            except DaemonTimeout:
-                self._status = None
-                self._show_status(None)
-            except Exception as exc:  # noqa: BLE001 - the poll must go on; say what happened
-                self.log.warning("status poll failed: %s", exc)
-            await asyncio.sleep(STATUS_POLL_S if self._status is not None else 1.0)
-
-    def _update_readback(self, *, error_rms: bool = True) -> None:
-        ring = self._ring
-        if ring is None:
-            return
-        rows = ring.rows(last_s=READBACK_S)
-        if len(rows):
-            y = rows[:, 2]
-            y = y[np.isfinite(y)]
-            if len(y):
-                self._set_y_um(float(np.mean(y)))
-        if not error_rms:
-            return
-        e = ring.rows(last_s=ERROR_RMS_S)[:, 3]
-        e = e[np.isfinite(e)]
-        if len(e):
-            self._set_error_rms_nm(float(np.sqrt(np.mean(e ** 2)) * 1000.0))
-
-    async def _poll_readback(self) -> None:
-        polls = 0
-        while True:
-            await asyncio.sleep(READBACK_POLL_S)
-            polls += 1
-            self._update_readback(error_rms=polls % 4 == 0)
-
-    async def _wait_state(self, wanted: str, timeout_s: float = STATE_WAIT_S) -> dict:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            status = await self._refresh_status()
-            if status["state"] == wanted:
-                return status
-            if status["state"] == "fault" and wanted != "fault":
-                raise self._fault_error(status, f"waiting for {wanted}")
-            if time.monotonic() > deadline:
-                raise MoveError(f"{self.name}: the daemon is {status['state']} after {timeout_s:g} s, not {wanted}")
-            await asyncio.sleep(0.02)
-
-    def _fault_error(self, status: dict, what: str) -> StageFaultError:
-        """The error for the daemon found in fault; ``what`` says what that stopped."""
-        return StageFaultError(f"{self.name}: {what}: the daemon is in fault ({status.get('fault')}); see what "
-                               "tripped it, then clear it with Client.reset_fault() or `stagehil client reset-fault`",
-                               fault=status.get("fault"), fault_cause=status.get("fault_cause"))
-
-    # -- moves -----------------------------------------------------------------------------------
-
-    async def _check_move(self, target: float) -> None:
-        lo, hi = self._limits
-        if not (isinstance(target, (int, float, np.floating, np.integer)) and math.isfinite(target)):
-            raise StageLimitError(f"{self.name}: the target must be a finite number of um, got {target!r}")
-        if not lo <= target <= hi:
-            raise StageLimitError(
-                f"{self.name}: {target} um is outside the soft limits {lo:g}..{hi:g} um (the daemon's [safety] "
-                f"y_min_um..y_max_um, {self._margin_um:g} um inside{', and limits_um' if self._own_limits else ''}); "
-                "nothing was sent: choose a target inside them")
-        if self._mock_mode:
-            return
-        status = await self._refresh_status()
-        if status["state"] == "fault":
-            raise self._fault_error(status, f"the move to {target} um was refused, nothing was sent")
-
-    async def _move_timeout_s(self, old_um: float, new_um: float) -> float:
-        """The bound of a ``set()`` without a timeout of its own: the ramp, the settle time and
-        the settle check's give-up, plus ophyd-async's default timeout for everything else."""
-        velocity, settle = await self.velocity_um_s.get_value(), await self.settle_s.get_value()
-        distance = abs(new_um - old_um) if math.isfinite(old_um) else abs(self._limits[1] - self._limits[0])
-        if not math.isfinite(distance):
-            distance = 0.0
-        return 2.0 * distance / velocity + settle + SETTLE_GIVE_UP_S + DEFAULT_TIMEOUT
-
-    async def _move(self, target: float, timeout: TimeoutCalculator) -> None:
-        velocity, settle = await self.velocity_um_s.get_value(), await self.settle_s.get_value()
-        tolerance = await self.tolerance_um.get_value()
-        for what, value in (("velocity_um_s", velocity), ("tolerance_um", tolerance), ("settle_s", settle)):
-            if not (math.isfinite(value) and value > 0):
-                raise ParameterError(f"{self.name}-{what} must be > 0, got {value!r}: set it again")
-        self._set_setpoint_um(float(target))
-        if self._mock_mode:
-            self._set_y_um(float(target))
-            return
-        limit_s = timeout()
-        try:
-            async with asyncio.timeout(limit_s):
-                async with self._move_lock:
-                    end_um, since_k = await self._feed_move(float(target), velocity, settle)
-                await self._settle(end_um, since_k, tolerance_um=tolerance, settle_s=settle)
-        except TimeoutError as exc:
-            if isinstance(exc, StagehilError):
-                raise
-            raise NotSettledError(f"{self.name}: the move to {target} um did not settle within {limit_s:g} s "
-                                  "(the set()'s timeout)") from None
-
-    async def _feed_move(self, target: float, velocity_um_s: float, settle_s: float) -> tuple[float, float]:
-        """Send the move in chunks (:class:`stagehil.facility.moves.MoveFeed`), one ahead of the loop;
-        returns where it ends (``target``, or where a ``stop()`` left it) and the newest cycle
-        before it was sent."""
-        dt = self._dt
-        status = await self._refresh_status()
-        if status["state"] == "stopping":
-            status = await self._wait_state("idle")
-        if status["state"] == "fault":
-            raise self._fault_error(status, f"the move to {target} um was not sent")
-        if self._flight is not None and self._flight.playing:
-            raise MoveError(f"{self.name}: a fly is playing; wait for complete(), or stop() it, before a move")
-        last = self._ring.rows(last_s=READBACK_S)
-        if not len(last):
-            raise MoveError(f"{self.name}: no telemetry from {self._telemetry} lately: the position is not known")
-        try:
-            start_um = self._moves.start_um(status, last)
-            trajectory = move_trajectory(start_um, target, velocity_um_s=velocity_um_s, settle_s=settle_s, dt=dt)
-            end_um = await self._moves.feed(trajectory, dt, idle=status["state"] == "idle", client=self._client,
-                                            in_thread=partial(self._in_thread, requests=2),
-                                            refresh_status=self._refresh_status,
-                                            check=partial(self._check_running, f"the move to {target} um"))
-        except MoveError as exc:
-            if isinstance(exc, StagehilError) and str(exc).startswith(self.name):
-                raise
-            raise MoveError(f"{self.name}: {exc}") from None
-        return end_um, float(last[-1, 0])
-
-    def _check_running(self, what: str, status: dict) -> None:
-        if status["state"] == "fault":
-            raise self._fault_error(status, f"{what} failed")
-
-    async def _settle(self, target: float, since_k: float, *, tolerance_um: float, settle_s: float) -> None:
-        """Wait until the setpoint has reached ``target`` and ``y`` has stayed within
-        ``tolerance_um`` of it for ``settle_s`` of loop time (:func:`stagehil.facility.moves.wait_settled`)."""
-        try:
-            await wait_settled(self._ring, target, since_k, dt=self._dt, tolerance_um=tolerance_um, settle_s=settle_s,
-                               refresh_status=self._refresh_status,
-                               check=partial(self._check_running, f"the move to {target} um"))
-        except NotSettledError as exc:
-            raise NotSettledError(f"{self.name}: {exc}") from None
-        except MoveError as exc:
-            raise MoveError(f"{self.name}: {exc}") from None
-
-    async def _ensure_stopped(self) -> None:
-        """What ``stop()`` (and ``unstage()``) does to the hardware: a playing fly ends (the
-        daemon's ``stop``); a move is fed no further and the stage holds where the loaded part
-        ends; a stage that is holding stays as it is (bluesky calls stop() at every run's end)."""
-        if self._client is None:
-            return
-        flight = self._flight
-        if flight is not None and flight.playing:
-            flight.playing = False
-            status = await self._refresh_status()
-            if status["state"] in ("running", "stopping"):
-                await self._call("stop")
-                await self._wait_state("idle")
-            return
-        if self._moves.feeding:
-            self._moves.stop_requested = True
-            deadline = time.monotonic() + STATE_WAIT_S
-            while self._moves.feeding and time.monotonic() < deadline:
-                await asyncio.sleep(0.01)
-            # What was sent plays out (at most two chunks) and is held.
-            while time.monotonic() < deadline:
-                status = await self._refresh_status()
-                if status["state"] != "running" or (status.get("reference") or {}).get("remaining", 0) == 0:
-                    break
-                await asyncio.sleep(0.02)
-
-    # -- flying ----------------------------------------------------------------------------------
-
-    async def _plan_flight(self, value: Trajectory | str) -> _FlightPlan:
-        """``prepare()``: check what is to be flown against the daemon; nothing is sent."""
-        if isinstance(value, str):
-            value = Trajectory(builtin=value)
-        if not isinstance(value, Trajectory):
-            raise ParameterError(f"{self.name}: prepare() takes a Trajectory (or a builtin REF such as "
-                                 f"'paper-triangle'), got {type(value).__name__}")
-        if self._mock_mode:
-            raise NotConnectedError(f"{self.name}: connected with mock=True: there is no daemon to fly")
-        status = await self._refresh_status()
-        if status["state"] == "fault":
-            raise self._fault_error(status, "prepare() was refused")
-        if value.builtin is not None:
-            protocol.check_builtin(value.builtin)
-        else:
-            lo, hi = self._limits
-            try:
-                commands.check_trajectory(value.setpoints_um, value.dt_s, y_min_um=lo, y_max_um=hi,
-                                          max_samples=int(status["limits"]["max_samples"]), loop_dt_s=self._dt)
-            except errors.ProtocolError as exc:
-                if exc.code != "outside_limits":
-                    raise
-                arr = value.setpoints_um
-                i = int(np.flatnonzero((arr < lo) | (arr > hi))[0])
-                raise StageLimitError(f"{self.name}: setpoint {i} (t = {i * value.dt_s:g} s) is {arr[i]:g} um, outside "
-                                      f"the soft limits {lo:g}..{hi:g} um; scale or clip the trajectory") from None
-        return _FlightPlan(value, self._dt)
-
-    async def _fly_run(self, plan: _FlightPlan) -> AsyncGenerator[Any, None]:
-        """``kickoff()`` up to the KICKED_OFF, then ``complete()``."""
-        trajectory = plan.trajectory
-        async with self._move_lock:
-            status = await self._refresh_status()
-            if status["state"] == "fault":
-                raise self._fault_error(status, "kickoff() was refused, nothing was sent")
-            if status["state"] == "running":
-                reference = status.get("reference") or {}
-                if reference.get("remaining", 0) > 0 and not self._moves.ours(status):
-                    raise MoveError(f"{self.name}: the daemon is playing a trajectory this device did not load "
-                                    f"({reference.get('name')}, {reference.get('remaining')} samples left): wait for "
-                                    "its end, or stop it")
-                await self._call("stop")  # held after a move or a fly: a new run begins from idle
-            if status["state"] in ("running", "stopping"):
-                await self._wait_state("idle")
-            if self._flight is not None:
-                self._flight.tap.close()
-            # Subscribe BEFORE start, and wait for a first batch: the subscription is live, so
-            # no row of the run can be published before it.
-            tap = _TelemetryTap(self._command, self._telemetry, self._curve)
-            try:
-                ok = await asyncio.get_running_loop().run_in_executor(None, tap.subscribed.wait, SUBSCRIBE_TIMEOUT_S)
-                if tap.error is not None:
-                    raise tap.error
-                if not ok:
-                    raise FlyError(f"{self.name}: no telemetry from {self._telemetry} within {SUBSCRIBE_TIMEOUT_S:g} s "
-                                   "of subscribing; nothing was started")
-                k_start, samples, t_start = await self._in_thread(partial(self._load_and_start, trajectory, plan.dt_s),
-                                                                  requests=self._load_requests(trajectory))
-            except BaseException:
-                tap.close()
-                raise
-            self._flight = _Flight(tap=tap, k_start=k_start, samples=samples, dt_s=plan.dt_s, t_start=t_start)
-        duration_s = samples * plan.dt_s
-        await self._show_run_file()
-        yield KICKED_OFF
-
-        flight = self._flight
-        t0 = time.monotonic()
-        progress_k, progress_t = -1, t0
-        try:
-            polls = 0
-            while True:
-                await asyncio.sleep(0.05)
-                polls += 1
-                if tap.error is not None:
-                    raise tap.error
-                k_next = tap.k_next or k_start
-                if k_next != progress_k:
-                    progress_k, progress_t = k_next, time.monotonic()
-                if tap.fault_k is not None and k_start <= tap.fault_k <= flight.k_end:
-                    status = await self._refresh_status()
-                    raise self._fault_error(status, f"the fly of {trajectory.name} tripped at cycle {tap.fault_k}")
-                if k_next > flight.k_end:
-                    break
-                if polls % 4 == 0:
-                    status = await self._refresh_status()
-                    if status["state"] == "fault":
-                        raise self._fault_error(status, f"the fly of {trajectory.name} failed")
-                    if status["state"] != "running":
-                        raise FlyError(f"{self.name}: the daemon went {status['state']} at cycle ~{k_next}, before the "
-                                       f"trajectory's last sample (cycle {flight.k_end}): a stop from elsewhere?")
-                if time.monotonic() - progress_t > FLY_STALL_S:
-                    raise FlyError(f"{self.name}: no telemetry from {self._telemetry} for {FLY_STALL_S:g} s during the "
-                                   f"fly (rows up to cycle {k_next - 1}, the last sample's is {flight.k_end})")
-                played_s = min(duration_s, max(0.0, (k_next - k_start) * plan.dt_s))
-                yield WatcherUpdate(current=played_s, initial=0.0, target=duration_s, name=self.name, unit="s",
-                                    precision=2, fraction=played_s / duration_s if duration_s else 1.0,
-                                    time_elapsed=time.monotonic() - t0)
-            rows = flight.run_rows()
-            _check_rows(rows[:, flight.fields.index("k")].astype(np.int64), flight.k_start, flight.k_end)
-            flight.playing = False
-            if not trajectory.hold_at_end:
-                await self._call("stop")
-                await self._wait_state("idle")
-        finally:
-            tap.close()
-
-    def _chunk_samples(self) -> int:
-        """Setpoints per ``load_reference`` request: half the daemon's request size limit."""
-        return max(1, int(self._limits_meta.get("max_bytes", commands.DEFAULT_MAX_BYTES)) // 16)
-
-    def _load_requests(self, trajectory: Trajectory) -> int:
-        if trajectory.builtin is not None:
-            return 2
-        return 1 + math.ceil(trajectory.setpoints_um.size / self._chunk_samples())
-
-    async def _show_run_file(self) -> None:
-        """``run_file``: the daemon's recording of the run just started. The daemon names it at
-        its next drain of the loop's rows, a few ms after the ``start`` reply; without
-        ``[recorder]`` (or with a recorder that is down) there is none."""
-        deadline = time.monotonic() + RUN_FILE_WAIT_S
-        while True:
-            recorder = (await self._refresh_status()).get("recorder")
-            if not recorder or recorder.get("file") or not recorder.get("alive") or time.monotonic() > deadline:
-                self._set_run_file((recorder or {}).get("file") or "")
-                return
-            await asyncio.sleep(0.01)
-
-    def _load_and_start(self, trajectory: Trajectory, dt_s: float) -> tuple[int, int, float]:
-        """In the worker thread: load the trajectory (in chunks under the daemon's size limit),
-        start it; returns ``(k_start, samples, wall clock at the start reply)``."""
-        client = self._client
-        if trajectory.builtin is not None:
-            result = client.load_builtin(trajectory.builtin, duration_s=trajectory.duration_s)
-        else:
-            arr = trajectory.setpoints_um
-            chunk = self._chunk_samples()
-            result = client.load_setpoints(arr[:chunk], dt_s)
-            for i in range(chunk, arr.size, chunk):
-                result = client.load_setpoints(arr[i:i + chunk], dt_s, append=True)
-        samples = int(result["reference"]["samples"])
-        self._moves.forget()  # not a move's: a move after it starts from the hold
-        started = client.start()
-        return int(started["k_start"]), samples, time.time()
 
     # -- collecting ------------------------------------------------------------------------------
 
@@ -914,73 +836,42 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
     def _stream(self) -> str:
         return self._stream_name or f"{self.name}_telemetry"
 
-    def _field_keys(self, fields: list[str]) -> dict[str, dict]:
-        units = _field_units(fields, (self._status or {}).get("controller", {}).get("name"))
-        keys = {}
-        for f in fields:
-            integer = f in INT_FIELDS
-            key: dict[str, Any] = {"source": f"stagehil:{self._telemetry}/tel/{f}", "dtype": "integer" if integer
-                                   else "number", "shape": [], "dtype_numpy": "<i8" if integer else "<f8"}
-            if units.get(f):
-                key["units"] = units[f]
-            keys[f"{self.name}-{f}"] = key
-        return keys
-
     async def describe_collect(self) -> dict[str, dict[str, dict]]:
         """``{stream: {"<name>-<field>": DataKey}}``: one stream (``stream_name``) of every field
-        of the ``tel`` rows, in their order (``k`` and ``fault_code`` integers)."""
-        flight = self._flight
+        of the ``tel`` rows, in their order (``k`` and ``fault_code`` integers), each with its
+        unit from the daemon's schema (``status.telemetry.columns``)."""
+        flight, status = self.logic.flight, self._session.status
         if flight is not None:
-            flight.run_rows()  # the fields, once a batch came
-        fields = (flight.fields if flight is not None and flight.fields else
-                  list(((self._status or {}).get("telemetry") or {}).get("fields") or []))
+            flight.take()  # the fields, once a batch came
+        if flight is not None and flight.fields:
+            fields, units = flight.fields, flight.units
+        else:
+            fields, units = (status.telemetry.fields if status else ()), _schema_units(status)
         if not fields:
             raise FlyError(f"{self.name}: no telemetry fields known yet: connect() and fly first")
-        return {self._stream: self._field_keys(fields)}
+        return {self._stream: _data_keys(self.name, self._session.telemetry_addr, fields, units)}
 
     async def collect_pages(self) -> AsyncIterator[dict]:
         """The rows of the flown trajectory not yet collected, as partial event pages of at most
         :data:`PAGE_ROWS` rows: ``data`` and ``timestamps`` per ``<name>-<field>``, ``time``.
         While it still plays (``collect_while_completing``) the rows so far; a gap raises
         :class:`TelemetryGapError`."""
-        flight = self._flight
+        flight = self.logic.flight
         if flight is None:
             return
         rows = flight.run_rows()
         if not len(rows):
             return
-        ik = flight.fields.index("k")
-        rows = rows[rows[:, ik] > flight.collected_to_k]
+        rows = rows.where(rows["k"] > flight.collected_to_k)
         if not len(rows):
             return
-        k = rows[:, ik].astype(np.int64)
+        k = rows["k"].astype(np.int64)
         _check_rows(k, max(flight.k_start, flight.collected_to_k + 1), int(k[-1]))
         stamps = flight.t_start + (k - flight.k_start) * flight.dt_s
-        names = [f"{self.name}-{f}" for f in flight.fields]
+        names = {f: f"{self.name}-{f}" for f in flight.fields}
         for i0 in range(0, len(rows), PAGE_ROWS):
-            block, t = rows[i0:i0 + PAGE_ROWS], stamps[i0:i0 + PAGE_ROWS].tolist()
-            data = {name: (block[:, j].astype(np.int64) if f in INT_FIELDS else block[:, j]).tolist()
-                    for j, (name, f) in enumerate(zip(names, flight.fields))}
-            flight.collected_to_k = int(block[-1, ik])
-            yield {"data": data, "timestamps": {name: t for name in names}, "time": t}
-
-
-def _field_units(fields: list[str], controller: str | None) -> dict[str, str]:
-    """The unit of each telemetry field: as the loop and the controller declare them
-    (``stagehil.runtime.cycle.row_signals``), else as the name says (``stagehil.config.unit_of``)."""
-    from stagehil.config import unit_of
-    from stagehil.runtime.cycle import row_signals
-    from stagehil.control import controller_class
-
-    declared: dict = {}
-    try:
-        declared = row_signals(controller_class(str(controller)))
-    except ParameterError:  # a controller this stagehil does not have: the base fields still are
-        from stagehil.runtime.cycle import BASE_SIGNALS
-
-        declared = {s.name: s for s in BASE_SIGNALS}
-    units = {}
-    for f in fields:
-        unit = declared[f].unit if f in declared else unit_of(f)
-        units[f] = "" if unit in ("1", "?") else unit
-    return units
+            block, t = rows.where(slice(i0, i0 + PAGE_ROWS)), stamps[i0:i0 + PAGE_ROWS].tolist()
+            data = {names[f]: (block[f].astype(np.int64) if f in INTEGER_FIELDS else block[f]).tolist()
+                    for f in flight.fields}
+            flight.collected_to_k = int(block["k"][-1])
+            yield {"data": data, "timestamps": {name: t for name in names.values()}, "time": t}

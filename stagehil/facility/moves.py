@@ -13,42 +13,45 @@ daemon's ``stop`` is not sent, since it ramps the output to the safe value and t
 fall back to rest. A move has settled when the telemetry has shown ``|y - y_1| <= tolerance``
 for the settle time of loop time after the setpoint reached ``y_1`` (:func:`settle_index`).
 
-Requests go through the caller's ``in_thread`` (each client runs its command socket in a worker
-thread of its own, off its event loop) and ``refresh_status``; the caller's ``check`` turns a
-status into its own errors (a fault, say) before this module's :class:`MoveError`.
+Requests, the status and the telemetry go through the positioner's
+:class:`~stagehil.facility.session.Session` (its command thread, its status cache, its
+telemetry tap), off the event loop; the caller's ``check`` turns a status into its own errors
+(a fault, say) before this module's :class:`MoveError`. The settle check hands back the rows
+that showed the move settled, and each positioner shows its readback from those before it
+says the move is done: its readback after a move is the telemetry that ended it.
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
-import threading
-import time
-from collections import deque
-from collections.abc import Awaitable, Callable
-from typing import Any
+from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
-from stagehil import log
 from stagehil.errors import ParameterError, StagehilError
+from stagehil.facility.session import Session
+from stagehil.numerics.metrics import tracking_metrics
+from stagehil.wire.client import Client
+from stagehil.wire.replies import CommandResult, Status
+from stagehil.wire.states import State
+from stagehil.wire.telemetry import Rows
 
 CHUNK_S = 0.1
 """Length of one trajectory chunk (s of loop time); the next one is appended when less than
 this is left to play."""
-RING_S = 4.0
-"""Telemetry kept by :class:`TelemetryRing` (s of loop time): the IOC's waveforms' second and
-a settle check's rows."""
-STATES = ("idle", "running", "stopping", "fault", "disconnected")
-"""What a positioner shows of the daemon: its four states, and ``disconnected`` when it does not answer."""
-REQUEST_TIMEOUT_S = 1.0
+STATES = (*(state.value for state in State), "disconnected")
+"""What a positioner shows of the daemon: its states, and ``disconnected`` when it does not answer."""
+STATUS_CHECK_S = 0.1
+"""While it waits for rows, the settle check looks at the status at least this often (s)."""
 SETTLE_GIVE_UP_S = 2.0
 """A move fails (:class:`NotSettledError`) when ``y`` has not settled this long (loop time)
 plus the settle time after the setpoint reached the target."""
 READBACK_S = 0.005
 """A positioner's readback: the mean of ``y_um`` over the last 5 ms of rows."""
-
-_log = log.get_logger("stagehil.facility.moves")
+ERROR_RMS_S = 1.0
+"""A positioner's tracking error figure: the RMS of ``e_um`` over the last second of rows."""
 
 
 class MoveError(StagehilError, RuntimeError):
@@ -80,19 +83,20 @@ def ramp(y0: float, y1: float, *, velocity_um_s: float, dt: float, min_s: float 
 
 def settle_index(k: np.ndarray, y: np.ndarray, *, target: float, tolerance: float, settle_n: int) -> int | None:
     """The first row at which ``|y - target| <= tolerance`` has held for ``settle_n`` cycles
-    in a row (by ``k``: a gap in the rows restarts the count), or None."""
-    ok = np.abs(y - target) <= tolerance
-    run_start = None
-    for i in range(len(k)):
-        if not ok[i] or (i > 0 and k[i] != k[i - 1] + 1):
-            run_start = i if ok[i] else None
-            if run_start is None:
-                continue
-        if run_start is None:
-            run_start = i
-        if k[i] - k[run_start] + 1 >= settle_n:
-            return i
-    return None
+    in a row (by ``k``: a gap in the rows restarts the count), or None.
+
+    A run of rows starts at a row within the tolerance whose predecessor is not, or is not
+    the cycle before it; row ``i`` of a run that started at row ``s`` has held for
+    ``k[i] - k[s] + 1`` cycles.
+    """
+    k = np.asarray(k, dtype=np.float64)
+    ok = np.abs(np.asarray(y, dtype=np.float64) - target) <= tolerance
+    if not ok.any():
+        return None
+    begins = ok & np.r_[True, ~ok[:-1] | (np.diff(k) != 1)]
+    run_start = np.maximum.accumulate(np.where(begins, np.arange(k.size), 0))
+    held = np.flatnonzero(ok & (k - k[run_start] + 1 >= settle_n))
+    return int(held[0]) if held.size else None
 
 
 def move_trajectory(start_um: float, target_um: float, *, velocity_um_s: float, settle_s: float,
@@ -104,13 +108,22 @@ def move_trajectory(start_um: float, target_um: float, *, velocity_um_s: float, 
     return np.concatenate([path, hold])
 
 
-def readback_um(rows: np.ndarray) -> float | None:
-    """The mean of the finite ``y_um`` of ``rows`` (:class:`TelemetryRing` columns), or None."""
+def readback_um(rows: Rows) -> float | None:
+    """A positioner's readback: the mean of the finite ``y_um`` of ``rows``, or None."""
     if not len(rows):
         return None
-    y = rows[:, 2]
+    y = rows["y_um"]
     y = y[np.isfinite(y)]
     return float(np.mean(y)) if len(y) else None
+
+
+def error_rms_nm(rows: Rows) -> float:
+    """A positioner's tracking error figure: the RMS of ``e_um`` over the tracked rows of
+    ``rows`` (:func:`stagehil.numerics.metrics.tracked`: finite ``e_um`` and ``yd_um``,
+    ``fault_code`` 0), in nm; NaN when none is tracked."""
+    if not len(rows):
+        return math.nan
+    return tracking_metrics(rows["e_um"], rows["yd_um"], fault_code=rows["fault_code"])["rms_error_um"] * 1000.0
 
 
 class MoveFeed:
@@ -127,57 +140,53 @@ class MoveFeed:
         self.loaded_samples: int | None = None
         self.stop_requested = False  # set by a STOP: the feed sends no further chunk
         self.feeding = False  # chunks of a move are being sent
+        self._fed: asyncio.Event | None = None  # set when the feeding ends
 
-    def ours(self, status: dict) -> bool:
+    def ours(self, status: Status) -> bool:
         """The daemon's loaded trajectory is this feed's last move."""
-        reference = status.get("reference") or {}
-        return self.loaded_end_um is not None and reference.get("samples") == self.loaded_samples
+        reference = status.reference
+        return self.loaded_end_um is not None and reference is not None and reference.samples == self.loaded_samples
 
     def forget(self) -> None:
         """What is loaded is no move of this feed's (a trajectory, a reset fault)."""
         self.loaded_end_um = self.loaded_samples = None
 
-    def foreign_motion(self, status: dict) -> bool:
+    def foreign_motion(self, status: Status) -> bool:
         """The daemon plays (or winds down) a trajectory that is not this feed's move."""
-        if status["state"] == "stopping":
+        if status.state == State.STOPPING:
             return True
-        reference = status.get("reference") or {}
-        return status["state"] == "running" and reference.get("remaining", 0) > 0 and not self.ours(status)
+        return status.state == State.RUNNING and remaining(status) > 0 and not self.ours(status)
 
-    def start_um(self, status: dict, last_rows: np.ndarray) -> float:
+    def start_um(self, status: Status, last_rows: Rows) -> float:
         """Where a move starts: idle, from the measured position; running this feed's move,
         from its end; held at the end of another trajectory, from the held setpoint. Another
         trajectory still playing is a :class:`MoveError`."""
-        reference = status.get("reference") or {}
-        if status["state"] == "idle":
+        if status.state == State.IDLE:
             y = readback_um(last_rows)
             if y is None:
                 raise MoveError("no telemetry lately: the position is not known")
             return y
-        if status["state"] == "running" and self.ours(status):
+        if status.state == State.RUNNING and self.ours(status):
             return self.loaded_end_um
-        if status["state"] == "running" and reference.get("remaining") == 0 and len(last_rows):
-            return float(last_rows[-1, 1])
-        raise MoveError(f"the daemon is {status['state']}, playing a trajectory this positioner did not load "
-                        f"({reference.get('name')}, {reference.get('remaining')} samples left): wait for its end, "
-                        "or stop it")
+        if status.state == State.RUNNING and remaining(status) == 0 and len(last_rows):
+            return float(last_rows["yd_um"][-1])
+        reference = status.reference
+        raise MoveError(f"the daemon is {status.state}, playing a trajectory this positioner did not load "
+                        f"({reference.name if reference else None}, {remaining(status)} samples left): wait for "
+                        "its end, or stop it")
 
-    def send_piece(self, client, piece: np.ndarray, dt: float, *, start: bool) -> dict:
-        """In the caller's worker thread: load and start, or append, one chunk, and note what is
-        loaded there, in request order (a move cancelled mid-request is still accounted for)."""
+    def send_piece(self, client: Client, piece: np.ndarray, dt: float, *, start: bool) -> CommandResult:
+        """In the session's command thread: load and start, or append, one chunk, and note what
+        is loaded there, in request order (a move cancelled mid-request is still accounted for)."""
+        result: CommandResult = client.load_setpoints(piece, dt, append=not start)
         if start:
-            result = client.load_setpoints(piece, dt)
-            result = {**result, **client.start()}
-        else:
-            result = client.load_setpoints(piece, dt, append=True)
+            result = client.start()
         self.loaded_end_um = float(piece[-1])
-        self.loaded_samples = int(result["reference"]["samples"])
+        self.loaded_samples = result.reference.samples if result.reference is not None else None
         return result
 
-    async def feed(self, trajectory: np.ndarray, dt: float, *, idle: bool, client,
-                   in_thread: Callable[[Callable[[], Any]], Awaitable[Any]],
-                   refresh_status: Callable[[], Awaitable[dict]],
-                   check: Callable[[dict], None] = lambda status: None) -> float:
+    async def feed(self, trajectory: np.ndarray, dt: float, *, idle: bool, session: Session,
+                   check: Callable[[Status], None] = lambda status: None) -> float:
         """Send ``trajectory`` in chunks, one ahead of the loop, until it is all sent or a stop
         is requested; returns the last setpoint sent (where the move ends)."""
         chunk = max(1, int(round(CHUNK_S / dt)))
@@ -185,142 +194,83 @@ class MoveFeed:
         end_um = math.nan
         self.stop_requested = False
         self.feeding = True
+        self._fed = asyncio.Event()
+
+        def next_chunk_due(status: Status) -> bool:
+            check(status)
+            if status.state != State.RUNNING:
+                raise MoveError(f"the daemon went {status.state} during the move (a stop from elsewhere?)")
+            return self.stop_requested or remaining(status) < chunk
+
         try:
             while sent < len(trajectory) and not self.stop_requested:
                 piece = trajectory[sent:sent + chunk]
-                result = await in_thread(lambda piece=piece, start=idle: self.send_piece(client, piece, dt, start=start))
+                result = await session.run(partial(self.send_piece, piece=piece, dt=dt, start=idle), requests=2)
                 idle = False
-                if result["state"] != "running":
-                    raise MoveError(f"the daemon went {result['state']} during the move")
+                if result.state != State.RUNNING:
+                    raise MoveError(f"the daemon went {result.state} during the move")
                 sent += len(piece)
                 end_um = float(piece[-1])
-                while sent < len(trajectory) and not self.stop_requested:
-                    status = await refresh_status()
-                    check(status)
-                    if status["state"] != "running":
-                        raise MoveError(f"the daemon went {status['state']} during the move (a stop from elsewhere?)")
-                    if status["reference"]["remaining"] < chunk:
-                        break
-                    await asyncio.sleep(0.02)
+                if sent < len(trajectory) and not self.stop_requested:
+                    await session.wait_for(next_chunk_due, what="less than a chunk left to play")
         finally:
             self.feeding = False
+            self._fed.set()
         return end_um
 
+    async def halt(self, timeout_s: float) -> None:
+        """Stop feeding, and wait (at most ``timeout_s``) for the feed to have sent its last chunk."""
+        self.stop_requested = True
+        if self.feeding and self._fed is not None:
+            try:
+                await asyncio.wait_for(self._fed.wait(), timeout_s)
+            except TimeoutError:
+                pass
 
-async def wait_settled(ring: "TelemetryRing", target_um: float, since_k: float, *, dt: float, tolerance_um: float,
-                       settle_s: float, refresh_status: Callable[[], Awaitable[dict]],
-                       check: Callable[[dict], None] = lambda status: None) -> None:
+
+def remaining(status: Status) -> int:
+    """The samples of the loaded trajectory not yet played (0 without one)."""
+    return status.reference.remaining if status.reference is not None else 0
+
+
+async def wait_settled(session: Session, target_um: float, since_k: float, *, dt: float, tolerance_um: float,
+                       settle_s: float, check: Callable[[Status], None] = lambda status: None) -> Rows:
     """Return once the setpoint has reached ``target_um`` and ``y`` has stayed within
-    ``tolerance_um`` of it for ``settle_s`` of loop time (the ring's rows after ``since_k``);
+    ``tolerance_um`` of it for ``settle_s`` of loop time (the tap's rows after cycle
+    ``since_k``): the rows that showed it (``k``, ``yd_um``, ``y_um``, the last ``settle_s``).
     :class:`NotSettledError` after :data:`SETTLE_GIVE_UP_S` more, :class:`MoveError` when the
-    daemon leaves ``running``."""
+    daemon leaves ``running`` or does not answer (the session's status cache)."""
     settle_n = max(1, int(round(settle_s / dt)))
     give_up_n = int(round((SETTLE_GIVE_UP_S + settle_s) / dt))
-    chunks: list[np.ndarray] = []
+    tap = session.tap
+    chunks: list[Rows] = []
     last_k, k_reached = since_k, None
-    polls = 0
     while True:
-        await asyncio.sleep(0.02)
-        polls += 1
-        if polls % 5 == 0:
-            status = await refresh_status()
-            check(status)
-            if status["state"] != "running":
-                raise MoveError(f"the daemon went {status['state']} before the move to {target_um} um settled "
-                                "(a stop from elsewhere?)")
-        new = ring.rows(since_k=last_k)
-        if not len(new):
-            continue
-        last_k = float(new[-1, 0])
-        if k_reached is None:
-            at = np.nonzero(new[:, 1] == target_um)[0]
-            if not len(at):
-                continue
-            k_reached = float(new[at[0], 0])
-            new = new[at[0]:]
-        chunks.append(new)
-        rows = np.vstack(chunks)
-        if settle_index(rows[:, 0], rows[:, 2], target=target_um, tolerance=tolerance_um,
-                        settle_n=settle_n) is not None:
-            return
-        if rows[-1, 0] - k_reached > give_up_n:
-            y = rows[-settle_n:, 2]
-            raise NotSettledError(
-                f"y did not stay within {tolerance_um:g} um of {target_um} um for {settle_s:g} s in the "
-                f"{SETTLE_GIVE_UP_S + settle_s:g} s after the setpoint got there (the last {settle_s:g} s: "
-                f"y {np.nanmin(y):.4f}..{np.nanmax(y):.4f} um); raise the tolerance, or look at the controller")
-
-
-class TelemetryRing:
-    """The last :data:`RING_S` seconds of the columns the IOC uses, filled by a thread that
-    subscribes with its own :class:`~stagehil.wire.client.Client` (a socket is used by one thread)."""
-
-    COLUMNS = ("k", "yd_um", "y_um", "e_um", "u_v")
-
-    def __init__(self, command: str, telemetry: str, curve=None):
-        self.command, self.telemetry, self.curve = command, telemetry, curve
-        self.lock = threading.Lock()
-        self.chunks: deque = deque()
-        self.rows_held = 0
-        self.dt: float | None = None
-        self.last_arrival = None  # monotonic time of the last batch
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="stagehil-positioner-telemetry", daemon=True)
-
-    def start(self) -> None:
-        self.thread.start()
-
-    def close(self) -> None:
-        self._stop.set()
-        self.thread.join(timeout=3.0)
-
-    def _run(self) -> None:
-        from stagehil.wire.client import Client
-        from stagehil.wire.errors import ProtocolError
-
-        while not self._stop.is_set():
-            with Client(self.command, self.telemetry, timeout_s=REQUEST_TIMEOUT_S, curve=self.curve,
-                        telemetry_curve=False if self.curve is None else None) as client:
-                try:
-                    for header, rows, _gap in client.batches(idle_s=0.5):
-                        if self._stop.is_set():
-                            return
-                        if header is None:
-                            continue
-                        self._add(header, rows)
-                except ProtocolError:  # a daemon that restarted (k going back): start afresh
-                    with self.lock:
-                        self.chunks.clear()
-                        self.rows_held = 0
-                except Exception as exc:  # noqa: BLE001 - never let the thread die; try again
-                    _log.warning("moves.telemetry_error", error=str(exc))
-                    time.sleep(0.5)
-
-    def _add(self, header: dict, rows: np.ndarray) -> None:
-        fields = header["fields"]
-        try:
-            cols = [fields.index(c) for c in self.COLUMNS]
-        except ValueError:
-            return
-        block = np.ascontiguousarray(rows[:, cols])
-        keep = int(RING_S / header["dt"])
-        with self.lock:
-            self.dt = header["dt"]
-            self.last_arrival = time.monotonic()
-            self.chunks.append(block)
-            self.rows_held += len(block)
-            while self.chunks and self.rows_held - len(self.chunks[0]) >= keep:
-                self.rows_held -= len(self.chunks.popleft())
-
-    def rows(self, *, since_k: float = -1, last_s: float | None = None) -> np.ndarray:
-        """The rows held (columns :attr:`COLUMNS`) with ``k > since_k``, or only the last
-        ``last_s`` seconds."""
-        with self.lock:
-            chunks = list(self.chunks)
-            dt = self.dt
-        if not chunks:
-            return np.empty((0, len(self.COLUMNS)))
-        rows = np.vstack(chunks)
-        if last_s is not None and dt:
-            rows = rows[-max(1, int(last_s / dt)):]
-        return rows[rows[:, 0] > since_k]
+        version = tap.changes.version  # before the rows: a batch cannot slip between
+        new = tap.since(last_k)
+        if len(new):
+            last_k = float(new["k"][-1])
+            if k_reached is None:
+                at = np.flatnonzero(new["yd_um"] == target_um)
+                new = new.where(slice(at[0], None)) if len(at) else new.where(slice(0))
+                k_reached = float(new["k"][0]) if len(new) else None
+        if len(new):
+            chunks.append(new.select(("k", "yd_um", "y_um")))
+            rows = Rows.concat(chunks)
+            i = settle_index(rows["k"], rows["y_um"], target=target_um, tolerance=tolerance_um, settle_n=settle_n)
+            if i is not None:
+                return rows.where(slice(i + 1 - settle_n, i + 1))
+            if rows["k"][-1] - k_reached > give_up_n:
+                y = rows["y_um"][-settle_n:]
+                raise NotSettledError(
+                    f"y did not stay within {tolerance_um:g} um of {target_um} um for {settle_s:g} s in the "
+                    f"{SETTLE_GIVE_UP_S + settle_s:g} s after the setpoint got there (the last {settle_s:g} s: "
+                    f"y {np.nanmin(y):.4f}..{np.nanmax(y):.4f} um); raise the tolerance, or look at the controller")
+        status = session.status
+        if status is None:
+            raise MoveError(f"no daemon answers at {session.command_addr}: the move to {target_um} um did not settle")
+        check(status)
+        if status.state != State.RUNNING:
+            raise MoveError(f"the daemon went {status.state} before the move to {target_um} um settled "
+                            "(a stop from elsewhere?)")
+        await tap.changes.wait_async(version, STATUS_CHECK_S)

@@ -1,25 +1,28 @@
 """`stagehil scope`: a live plot of a running daemon's telemetry, with its buttons (docs/scope.md).
 
-The scope is a client like any other (docs/protocol.md): it subscribes to the ``tel`` batches
-of the telemetry socket and asks the command socket for ``status`` twice a second. Three
-rules shape it:
+The scope is a client like any other (docs/protocol.md), through a facility
+:class:`~stagehil.facility.session.Session`: its telemetry tap brings the ``tel`` batches, its
+command thread asks for ``status`` twice a second and sends the buttons' commands. Three rules
+shape it:
 
 - **Every row is kept.** The last ``--seconds-shown`` seconds of rows (10 kHz: 100 000 of
   them for 10 s) sit in a :class:`RowRing`; decimation happens when a curve is drawn
   (:func:`minmax_decimate`, :func:`stride_decimate`), never in the buffer, so zooming into the
   recent past shows each cycle, and a one-cycle spike still reaches the screen as the
   extreme of its pixel column.
-- **The GUI never waits for the daemon.** Telemetry is read on a timer with ``zmq.NOBLOCK``
-  until the socket is empty; commands and the status poll go through a
-  :class:`CommandWorker` thread that owns the :class:`~stagehil.wire.client.Client` (a REQ socket
-  belongs to one thread) and has a short timeout, so a daemon that is gone costs the GUI
-  nothing and the status line says so.
+- **The GUI never waits for the daemon.** The session's threads do every request (with a
+  short timeout) and drain the telemetry socket; on a timer the GUI takes what has arrived
+  (the batches of its :class:`~stagehil.facility.session.Subscription`, the replies of the
+  requests it submitted, the newest status), so a daemon that is gone costs the GUI nothing
+  and the status line says so.
 - **Qt is optional.** Nothing here imports Qt or pyqtgraph at module level: ``stagehil.cli``
   imports this module to build its parser on machines without Qt, and only
   :class:`Scope` (through :func:`import_qt`) needs the ``scope`` extra.
 
-The numeric helpers (:class:`RowRing`, the decimators, :func:`unit_of`, :func:`status_text`)
-are plain functions over numpy and dicts, testable without a display.
+The numeric helpers (:class:`RowRing`, the decimators, :func:`display_unit`, :func:`status_text`)
+are plain functions over numpy and the reply models, testable without a display. A column's
+unit is the daemon's (``status.telemetry.columns``); :func:`display_unit` is how the scope
+writes it.
 """
 
 from __future__ import annotations
@@ -27,18 +30,20 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import queue
 import sys
-import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import Future
 from pathlib import Path
-from typing import Any, Callable
 
 import numpy as np
 import zmq
 
-from stagehil.wire import commands, errors, telemetry
 from stagehil.errors import ParameterError, StagehilError, UnavailableError
+from stagehil.facility.session import Arrival, Session
+from stagehil.wire import commands, errors, telemetry
+from stagehil.wire.client import Client, DaemonTimeout
+from stagehil.wire.replies import Status
 
 DEFAULT_SECONDS_SHOWN = 10.0
 """How much telemetry the scope keeps and shows (s): every row of it."""
@@ -58,8 +63,8 @@ RECEIVE_PERIOD_MS = 10
 REDRAW_PERIOD_MS = 50
 """Curves are redrawn this often (ms), 20 frames a second; receiving does not wait for drawing."""
 
-MAX_MESSAGES_PER_TICK = 500
-"""A receive tick stops after this many messages, so a backlog cannot freeze the GUI."""
+MAX_BATCHES_PER_TICK = 500
+"""A receive tick stops after this many batches, so a backlog cannot freeze the GUI."""
 
 MIN_BUCKETS = 500
 """Fewest min/max buckets per curve; more when the plot is wider (one per pixel column)."""
@@ -82,20 +87,8 @@ NO_DAEMON_HINT = "no daemon at {addr}: is it running? (make run / stagehil run -
 
 INSTALL_HINT = "pip install 'stagehil[scope]'"
 
-# Unit of a telemetry field from the suffix of its name (docs/protocol.md, Units and names),
-# longest suffix first; a name without one ("g0_hat") is a pure number or says nothing.
-_UNIT_SUFFIXES = (
-    ("_um_per_v", "µm/V"),
-    ("_per_s", "1/s"),
-    ("_um", "µm"),
-    ("_nm", "nm"),
-    ("_v", "V"),
-    ("_hz", "Hz"),
-    ("_us", "µs"),
-    ("_ms", "ms"),
-    ("_s", "s"),
-    ("_pct", "%"),
-)
+# How the scope writes the schema's units: the micro sign where the wire spells "u" (ASCII).
+_DISPLAY_UNITS = {"um": "µm", "us": "µs", "um/V": "µm/V", "um/s": "µm/s"}
 
 # One palette for the dark theme, chosen to stay apart for colour-blind readers (Okabe-Ito).
 THEME = {
@@ -259,12 +252,17 @@ def stride_decimate(x: np.ndarray, y: np.ndarray, max_points: int) -> tuple[np.n
     return x[idx], y[idx]
 
 
-def unit_of(field: str) -> str:
-    """The unit a field's name says (``"sigma_um"`` -> ``"µm"``), or ``""`` when it says none."""
-    for suffix, unit in _UNIT_SUFFIXES:
-        if field.endswith(suffix) and len(field) > len(suffix):
-            return unit
-    return ""
+def display_unit(unit: str) -> str:
+    """A unit of the daemon's schema as the scope shows it (``"um"`` -> ``"µm"``; ``""``, a
+    pure number, stays empty)."""
+    return _DISPLAY_UNITS.get(unit, unit)
+
+
+def column_units(status: Status | None) -> dict[str, str]:
+    """Each telemetry column's unit as the scope shows it, from ``status.telemetry.columns``."""
+    if status is None:
+        return {}
+    return {name: display_unit(status.telemetry.unit(name)) for name in status.telemetry.fields}
 
 
 def controller_fields(fields) -> list[str]:
@@ -276,86 +274,21 @@ def _fmt_us(value) -> str:
     return "–" if value is None else f"{value:.1f} µs"
 
 
-def status_text(status: dict) -> str:
+def status_text(status: Status) -> str:
     """The status line for a daemon's ``status`` result: state, controller, reference, loop
     jitter p99, overruns, telemetry drops, and the fault if one is latched."""
-    loop = status.get("loop") or {}
-    jitter = (loop.get("jitter_us") or {}).get("p99")
-    controller = (status.get("controller") or {}).get("name", "?")
-    reference = (status.get("reference") or {}).get("name") or "none loaded"
+    reference = (status.reference.name if status.reference is not None else None) or "none loaded"
     parts = [
-        f"state {status.get('state', '?')}",
-        f"controller {controller}",
+        f"state {status.state}",
+        f"controller {status.controller.name}",
         f"reference {reference}",
-        f"jitter p99 {_fmt_us(jitter)}",
-        f"overruns {loop.get('overruns', '?')}",
+        f"jitter p99 {_fmt_us(status.loop.jitter_us.p99)}",
+        f"overruns {status.loop.overruns}",
     ]
-    dropped = (status.get("telemetry") or {}).get("dropped")
-    if dropped:
-        parts.append(f"telemetry dropped {dropped} rows")
-    fault = status.get("fault")
-    parts.append(f"FAULT: {fault} (Reset fault to clear)" if fault else "no fault")
+    if status.telemetry.dropped:
+        parts.append(f"telemetry dropped {status.telemetry.dropped} rows")
+    parts.append(f"FAULT: {status.fault} (Reset fault to clear)" if status.fault else "no fault")
     return "  |  ".join(parts)
-
-
-# ---------------------------------------------------------------------------------------------
-# The command worker (a thread, no Qt)
-
-
-class CommandWorker(threading.Thread):
-    """Owns the scope's :class:`~stagehil.wire.client.Client` and does every request to the daemon.
-
-    A REQ socket belongs to one thread and blocks until its reply or its timeout; here that
-    thread is not the GUI's. The GUI :meth:`submit` s a client method by name; between
-    requests the worker asks for ``status`` every ``period_s`` (and at once after a command,
-    so its effect shows). Every outcome goes into :attr:`replies` as
-    ``(kind, method, value)``: kind ``"ok"`` (value: the result), ``"refused"`` (a
-    CommandError: the daemon said no, with its code and message), ``"timeout"`` (no answer
-    within the client's timeout) or ``"error"`` (anything else the stagehil side raised).
-    """
-
-    def __init__(self, make_client: Callable[[], Any], *, period_s: float = STATUS_PERIOD_S):
-        super().__init__(name="stagehil-scope-commands", daemon=True)
-        self._make_client = make_client
-        self._period_s = period_s
-        self._requests: queue.Queue = queue.Queue()
-        self.replies: queue.Queue = queue.Queue()
-        self._stopping = threading.Event()
-
-    def submit(self, method: str, **kwargs) -> None:
-        """Queue ``client.<method>(**kwargs)`` (``"start"``, ``"load_builtin"``, ...)."""
-        self._requests.put((method, kwargs))
-
-    def stop(self) -> None:
-        self._stopping.set()
-        self._requests.put(None)  # wake the thread if it waits for work
-
-    def run(self) -> None:
-        from stagehil.wire.client import DaemonTimeout
-
-        client = self._make_client()
-        next_status = 0.0
-        try:
-            while not self._stopping.is_set():
-                try:
-                    item = self._requests.get(timeout=max(0.0, next_status - time.monotonic()))
-                except queue.Empty:
-                    item = ("status", {})
-                if item is None:
-                    continue
-                method, kwargs = item
-                try:
-                    reply = ("ok", method, getattr(client, method)(**kwargs))
-                except errors.CommandError as exc:
-                    reply = ("refused", method, exc)
-                except DaemonTimeout as exc:
-                    reply = ("timeout", method, exc)
-                except StagehilError as exc:
-                    reply = ("error", method, exc)
-                self.replies.put(reply)
-                next_status = time.monotonic() + self._period_s if method == "status" else 0.0
-        finally:
-            client.close()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -427,132 +360,130 @@ class Scope:
         self.missed_rows = 0
         self.t_first: float | None = None  # loop time of the first row received (s)
         self.paused = False
-        self.last_status: dict | None = None
+        self.last_status: Status | None = None
         self.daemon_answers: bool | None = None  # None until the first status reply or timeout
-        self._prev_header: dict | None = None
-        self._ctx = zmq.Context()
-        self._sub = None
-
-        from stagehil.wire.client import Client
-
-        self.worker = CommandWorker(
-            lambda: Client(command, telemetry, timeout_s=client_timeout_s, curve=curve, telemetry_curve=False),
-            period_s=status_period_s,
-        )
+        self._status_seq = -1  # the status cache's entry shown last
+        self._units: dict[str, str] = {}  # each column's unit, from the daemon's schema
+        self._pending: list[tuple[str, Future]] = []  # the buttons' requests, in the order sent
+        # The scope keeps every row itself (RowRing): the tap's own ring is not read.
+        self.session = Session(command, telemetry, curve=curve, telemetry_curve=telemetry_curve,
+                               timeout_s=client_timeout_s, poll_s=status_period_s, retry_s=status_period_s,
+                               ring_s=0.1, name="stagehil-scope")
+        self._subscription = None
         self._build_window()
-        if self._telemetry_curve is not None:
-            self._subscribe()
         self._rx_timer = self._timer(RECEIVE_PERIOD_MS, self.poll)
         self._draw_timer = self._timer(REDRAW_PERIOD_MS, self.redraw)
 
-    # -- sockets -------------------------------------------------------------------------------
-    def _subscribe(self) -> None:
-        sub = self._ctx.socket(zmq.SUB)
-        sub.setsockopt(zmq.LINGER, 0)
-        sub.setsockopt(zmq.SUBSCRIBE, telemetry.TOPIC_TEL)  # a prefix: tel.json comes too, skipped
-        if self._telemetry_curve:
-            self._curve.apply(sub)
-        sub.connect(self.telemetry_addr)
-        self._sub = sub
-
+    # -- the session -----------------------------------------------------------------------------
     def start(self) -> None:
-        """Start the worker and the timers and show the window."""
-        self.worker.start()
+        """Connect the session, start the timers and show the window."""
+        self._subscription = self.session.tap.subscribe()
+        self.session.connect()
         self._rx_timer.start()
         self._draw_timer.start()
         self.window.show()
 
     def close(self) -> None:
-        """Stop timers and worker, close the sockets and the window."""
+        """Stop the timers and the session (its threads and sockets), close the window."""
         self._rx_timer.stop()
         self._draw_timer.stop()
-        self.worker.stop()
-        if self.worker.is_alive():
-            self.worker.join(CLIENT_TIMEOUT_S * 5)
-        if self._sub is not None:
-            self._sub.close(0)
-        self._ctx.term()
+        if self._subscription is not None:
+            self._subscription.close()
+        self.session.close()
         self.window.close()
 
-    def poll(self) -> int:
-        """One receive tick: every waiting ``tel`` batch into the ring, every worker reply into
-        the status line; never blocks. Returns the number of batches taken."""
-        self._take_replies()
-        if self._sub is None:
-            return 0
-        batches = 0
-        for _ in range(MAX_MESSAGES_PER_TICK):
-            try:
-                frames = self._sub.recv_multipart(zmq.NOBLOCK, copy=True)
-            except zmq.Again:
-                break
-            if frames[0] != telemetry.TOPIC_TEL:
-                continue  # a tel.json row: the binary batch has all of it
-            try:
-                header, rows = telemetry.decode_telemetry(frames)
-            except errors.ProtocolError as exc:
-                self.message(f"ignored a malformed telemetry batch: {exc.message}", error=True)
-                continue
-            self._add_batch(header, rows)
-            batches += 1
-        return batches
+    def submit(self, what: str, request: Callable[[Client], object]) -> None:
+        """Send ``request(client)`` (a button's command) through the session; its outcome shows
+        in the message line as ``what: ok, ...`` or ``what refused: ...``."""
+        self._pending.append((what, self.session.submit(request)))
 
-    def _add_batch(self, header: dict, rows: np.ndarray) -> None:
-        fields, dt = header["fields"], float(header["dt"])
-        if self.ring is None or fields != self.ring.fields or dt != self.dt:
-            self._new_layout(fields, dt)  # first batch, set_controller, or another loop rate
-        elif self._prev_header is not None:
-            try:
-                self.missed_rows += telemetry.gap_between(self._prev_header, header)
-            except errors.ProtocolError:  # k0 or seq went back: the daemon restarted
-                self._new_layout(fields, dt)
-        self._prev_header = header
-        if rows.shape[0]:
+    def estop(self) -> None:
+        """The E-STOP button: ``estop`` through the session's e-stop thread, never behind a
+        command that is still waiting for its reply."""
+        self._pending.append(("estop", self.session.submit_estop()))
+
+    def poll(self) -> int:
+        """One receive tick: the batches that arrived into the ring, the newest status into the
+        status line, the commands' outcomes into the message line; never blocks. Returns the
+        number of batches taken."""
+        self._take_replies()
+        seq, status = self.session.cache.snapshot()
+        if seq != self._status_seq and self.session.answers is not None:
+            self._status_seq = seq
+            self._on_status(status, self.session.cache.error)
+        if self._subscription is None:
+            return 0
+        arrivals = self._subscription.take(MAX_BATCHES_PER_TICK)
+        for arrival in arrivals:
+            self._add_batch(arrival)
+        return len(arrivals)
+
+    def _add_batch(self, arrival: Arrival) -> None:
+        batch = arrival.batch
+        fields, dt = list(batch.fields), float(batch.header.dt)
+        if arrival.restarted:
+            why = self.session.tap.error
+            self.message(f"the telemetry started over ({why.message if isinstance(why, errors.ProtocolError) else why})",
+                         error=True)
+        if self.ring is None or fields != self.ring.fields or dt != self.dt or arrival.restarted:
+            self._new_layout(fields, dt)  # first batch, set_controller, another loop rate, a restart
+        else:
+            self.missed_rows += arrival.gap
+        if len(batch):
             if self.t_first is None:
-                self.t_first = float(rows[0, fields.index("t")])
-            self.ring.extend(rows)
-            self.rows_received += rows.shape[0]
+                self.t_first = float(batch["t"][0])
+            self.ring.extend(batch.array)
+            self.rows_received += len(batch)
 
     def _new_layout(self, fields, dt: float) -> None:
         """Start the buffer over for a new column layout or loop period: rows of two layouts
         never share a curve."""
         self.dt = dt
         self.ring = RowRing(fields, math.ceil(self.seconds_shown / dt))
-        self._prev_header = None
         self.t_first = None
         self._build_controller_plots(controller_fields(fields))
 
     def _take_replies(self) -> None:
-        while True:
-            try:
-                kind, method, value = self.worker.replies.get_nowait()
-            except queue.Empty:
-                return
-            if method == "status":
-                self._on_status(kind, value)
-            elif kind == "ok":
-                self.message(f"{method}: ok, state {value.get('state', '?')}")
-            elif kind == "refused":
-                self.message(f"{method} refused: {value.code}: {value.message}", error=True)
-            elif kind == "timeout":
-                self.message(f"{method}: " + NO_DAEMON_HINT.format(addr=self.command_addr), error=True)
+        """The outcome of each finished request, in the order they were sent."""
+        while self._pending and self._pending[0][1].done():
+            what, future = self._pending.pop(0)
+            error = future.exception()
+            if error is None:
+                self.message(f"{what}: ok, state {getattr(future.result(), 'state', '?')}")
+            elif isinstance(error, errors.CommandError):
+                self.message(f"{what} refused: {error.code}: {error.message}", error=True)
+            elif isinstance(error, DaemonTimeout):
+                self.message(f"{what}: " + NO_DAEMON_HINT.format(addr=self.command_addr), error=True)
             else:
-                self.message(f"{method} failed: {value}", error=True)
+                self.message(f"{what} failed: {error}", error=True)
 
-    def _on_status(self, kind: str, value) -> None:
-        if kind == "ok":
-            self.daemon_answers, self.last_status = True, value
-            if self._sub is None:  # CURVE keys given: the daemon says whether telemetry uses them
-                self._telemetry_curve = bool((value.get("telemetry") or {}).get("curve"))
-                self._subscribe()
-            text, fault = status_text(value), bool(value.get("fault"))
-        elif kind == "timeout":
+    def _on_status(self, status: Status | None, error: BaseException | None) -> None:
+        if status is not None:
+            self.daemon_answers, self.last_status = True, status
+            text, fault = status_text(status), bool(status.fault)
+            self._take_schema(status)
+        elif isinstance(error, DaemonTimeout):
             self.daemon_answers, self.last_status = False, None
             text, fault = NO_DAEMON_HINT.format(addr=self.command_addr), True
         else:
-            text, fault = f"status failed: {value}", True
+            text, fault = f"status failed: {error}", True
         self.status_label.setText(text)
         self.status_label.setStyleSheet(f"color: {THEME['fault'] if fault else THEME['foreground']};")
+
+    def _take_schema(self, status: Status) -> None:
+        """The daemon's built-in references into the reference box, and its columns' units into
+        the controller plots' titles, when they changed."""
+        box = self.reference_box
+        builtins = list(status.builtins)
+        if [box.itemText(i) for i in range(box.count())] != builtins:
+            text = box.currentText()  # what the user typed or chose stays
+            box.clear()
+            box.addItems(builtins)
+            box.setCurrentText(text)
+        units = column_units(status)
+        if units != self._units:
+            self._units = units
+            self._title_controller_plots()
 
     def message(self, text: str, *, error: bool = False) -> None:
         """Show the outcome of the last button in the message line."""
@@ -696,29 +627,34 @@ class Scope:
         for name in self._controller_names:
             self.curves.pop(name, None)
         layout.clear()
+        self._controller_plots: dict = {}
         self._controller_names = list(names)
         if not names:
             layout.addLabel("controller values: none in the telemetry (yet)")
             return
         layout.addLabel("the controller's own values", colspan=2)
         for i, name in enumerate(names):
-            unit = unit_of(name)
-            plot = self._plot(layout, title=name + (f" ({unit})" if unit else ""), left="", row=1 + i // 2, col=i % 2)
+            plot = self._plot(layout, title=name, left="", row=1 + i // 2, col=i % 2)
             plot.getAxis("left").setWidth(48)
             plot.setXLink(self.plot_position)
             color = THEME["controller"][i % len(THEME["controller"])]
             self.curves[name] = plot.plot(pen=self._pen(color))
+            self._controller_plots[name] = plot
+        self._title_controller_plots()
+
+    def _title_controller_plots(self) -> None:
+        """Each controller plot's title: the column's name and its unit (the daemon's schema)."""
+        for name, plot in self._controller_plots.items():
+            unit = self._units.get(name, "")
+            plot.setTitle(name + (f" ({unit})" if unit else ""))
 
     def _build_buttons(self):
-        from stagehil.numerics.reference import BUILTINS
-
         QtWidgets = self.QtWidgets
         row = QtWidgets.QHBoxLayout()
         row.addWidget(QtWidgets.QLabel("reference"))
         self.reference_box = QtWidgets.QComboBox()
         self.reference_box.setEditable(True)  # name:key=value,... parameters may be typed
-        self.reference_box.addItems(list(BUILTINS))
-        self.reference_box.setCurrentText("paper-triangle")
+        self.reference_box.setCurrentText("paper-triangle")  # the daemon's builtins come with its status
         self.reference_box.setMinimumWidth(260)
         self.reference_box.setToolTip("a built-in REF, with name:key=value,... parameters (docs/protocol.md)")
         row.addWidget(self.reference_box)
@@ -740,22 +676,24 @@ class Scope:
             return b
 
         self.load_button = button("Load", self._load, tip="load_reference: the reference above, this long")
-        self.start_button = button("Start", lambda: self.worker.submit("start"), tip="start: run the loaded reference")
-        self.stop_button = button("Stop", lambda: self.worker.submit("stop"), tip="stop: ramp down, then idle")
-        self.reset_button = button("Reset fault", lambda: self.worker.submit("reset_fault"),
+        self.start_button = button("Start", lambda: self.submit("start", lambda c: c.start()),
+                                   tip="start: run the loaded reference")
+        self.stop_button = button("Stop", lambda: self.submit("stop", lambda c: c.stop()), tip="stop: ramp down, then idle")
+        self.reset_button = button("Reset fault", lambda: self.submit("reset_fault", lambda c: c.reset_fault()),
                                    tip="reset_fault: clear a latched fault (state idle)")
         self.pause_button = button("Pause", lambda checked: self.set_paused(checked),
                                    tip="freeze the plots; telemetry is still received and kept")
         self.pause_button.setCheckable(True)
         row.addStretch(1)
         self.estop_button = button(
-            "E-STOP", lambda: self.worker.submit("estop"), tip="estop: outputs to the safe state at once, fault latched",
+            "E-STOP", self.estop,
+            tip="estop: outputs to the safe state at once, fault latched (its own thread and socket)",
             style=f"background: {THEME['estop']}; color: white; font-weight: bold; padding: 4px 18px;")
         return row
 
     def _load(self) -> None:
-        self.worker.submit("load_builtin", ref=self.reference_box.currentText().strip(),
-                           duration_s=float(self.duration_box.value()))
+        ref, duration_s = self.reference_box.currentText().strip(), float(self.duration_box.value())
+        self.submit("load_builtin", lambda c: c.load_builtin(ref, duration_s=duration_s))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,8 +13,9 @@
 
 Every title names the controller and the reference (from ``meta``, when the recording has
 them) and the run's error figures, RMS and max |e| in nm, computed from the recording itself
-over its settled part: from ``settle_s`` after the first row on, up to a latched fault
-(``fault_code``). Every plotted signal carries its unit and meaning from where it is
+over its settled part, from ``settle_s`` after the first row on: its tracked rows there
+(``stagehil.numerics.metrics.TrackingTally``: finite ``e_um`` and ``yd_um``, ``fault_code`` 0,
+so a latched fault's rows are left out). Every plotted signal carries its unit and meaning from where it is
 declared (``stagehil.runtime.cycle.BASE_SIGNALS`` and the controller's ``signals``). Time is from
 the first row: a daemon's ``t`` counts from the loop's start, not the run's, and the axis
 label says what was subtracted. The settle interval is shaded grey on the time plots and
@@ -40,8 +41,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from stagehil.control import Signal, controller_class, controller_names
-from stagehil.runtime.cycle import row_signals
 from stagehil.errors import ParameterError
+from stagehil.numerics.metrics import TrackingTally
+from stagehil.runtime.cycle import row_signals
 from stagehil.workflows.record import RecordingError, open_recording, recording_meta
 
 REQUIRED_FIELDS = ("t", "yd_um", "y_um", "e_um", "u_v")
@@ -119,7 +121,7 @@ def _read_decimated(ds, time_fields: list[str], max_points: int, settle_s: float
     t_first = float(ds[0]["t"])
     t_first = t_first if math.isfinite(t_first) else 0.0
     has_fault_code = "fault_code" in ds.dtype.names
-    sum_sq, peak, count = 0.0, 0.0, 0
+    tally = TrackingTally()
     for s0 in range(0, n, block):
         rows = ds[s0 : min(n, s0 + block)]
         t = np.asarray(rows["t"], dtype=float) - t_first
@@ -129,18 +131,14 @@ def _read_decimated(ds, time_fields: list[str], max_points: int, settle_s: float
         loop_t.append(t[pick])
         loop_u.append(np.asarray(rows["u_v"], dtype=float)[pick])
         loop_y.append(np.asarray(rows["y_um"], dtype=float)[pick])
-        e = np.asarray(rows["e_um"], dtype=float)
         settled = t >= settle_s
-        if has_fault_code:
-            settled &= np.asarray(rows["fault_code"], dtype=float) == 0.0
-        e = e[settled & np.isfinite(e)]
-        if e.size:
-            sum_sq += float(e @ e)
-            peak = max(peak, float(np.abs(e).max()))
-            count += e.size
+        tally.add(np.asarray(rows["e_um"], dtype=float)[settled], np.asarray(rows["yd_um"], dtype=float)[settled],
+                  fault_code=np.asarray(rows["fault_code"], dtype=float)[settled] if has_fault_code else None)
     lines = {name: s.arrays() for name, s in series.items()}
     loop = (np.concatenate(loop_t), np.concatenate(loop_u), np.concatenate(loop_y))
-    errors = ErrorFigures(math.sqrt(sum_sq / count), peak, count) if count else ErrorFigures(None, None, 0)
+    m = tally.metrics()
+    errors = (ErrorFigures(m["rms_error_um"], m["max_abs_error_um"], m["samples"]) if m["samples"]
+              else ErrorFigures(None, None, 0))
     return lines, loop, errors, t_first
 
 
