@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from stagehil import __version__, log
-from stagehil.config import DEFAULT_CONFIG, load_config
+from stagehil.config import DEFAULT_CONFIG, add_override_option, config_of
 from stagehil.errors import ParameterError, StagehilError, restart_cannot_fix
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
@@ -56,7 +56,7 @@ class _ProgressBar:
 def _cmd_identify(args) -> dict:
     from stagehil.workflows.identify import run_identification
 
-    cfg = load_config(args.config)
+    cfg = config_of(args)
     logger = log.get_logger("identify")
     logger.info("identify.start", config=str(args.config), driver=cfg.driver.name, method=args.method or cfg.identify.method)
     with _ProgressBar() as progress:
@@ -99,7 +99,7 @@ def _print_identify(result: dict) -> None:
 def _cmd_simulate(args) -> dict:
     from stagehil.workflows.simulate import run_simulation
 
-    cfg = load_config(args.config)
+    cfg = config_of(args)
     if args.record is not None and args.record.exists() and not args.record.is_file():
         raise ParameterError(f"--record {args.record}: not a file")
     result, _, _ = run_simulation(
@@ -142,7 +142,7 @@ def _cmd_tune(args):
     from stagehil.control import controller_class
     from stagehil.workflows.tune import tune_all
 
-    cfg = load_config(args.config)
+    cfg = config_of(args)
     if args.controller is not None:
         controller_class(args.controller)  # an unknown name is a usage error before any work
     with _ProgressBar() as progress:
@@ -167,7 +167,7 @@ def _print_tune(result) -> None:
 def _cmd_reproduce(args) -> dict:
     from stagehil.workflows.reproduce import reproduce
 
-    cfg = load_config(args.config)
+    cfg = config_of(args)
     with _ProgressBar() as progress:
         summary = reproduce(cfg, args.out, progress=progress)
     return {"out": str(args.out), "results": str(args.out / "results.md"), **summary["complex_reduction_vs_smc_pct"]}
@@ -176,7 +176,7 @@ def _cmd_reproduce(args) -> dict:
 def _cmd_run(args) -> dict:
     from stagehil.daemon import run_daemon
 
-    run_daemon(args.config)
+    run_daemon(args.config, overrides=dict(args.overrides))
     return {}
 
 
@@ -186,7 +186,7 @@ def _cmd_safe_state(args) -> dict:
     from stagehil.runtime.amplifier import amplifier_safe_state
     from stagehil.runtime.daq import create_driver
 
-    cfg = load_config(args.config)
+    cfg = config_of(args)
     driver = create_driver(cfg.driver.name, cfg.driver.options)
     daq_error = None
     try:
@@ -235,7 +235,7 @@ def _cmd_daq_trace(args) -> dict:
 
     from stagehil.runtime.daq import create_driver, trace_registers
 
-    cfg = load_config(args.config)
+    cfg = config_of(args)
     if args.ai is None and args.ao is None:
         raise ParameterError("give --ai CH, --ao CH=VOLTS, or both")
     if args.ao is not None:
@@ -272,7 +272,7 @@ def _cmd_config_check(args) -> dict:
     """Everything `stagehil run` checks before it touches the stage (the same function)."""
     from stagehil.daemon.startup import check_config
 
-    checked = check_config(load_config(args.file))
+    checked = check_config(config_of(args, args.file))
     return {"ok": True, "file": str(args.file), "driver": checked.cfg.driver.name, "device": checked.device,
             "rate_hz": checked.cfg.loop.rate_hz, "controller": checked.controller, "model": checked.model_path}
 
@@ -760,6 +760,7 @@ def _cmd_keys_generate(args) -> dict:
 def _add_config_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, metavar="PATH",
                         help=f"the config file (TOML, docs/config.md; default {DEFAULT_CONFIG})")
+    add_override_option(parser)
 
 
 def _add_json_option(parser: argparse.ArgumentParser, what: str = "the result") -> None:
@@ -921,6 +922,7 @@ def build_parser() -> argparse.ArgumentParser:
     cfg_sub = cfg.add_subparsers(dest="config_command", required=True)
     check = cfg_sub.add_parser("check", help="check a config file as `run` would, without touching the stage")
     check.add_argument("file", type=Path, help="the config file (TOML)")
+    add_override_option(check)
     _add_json_option(check)
     check.set_defaults(func=_cmd_config_check, show=lambda r: print(
         f"{r['file']}: ok (driver {r['driver']}, {r['rate_hz']:g} Hz, controller {r['controller']}, model {r['model']})"))

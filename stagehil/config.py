@@ -13,7 +13,7 @@ import re
 import tomllib
 import types
 import typing
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -181,17 +181,18 @@ class SafetyConfig(_Section):
         return v, um
 
 
-_TCP = re.compile(r"tcp://(\*|\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.:-]*[A-Za-z0-9_.-]):(\d+)\Z")
+_TCP = re.compile(r"tcp://(\*|\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.:-]*[A-Za-z0-9_.-]):(\d+|\*)\Z")
 
 
 def check_endpoint(value: str) -> str:
-    """A ZeroMQ bind address the daemon can use: ``tcp://HOST:PORT`` (port 1-65535) or
+    """A ZeroMQ bind address the daemon can use: ``tcp://HOST:PORT`` (port 1-65535, or 0 or
+    ``*``: a free port the system picks, which the daemon reports once bound) or
     ``ipc://PATH``. Caught here, a typo is a config error naming its key, not a failure
     of the running daemon."""
     m = _TCP.match(value)
     if m:
-        if not 1 <= int(m.group(2)) <= 65535:
-            raise ValueError(f"port {m.group(2)} is outside 1..65535")
+        if m.group(2) != "*" and not 0 <= int(m.group(2)) <= 65535:
+            raise ValueError(f"port {m.group(2)} is outside 0..65535 (0 or *: a free port, reported when bound)")
         return value
     if value.startswith("ipc://") and len(value) > len("ipc://"):
         return value
@@ -201,10 +202,18 @@ def check_endpoint(value: str) -> str:
     )
 
 
+def _any_port(endpoint: str) -> bool:
+    """Whether ``endpoint`` asks for a free port (``tcp://HOST:0`` or ``tcp://HOST:*``): two such
+    binds get two ports."""
+    m = _TCP.match(endpoint)
+    return m is not None and (m.group(2) == "*" or int(m.group(2)) == 0)
+
+
 class TelemetryConfig(_Section):
     """The telemetry publisher (docs/protocol.md)."""
 
-    pub: str = Field("tcp://127.0.0.1:5555", description="where the PUB socket binds: tcp://HOST:PORT or ipc://PATH")
+    pub: str = Field("tcp://127.0.0.1:5555", description="where the PUB socket binds: tcp://HOST:PORT or ipc://PATH "
+                     "(port 0: a free port, which the daemon's ready line and status.telemetry.pub report)")
     batch_hz: float = Field(100.0, gt=0, le=10_000, description="binary batches (topic tel) per second, Hz")
     json_hz: float = Field(50.0, gt=0, le=1_000, description="decimated JSON rows (topic tel.json) per second, Hz")
     # ZeroMQ CURVE on the telemetry socket (stagehil.wire.auth, docs/protocol.md#authentication):
@@ -227,8 +236,9 @@ class TelemetryConfig(_Section):
 class CommandConfig(_Section):
     """The command socket (docs/protocol.md)."""
 
-    bind: str = Field("tcp://127.0.0.1:5556", description="where the REP socket binds: tcp://HOST:PORT or ipc://PATH; "
-                      "CURVE is required when it is not a loopback address")
+    bind: str = Field("tcp://127.0.0.1:5556", description="where the REP socket binds: tcp://HOST:PORT or ipc://PATH "
+                      "(port 0: a free port, which the daemon's ready line reports); CURVE is required when it is not a "
+                      "loopback address")
     # ZeroMQ CURVE on the command socket (stagehil.wire.auth, docs/protocol.md#authentication);
     # required when bind is not a loopback address. The files are read and their
     # permissions checked by `stagehil config check` and at start, not when the config loads.
@@ -282,7 +292,7 @@ class Config(_Section):
 
     @model_validator(mode="after")
     def _distinct_endpoints(self):
-        if self.telemetry.pub == self.command.bind:
+        if self.telemetry.pub == self.command.bind and not _any_port(self.command.bind):
             raise ValueError(f"telemetry.pub and command.bind are both {self.command.bind!r}: give each its own address")
         return self
 
@@ -331,8 +341,15 @@ def parse_config(doc: dict[str, Any], *, source: Path | None = None) -> Config:
         raise ConfigError(where + format_validation_error(exc)) from None
 
 
-def load_config(path: str | Path = DEFAULT_CONFIG) -> Config:
-    """Read and validate a TOML config file."""
+def load_config(path: str | Path = DEFAULT_CONFIG, *, overrides: Mapping[str, Any] | None = None) -> Config:
+    """Read and validate a TOML config file, with ``overrides`` set over it.
+
+    ``overrides`` maps a dotted key path to a value, as the file would hold it:
+    ``{"loop.realtime": "off", "command.bind": "tcp://127.0.0.1:0", "driver.options.seed": 3}``
+    (the command line's ``--set KEY=VALUE``, :func:`parse_override`). Each is set into the
+    document before it is validated, so an override is checked exactly as the file is (an
+    unknown key is the same error), and a relative path it gives is relative to the file.
+    """
     path = Path(path)
     try:
         doc = tomllib.loads(path.read_text())
@@ -340,7 +357,65 @@ def load_config(path: str | Path = DEFAULT_CONFIG) -> Config:
         raise ConfigError(f"{path}: no such config file (the default is {DEFAULT_CONFIG})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    for key, value in (overrides or {}).items():
+        _set_key(doc, key, value, where=path)
     return parse_config(doc, source=path.resolve())
+
+
+def _set_key(doc: dict[str, Any], key: str, value: Any, *, where: Path) -> None:
+    """``doc[a][b][c] = value`` for ``key = "a.b.c"``, making the tables on the way."""
+    parts = key.split(".")
+    if not all(parts):
+        raise ConfigError(f"{where}: override {key!r}: a key path is names separated by dots, e.g. loop.realtime")
+    table = doc
+    for i, part in enumerate(parts[:-1]):
+        table = table.setdefault(part, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{where}: override {key!r}: {'.'.join(parts[:i + 1])} is a value, not a table")
+    table[parts[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` of ``--set``: the dotted key path, and VALUE as a TOML value when it is
+    one (``10000``, ``1e-3``, ``true``, ``"5556"``, ``[1, 2]``), else as the text itself
+    (``off``, ``tcp://127.0.0.1:0``). Raises ``ValueError`` without an ``=``."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"an override is KEY=VALUE with a dotted key path, e.g. loop.realtime=off, got {text!r}")
+    try:
+        doc = tomllib.loads(f"v = {value}")
+    except tomllib.TOMLDecodeError:
+        return key, value
+    return key, doc["v"] if list(doc) == ["v"] else value
+
+
+# -- the command line's --set -------------------------------------------------------------
+
+SET_HELP = ("set a config key over the file, as KEY=VALUE with the key's dotted path (e.g. --set loop.realtime=off "
+            "--set command.bind=tcp://127.0.0.1:0); VALUE is read as TOML when it is a TOML value (10000, true, "
+            "\"5556\"), else as text; checked as the file is; repeatable")
+
+
+def _override_argument(text: str) -> tuple[str, Any]:
+    import argparse
+
+    try:
+        return parse_override(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_override_option(parser) -> None:
+    """``--set KEY=VALUE`` (repeatable) on an ``argparse`` parser of a command that reads a
+    config; :func:`config_of` loads the config with them."""
+    parser.add_argument("--set", dest="overrides", action="append", type=_override_argument, default=[],
+                        metavar="KEY=VALUE", help=SET_HELP)
+
+
+def config_of(args, path: str | Path | None = None) -> Config:
+    """The config of a command's ``args``: ``--config`` (or ``path``) with its ``--set`` overrides."""
+    return load_config(args.config if path is None else path, overrides=dict(getattr(args, "overrides", ())))
 
 
 # -- the reference of every key (docs/config.md) ---------------------------------------------
@@ -505,6 +580,13 @@ def reference_markdown(plugins: Iterable[tuple[str, str, type[BaseModel]]] = ())
         "unknown keys are errors, relative paths are relative to the file, and a section or key left",
         "out takes its default. The unit is the one the key's name ends in (`_hz`, `_um`, `_v`, ...);",
         "the description says it where the name does not. Ranges are checked when the file loads.",
+        "",
+        "Every command that reads a config (`run`, `identify`, `tune`, `simulate`, `config check`,",
+        "`bench loop`, `ioc`, ...) takes `--set KEY=VALUE` over the file, repeatable: the key by its",
+        "dotted path (`--set loop.realtime=off`, `--set driver.options.seed=3`), the value read as a",
+        "TOML value when it is one (`10000`, `true`, `\"5556\"`), else as text (`tcp://127.0.0.1:0`).",
+        "It is checked as the file is (an unknown key is the same error), and a relative path it",
+        "gives is relative to the file. In Python: `load_config(path, overrides={...})`.",
         "",
         "## Sections",
         "",

@@ -1,6 +1,22 @@
-"""Shared fixtures: the repository's own files, a way to run the real command line, the
-session's stage model (made in the background while the modules that do not need it run), and
-a guard that no test changes the test process's own scheduling."""
+"""Shared fixtures: a private config file, the daemons a test spawns, the session's stage model
+(made in the background while the modules that do not need it run) and the small committed one,
+the tiers tests are marked into, and a guard that no test changes the test process's own
+scheduling. What tests import (the command line, the daemon harness) is in tests/harness.py.
+
+Tiers. A test is marked by what it needs, derived from its fixtures wherever possible, so that a
+new test lands in the right tier without anyone remembering to mark it:
+
+- ``model``: it uses ``kp_identified`` or ``kp_config``, the stage model this session identifies
+  and tunes (about 100 s in the background);
+- ``daemon``: it uses ``spawn_daemon`` (every daemon a test starts goes through it, directly or
+  through a fixture of its module);
+- ``slow``: it runs some other long subprocess (an identification, a benchmark); marked by hand
+  (``pytestmark`` or ``@pytest.mark.slow``).
+
+``make check`` runs the others (``-m "not model and not daemon and not slow"``): the numeric
+core, the wire, the in-process daemon on the committed small model (``tiny_model``), the
+clients against scripted sockets. ``make test`` runs everything.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +24,7 @@ import ctypes
 import json
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,48 +34,21 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
+from harness import FIXTURES, ROOT, private_config, start_daemon, stop_daemon
+from stagehil.daemon.startup import SIM_SCOPE_ENV
+
 # Hypothesis: no per-example deadline and no "input generation is slow" health check, both
 # wall-clock bounds that a loaded machine can exceed. Tests' own @settings add to this.
 settings.register_profile("stagehil", deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("stagehil")
 
-ROOT = Path(__file__).resolve().parents[1]
-SIM_CONFIG = ROOT / "config" / "sim.toml"
 
-
-def run_cli(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
-    """Run ``stagehil ARGS`` in a subprocess, as a user would."""
-    return subprocess.run(
-        [sys.executable, "-m", "stagehil.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=ROOT,
-    )
-
-
-def run_cli_at_once(*commands: tuple[str, ...], timeout: float = 300.0) -> list[subprocess.CompletedProcess]:
-    """Run each ``stagehil ARGS`` of ``commands`` as :func:`run_cli` does, all of them started
-    together (independent runs that need not wait for each other); their results, in order."""
-    procs = [subprocess.Popen([sys.executable, "-m", "stagehil.cli", *args], stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, cwd=ROOT) for args in commands]
-    try:
-        done = []
-        for proc in procs:
-            out, err = proc.communicate(timeout=timeout)  # one finished or blocked on its pipe waits its turn
-            done.append(subprocess.CompletedProcess(proc.args, proc.returncode, out, err))
-        return done
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
-
-
-def run_cli_json(*args: str) -> dict:
-    proc = run_cli(*args, "--json")
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)  # exactly one JSON object, nothing else on stdout
+def pytest_configure(config):
+    # The simulated stages of this session (and of the daemons it starts: they inherit the
+    # environment) are claimed in a scope of its own: a daemon the user runs on config/sim.toml
+    # (`make run`) holds the machine-wide claim on that stage, and the suite's daemons on it
+    # must not be refused for that, nor refuse it. Real hardware ignores the scope.
+    os.environ[SIM_SCOPE_ENV] = f"pytest-{os.getpid()}"
 
 
 @pytest.fixture
@@ -90,6 +80,16 @@ def stage_needed(item) -> int:
     return max((STAGES.get(name, 0) for name in getattr(item, "fixturenames", ())), default=0)
 
 
+TIER_FIXTURES = {"kp_identified": "model", "kp_config": "model", "spawn_daemon": "daemon"}
+"""A test that uses one of these fixtures, directly or through others, gets its marker."""
+
+
+def pytest_itemcollected(item):
+    """Mark each test by what it needs, from its fixtures (before ``-m`` selects on the marks)."""
+    for marker in sorted({TIER_FIXTURES[name] for name in getattr(item, "fixturenames", ()) if name in TIER_FIXTURES}):
+        item.add_marker(marker)
+
+
 @pytest.hookimpl(trylast=True)  # after -k, -m and --deselect have taken their items out
 def pytest_collection_modifyitems(session, config, items):
     """Whole modules, ordered by the stage the most demanding of their tests needs; within each
@@ -112,14 +112,12 @@ class StageModel:
     def __init__(self, base: Path, *, tune: bool = True):
         """``tune``: tune in the background too (else only when ``tuned()`` is first called)."""
         self.identified_dir, self.tuned_dir = base / "stagehil-kp-identified", base / "stagehil-kp-model"
-        self.identified_dir.mkdir()
-        self.tuned_dir.mkdir()
+        # Copies of config/sim.toml whose [model] path is a file of their own directory: identify
+        # writes there, tune works on a copy of what it wrote (models/sim-kp.json is untouched).
+        self.identified_config, self.identified_model = private_config(self.identified_dir)
+        self.tuned_config, self.tuned_model = private_config(self.tuned_dir)
         self.tune = tune
-        text = SIM_CONFIG.read_text()
-        line = 'path = "../models/sim-kp.json"'
-        assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update conftest.StageModel"
-        (self.tuned_dir / "sim.toml").write_text(text.replace(line, f'path = "{self.tuned_dir / "kp.json"}"'))
-        script = self._step("identify", self.identified_dir, "--config", SIM_CONFIG, "--out", self.identified_dir / "kp.json")
+        script = self._step("identify", self.identified_dir, "--config", self.identified_config)
         if tune:
             script += " && " + self._tune_script()
         self._proc = subprocess.Popen(["sh", "-c", script], cwd=ROOT, start_new_session=True)
@@ -132,9 +130,11 @@ class StageModel:
         return f"{{ {cmd} > {out['json']} 2> {out['log']}; echo $? > {out['exit']}; [ \"$(cat {out['exit']})\" = 0 ]; }}"
 
     def _tune_script(self) -> str:
-        copies = " && ".join(f"cp {shlex.quote(str(self.identified_dir / name))} {shlex.quote(str(self.tuned_dir / name))}"
-                             for name in ("kp.json", "kp.bode.png"))
-        return copies + " && " + self._step("tune", self.tuned_dir, "--config", self.tuned_dir / "sim.toml")
+        """Copy the identified model and its Bode figure beside the tuned config, then tune there."""
+        copies = " && ".join(f"cp {shlex.quote(str(src))} {shlex.quote(str(dst))}" for src, dst in (
+            (self.identified_model, self.tuned_model),
+            (self.identified_model.with_suffix(".bode.png"), self.tuned_model.with_suffix(".bode.png"))))
+        return copies + " && " + self._step("tune", self.tuned_dir, "--config", self.tuned_config)
 
     def _wait(self, name: str, directory: Path, timeout_s: float = 1200.0) -> dict:
         exit_file, deadline = directory / f"{name}.exit", time.monotonic() + timeout_s  # a bound against a hang
@@ -150,7 +150,7 @@ class StageModel:
         return json.loads((directory / f"{name}.json").read_text())  # exactly one JSON object
 
     def identified(self) -> tuple[dict, Path]:
-        return self._wait("identify", self.identified_dir), self.identified_dir / "kp.json"
+        return self._wait("identify", self.identified_dir), self.identified_model
 
     def tuned(self) -> tuple[Path, Path]:
         self.identified()  # its failure, if it failed, rather than that tune never ran
@@ -158,7 +158,7 @@ class StageModel:
             self.tune = True
             self._proc = subprocess.Popen(["sh", "-c", self._tune_script()], cwd=ROOT, start_new_session=True)
         self._wait("tune", self.tuned_dir)
-        return self.tuned_dir / "kp.json", self.tuned_dir / "sim.toml"
+        return self.tuned_model, self.tuned_config
 
     def stop(self) -> None:
         """End the shell and its command if still running (a session that ended early)."""
@@ -201,6 +201,39 @@ def kp_config(_stage_model):
     Returns ``(model_path, config_path)``.
     """
     return _stage_model.tuned()
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory) -> tuple[Path, Path]:
+    """The committed small stage model (tests/fixtures/sim-kp-tiny.json: a coarse KP mesh
+    identified and tuned on config/sim.toml by the real commands, tests/fixtures/make_models.py),
+    for the tests that need *a* stage model rather than this session's: copied with a copy of
+    config/sim.toml that points at it (nothing a test does can change the committed file).
+
+    Returns ``(model_path, config_path)``, as ``kp_config`` does.
+    """
+    config, model = private_config(tmp_path_factory.mktemp("tiny-model"))
+    shutil.copyfile(FIXTURES / "sim-kp-tiny.json", model)
+    return model, config
+
+
+@pytest.fixture(scope="session")
+def spawn_daemon(tmp_path_factory):
+    """``spawn_daemon(config, directory=None, settings=None, **options)``: a daemon in a
+    subprocess (``harness.start_daemon``), stopped at the latest when the session ends. Every
+    test that starts a daemon does it through this fixture (or a fixture that uses it), which
+    marks it ``daemon``."""
+    started: list[dict] = []
+
+    def spawn(config: Path, directory: Path | None = None, settings=None, **options) -> dict:
+        d = start_daemon(config, directory or tmp_path_factory.mktemp("daemon"), settings, **options)
+        started.append(d)
+        return d
+
+    yield spawn
+    for d in started:
+        if d["proc"].poll() is None:
+            stop_daemon(d)
 
 
 def _scheduling() -> dict:

@@ -15,13 +15,13 @@ import pytest
 import zmq
 import zmq.auth
 
-from conftest import run_cli, run_cli_at_once
+from harness import run_cli, run_cli_at_once
 from stagehil.wire import auth, protocol
 from stagehil.wire.auth import AuthServer, CurveKeys, RefusalLog, ServerCurve
 from stagehil.wire.client import Client, DaemonTimeout
 from stagehil.config import parse_config
 from stagehil.errors import ConfigError, ParameterError
-from test_daemon import daemon_config, drain_headers, free_port, start_daemon, stop_daemon, wait_state
+from harness import daemon_settings, drain_headers, set_args, stop_daemon, wait_state
 
 # How long a refused client waits for a reply that must not come. A bound, not a measurement:
 # a refused handshake never completes, so no reply can arrive however long one waits.
@@ -276,23 +276,20 @@ def test_key_paths_are_relative_to_the_config_file_and_telemetry_adds_to_the_com
     assert auth.load_server_curve(parse_config({})) is None
 
 
-def test_config_check_refuses_a_readable_secret_key_and_an_open_bind_in_one_line(tmp_path, kp_config):
+def test_config_check_refuses_a_readable_secret_key_and_an_open_bind_in_one_line(tmp_path, tiny_model):
     keypair(tmp_path / "keys", "daemon")
     cmd_dir, _ = allow_dir(tmp_path, "lab-pc")
-    text = kp_config[1].read_text().replace("seed = 0\n", "seed = 41\n")
-    open_bind = text.replace('bind = "tcp://127.0.0.1:5556"', 'bind = "tcp://0.0.0.0:5556"')
-    (tmp_path / "open.toml").write_text(open_bind)
-    curve = open_bind.replace('bind = "tcp://0.0.0.0:5556"', 'bind = "tcp://0.0.0.0:5556"\n'
-                              f'curve_secret_key = "keys/daemon.key_secret"\ncurve_allowed_clients = "{cmd_dir.name}"')
-    (tmp_path / "curve.toml").write_text(curve)
-    ok, proc = run_cli_at_once(("config", "check", str(tmp_path / "curve.toml")),
-                               ("config", "check", str(tmp_path / "open.toml")))  # both at once
+    config = str(tiny_model[1])
+    open_bind = set_args({"command.bind": "tcp://0.0.0.0:5556"})  # checked, never bound
+    curve = open_bind + set_args({"command.curve_secret_key": tmp_path / "keys" / "daemon.key_secret",
+                                  "command.curve_allowed_clients": cmd_dir})
+    ok, proc = run_cli_at_once(("config", "check", config, *curve), ("config", "check", config, *open_bind))  # both at once
     assert ok.returncode == 0, ok.stderr
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "command.bind = 'tcp://0.0.0.0:5556' is not a loopback address" in proc.stderr
     assert "curve_secret_key" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     os.chmod(tmp_path / "keys" / "daemon.key_secret", 0o644)
-    proc = run_cli("config", "check", str(tmp_path / "curve.toml"))
+    proc = run_cli("config", "check", config, *curve)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert f"chmod 600 {tmp_path / 'keys' / 'daemon.key_secret'}" in proc.stderr
 
@@ -433,7 +430,7 @@ def test_with_curve_on_commands_only_a_plain_subscriber_still_gets_telemetry():
 
 
 @pytest.fixture(scope="module")
-def curve_daemon(kp_config, tmp_path_factory):
+def curve_daemon(kp_config, spawn_daemon, tmp_path_factory):
     """A daemon whose command socket is on 0.0.0.0 with CURVE, and whose telemetry has CURVE:
     `lab` (made with `stagehil keys generate`) may command, `scope` may only subscribe,
     `intruder` is a valid key pair in no allow-list."""
@@ -448,19 +445,15 @@ def curve_daemon(kp_config, tmp_path_factory):
     for d, public in (("commanders", Path(lab["public_file"])), ("watchers", base / "scope-pc" / "scope.key")):
         (base / d).mkdir(mode=0o755)
         (base / d / public.name).write_bytes(public.read_bytes())  # the admin copies the client's public key
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], base, cmd_port=cmd_port, pub_port=pub_port, seed=37)
-    text = config.read_text()
-    text = text.replace(f'bind = "tcp://127.0.0.1:{cmd_port}"', f'bind = "tcp://0.0.0.0:{cmd_port}"\n'
-                        'curve_secret_key = "keys/daemon.key_secret"\ncurve_allowed_clients = "commanders"')
-    text = text.replace("json_hz = 50\n", 'json_hz = 50\ncurve = true\ncurve_allowed_clients = "watchers"\n')
-    assert "curve = true" in text and "0.0.0.0" in text
-    config.write_text(text)
+    settings = daemon_settings(seed=37, **{
+        "command.bind": "tcp://0.0.0.0:0", "command.curve_secret_key": str(keys_dir / "daemon.key_secret"),
+        "command.curve_allowed_clients": str(base / "commanders"),
+        "telemetry.curve": True, "telemetry.curve_allowed_clients": str(base / "watchers")})
     server_key = keys_dir / "daemon.key"
     keys = {"lab": CurveKeys.load(lab["secret_file"], server_key), "scope": CurveKeys.load(scope_secret, server_key),
             "intruder": CurveKeys.load(intruder_secret, server_key)}
     keys["wrong_server"] = CurveKeys(keys["lab"].public_key, keys["lab"].secret_key, server_key=keys["intruder"].public_key)
-    d = start_daemon(config, cmd_port, pub_port, curve=keys["lab"])
+    d = spawn_daemon(kp_config[1], base, settings, curve=keys["lab"])
     d["keys"] = keys
     yield d
     stop_daemon(d)
@@ -605,7 +598,7 @@ def test_the_pyzmq_client_of_the_protocol_doc_works_against_a_curve_daemon(curve
     import subprocess
     import sys
 
-    from conftest import ROOT
+    from harness import ROOT
 
     doc = (ROOT / "docs" / "protocol.md").read_text()
     code = re.search(r"## Authentication\n.*?```python\n(.*?)```", doc, re.S).group(1)
@@ -622,15 +615,14 @@ def test_the_pyzmq_client_of_the_protocol_doc_works_against_a_curve_daemon(curve
     assert "state: idle" in proc.stdout and re.search(r"batch: \d+", proc.stdout), proc.stdout
 
 
-def test_an_open_bind_without_curve_exits_2_before_binding(kp_config, tmp_path):
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], tmp_path, cmd_port=cmd_port, pub_port=pub_port, seed=43)
-    config.write_text(config.read_text().replace(f"tcp://127.0.0.1:{cmd_port}", f"tcp://0.0.0.0:{cmd_port}"))
-    # Hold the port: a daemon that tried to bind would say "address already in use" instead.
+def test_an_open_bind_without_curve_exits_2_before_binding(tiny_model, tmp_path):
+    # Hold a port: a daemon that tried to bind it would say "address already in use" instead.
     with socket.socket() as holder:
-        holder.bind(("0.0.0.0", cmd_port))
+        holder.bind(("0.0.0.0", 0))
         holder.listen(1)
-        proc = run_cli("run", "--config", str(config), timeout=120)
+        cmd_port = holder.getsockname()[1]
+        settings = daemon_settings(seed=43, **{"command.bind": f"tcp://0.0.0.0:{cmd_port}"})
+        proc = run_cli("run", "--config", str(tiny_model[1]), *set_args(settings), timeout=120)
     assert proc.returncode == 2, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
@@ -639,16 +631,13 @@ def test_an_open_bind_without_curve_exits_2_before_binding(kp_config, tmp_path):
     assert "already in use" not in proc.stderr
 
 
-def test_run_refuses_a_secret_key_others_can_read(kp_config, tmp_path):
+def test_run_refuses_a_secret_key_others_can_read(tiny_model, tmp_path):
     keypair(tmp_path / "keys", "daemon")
     cmd_dir, _ = allow_dir(tmp_path, "lab-pc")
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], tmp_path, cmd_port=cmd_port, pub_port=pub_port, seed=47)
-    config.write_text(config.read_text().replace(
-        f'bind = "tcp://127.0.0.1:{cmd_port}"', f'bind = "tcp://127.0.0.1:{cmd_port}"\n'
-        f'curve_secret_key = "keys/daemon.key_secret"\ncurve_allowed_clients = "{cmd_dir.name}"'))
+    settings = daemon_settings(seed=47, **{"command.curve_secret_key": str(tmp_path / "keys" / "daemon.key_secret"),
+                                           "command.curve_allowed_clients": str(cmd_dir)})
     os.chmod(tmp_path / "keys" / "daemon.key_secret", 0o644)
-    proc = run_cli("run", "--config", str(config), timeout=120)
+    proc = run_cli("run", "--config", str(tiny_model[1]), *set_args(settings), timeout=120)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert f"chmod 600 {tmp_path / 'keys' / 'daemon.key_secret'}" in proc.stderr
     assert len([line for line in proc.stderr.splitlines() if line.strip()]) == 1

@@ -35,8 +35,7 @@ from stagehil.errors import ParameterError  # noqa: E402
 from stagehil.facility.moves import STATES  # noqa: E402
 from stagehil.workflows.record import read_recording  # noqa: E402
 
-from conftest import ROOT  # noqa: E402
-from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state  # noqa: E402
+from harness import ROOT, daemon_settings, reset_daemon, stop_daemon, wait_state  # noqa: E402
 
 TOLERANCE_UM = 0.1
 FLY_S = 0.5  # half a period of paper-triangle: 2 um up to 50 um (the RunEngine checks each row of a page)
@@ -97,13 +96,11 @@ def test_in_mock_mode_a_set_arrives_at_once_and_a_fly_is_refused():
 # -- on a daemon -------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def rig(kp_config, tmp_path_factory):
+def module_rig(kp_config, spawn_daemon, tmp_path_factory):
     """A daemon (recording its runs into ``runs/``), a RunEngine, and the device on it."""
     directory = tmp_path_factory.mktemp("bluesky")
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], directory, cmd_port=cmd_port, pub_port=pub_port, seed=62)
-    config.write_text(config.read_text() + '\n[recorder]\ndir = "runs"\ntail_s = 0.2\n')
-    daemon = start_daemon(config, cmd_port, pub_port)
+    daemon = spawn_daemon(kp_config[1], directory,
+                          daemon_settings(seed=62, **{"recorder.dir": str(directory / "runs"), "recorder.tail_s": 0.2}))
     try:
         RE = RunEngine({})
         with init_devices():
@@ -112,6 +109,13 @@ def rig(kp_config, tmp_path_factory):
         call_in_bluesky_event_loop(stage.close())
     finally:
         stop_daemon(daemon)
+
+
+@pytest.fixture
+def rig(module_rig):
+    """The module's rig, its daemon put back as it started before each test (idle, no fault)."""
+    reset_daemon(module_rig["daemon"])
+    return module_rig
 
 
 def closed_recording(path: Path) -> tuple[np.ndarray, dict]:
@@ -297,7 +301,11 @@ def test_a_move_outside_the_limits_or_in_fault_raises_and_changes_nothing(rig):
         client.reset_fault()
     wait_state(client, "idle")
     RE(bps.mv(stage, 5.0))  # cleared, the stage moves again
+    # The readback once the move has settled, as a plan reads it right after (not a poll later);
+    # and where the daemon has the stage.
     assert abs(call_in_bluesky_event_loop(stage.y_um.get_value()) - 5.0) <= TOLERANCE_UM
+    fields, rows = newest_rows(client, 200)
+    assert np.all(np.abs(rows[:, fields.index("y_um")] - 5.0) <= TOLERANCE_UM)
 
 
 def same_reference(a: dict, b: dict) -> bool:

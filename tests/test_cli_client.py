@@ -17,23 +17,26 @@ import numpy as np
 import pytest
 import zmq
 
-from conftest import ROOT, run_cli
+from harness import ROOT, run_cli
 from stagehil import __version__
 from stagehil.wire import protocol
 from stagehil.cli import CLIENT_VERB_OF_COMMAND, _cli_words, build_parser
-from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
+from harness import bind_any, daemon_settings, reset_daemon, silent_endpoint, stop_daemon, wait_state
 
 NO_DAEMON_HINT = "is it running? start it with `make run` or `stagehil run --config FILE`"
 
 
 @pytest.fixture(scope="module")
-def daemon(kp_config, tmp_path_factory):
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], tmp_path_factory.mktemp("cli-client"), cmd_port=cmd_port, pub_port=pub_port,
-                           seed=53)
-    d = start_daemon(config, cmd_port, pub_port)
+def module_daemon(kp_config, spawn_daemon, tmp_path_factory):
+    d = spawn_daemon(kp_config[1], tmp_path_factory.mktemp("cli-client"), daemon_settings(seed=53))
     yield d
     stop_daemon(d)
+
+
+@pytest.fixture
+def daemon(module_daemon):
+    reset_daemon(module_daemon)  # idle, no fault, its first controller: what each test starts from
+    return module_daemon
 
 
 def client(daemon, *args: str) -> subprocess.CompletedProcess:
@@ -83,15 +86,15 @@ def test_a_daemon_message_is_shown_in_the_cli_verbs():
 
 
 def test_with_no_daemon_every_verb_fails_with_the_hint():
-    nobody = ["client", "--command", f"tcp://127.0.0.1:{free_port()}", "--telemetry", f"tcp://127.0.0.1:{free_port()}",
-              "--timeout", "0.3"]
     verbs = [["status"], ["load", "paper-triangle"], ["start"], ["stop"], ["estop"], ["reset-fault"],
              ["set-controller", "pid"], ["set-params", "ki_per_s=900"], ["identify"], ["stream", "--wait", "0.3"]]
-    procs = [subprocess.Popen([sys.executable, "-m", "stagehil.cli", *nobody, *verb], cwd=ROOT, text=True,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for verb in verbs]  # at once: 10 startups
-    for verb, proc in zip(verbs, procs):
-        out, err = proc.communicate(timeout=120)
-        assert proc.returncode != 0 and out == "", (verb, out, err)
+    with silent_endpoint() as command, silent_endpoint() as telemetry:  # nothing answers there
+        nobody = ["client", "--command", command, "--telemetry", telemetry, "--timeout", "0.3"]
+        procs = [subprocess.Popen([sys.executable, "-m", "stagehil.cli", *nobody, *verb], cwd=ROOT, text=True,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE) for verb in verbs]  # at once: 10 startups
+        done = [(verb, *proc.communicate(timeout=120), proc.returncode) for verb, proc in zip(verbs, procs)]
+    for verb, out, err, returncode in done:
+        assert returncode != 0 and out == "", (verb, out, err)
         assert "no daemon answers at tcp://127.0.0.1:" in err and "(--command) within 0.3 s" in err, (verb, err)
         assert NO_DAEMON_HINT in err and "systemctl status stagehil@NAME" in err, (verb, err)
 
@@ -159,8 +162,8 @@ def test_status_is_a_short_summary_and_json_the_whole_reply(daemon):
 
 
 def test_stream_without_telemetry_fails_with_the_hint(daemon):
-    proc = run_cli("client", "--command", daemon["cmd"], "--telemetry", f"tcp://127.0.0.1:{free_port()}",
-                   "--json", "stream", "--wait", "0.5")
+    with silent_endpoint() as nothing:
+        proc = run_cli("client", "--command", daemon["cmd"], "--telemetry", nothing, "--json", "stream", "--wait", "0.5")
     assert proc.returncode != 0 and proc.stdout == ""
     assert "no telemetry from tcp://127.0.0.1:" in proc.stderr and "(--telemetry) within 0.5 s" in proc.stderr
     assert "is the daemon running" in proc.stderr and "stagehil run --config FILE" in proc.stderr
@@ -195,8 +198,7 @@ class ScriptedDaemon(threading.Thread):
         self.script, self.commands, self.stop = list(script), [], False
         self.sock = zmq.Context.instance().socket(zmq.REP)
         self.sock.setsockopt(zmq.LINGER, 0)
-        self.addr = f"tcp://127.0.0.1:{free_port()}"
-        self.sock.bind(self.addr)
+        self.addr = bind_any(self.sock)
 
     def run(self):
         while not self.stop:

@@ -16,7 +16,7 @@ import shutil
 import numpy as np
 import pytest
 
-from conftest import ROOT, run_cli, run_cli_json
+from harness import ROOT, run_cli, run_cli_json
 from stagehil.cli import build_parser
 from stagehil.control import controller_class, controller_names
 from stagehil.runtime.cycle import BASE_SIGNALS
@@ -37,9 +37,9 @@ def _one_json_object(stdout: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def recording(kp_config, tmp_path_factory):
+def recording(tiny_model, tmp_path_factory):
     """A short simulated run recorded through the command line: ``(path, simulate's JSON result)``."""
-    _, config = kp_config
+    _, config = tiny_model
     path = tmp_path_factory.mktemp("recording") / "run.h5"
     result = run_cli_json(*SIMULATE, "--config", str(config), "--duration", "0.3", "--record", str(path))
     return path, result
@@ -79,8 +79,8 @@ def test_simulate_help_lists_every_registered_controller_and_reference():
 
 # -- simulate --record -------------------------------------------------------------------------
 
-def test_simulate_record_refuses_an_existing_file_and_force_replaces_it(kp_config, recording, tmp_path):
-    _, config = kp_config
+def test_simulate_record_refuses_an_existing_file_and_force_replaces_it(tiny_model, recording, tmp_path):
+    _, config = tiny_model
     path = tmp_path / "run.h5"
     shutil.copy(recording[0], path)
     before = path.read_bytes()
@@ -165,14 +165,12 @@ def test_report_of_a_daemon_recording_counts_time_from_its_first_row(tmp_path):
 
 # -- progress ----------------------------------------------------------------------------------
 
-def test_progress_goes_to_stderr_and_json_stdout_is_one_object(kp_config, tmp_path):
-    """`tune` of the cheapest controller, on a copy of the session's stage model (tune saves into it)."""
-    model, config = kp_config
+def test_progress_goes_to_stderr_and_json_stdout_is_one_object(tiny_model, tmp_path):
+    """`tune` of the cheapest controller, on a copy of a stage model (tune saves into it)."""
+    model, config = tiny_model
     shutil.copy(model, tmp_path / "kp.json")
-    text = config.read_text().replace(f'path = "{model}"', f'path = "{tmp_path / "kp.json"}"')
-    assert str(tmp_path) in text
-    (tmp_path / "sim.toml").write_text(text)
-    proc = run_cli("tune", "--config", str(tmp_path / "sim.toml"), "--controller", "open-loop", "--json")
+    proc = run_cli("tune", "--config", str(config), "--set", f"model.path={tmp_path / 'kp.json'}", "--controller",
+                   "open-loop", "--json")
     assert proc.returncode == 0, proc.stderr
     assert _one_json_object(proc.stdout)["controller"] == "open-loop"
     assert re.search(r"tune open-loop: lead_samples=\d -> rms [\d.]+ nm: \d/\d", proc.stderr), proc.stderr

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
+import json
+
 import pytest
 
-from conftest import SIM_CONFIG, run_cli_at_once
-from stagehil.config import load_config
+from harness import SIM_CONFIG, run_cli_at_once
+from stagehil.config import load_config, parse_override
 from stagehil.runtime.daq import create_driver
 from stagehil.errors import ConfigError
 
@@ -61,3 +64,98 @@ def test_config_check_command(config_file, kp_config):
     assert bad.returncode == 2
     assert "driver.options.hysteresis" in bad.stderr
     assert bad.stdout == ""
+
+
+# -- overrides (load_config's, the command line's --set) ------------------------------------
+
+
+def test_overrides_set_keys_by_dotted_path_over_the_file():
+    cfg = load_config(SIM_CONFIG, overrides={"loop.realtime": "off", "driver.options.seed": 7,
+                                             "command.bind": "tcp://127.0.0.1:0", "recorder.dir": "runs"})
+    assert cfg.loop.realtime == "off" and cfg.loop.rate_hz == 10_000  # the rest as the file says
+    assert cfg.driver.options["seed"] == 7 and cfg.driver.options["travel_um"] == 100.0
+    assert cfg.command.bind == "tcp://127.0.0.1:0"
+    assert cfg.recorder_dir == (SIM_CONFIG.parent / "runs").resolve()  # a table the file lacks; relative to the file
+    assert load_config(SIM_CONFIG) == load_config(SIM_CONFIG, overrides={})
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        ({"loop.ratehz": 5}, r"loop\.ratehz: unknown key"),  # the same errors as in the file
+        ({"safety.u_max_v": "lots"}, r"safety\.u_max_v: Input should be a valid number"),
+        ({"telemetery.pub": "tcp://*:5555"}, r"telemetery: unknown key"),
+        ({"loop.rate_hz.x": 1}, r"override 'loop\.rate_hz\.x': loop\.rate_hz is a value, not a table"),
+        ({"loop..rate_hz": 1}, r"a key path is names separated by dots"),
+    ],
+)
+def test_a_bad_override_is_the_error_the_file_would_give(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(SIM_CONFIG, overrides=overrides)
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("loop.rate_hz=5000", ("loop.rate_hz", 5000)),
+        ("safety.slew_v_per_s=1e5", ("safety.slew_v_per_s", 1e5)),
+        ("telemetry.curve=true", ("telemetry.curve", True)),
+        ('command.bind="tcp://127.0.0.1:0"', ("command.bind", "tcp://127.0.0.1:0")),
+        ("command.bind=tcp://127.0.0.1:0", ("command.bind", "tcp://127.0.0.1:0")),  # not TOML: the text
+        ("loop.realtime=off", ("loop.realtime", "off")),
+        ('driver.options.seed="3"', ("driver.options.seed", "3")),  # quoted: a string
+        ("controller.name=", ("controller.name", "")),
+        ("model.path=a = 1", ("model.path", "a = 1")),  # only the first = splits
+    ],
+)
+def test_parse_override_reads_toml_values_else_text(text, expected):
+    assert parse_override(text) == expected
+
+
+def test_parse_override_needs_key_and_value():
+    for bad in ("loop.rate_hz", "=5"):
+        with pytest.raises(ValueError, match="KEY=VALUE"):
+            parse_override(bad)
+
+
+def test_port_0_asks_the_system_for_a_port_and_two_such_binds_are_not_the_same_address():
+    cfg = load_config(SIM_CONFIG, overrides={"command.bind": "tcp://127.0.0.1:0", "telemetry.pub": "tcp://127.0.0.1:0"})
+    assert cfg.command.bind == cfg.telemetry.pub
+    assert load_config(SIM_CONFIG, overrides={"telemetry.pub": "tcp://*:*"}).telemetry.pub == "tcp://*:*"
+    with pytest.raises(ConfigError, match="both 'tcp://127.0.0.1:5556'"):
+        load_config(SIM_CONFIG, overrides={"telemetry.pub": "tcp://127.0.0.1:5556"})
+    with pytest.raises(ConfigError, match="port 65536 is outside 0..65535"):
+        load_config(SIM_CONFIG, overrides={"command.bind": "tcp://127.0.0.1:65536"})
+
+
+def test_set_on_the_command_line_is_checked_as_the_file_is(config_file):
+    config = config_file("[controller]\nname = 'pid'\n[model]\npath = 'none.json'\n")
+    ok, unknown, bad_value, no_equals = run_cli_at_once(  # all at once
+        ("config", "check", str(config), "--set", "loop.rate_hz=5000", "--set", "controller.name=open-loop", "--json"),
+        ("config", "check", str(config), "--set", "loop.realtim=off"),
+        ("config", "check", str(config), "--set", "safety.u_max_v=lots"),
+        ("config", "check", str(config), "--set", "loop.realtime"))
+    assert ok.returncode == 0, ok.stderr
+    result = json.loads(ok.stdout)
+    assert result["rate_hz"] == 5000 and result["controller"] == "open-loop"
+    assert unknown.returncode == 2 and "loop.realtim: unknown key" in unknown.stderr and "Traceback" not in unknown.stderr
+    assert bad_value.returncode == 2 and "safety.u_max_v: Input should be a valid number" in bad_value.stderr
+    assert no_equals.returncode == 2 and "KEY=VALUE" in no_equals.stderr  # argparse's usage error
+
+
+def test_every_command_that_reads_a_config_takes_set():
+    from stagehil.cli import build_parser
+
+    def parsers(parser, path=()):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    yield from parsers(sub, (*path, name))
+        yield path, parser
+
+    reads_a_config = {path: {a.dest for a in p._actions} for path, p in parsers(build_parser())
+                      if "config" in {a.dest for a in p._actions} or path == ("config", "check")}
+    assert {("run",), ("identify",), ("tune",), ("simulate",), ("config", "check"), ("bench", "loop"),
+            ("ioc",)} <= set(reads_a_config)
+    for path, dests in reads_a_config.items():
+        assert "overrides" in dests, f"stagehil {' '.join(path)} reads a config but takes no --set"

@@ -56,8 +56,9 @@ STRESS_PARAMS = {
 
 
 @pytest.fixture(scope="session")
-def cfg(kp_config):
-    return load_config(kp_config[1])
+def cfg(tiny_model):
+    """config/sim.toml on the committed small stage model (conftest's ``tiny_model``)."""
+    return load_config(tiny_model[1])
 
 
 @pytest.fixture(scope="session")
@@ -485,7 +486,7 @@ def test_the_law_records_the_request_the_stage_saw_through_the_notch():
         h_hist.append(applied)
 
 
-def test_the_notch_lets_a_lightly_damped_stage_take_a_surface_it_otherwise_cannot(kp_config, tmp_path):
+def test_the_notch_lets_a_lightly_damped_stage_take_a_surface_it_otherwise_cannot(tiny_model, tmp_path):
     """On the identified default stage, re-labelled 4 kHz / 0.02 (a lightly damped resonance
     near the Nyquist frequency), the plain law has no phase margin at a fast surface and the
     notched one has plenty (measured by `stagehil.workflows.tune`'s margins: plain GM ~2 dB / PM ~8 deg,
@@ -493,15 +494,14 @@ def test_the_notch_lets_a_lightly_damped_stage_take_a_surface_it_otherwise_canno
     from stagehil.numerics.dynamics import dynamics_of
     from stagehil.workflows.tune import Stage
 
-    model = KPModel.load(kp_config[0])
+    model = KPModel.load(tiny_model[0])
     doc = model.to_dict()
     doc.pop("controllers", None)  # the default stage's tuning is not this stage's
     doc["dynamics"] = {**doc["dynamics"], "resonance_hz": 4000.0, "damping_ratio": 0.02,
                        "modes": [{"resonance_hz": 4000.0, "damping_ratio": 0.02, "weight": 1.0}]}
     path = tmp_path / "light.json"
     KPModel.from_dict(doc).save(path)
-    cfg = load_config(kp_config[1])
-    cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"path": path})})
+    cfg = load_config(tiny_model[1], overrides={"model.path": str(path)})
     stage = Stage(cfg)
     assert dynamics_of(stage.model).damping_ratio == 0.02
     base = {"surface_hz": 3000.0, "observer_gain": 1.0, "bias_gain": 0.0}

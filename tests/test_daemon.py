@@ -6,126 +6,35 @@ import json
 import math
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import zmq
 
-from conftest import ROOT, run_cli, run_cli_at_once
+from harness import (REPLY_TIMEOUT_S, ROOT, SIM_CONFIG, daemon_settings, drain_headers, private_config, reset_daemon, run_cli,
+                     run_cli_at_once, set_args, stop_daemon, subscribed, wait_state)
 from stagehil.wire import protocol
-from stagehil.wire.client import Client
 from stagehil.config import load_config
 from stagehil.workflows.simulate import run_simulation
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-# Generous on purpose: these bound a hang, they do not measure anything (a shared 2-core
-# machine can be slow); latencies are measured in bench/daemon.py.
-REPLY_TIMEOUT_S = 20.0
-START_TIMEOUT_S = 240.0
-
-
-def daemon_config(base_config, directory, *, cmd_port: int, pub_port: int, seed: int = 0):
-    """A copy of the session's config on the given ports, realtime off, a short identification.
-
-    ``seed`` is the simulated stage's: another seed is another stage (another device lock).
-    """
-    text = base_config.read_text()
-    text = text.replace('bind = "tcp://127.0.0.1:5556"', f'bind = "tcp://127.0.0.1:{cmd_port}"')
-    text = text.replace('pub = "tcp://127.0.0.1:5555"', f'pub = "tcp://127.0.0.1:{pub_port}"')
-    # No SCHED_FIFO in the suite: a spinning real-time loop on a 2-core CI machine would starve it.
-    # And without it a loaded machine may hold the loop back for many periods in a row, which
-    # must not latch an overrun fault in the middle of a test of something else.
-    text = text.replace('realtime = "auto"', 'realtime = "off"\nmax_consecutive_overruns = 1000000')
-    assert text.count("seed = 0\n") == 1 and text.count("seed = 1\n") == 1
-    text = text.replace("seed = 0\n", f"seed = {seed}\n")
-    # A shorter identification excitation, for the daemon-job test, which the loop plays in
-    # real time: fewer reversals, a shorter validation wave, and the small-signal dynamics test
-    # at one operating point for the fewest periods (2 x 1.6 s, not 3 x 3 x 1.6 s). The KP fit and
-    # its validation use only the samples before the dynamics test.
-    text = text.replace("seed = 1\n", "seed = 1\nreversals = 10\nvalidation_s = 1.0\n"
-                        "dynamics_levels = 1\ndynamics_periods = 2\n")
-    path = directory / f"daemon-{cmd_port}.toml"
-    path.write_text(text)
-    return path
-
-
-def start_daemon(config, cmd_port: int, pub_port: int, env: dict | None = None, *, curve=None) -> dict:
-    """`stagehil run` in a subprocess; returns once it answers status (``curve``: the
-    ``CurveKeys`` of an allowed client, for a daemon with CURVE)."""
-    # The daemon's log goes to a file, not a pipe nobody drains (a full pipe would block the
-    # daemon's writes); stop_daemon prints its tail, which pytest shows when a test fails.
-    log = Path(config).with_suffix(".log")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "stagehil.cli", "run", "--config", str(config)],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log.open("w"), text=True, env=env,
-    )
-    client = Client(f"tcp://127.0.0.1:{cmd_port}", f"tcp://127.0.0.1:{pub_port}", timeout_s=REPLY_TIMEOUT_S, curve=curve)
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while True:
-        try:
-            probe = Client(client.command_addr, client.telemetry_addr, timeout_s=1.0, curve=curve)
-            try:
-                probe.status()
-                break
-            finally:
-                probe.close()
-        except Exception:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
-                raise RuntimeError(f"daemon did not come up: {log.read_text()}")
-            time.sleep(0.5)
-    return {"proc": proc, "client": client, "config": config, "log": log, "cmd": client.command_addr,
-            "pub": client.telemetry_addr}
-
-
-def stop_daemon(d: dict) -> None:
-    d["client"].close()
-    if d["proc"].poll() is None:
-        d["proc"].kill()
-        d["proc"].wait(10)
-    print(f"--- the daemon's log ({d['log']}), last 4000 characters:\n{d['log'].read_text()[-4000:]}")
-
-
 @pytest.fixture(scope="module")
-def daemon(kp_config, tmp_path_factory):
-    """A daemon on the simulated stage with the session's KP model, on free loopback ports."""
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], tmp_path_factory.mktemp("daemon"), cmd_port=cmd_port, pub_port=pub_port)
-    d = start_daemon(config, cmd_port, pub_port)
+def module_daemon(kp_config, spawn_daemon, tmp_path_factory):
+    """A daemon on the simulated stage with the session's KP model, on ports it picked."""
+    d = spawn_daemon(kp_config[1], tmp_path_factory.mktemp("daemon"))
     yield d
     stop_daemon(d)
 
 
-def drain_headers(sub, headers: list) -> None:
-    """Append the header of every ``tel`` batch waiting on ``sub`` (without blocking)."""
-    while True:
-        try:
-            msg = sub.recv_multipart(flags=zmq.NOBLOCK)
-        except zmq.Again:
-            return
-        if msg[0] == protocol.TOPIC_TEL:
-            headers.append(protocol.decode_telemetry(msg)[0])
-
-
-def wait_state(client: Client, state: str, timeout_s: float = 60.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        status = client.status()
-        if status["state"] == state:
-            return status
-        time.sleep(0.05)
-    raise AssertionError(f"state {status['state']!r}, expected {state!r}")
+@pytest.fixture
+def daemon(module_daemon):
+    """The module's daemon, put back as it started before each test (``harness.reset_daemon``):
+    a test that failed half-way leaves nothing behind for the next."""
+    reset_daemon(module_daemon)
+    return module_daemon
 
 
 def test_status_reports_the_contract(daemon):
@@ -134,6 +43,9 @@ def test_status_reports_the_contract(daemon):
     assert s["controller"]["name"] == "adaptive-kp-inverse"
     assert s["loop"]["dt"] == pytest.approx(1e-4)
     assert s["telemetry"]["fields"][:7] == ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v"]
+    # It was told port 0: status names the port it bound, where a subscriber connects.
+    assert daemon["settings"]["telemetry.pub"].endswith(":0")
+    assert s["telemetry"]["pub"] == daemon["pub"] and not daemon["pub"].endswith(":0")
     assert {"y_min_um", "y_max_um", "u_min_v", "u_max_v"} <= set(s["limits"])
 
 
@@ -247,14 +159,14 @@ def test_identify_runs_as_a_job_while_status_answers_and_telemetry_flows(daemon,
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, b"tel")
     sub.connect(daemon["pub"])
-    time.sleep(0.5)  # the subscription is live before the job starts
+    headers = subscribed(sub)  # the subscription is live before the job starts
     out = tmp_path / "job-kp.json"
     reply = c.request("identify", {"out": str(out)})
     assert reply["job"]["name"] == "identify" and reply["job_result"]["state"] == "collecting"
     with pytest.raises(protocol.CommandError, match="identification in progress"):
         c.start()  # the stage is busy: refused, and the service stays responsive
-    headers, states, latencies_ms = [], set(), []
-    deadline = time.monotonic() + 300.0
+    states, latencies_ms = set(), []
+    deadline = time.monotonic() + 1200.0  # a bound against a hang: the fit runs at nice 10, a busy machine starves it
     while time.monotonic() < deadline:
         t0 = time.monotonic()
         result = c.status()["job_result"]  # answers through collecting, fitting and the model reload
@@ -276,50 +188,78 @@ def test_identify_runs_as_a_job_while_status_answers_and_telemetry_flows(daemon,
     assert status["state"] == "idle" and status["job"] is None and status["job_result"]["state"] == "done"
 
 
-def test_a_second_daemon_on_the_same_stage_exits_2_naming_what_is_taken(daemon, kp_config, tmp_path):
+def test_a_second_daemon_on_the_same_stage_exits_2_naming_what_is_taken(daemon, kp_config):
     first_pid = daemon["proc"].pid
     # Three would-be second daemons, started together (each is refused on its own account).
-    # The same stage on other ports: still taken (one daemon per stage, whatever its ports).
-    other_ports = daemon_config(kp_config[1], tmp_path, cmd_port=free_port(), pub_port=free_port())
+    # The same stage on other ports (port 0 picks others): still taken (one daemon per stage,
+    # whatever its ports).
+    other_ports = ["--config", str(kp_config[1]), *set_args(daemon_settings())]
     # Another stage on the first daemon's command port: the address is what is taken.
-    cmd_port = int(daemon["cmd"].rsplit(":", 1)[1])
-    other_stage = daemon_config(kp_config[1], tmp_path, cmd_port=cmd_port, pub_port=free_port(), seed=11)
+    other_stage = ["--config", str(kp_config[1]), *set_args(daemon_settings(seed=11, **{"command.bind": daemon["cmd"]}))]
     same, on_other_ports, on_other_stage = run_cli_at_once(
-        *(("run", "--config", str(config)) for config in (daemon["config"], other_ports, other_stage)), timeout=120)
+        *(("run", *args) for args in (daemon["args"], other_ports, other_stage)), timeout=120)
     assert same.returncode == 2, same.stderr
     lines = [line for line in same.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "Traceback" not in same.stderr
     assert "already driven by another stagehil daemon" in lines[0] and f"pid {first_pid}" in lines[0]
+    assert "(simulated, in the scope $STAGEHIL_SIM_SCOPE = 'pytest-" in lines[0]  # the session's own scope
     proc = on_other_ports
     assert proc.returncode == 2 and "already driven" in proc.stderr, proc.stderr
     proc = on_other_stage
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    assert f"command.bind = 'tcp://127.0.0.1:{cmd_port}': address already in use" in proc.stderr
+    assert f"command.bind = '{daemon['cmd']}': address already in use" in proc.stderr
     assert daemon["client"].status()["state"] in ("idle", "running")  # the first one never noticed
+
+
+def test_a_simulated_stage_is_claimed_in_its_scope_and_real_hardware_machine_wide(monkeypatch):
+    """The claim of a simulated stage is made in the scope $STAGEHIL_SIM_SCOPE names: a test
+    session's daemons and the one `make run` serves on the same simulated stage do not collide,
+    two in one scope do. A real card is one card: its claim ignores the scope."""
+    from stagehil.daemon.startup import SIM_SCOPE_ENV, DeviceLock
+    from stagehil.errors import UnavailableError
+
+    sim = f"sim:options-test-{time.monotonic_ns()}"  # a stage no one else claims
+    monkeypatch.setenv(SIM_SCOPE_ENV, "")
+    with DeviceLock(sim, simulated=True):  # the machine-wide claim: what `make run` holds
+        with DeviceLock(sim, simulated=True, scope="session-a"), DeviceLock(sim, simulated=True, scope="session-b"):
+            with pytest.raises(UnavailableError, match=r"simulated, in the scope \$STAGEHIL_SIM_SCOPE = 'session-a'"):
+                DeviceLock(sim, simulated=True, scope="session-a").acquire()
+        with pytest.raises(UnavailableError, match="already driven by another stagehil daemon"):
+            DeviceLock(sim, simulated=True).acquire()
+    monkeypatch.setenv(SIM_SCOPE_ENV, "session-a")
+    assert DeviceLock(sim, simulated=True).scope == "session-a"  # the environment's scope by default
+    card = f"pci:0000:{time.monotonic_ns() % 256:02x}:00.0-test"
+    with DeviceLock(card):
+        for scope in ("session-b", "", None):
+            with pytest.raises(UnavailableError, match="already driven") as info:
+                DeviceLock(card, scope=scope).acquire()  # whatever anyone sets
+            assert "simulated" not in str(info.value)
+
+
+def test_the_claim_follows_what_the_driver_says_it_is():
+    from stagehil.daemon.startup import stage_claim
+
+    assert stage_claim(load_config(SIM_CONFIG)).scope.startswith("pytest-")  # conftest's scope for this session
+    emulated = load_config(ROOT / "config" / "pci1710-emulated.toml")
+    assert stage_claim(emulated).scope.startswith("pytest-")  # the register emulator simulates a card
+    real = load_config(ROOT / "config" / "pci1710.toml")
+    claim = stage_claim(real)
+    assert claim.scope == "" and claim.device.startswith("pci1710:pci:")  # a real card: machine-wide
 
 
 @pytest.mark.parametrize(
     "change, expected",
     [
-        (('name = "adaptive-kp-inverse"', 'name = "adaptive-kp-inversee"'), "unknown controller 'adaptive-kp-inversee'"),
-        ((None, None), "needs a KP model"),  # the model file is missing
-        (('rate_hz = 10000', 'rate_hz = 10000\nrealtim = "off"'), "loop.realtim: unknown key"),
-        (('bind = "tcp://127.0.0.1:5556"', 'bind = "tcp://127.0.0.1"'), "command.bind"),
+        ({"controller.name": "adaptive-kp-inversee"}, "unknown controller 'adaptive-kp-inversee'"),
+        ({}, "needs a KP model"),  # no model file
+        ({"loop.realtim": "off"}, "loop.realtim: unknown key"),  # an override is checked as the file is
+        ({"command.bind": "tcp://127.0.0.1"}, "command.bind"),
     ],
 )
 def test_config_check_and_run_reject_a_bad_config_in_one_line_with_exit_2(tmp_path, change, expected):
-    from conftest import SIM_CONFIG
-
-    text = SIM_CONFIG.read_text().replace("seed = 0\n", "seed = 21\n")  # not the module daemon's stage
-    old, new = change
-    if old is None:
-        text = text.replace('path = "../models/sim-kp.json"', f'path = "{tmp_path / "missing.json"}"')
-    else:
-        assert text.count(old) == 1
-        text = text.replace(old, new)
-    config = tmp_path / "bad.toml"
-    config.write_text(text)
-    commands = (("config", "check", str(config)), ("run", "--config", str(config)))
+    config, _ = private_config(tmp_path)  # a copy whose [model] path is in tmp_path: no file there
+    settings = set_args({**daemon_settings(seed=21), **change})  # not the module daemon's stage
+    commands = (("config", "check", str(config), *settings), ("run", "--config", str(config), *settings))
     for args, proc in zip(commands, run_cli_at_once(*commands, timeout=120)):  # both at once
         assert proc.returncode == 2, (args, proc.stderr)
         assert expected in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
@@ -327,16 +267,15 @@ def test_config_check_and_run_reject_a_bad_config_in_one_line_with_exit_2(tmp_pa
     assert len(lines) <= 2, proc.stderr  # `run`: the message, nothing else
 
 
-def test_with_a_fresh_numba_cache_every_command_answers_and_kill_9_leaves_no_process(kp_config, tmp_path):
+def test_with_a_fresh_numba_cache_every_command_answers_and_kill_9_leaves_no_process(kp_config, spawn_daemon,
+                                                                                      tmp_path):
     """A daemon whose compiled kernels are not cached yet: it compiles them all before it is
     ready, so nothing compiles inside the loop. Then the hardest way to end it."""
     import os
 
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], tmp_path, cmd_port=cmd_port, pub_port=pub_port, seed=5)
     cache = tmp_path / "numba-cache"
     cache.mkdir()
-    d = start_daemon(config, cmd_port, pub_port, env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
+    d = spawn_daemon(kp_config[1], tmp_path, daemon_settings(seed=5), env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
     try:
         c = d["client"]
         compiled_before_ready = set(cache.rglob("*.nbi"))

@@ -1,7 +1,7 @@
 """The daemon with a serial amplifier: `stagehil run` in a subprocess, config/sim.toml plus an
 ``[amplifier]`` on a simulated MDT693B served on a pty by this test process.
 
-The daemon's helpers are test_daemon's. The controller is ``open-loop``, which needs no
+The daemon's helpers are the harness's. The controller is ``open-loop``, which needs no
 stage model, so this module runs without the session's identification.
 """
 
@@ -13,9 +13,10 @@ import time
 
 import pytest
 
-from conftest import SIM_CONFIG, run_cli
+from harness import daemon_settings, private_config, run_cli, set_args, stop_daemon, wait_state
 from stagehil_mdt69x import SimulatedMdt69x
-from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
+
+pytestmark = pytest.mark.daemon  # every test here starts `stagehil run`
 
 AMP_TIMEOUT_S = 2.0
 CLAMP_V = 90.0  # below [safety] u_max_v = 100 V
@@ -23,18 +24,13 @@ WAIT_S = 60.0  # bounds on "eventually"; a healthy daemon takes a fraction of a 
 
 
 def amplifier_config(directory, sim: SimulatedMdt69x, *, seed: int, **options):
-    """config/sim.toml (open-loop, realtime off, free ports, stage ``seed``) with ``[amplifier]``
-    on ``sim``'s pty. Returns ``(path, cmd_port, pub_port)``."""
-    base = directory / f"base-{seed}.toml"
-    text = SIM_CONFIG.read_text()
-    assert text.count('name = "adaptive-kp-inverse"') == 1
-    base.write_text(text.replace('name = "adaptive-kp-inverse"', 'name = "open-loop"'))
-    cmd_port, pub_port = free_port(), free_port()
-    path = daemon_config(base, directory, cmd_port=cmd_port, pub_port=pub_port, seed=seed)
+    """config/sim.toml (a copy with no stage model beside it; open-loop, realtime off, free
+    ports, stage ``seed``) with ``[amplifier]`` on ``sim``'s pty. Returns ``(path, overrides)``."""
+    path, _ = private_config(directory)
     opts = {"port": sim.port, "timeout_s": AMP_TIMEOUT_S, "status_hz": 5.0, "clamp_v": CLAMP_V, **options}
-    lines = "".join(f"{key} = {json.dumps(value)}\n" for key, value in opts.items())
-    path.write_text(path.read_text() + f'\n[amplifier]\nname = "mdt69x"\n\n[amplifier.options]\n{lines}')
-    return path, cmd_port, pub_port
+    settings = daemon_settings(seed=seed, **{"controller.name": "open-loop", "amplifier.name": "mdt69x"},
+                               **{f"amplifier.options.{key}": value for key, value in opts.items()})
+    return path, settings
 
 
 def until(predicate, what: str, timeout_s: float = WAIT_S):
@@ -74,12 +70,13 @@ def log_events(d: dict, event: str) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def bench(tmp_path_factory):
+def bench(spawn_daemon, tmp_path_factory):
     """A simulated MDT693B that powered up with 37.5 V restored, echo on and master scan on,
     and a daemon wired to it."""
     sim = SimulatedMdt69x(model="693B", limit_v=100.0, echo=True, offset_v=37.5, master_scan=True).start()
-    config, cmd_port, pub_port = amplifier_config(tmp_path_factory.mktemp("amp-daemon"), sim, seed=41)
-    d = start_daemon(config, cmd_port, pub_port)
+    directory = tmp_path_factory.mktemp("amp-daemon")
+    config, settings = amplifier_config(directory, sim, seed=41)
+    d = spawn_daemon(config, directory, settings)
     yield sim, d
     stop_daemon(d)
     sim.stop()
@@ -184,8 +181,8 @@ def test_an_amplifier_that_cannot_be_made_ready_is_a_clean_start_error(tmp_path,
     with SimulatedMdt69x(**device) as sim:
         if fault:
             sim.set_fault(fault)
-        config, _, _ = amplifier_config(tmp_path, sim, seed=42, timeout_s=0.5)
-        proc = run_cli("run", "--config", str(config), timeout=240)
+        config, settings = amplifier_config(tmp_path, sim, seed=42, timeout_s=0.5)
+        proc = run_cli("run", "--config", str(config), *set_args(settings), timeout=240)
         assert proc.returncode == code, proc.stderr
         lines = [line for line in proc.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
@@ -194,8 +191,8 @@ def test_an_amplifier_that_cannot_be_made_ready_is_a_clean_start_error(tmp_path,
 
 def test_config_check_names_a_bad_amplifier_option(tmp_path):
     with SimulatedMdt69x() as sim:
-        config, _, _ = amplifier_config(tmp_path, sim, seed=43, clamp_v=120.0)
-        proc = run_cli("config", "check", str(config), timeout=120)
+        config, settings = amplifier_config(tmp_path, sim, seed=43, clamp_v=120.0)
+        proc = run_cli("config", "check", str(config), *set_args(settings), timeout=120)
         assert proc.returncode == 2
         assert "amplifier.options.clamp_v = 120 V is above safety.u_max_v = 100 V" in proc.stderr
         assert sim.received == []  # checked without a byte sent

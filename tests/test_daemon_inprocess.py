@@ -26,12 +26,9 @@ from stagehil.runtime.loop import TelemetryRing
 
 
 @pytest.fixture
-def cfg(kp_config, tmp_path):
-    """The session's KP model, realtime off, a shorter identification."""
-    text = kp_config[1].read_text().replace('realtime = "auto"', 'realtime = "off"')
-    path = tmp_path / "inproc.toml"
-    path.write_text(text)
-    return load_config(path)
+def cfg(tiny_model):
+    """config/sim.toml on the committed small stage model, realtime off."""
+    return load_config(tiny_model[1], overrides={"loop.realtime": "off"})
 
 
 @pytest.fixture
@@ -351,3 +348,68 @@ def test_status_takes_the_percentiles_from_the_shared_histograms(svc):
     assert loop["cycles"] == 1000
     assert loop["jitter_us"]["max"] == pytest.approx(1.999) and 1.0 <= loop["jitter_us"]["p50"] <= 1.6
     assert loop["compute_us"]["p50"] == pytest.approx(5.0, abs=0.1)
+
+
+class FakeLoopProcess:
+    """What the service knows of its loop process: a pid, alive."""
+
+    pid = os.getpid()
+
+    @staticmethod
+    def is_alive() -> bool:
+        return True
+
+
+def test_a_loop_the_machine_holds_back_is_waited_for_and_one_that_runs_without_answering_is_not(svc, monkeypatch):
+    """A call's budget is the loop process's own CPU time (``service.process_cpu_s``): on a busy
+    machine (realtime off beside other work) a loop that was not let run has not had its chance,
+    and its command must not fail for that; a loop that has run its budget without answering
+    is stuck, and the call is an ``internal`` error, as before."""
+    import threading
+
+    monkeypatch.setattr(service_mod, "CALL_TIMEOUT_S", 0.05)
+    monkeypatch.setattr(svc, "proc", FakeLoopProcess())
+    cpu = {"s": 100.0, "reads": 0}
+
+    def loop_cpu(pid):
+        assert pid == FakeLoopProcess.pid
+        cpu["reads"] += 1
+        return cpu["s"]
+
+    monkeypatch.setattr(service_mod, "process_cpu_s", loop_cpu)
+    # Held back: the loop's CPU time does not move while the call waits past its wall deadline.
+    with svc.link._lock:
+        svc.link.hold = True
+    replies = []
+    caller = threading.Thread(target=lambda: replies.append(request(svc, "set_controller", {"name": "pid"})))
+    caller.start()
+    deadline = time.monotonic() + 60.0  # a bound against a hang
+    while cpu["reads"] < 4:  # the read at the post, then past the deadline, again and again
+        assert time.monotonic() < deadline and caller.is_alive(), replies
+        time.sleep(0.001)
+    svc.link.hold = False  # the machine lets the loop run: it answers
+    caller.join(60.0)
+    assert replies[0]["ok"] and replies[0]["result"]["controller"]["name"] == "pid", replies
+    # Running (its CPU time moves on) and not answering: a stuck loop, an internal error.
+    with svc.link._lock:
+        svc.link.hold = True
+
+    def running(pid):
+        cpu["s"] += 0.02
+        return cpu["s"]
+
+    monkeypatch.setattr(service_mod, "process_cpu_s", running)
+    r = request(svc, "set_controller", {"name": "smc"})
+    assert r["error"]["code"] == "internal" and "did not answer set_controller within 0.05 s of its own running time" \
+        in r["error"]["message"]
+    svc.link.hold = False
+
+
+def test_process_cpu_s_reads_a_process_cpu_time():
+    from stagehil.daemon.service import process_cpu_s
+
+    first = process_cpu_s(os.getpid())
+    assert isinstance(first, float) and first >= 0.0 and process_cpu_s(os.getpid()) >= first
+    assert process_cpu_s(None) is None
+    with open("/proc/sys/kernel/pid_max") as f:
+        assert process_cpu_s(int(f.read()) + 1) is None  # no such process

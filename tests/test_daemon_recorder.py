@@ -15,21 +15,31 @@ import numpy as np
 import pytest
 
 from stagehil.workflows.record import read_recording
-from tests.test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
+from harness import daemon_settings, reset_daemon, stop_daemon, wait_state
 
 FILE_TIMEOUT_S = 60.0  # bounds a hang; a loaded machine may be slow to close a file
 
 
 @pytest.fixture(scope="module")
-def rec_daemon(kp_config, tmp_path_factory):
+def module_rec_daemon(kp_config, spawn_daemon, tmp_path_factory):
     d = tmp_path_factory.mktemp("recorder")
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], d, cmd_port=cmd_port, pub_port=pub_port)
-    config.write_text(config.read_text() + '\n[recorder]\ndir = "runs"\ntail_s = 0.2\n')
-    daemon = start_daemon(config, cmd_port, pub_port)
+    daemon = spawn_daemon(kp_config[1], d, daemon_settings(**{"recorder.dir": str(d / "runs"), "recorder.tail_s": 0.2}))
     daemon["runs"] = d / "runs"
     yield daemon
     stop_daemon(daemon)
+
+
+@pytest.fixture
+def rec_daemon(module_rec_daemon):
+    reset_daemon(module_rec_daemon)
+    return module_rec_daemon
+
+
+def wait_for(condition, what: str):
+    deadline = time.monotonic() + FILE_TIMEOUT_S
+    while not condition():
+        assert time.monotonic() < deadline, f"not within {FILE_TIMEOUT_S:g} s: {what}"
+        time.sleep(0.05)
 
 
 def closed_recording(client, runs_before: int) -> tuple[np.ndarray, dict]:
@@ -51,14 +61,16 @@ def closed_recording(client, runs_before: int) -> tuple[np.ndarray, dict]:
 
 def test_a_run_is_recorded_whole_with_what_ran(rec_daemon):
     c = rec_daemon["client"]
+    assert rec_daemon["initial"]["recorder"]["runs"] == 0  # its first status
     status = c.status()
-    assert status["recorder"]["alive"] and status["recorder"]["runs"] == 0
+    assert status["recorder"]["alive"]
+    runs = status["recorder"]["runs"]
     c.load_builtin("paper-triangle", duration_s=1.0)
     k_start = c.start()["k_start"]
     fields, rows, missed = c.telemetry(seconds=120.0, until_k=k_start + 12_000)
     c.stop()  # at its end the last setpoint is held until stop: the run is start to idle
     wait_state(c, "idle")
-    data, meta = closed_recording(c, 0)
+    data, meta = closed_recording(c, runs)
 
     assert meta["recorded_by"] == "daemon" and meta["kind"] == "daemon"
     assert meta["controller"] == status["controller"]["name"]
@@ -102,11 +114,9 @@ def test_a_killed_recorder_is_shown_leaves_a_readable_file_and_is_replaced(rec_d
     k_start = c.start()["k_start"]
     c.telemetry(seconds=120.0, until_k=k_start + 5_000)
     rec = c.status()["recorder"]
-    time.sleep(0.6)  # past a flush (every 0.25 s): the file then holds rows
+    wait_for(lambda: read_recording(rec["file"])[0].shape[0] > 0, "a flush of the run's rows")  # read as it is written
     os.kill(rec["pid"], signal.SIGKILL)
-    deadline = time.monotonic() + FILE_TIMEOUT_S
-    while c.status()["recorder"]["error"] is None and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for(lambda: c.status()["recorder"]["error"] is not None, "the killed recorder shown in status")
     shown = c.status()
     assert shown["state"] == "running"  # the run goes on without its recorder
     assert "exited" in shown["recorder"]["error"] and shown["recorder"]["file"] is None
@@ -114,8 +124,8 @@ def test_a_killed_recorder_is_shown_leaves_a_readable_file_and_is_replaced(rec_d
     assert data.shape[0] > 0 and np.all(np.diff(data["k"]) == 1) and data["k"][0] <= k_start
     c.stop()
     wait_state(c, "idle")
-    while not c.status()["recorder"]["alive"] and time.monotonic() < deadline:
-        time.sleep(0.05)  # a new one, started without waiting for it (the service never waits)
+    # a new one, started without waiting for it (the service never waits)
+    wait_for(lambda: c.status()["recorder"]["alive"], "a new recorder")
 
     c.load_builtin("paper-triangle", duration_s=0.5)
     k_start = c.start()["k_start"]

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from harness import run_cli, set_args
 from stagehil.config import IoConfig, load_config, parse_config
 from stagehil.control import ControllerContext, ControllerRefused, create_controller
 from stagehil.control._pid import notch_coefficients
@@ -98,14 +98,13 @@ def test_a_refused_controller_is_refused_with_its_reason_and_explicit_params_ove
     doc = json.loads(model_path.read_text())
     doc["controllers"]["smc"] = {**doc["controllers"]["smc"], "refused": "no surface_hz meets the margins (test)"}
     (tmp_path / "stage.json").write_text(json.dumps(doc))
-    cfg_path = tmp_path / "stage.toml"
-    cfg_path.write_text(config_path.read_text().replace(str(model_path), str(tmp_path / "stage.json")))
-    proc = run_cli("simulate", "--config", str(cfg_path), "--controller", "smc", "--reference", "paper-triangle",
-                   "--duration", "0.2")
+    refused = {"model.path": str(tmp_path / "stage.json")}
+    proc = run_cli("simulate", "--config", str(config_path), *set_args(refused), "--controller", "smc",
+                   "--reference", "paper-triangle", "--duration", "0.2")
     assert proc.returncode == 2, proc.stderr
     assert "refused on this stage" in proc.stderr and "no surface_hz meets the margins (test)" in proc.stderr
-    result, _, _ = run_simulation(load_config(cfg_path), controller="smc", reference="paper-triangle", duration_s=0.3,
-                                  params={"surface_hz": 300.0})
+    result, _, _ = run_simulation(load_config(config_path, overrides=refused), controller="smc", reference="paper-triangle",
+                                  duration_s=0.3, params={"surface_hz": 300.0})
     assert result["params"]["surface_hz"] == 300.0
 
 
@@ -116,9 +115,7 @@ def test_tune_refuses_a_controller_that_cannot_meet_the_margins(kp_config, tmp_p
     doc = json.loads(model_path.read_text())
     doc["dynamics"]["delay_samples"] = 60  # 6 ms of dead time: no surface bandwidth keeps its phase margin
     (tmp_path / "slow.json").write_text(json.dumps(doc))
-    cfg_path = tmp_path / "slow.toml"
-    cfg_path.write_text(config_path.read_text().replace(str(model_path), str(tmp_path / "slow.json")))
-    result = tune(load_config(cfg_path), "smc")
+    result = tune(load_config(config_path, overrides={"model.path": str(tmp_path / "slow.json")}), "smc")
     assert set(result) >= {"controller", "params", "margins", "refused"}
     assert set(result["margins"]) >= {"gain_margin_db", "phase_margin_deg", "sensitivity_peak_db"}
     assert result["refused"] and "unstable on the identified stage" in result["refused"] and "delay 60" in result["refused"]
@@ -127,9 +124,8 @@ def test_tune_refuses_a_controller_that_cannot_meet_the_margins(kp_config, tmp_p
 def test_tune_json_contract_for_one_controller(kp_config, tmp_path):
     model_path, config_path = kp_config
     (tmp_path / "m.json").write_text(model_path.read_text())
-    cfg_path = tmp_path / "c.toml"
-    cfg_path.write_text(config_path.read_text().replace(str(model_path), str(tmp_path / "m.json")))
-    proc = run_cli("tune", "--config", str(cfg_path), "--controller", "inverse-feedforward", "--json")
+    proc = run_cli("tune", "--config", str(config_path), *set_args({"model.path": str(tmp_path / "m.json")}),
+                   "--controller", "inverse-feedforward", "--json")
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert result["controller"] == "inverse-feedforward" and result["refused"] is None

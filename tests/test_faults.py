@@ -16,7 +16,7 @@ import pytest
 from stagehil.runtime.daq import create_driver
 from stagehil.wire.protocol import CommandError
 from stagehil_sim.faults import InjectedReadError, InjectedTimeout, InjectedWriteError
-from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
+from harness import daemon_settings, stop_daemon, wait_state
 
 RATE_HZ = 10_000.0
 
@@ -106,23 +106,19 @@ FAULTS = {
 }
 
 
-def fault_daemon(kp_config, tmp_path, options: dict, *, loop_extra: str = ""):
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], tmp_path, cmd_port=cmd_port, pub_port=pub_port)
-    text = config.read_text()
-    assert text.count("seed = 0\n") == 1
-    text = text.replace("seed = 0\n", "seed = 0\n" + "".join(f"{k} = {v!r}\n" for k, v in options.items()), 1)
-    if loop_extra:
-        text = text.replace("max_consecutive_overruns = 1000000", loop_extra)
-    config.write_text(text)
-    return start_daemon(config, cmd_port, pub_port)
+def fault_daemon(kp_config, spawn_daemon, tmp_path, options: dict, *, max_consecutive_overruns: int | None = None):
+    """A daemon on the simulated stage with the fault ``options`` in its ``[driver.options]``."""
+    settings = daemon_settings(**{f"driver.options.{key}": value for key, value in options.items()})
+    if max_consecutive_overruns is not None:
+        settings["loop.max_consecutive_overruns"] = max_consecutive_overruns
+    return spawn_daemon(kp_config[1], tmp_path, settings)
 
 
 @pytest.mark.parametrize("name", list(FAULTS))
-def test_the_daemon_survives_the_fault_with_the_outputs_safe_and_nothing_lost(kp_config, tmp_path, name):
+def test_the_daemon_survives_the_fault_with_the_outputs_safe_and_nothing_lost(kp_config, spawn_daemon, tmp_path, name):
     options, cause, words = FAULTS[name]
-    d = fault_daemon(kp_config, tmp_path, options,
-                     loop_extra="max_consecutive_overruns = 50" if cause == "overrun" else "")
+    d = fault_daemon(kp_config, spawn_daemon, tmp_path, options,
+                     max_consecutive_overruns=50 if cause == "overrun" else None)
     try:
         c = d["client"]
         try:  # an intermittent fault may latch while still idle: then it is that one we look at

@@ -26,7 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from stagehil.wire import protocol
-from test_daemon import REPLY_TIMEOUT_S, daemon_config, drain_headers, free_port, start_daemon, stop_daemon
+from harness import REPLY_TIMEOUT_S, daemon_settings, drain_headers, stop_daemon
 
 COMMANDS = sorted(protocol.COMMANDS)
 # Requests that would legitimately change the state are kept out of the valid ones drawn:
@@ -96,10 +96,8 @@ def is_harmless_valid(frames: list[bytes]) -> bool:
 
 
 @pytest.fixture(scope="module")
-def fuzz_daemon(kp_config, tmp_path_factory):
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], tmp_path_factory.mktemp("fuzz"), cmd_port=cmd_port, pub_port=pub_port, seed=7)
-    d = start_daemon(config, cmd_port, pub_port)
+def fuzz_daemon(kp_config, spawn_daemon, tmp_path_factory):
+    d = spawn_daemon(kp_config[1], tmp_path_factory.mktemp("fuzz"), daemon_settings(seed=7))
     yield d
     stop_daemon(d)
 

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import ROOT, SIM_CONFIG, run_cli, run_cli_json
+from harness import ROOT, SIM_CONFIG, run_cli, run_cli_json, set_args
 from stagehil.numerics.hysteresis import KPModel
 
 
@@ -46,29 +45,25 @@ def test_the_model_file_reproduces_the_stage(nnls_result):
     assert 70.0 < hi - lo < 80.0
 
 
-def short_dynamics_test(config: Path, directory: Path) -> Path:
-    """A copy of ``config`` whose small-signal dynamics test (played after the KP excitation and
-    the validation wave) is at one operating point for the fewest periods. The KP fit, its lag
-    and its training and validation figures use only the samples before that test, and the
-    simulated stage is seeded: they are the same as with ``config`` itself."""
-    text = config.read_text()
-    short = "dynamics_levels = 1\ndynamics_periods = 2\n"
-    text = text.replace("[identify]\n", "[identify]\n" + short) if "[identify]\n" in text else f"{text}\n[identify]\n{short}"
-    path = directory / config.name
-    path.write_text(text)
-    return path
+# The small-signal dynamics test (played after the KP excitation and the validation wave) at one
+# operating point for the fewest periods. The KP fit, its lag and its training and validation
+# figures use only the samples before that test, and the simulated stage is seeded: they are
+# the same as with the config itself.
+SHORT_DYNAMICS_TEST = set_args({"identify.dynamics_levels": 1, "identify.dynamics_periods": 2})
 
 
+@pytest.mark.slow  # a whole identification in a subprocess
 def test_lms_identification_is_within_two_percent(tmp_path):
-    config = short_dynamics_test(SIM_CONFIG, tmp_path)
-    result = run_cli_json("identify", "--config", str(config), "--method", "lms", "--out", str(tmp_path / "lms.json"))
+    result = run_cli_json("identify", "--config", str(SIM_CONFIG), *SHORT_DYNAMICS_TEST, "--method", "lms",
+                          "--out", str(tmp_path / "lms.json"))
     assert result["method"] == "lms"
     assert result["validation"]["max_error_pct"] <= 2.0
 
 
+@pytest.mark.slow  # a whole identification in a subprocess
 def test_bouc_wen_mismatch_degrades_honestly(tmp_path):
-    config = short_dynamics_test(ROOT / "config" / "sim-bouc-wen.toml", tmp_path)
-    result = run_cli_json("identify", "--config", str(config), "--out", str(tmp_path / "bw.json"))
+    result = run_cli_json("identify", "--config", str(ROOT / "config" / "sim-bouc-wen.toml"), *SHORT_DYNAMICS_TEST,
+                          "--out", str(tmp_path / "bw.json"))
     # A different hysteresis family than the KP kernels: worse than the Preisach stage, but a usable model.
     assert 0.8 < result["validation"]["max_error_pct"] < 10.0
 

@@ -17,8 +17,7 @@ from stagehil.wire.client import Client
 from stagehil.facility.ioc import client_endpoint, resample
 from stagehil.facility.moves import ramp, settle_index
 
-from conftest import ROOT
-from test_daemon import daemon_config, free_port, start_daemon, stop_daemon
+from harness import ROOT, daemon_settings, reset_daemon, set_args, silent_endpoint, stop_daemon, wait_log_event
 
 PREFIX = "TESTHIL:"
 TOLERANCE_UM = 0.1
@@ -61,27 +60,39 @@ def test_client_endpoint_reaches_a_wildcard_bind_on_loopback():
 
 # -- the IOC on a daemon ----------------------------------------------------------------------
 
-def ca_env(ca_port: int) -> dict:
-    """Channel Access on loopback only, on the test's own port (no other IOC answers)."""
-    return dict(EPICS_CA_SERVER_PORT=str(ca_port), EPICS_CA_ADDR_LIST="127.0.0.1", EPICS_CA_AUTO_ADDR_LIST="NO",
-                EPICS_CAS_INTF_ADDR_LIST="127.0.0.1", EPICS_CAS_BEACON_ADDR_LIST="127.0.0.1",
-                EPICS_CAS_AUTO_BEACON_ADDR_LIST="NO")
+# Channel Access on loopback only. The IOC takes a UDP port no one else holds
+# (EPICS_CA_SERVER_PORT=0, stagehil's extension) and says which in its ioc.ready line: no other
+# IOC on this machine (one the user runs on 5064, another test session's) shares its searches.
+IOC_ENV = dict(EPICS_CA_SERVER_PORT="0", EPICS_CA_ADDR_LIST="127.0.0.1", EPICS_CA_AUTO_ADDR_LIST="NO",
+               EPICS_CAS_INTF_ADDR_LIST="127.0.0.1", EPICS_CAS_BEACON_ADDR_LIST="127.0.0.1",
+               EPICS_CAS_AUTO_BEACON_ADDR_LIST="NO")
+CLIENT_ENV_KEYS = ("EPICS_CA_SERVER_PORT", "EPICS_CA_ADDR_LIST", "EPICS_CA_AUTO_ADDR_LIST")
 
 
-def start_ioc(config, ca_port: int, log, *, ready_states=("idle",)) -> subprocess.Popen:
-    """`stagehil ioc` in a subprocess; returns once its State reads one of ``ready_states``."""
+def use_ioc(ca_port: int) -> None:
+    """Make this test process a CA client of the IOC on ``ca_port`` (the sync client and ophyd's
+    read these when they make their sockets)."""
+    os.environ.update(EPICS_CA_SERVER_PORT=str(ca_port), EPICS_CA_ADDR_LIST="127.0.0.1", EPICS_CA_AUTO_ADDR_LIST="NO")
+
+
+def start_ioc(args: list[str], directory, *, ready_states=("idle",)) -> tuple[subprocess.Popen, int]:
+    """`stagehil ioc ARGS` in a subprocess (its log a new file in ``directory``); returns it and
+    its CA port once its State reads one of ``ready_states``, this process its CA client."""
     from caproto.sync.client import read
 
-    proc = subprocess.Popen([sys.executable, "-m", "stagehil.cli", "ioc", "--config", str(config), "--prefix", PREFIX,
-                             "--tolerance", str(TOLERANCE_UM)],
-                            cwd=ROOT, env=dict(os.environ, **ca_env(ca_port)), stdout=subprocess.DEVNULL,
-                            stderr=log.open("a"))
+    log = directory / f"ioc-{time.monotonic_ns()}.log"
+    with log.open("w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "stagehil.cli", "ioc", *args, "--prefix", PREFIX,
+                                 "--tolerance", str(TOLERANCE_UM)],
+                                cwd=ROOT, env=dict(os.environ, **IOC_ENV), stdout=subprocess.DEVNULL, stderr=err)
+    ca_port = wait_log_event(proc, log, "ioc.ready", timeout_s=TIMEOUT_S)["ca_port"]
+    use_ioc(ca_port)
     deadline = time.monotonic() + TIMEOUT_S
     while True:
         try:
             got = read(PREFIX + "State", timeout=1.0, repeater=False, data_type=_string_type())
             if got.data[0].decode() in ready_states:
-                return proc
+                return proc, ca_port
         except Exception:
             pass
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -106,31 +117,40 @@ def _string_type():
 
 
 @pytest.fixture(scope="module")
-def ioc(kp_config, tmp_path_factory):
+def module_ioc(kp_config, spawn_daemon, tmp_path_factory):
     pytest.importorskip("caproto")
     directory = tmp_path_factory.mktemp("ioc")
-    cmd_port, pub_port, ca_port = free_port(), free_port(), free_port()
-    config = daemon_config(kp_config[1], directory, cmd_port=cmd_port, pub_port=pub_port, seed=61)
-    daemon = start_daemon(config, cmd_port, pub_port)
-    # The sync client reads these when it makes its sockets: this test process is the CA client.
-    saved = {key: os.environ.get(key) for key in ("EPICS_CA_SERVER_PORT", "EPICS_CA_ADDR_LIST",
-                                                  "EPICS_CA_AUTO_ADDR_LIST")}
-    os.environ.update({key: ca_env(ca_port)[key] for key in saved})
-    log = directory / "ioc.log"
-    state = {"daemon": daemon, "config": config, "log": log, "ca_port": ca_port, "directory": directory}
+    daemon = spawn_daemon(kp_config[1], directory, daemon_settings(seed=61))
+    saved = {key: os.environ.get(key) for key in CLIENT_ENV_KEYS}
+    # The IOC connects where the daemon bound (its config with the endpoints as bound).
+    args = ["--config", str(kp_config[1]), *set_args({"command.bind": daemon["cmd"], "telemetry.pub": daemon["pub"]})]
+    state = {"daemon": daemon, "args": args, "directory": directory}
     try:
-        state["proc"] = start_ioc(config, ca_port, log)
+        state["proc"], state["ca_port"] = start_ioc(args, directory)
         yield state
     finally:
         if "proc" in state:
             end_ioc(state["proc"])
         stop_daemon(daemon)
-        print(f"--- the IOC's log:\n{log.read_text()[-3000:]}")
+        for log in sorted(directory.glob("ioc-*.log")):
+            print(f"--- the IOC's log {log.name}:\n{log.read_text()[-3000:]}")
         for key, value in saved.items():
             if value is None:
                 os.environ.pop(key, None)
             else:
                 os.environ[key] = value
+
+
+@pytest.fixture
+def ioc(module_ioc):
+    """The module's IOC and daemon, the daemon put back as it started (idle, no fault, its first
+    controller) and the IOC showing it, before each test; an IOC a test killed is started again."""
+    reset_daemon(module_ioc["daemon"])
+    if module_ioc["proc"].poll() is not None:
+        module_ioc["proc"], module_ioc["ca_port"] = start_ioc(module_ioc["args"], module_ioc["directory"])
+    use_ioc(module_ioc["ca_port"])
+    wait_for(lambda: state() == "idle" and value("pos.DMOV") == 1, "the IOC to show the daemon idle")
+    return module_ioc
 
 
 def get(name, **kwargs):
@@ -172,6 +192,25 @@ def wait_for(predicate, what: str, timeout_s: float = TIMEOUT_S):
     while not predicate():
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
         time.sleep(0.05)
+
+
+def held_rows(client, n: int = 3000) -> tuple[list[str], np.ndarray]:
+    """The next ``n`` rows the daemon publishes (0.3 s of loop time at 10 kHz), however long a
+    loaded machine takes to run them."""
+    k_now = client.status()["loop"]["cycles"]
+    fields, rows, _ = client.telemetry(seconds=TIMEOUT_S, until_k=k_now + n)
+    return fields, rows[rows[:, fields.index("k")] >= k_now]
+
+
+def readback_updates(n: int) -> None:
+    """Wait until the IOC's readback loop has written ``pos.RBV`` ``n`` more times (by its time stamps)."""
+    from caproto import ChannelType
+
+    def stamp():
+        return get("pos.RBV", data_type=ChannelType.TIME_DOUBLE).metadata.timestamp
+
+    seen = {stamp()}
+    wait_for(lambda: seen.add(stamp()) or len(seen) > n, f"{n} updates of pos.RBV")
 
 
 def test_every_pv_reads(ioc):
@@ -257,7 +296,7 @@ def test_a_move_settles_within_tolerance_and_the_daemon_agrees(ioc):
     from caproto import ChannelType
 
     assert get("pos.RBV", data_type=ChannelType.TIME_DOUBLE).metadata.severity == 0
-    fields, rows, _ = ioc["daemon"]["client"].telemetry(seconds=0.3)
+    fields, rows = held_rows(ioc["daemon"]["client"])
     y = rows[:, fields.index("y_um")]
     assert abs(np.mean(y) - 30.0) <= TOLERANCE_UM and np.all(rows[:, fields.index("yd_um")] == 30.0)
     assert abs(np.mean(y) - rbv) <= TOLERANCE_UM
@@ -267,13 +306,15 @@ def test_a_put_outside_the_limits_or_of_the_wrong_type_is_refused_with_an_alarm_
     from caproto import AlarmStatus, ErrorResponseReceived
 
     client = ioc["daemon"]["client"]
+    put("pos", 30.0)  # held there: the daemon running this IOC's move
+    wait_for(lambda: value("pos.DMOV") == 1, "DMOV=1 after the move to 30 um")
     before = value("pos")
     reference = client.status()["reference"]
     with pytest.raises(ErrorResponseReceived):
         put("pos", 104.5)
     assert value("pos") == before and value("pos.DMOV") == 1
     assert alarm("pos") == (AlarmStatus.SOFT, 1)
-    time.sleep(0.2)  # the readback loop (20 Hz) keeps a refusal's alarm until the next accepted put
+    readback_updates(3)  # the readback loop (20 Hz) goes on, and keeps a refusal's alarm until the next accepted put
     assert alarm("pos") == (AlarmStatus.SOFT, 1)
     with pytest.raises(ErrorResponseReceived):
         put("pos", "thirty", data_type=_string_type())  # not a number
@@ -336,14 +377,13 @@ def test_killing_the_ioc_mid_move_leaves_the_stage_holding_and_a_new_ioc_shows_t
     ioc["proc"].wait(10)
     wait_for(lambda: client.status()["reference"]["remaining"] == 0, "the loaded chunks played out")
     assert client.status()["state"] == "running"  # the run goes on: the daemon holds the last setpoint
-    time.sleep(0.1)
-    fields, rows, _ = client.telemetry(seconds=0.3)
+    fields, rows = held_rows(client)  # from the cycle that status shows on (it runs ahead of the telemetry)
     yd, y = rows[:, fields.index("yd_um")], rows[:, fields.index("y_um")]
     held = yd[-1]
     assert 15.0 < held < 40.0 and np.all(yd == held)  # stopped where the feed stopped, not at 0 V
     assert abs(np.mean(y) - held) <= TOLERANCE_UM
 
-    ioc["proc"] = start_ioc(ioc["config"], ioc["ca_port"], ioc["log"], ready_states=("running",))
+    ioc["proc"], ioc["ca_port"] = start_ioc(ioc["args"], ioc["directory"], ready_states=("running",))
     wait_for(lambda: value("pos") == held, "VAL to show the held setpoint")
     assert value("pos.DMOV") == 1 and value("pos.MOVN") == 0
     assert abs(value("pos.RBV") - held) <= TOLERANCE_UM and alarm("pos")[1] == 0
@@ -355,7 +395,7 @@ def test_killing_the_ioc_mid_move_leaves_the_stage_holding_and_a_new_ioc_shows_t
     ioc["proc"].kill()
     ioc["proc"].wait(10)
     client.estop()
-    ioc["proc"] = start_ioc(ioc["config"], ioc["ca_port"], ioc["log"], ready_states=("fault",))
+    ioc["proc"], ioc["ca_port"] = start_ioc(ioc["args"], ioc["directory"], ready_states=("fault",))
     assert alarm("State")[1] != 0 and "estop" in value("Fault:Cause").decode()
     put("ResetFault", 1)
     wait_for(lambda: state() == "idle", "State idle after ResetFault")
@@ -364,18 +404,17 @@ def test_killing_the_ioc_mid_move_leaves_the_stage_holding_and_a_new_ioc_shows_t
 def test_an_ioc_without_a_daemon_says_disconnected_with_a_comm_alarm(ioc, kp_config, tmp_path):
     from caproto import AlarmStatus
 
-    config = daemon_config(kp_config[1], tmp_path, cmd_port=free_port(), pub_port=free_port(), seed=61)
-    ca_port = free_port()
-    os.environ["EPICS_CA_SERVER_PORT"] = str(ca_port)
     proc = None
-    try:
-        proc = start_ioc(config, ca_port, tmp_path / "ioc.log", ready_states=("disconnected",))
-        wait_for(lambda: alarm("State") == (AlarmStatus.COMM, 3) and alarm("pos")[0] == AlarmStatus.COMM,
-                 "COMM alarms on State and pos")
-    finally:
-        os.environ["EPICS_CA_SERVER_PORT"] = str(ioc["ca_port"])
-        if proc is not None:
-            end_ioc(proc)
+    with silent_endpoint() as command, silent_endpoint() as telemetry:  # no daemon answers there
+        try:
+            args = ["--config", str(kp_config[1]), *set_args({"command.bind": command, "telemetry.pub": telemetry})]
+            proc, _ = start_ioc(args, tmp_path, ready_states=("disconnected",))
+            wait_for(lambda: alarm("State") == (AlarmStatus.COMM, 3) and alarm("pos")[0] == AlarmStatus.COMM,
+                     "COMM alarms on State and pos")
+        finally:
+            use_ioc(ioc["ca_port"])  # back to the module's IOC
+            if proc is not None:
+                end_ioc(proc)
 
 
 def test_a_bluesky_scan_with_ophyd_epicsmotor_settles_at_every_point(ioc):
@@ -393,7 +432,8 @@ def test_a_bluesky_scan_with_ophyd_epicsmotor_settles_at_every_point(ioc):
     motor.wait_for_connection(timeout=20.0)
     det.wait_for_connection(timeout=20.0)
     # The daemon's own telemetry over the whole scan, to check the documents against
-    rows_seen, done = [], threading.Event()
+    rows_seen, done, receiving = [], threading.Event(), threading.Event()
+    newest_k = [-1.0]
 
     def subscribe():
         with Client(ioc["daemon"]["cmd"], ioc["daemon"]["pub"], timeout_s=5.0) as sub:
@@ -402,16 +442,19 @@ def test_a_bluesky_scan_with_ophyd_epicsmotor_settles_at_every_point(ioc):
                     return
                 if header is not None:
                     rows_seen.append((header["fields"], rows))
+                    newest_k[0] = header["k0"] + header["n"] - 1
+                    receiving.set()
 
     thread = threading.Thread(target=subscribe, daemon=True)
     thread.start()
-    time.sleep(0.3)  # subscribed before the first move
+    assert receiving.wait(TIMEOUT_S), "no telemetry batch for the scan's subscriber"  # subscribed before the first move
     docs = []
     RE = RunEngine({})
     try:
         RE(scan([det], motor, 10, 40, 7), lambda name, doc: docs.append((name, doc)))
     finally:
-        time.sleep(0.1)
+        k_end = ioc["daemon"]["client"].status()["loop"]["cycles"]
+        wait_for(lambda: newest_k[0] >= k_end or not thread.is_alive(), "the subscriber to receive the scan's last rows")
         done.set()
         thread.join(10)
     names = [name for name, _ in docs]
@@ -434,5 +477,5 @@ def test_a_bluesky_scan_with_ophyd_epicsmotor_settles_at_every_point(ioc):
         assert abs(rbv - np.mean(held)) <= TOLERANCE_UM
         assert held.min() - TOLERANCE_UM <= rbv <= held.max() + TOLERANCE_UM
     # the daemon holds the last point: its own telemetry agrees with the last readback
-    fields, rows, _ = ioc["daemon"]["client"].telemetry(seconds=0.3)
+    fields, rows = held_rows(ioc["daemon"]["client"])
     assert abs(np.mean(rows[:, fields.index("y_um")]) - 40.0) <= TOLERANCE_UM

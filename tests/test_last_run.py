@@ -15,7 +15,7 @@ import pytest
 from stagehil.wire import protocol
 from stagehil.daemon.runs import Run, RunLog
 from stagehil.numerics.metrics import METRIC_KEYS, TrackingTally, tracking_metrics
-from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
+from harness import daemon_settings, reset_daemon, stop_daemon, wait_state
 
 FIELDS = ("t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code")
 
@@ -150,14 +150,17 @@ def test_a_run_a_fault_ended_counts_its_dropped_rows_and_none_with_a_fault_code(
 
 
 @pytest.fixture(scope="module")
-def daemon(kp_config, tmp_path_factory):
+def module_daemon(kp_config, spawn_daemon, tmp_path_factory):
     """A daemon of its own (seed 63: its own simulated stage, so its own device lock)."""
-    cmd_port, pub_port = free_port(), free_port()
-    config = daemon_config(kp_config[1], tmp_path_factory.mktemp("last-run"), cmd_port=cmd_port, pub_port=pub_port,
-                           seed=63)
-    d = start_daemon(config, cmd_port, pub_port)
+    d = spawn_daemon(kp_config[1], tmp_path_factory.mktemp("last-run"), daemon_settings(seed=63))
     yield d
     stop_daemon(d)
+
+
+@pytest.fixture
+def daemon(module_daemon):
+    reset_daemon(module_daemon)  # idle, no fault, as it started (its last_run stays)
+    return module_daemon
 
 
 class Telemetry:
@@ -191,7 +194,7 @@ class Telemetry:
 
 def test_last_run_reports_a_stopped_run_as_the_telemetry_shows_it(daemon):
     c = daemon["client"]
-    assert c.status()["last_run"] is None  # no run has ended yet
+    assert daemon["initial"]["last_run"] is None  # its first status: no run had ended yet
     c.load_builtin("paper-triangle", duration_s=1.0)
     tel = Telemetry(c)
     started = c.start()
@@ -235,9 +238,11 @@ def test_last_run_reports_a_stopped_run_as_the_telemetry_shows_it(daemon):
 
 def test_an_estop_during_a_run_ends_it_by_fault_and_a_running_run_keeps_the_last_one(daemon):
     c = daemon["client"]
-    wait_state(c, "idle")
-    previous = c.status()["last_run"]
-    assert previous is not None and previous["ended_by"] == "stop"  # the test before's
+    c.load_builtin("paper-triangle", duration_s=1.0)  # a run stopped first: the last one, kept below
+    c.start()
+    c.stop()
+    previous = wait_state(c, "idle")["last_run"]
+    assert previous is not None and previous["ended_by"] == "stop"
     c.load_builtin("paper-triangle", duration_s=1.0)
     tel = Telemetry(c)
     k_start = c.start()["k_start"]

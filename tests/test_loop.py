@@ -318,12 +318,16 @@ def test_timing_stats_record_retains_no_memory_and_reset():
     st = TimingStats(5e-5)
     st.record(100, 100)  # warm any lazy attribute
     tracemalloc.start()
-    before = tracemalloc.get_traced_memory()[0]
+    before = tracemalloc.take_snapshot()
     for i in range(20_000):
         st.record(i * 37 % 700_000, i * 11 % 90_000, i % 97 == 0)
-    after = tracemalloc.get_traced_memory()[0]
+    after = tracemalloc.take_snapshot()
     tracemalloc.stop()
-    assert after - before < 2048
+    # What this thread's calls kept, by where it was allocated: the process-wide total would
+    # count another thread's (a test before this one may leave an event loop running).
+    ours = [tracemalloc.Filter(True, TimingStats.record.__code__.co_filename)]
+    kept = sum(d.size_diff for d in after.filter_traces(ours).compare_to(before.filter_traces(ours), "filename"))
+    assert kept < 2048
     st.reset()
     assert st.cycles == 0 and st.jitter_hist.sum() == 0 and st.summary()["max"] == 0.0
 
@@ -603,17 +607,12 @@ def bench_result(tmp_path_factory):
     from stagehil.workflows.benchloop import run_bench_loop
     from stagehil.config import load_config
 
-    from conftest import SIM_CONFIG
+    from harness import SIM_CONFIG
 
-    text = SIM_CONFIG.read_text()
-    for line, replacement in (('path = "../models/sim-kp.json"', 'path = "no-model-here.json"'),
-                              ('realtime = "auto"', 'realtime = "off"')):
-        assert text.count(line) == 1, f"{SIM_CONFIG} no longer has the line {line!r}; update this fixture"
-        text = text.replace(line, replacement)
-    path = tmp_path_factory.mktemp("bench") / "sim.toml"
-    path.write_text(text)
+    cfg = load_config(SIM_CONFIG, overrides={"model.path": str(tmp_path_factory.mktemp("bench") / "no-model-here.json"),
+                                             "loop.realtime": "off"})
     before = _os_view()
-    result = run_bench_loop(load_config(path), rate_hz=RATE, duration_s=1.0, subscribers=1, controller="pid")
+    result = run_bench_loop(cfg, rate_hz=RATE, duration_s=1.0, subscribers=1, controller="pid")
     assert _os_view() == before  # the test process's scheduling, affinity, memory lock, collector
     return result
 

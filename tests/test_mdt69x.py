@@ -18,7 +18,7 @@ from contextlib import contextmanager
 import pytest
 import serial
 
-from conftest import ROOT
+from harness import ROOT
 from stagehil.runtime.amplifier import (
     Amplifier, AmplifierCommandError, AmplifierError, AmplifierMismatchError, AmplifierProtocolError,
     AmplifierTimeout, AmplifierUnavailableError, RunLimits, amplifier_class, amplifier_safe_state,

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT, run_cli, run_cli_json
+from harness import ROOT, run_cli, run_cli_json
 from stagehil.config import load_config
 from stagehil.runtime.daq import create_driver
 from stagehil.errors import ConfigError, DriverStateError, UnavailableError
@@ -476,33 +476,21 @@ def test_the_two_configs_differ_in_the_backend_alone():
 
 def test_simulate_through_the_emulated_card_tracks_as_the_plain_simulated_stage(kp_config, tmp_path):
     model_path, sim_config = kp_config
-    text = EMULATED.read_text().replace('path = "../models/pci1710.json"', f'path = "{model_path}"')
-    emulated = tmp_path / "emulated.toml"
-    emulated.write_text(text)
     runs = {}
-    for name, path in (("sim", sim_config), ("card", emulated)):
-        r, _, _ = run_simulation(load_config(path), controller="adaptive-kp-inverse", reference="paper-triangle",
+    for name, cfg in (("sim", load_config(sim_config)), ("card", load_config(EMULATED, overrides={"model.path": str(model_path)}))):
+        r, _, _ = run_simulation(cfg, controller="adaptive-kp-inverse", reference="paper-triangle",
                                  duration_s=2.0, settle_s=1.0)
         runs[name] = r
     assert runs["card"]["rms_error_um"] == pytest.approx(runs["sim"]["rms_error_um"], rel=0.10)
     assert runs["card"]["floor_rms_um"] == pytest.approx(runs["sim"]["floor_rms_um"], rel=1e-6)
 
 
-def test_the_daemon_runs_through_the_emulated_card(kp_config, tmp_path):
-    from test_daemon import free_port, start_daemon, stop_daemon, wait_state
+def test_the_daemon_runs_through_the_emulated_card(kp_config, spawn_daemon, tmp_path):
+    from harness import ANY_PORT, stop_daemon, wait_state
 
     model_path, sim_config = kp_config
-    cmd_port, pub_port = free_port(), free_port()
-    text = EMULATED.read_text()
-    for old, new in (('path = "../models/pci1710.json"', f'path = "{model_path}"'),
-                     ('bind = "tcp://127.0.0.1:5556"', f'bind = "tcp://127.0.0.1:{cmd_port}"'),
-                     ('pub = "tcp://127.0.0.1:5555"', f'pub = "tcp://127.0.0.1:{pub_port}"'),
-                     ('realtime = "auto"', 'realtime = "off"\nmax_consecutive_overruns = 1000000')):
-        assert text.count(old) == 1, old
-        text = text.replace(old, new)
-    config = tmp_path / "card.toml"
-    config.write_text(text)
-    d = start_daemon(config, cmd_port, pub_port)
+    d = spawn_daemon(EMULATED, tmp_path, {"model.path": str(model_path), "command.bind": ANY_PORT, "telemetry.pub": ANY_PORT,
+                                          "loop.realtime": "off", "loop.max_consecutive_overruns": 1_000_000})
     try:
         c = d["client"]
         status = c.status()

@@ -6,7 +6,6 @@ an error without a file."""
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -16,7 +15,7 @@ import numpy as np
 import pytest
 import zmq
 
-from conftest import ROOT, run_cli
+from harness import ROOT, bind_any, run_cli, silent_endpoint
 from stagehil.wire import protocol
 from stagehil.workflows.record import read_recording
 
@@ -25,20 +24,14 @@ N = 100  # rows per batch, as the daemon's 100 Hz batches at 10 kHz
 DT = 1e-4
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Publisher(threading.Thread):
     """Batches of the daemon's framing at about 100 Hz; ``skip`` rows once when asked."""
 
-    def __init__(self, port: int):
+    def __init__(self):
         super().__init__(daemon=True)
         self.sock = zmq.Context.instance().socket(zmq.PUB)
         self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.bind(f"tcp://127.0.0.1:{port}")
+        self.addr = bind_any(self.sock)
         self.k = 1000
         self.seq = 0
         self.skip = 0
@@ -58,8 +51,8 @@ class Publisher(threading.Thread):
         self.sock.close(0)
 
 
-def recorder(port: int, path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "stagehil.cli", "client", "--telemetry", f"tcp://127.0.0.1:{port}",
+def recorder(addr: str, path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "stagehil.cli", "client", "--telemetry", addr,
                              "--json", "record", str(path), *extra], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
@@ -84,10 +77,9 @@ def wait_rows(path, at_least: int, proc, bound_s: float = 60.0) -> int:
 
 @pytest.fixture
 def publisher():
-    port = free_port()
-    pub = Publisher(port)
+    pub = Publisher()
     pub.start()
-    yield port, pub
+    yield pub.addr, pub
     pub.stop = True
     pub.join(5)
 
@@ -98,9 +90,9 @@ def contiguous(data) -> bool:
 
 
 def test_rows_reach_the_file_while_recording_and_a_sigkill_loses_none_of_them(publisher, tmp_path):
-    port, pub = publisher
+    addr, pub = publisher
     path = tmp_path / "live.h5"
-    proc = recorder(port, path, "--forever")
+    proc = recorder(addr, path, "--forever")
     flushed = wait_rows(path, 2000, proc)  # readable while the recorder still writes it
     proc.send_signal(signal.SIGKILL)
     proc.wait(10)
@@ -110,9 +102,9 @@ def test_rows_reach_the_file_while_recording_and_a_sigkill_loses_none_of_them(pu
 
 
 def test_ctrl_c_leaves_a_complete_file_and_says_so(publisher, tmp_path):
-    port, pub = publisher
+    addr, pub = publisher
     path = tmp_path / "ctrlc.h5"
-    proc = recorder(port, path, "--forever")
+    proc = recorder(addr, path, "--forever")
     wait_rows(path, 1000, proc)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=30)
@@ -127,9 +119,9 @@ def test_ctrl_c_leaves_a_complete_file_and_says_so(publisher, tmp_path):
 
 
 def test_a_gap_in_the_stream_is_written_as_a_gap(publisher, tmp_path):
-    port, pub = publisher
+    addr, pub = publisher
     path = tmp_path / "gap.h5"
-    proc = recorder(port, path, "--seconds", "60")
+    proc = recorder(addr, path, "--seconds", "60")
     wait_rows(path, 1000, proc)
     pub.skip = 730
     wait_rows(path, rows_in(path) + 1000, proc)
@@ -145,6 +137,7 @@ def test_a_gap_in_the_stream_is_written_as_a_gap(publisher, tmp_path):
 
 def test_no_telemetry_is_an_error_asking_whether_the_daemon_runs_and_writes_no_file(tmp_path):
     path = tmp_path / "none.h5"
-    proc = run_cli("client", "--telemetry", f"tcp://127.0.0.1:{free_port()}", "record", str(path), "--wait", "1")
+    with silent_endpoint() as nothing:
+        proc = run_cli("client", "--telemetry", nothing, "record", str(path), "--wait", "1")
     assert proc.returncode == 2 and "is the daemon running" in proc.stderr
     assert not path.exists()

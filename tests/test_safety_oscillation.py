@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import SIM_CONFIG, run_cli
+from harness import SIM_CONFIG, private_config, run_cli, set_args
 from stagehil.config import Config, load_config
 from stagehil.runtime.cycle import BASE_FIELDS
 from stagehil.daemon.loopproc import MAX_FIELDS, LoopState
@@ -38,10 +38,10 @@ def with_safety(cfg: Config, **changes) -> Config:
 
 
 @pytest.fixture(scope="module")
-def sim_cfg(kp_config) -> Config:
-    """config/sim.toml on the session's stage model (identified and tuned), never on whatever
-    models/sim-kp.json a checkout happens to hold."""
-    return load_config(kp_config[1])
+def sim_cfg(tiny_model) -> Config:
+    """config/sim.toml on the committed small stage model (identified and tuned: conftest's
+    ``tiny_model``), never on whatever models/sim-kp.json a checkout happens to hold."""
+    return load_config(tiny_model[1])
 
 
 # -- config --------------------------------------------------------------------------------
@@ -98,13 +98,14 @@ def test_a_faulted_run_raises_by_default_with_the_result_attached(sim_cfg):
     assert info.value.cause == "oscillation" and info.value.result["fault"]["cause"] == "oscillation"
 
 
-def test_simulate_json_reports_the_fault_and_exits_3(config_file):
-    text = SIM_CONFIG.read_text().replace('path = "../models/sim-kp.json"', f'path = "{SIM_CONFIG.parent}/../models/none.json"')
-    text = text.replace('[controller]\nname = "adaptive-kp-inverse"',
-                        '[controller]\nname = "pid"\n[controller.params]\nkp = 20.0\nki_per_s = 1500.0\nnotch_hz = 0.0')
-    path = config_file(text)
-    proc = run_cli("simulate", "--config", str(path), "--controller", "pid", "--reference", "paper-triangle",
-                   "--duration", "0.3", "--json")
+OSCILLATING_PID = {"controller.name": "pid", "controller.params.kp": 20.0, "controller.params.ki_per_s": 1500.0,
+                   "controller.params.notch_hz": 0.0}
+
+
+def test_simulate_json_reports_the_fault_and_exits_3(tmp_path):
+    config, _ = private_config(tmp_path)  # no stage model beside it
+    proc = run_cli("simulate", "--config", str(config), *set_args(OSCILLATING_PID), "--controller", "pid",
+                   "--reference", "paper-triangle", "--duration", "0.3", "--json")
     assert proc.returncode == 3, proc.stderr
     result = json.loads(proc.stdout)  # still exactly one JSON object
     assert result["fault"]["cause"] == "oscillation" and result["fault"]["k"] == round(result["fault"]["t_s"] * 1e4)
@@ -112,9 +113,8 @@ def test_simulate_json_reports_the_fault_and_exits_3(config_file):
 
 @pytest.mark.parametrize("reference", ["paper-triangle", "paper-complex"])
 @pytest.mark.parametrize("controller", ["adaptive-kp-inverse", "smc", "pid"])
-def test_normal_tracking_never_trips(kp_config, controller, reference):
-    cfg = load_config(kp_config[1])
-    result, rows, fields = run_simulation(cfg, controller=controller, reference=reference, duration_s=2.0,
+def test_normal_tracking_never_trips(sim_cfg, controller, reference):
+    result, rows, fields = run_simulation(sim_cfg, controller=controller, reference=reference, duration_s=2.0,
                                           on_fault="report")
     assert result["fault"] is None
     assert rows.shape[0] == 20_000 and np.all(rows[:, fields.index("fault_code")] == 0)
@@ -191,12 +191,8 @@ def test_a_position_fault_is_typed_and_cuts_at_once(sim_cfg):
 # -- the daemon's loop ---------------------------------------------------------------------
 
 
-def test_the_daemon_latches_the_cause_and_ramps_the_output_out(kp_config, tmp_path):
-    text = kp_config[1].read_text().replace('realtime = "auto"', 'realtime = "off"')
-    text = text.replace('[controller]\nname = "adaptive-kp-inverse"',
-                        '[controller]\nname = "pid"\n[controller.params]\nkp = 20.0\nki_per_s = 1500.0\nnotch_hz = 0.0')
-    (tmp_path / "osc.toml").write_text(text)
-    cfg = load_config(tmp_path / "osc.toml")
+def test_the_daemon_latches_the_cause_and_ramps_the_output_out(tiny_model):
+    cfg = load_config(tiny_model[1], overrides={"loop.realtime": "off", **OSCILLATING_PID})
     ring, traj = TelemetryRing(4096, MAX_FIELDS), np.zeros(10_000 + PAD)
     events = []
     st = LoopState(cfg, ring, traj, send_event=events.append)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import threading
 import time
 import xml.etree.ElementTree as ET
@@ -22,7 +21,7 @@ import numpy as np
 import pytest
 import zmq
 
-from conftest import ROOT
+from harness import ROOT, bind_any, silent_endpoint
 from stagehil.wire import protocol
 from stagehil.facility import scope
 from stagehil.runtime.cycle import BASE_FIELDS
@@ -36,12 +35,6 @@ DT = 1e-4
 N = 100  # rows per batch, as the daemon's 100 Hz batches at 10 kHz
 BOUND_S = 30.0  # bounds a wait against a hang; never a timing claim
 LAYOUT = ROOT / "config" / "plotjuggler" / "stagehil-tel-json.xml"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(condition, app, what: str) -> None:
@@ -130,10 +123,10 @@ def test_status_text_says_state_controller_timing_and_fault():
 class Publisher:
     """A PUB socket sending batches in the daemon's framing, on demand; keeps what it sent."""
 
-    def __init__(self, port: int):
+    def __init__(self):
         self.sock = zmq.Context.instance().socket(zmq.PUB)
         self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.bind(f"tcp://127.0.0.1:{port}")
+        self.addr = bind_any(self.sock)
         self.k, self.seq, self.sent = 10_000, 0, []
 
     def rows(self, n: int) -> np.ndarray:
@@ -160,12 +153,12 @@ class FakeDaemon(threading.Thread):
     """A REP socket answering like the daemon: ``status`` with :attr:`status`, any other
     command ok (or the error in :attr:`refuse`), every request recorded in :attr:`requests`."""
 
-    def __init__(self, port: int):
+    def __init__(self):
         super().__init__(daemon=True)
         self.sock = zmq.Context.instance().socket(zmq.REP)
         self.sock.setsockopt(zmq.LINGER, 0)
         self.sock.setsockopt(zmq.RCVTIMEO, 50)
-        self.sock.bind(f"tcp://127.0.0.1:{port}")
+        self.addr = bind_any(self.sock)
         self.requests: list[tuple[str, dict]] = []
         self.refuse: dict[str, tuple[str, str]] = {}
         self.status = {"state": "running", "controller": {"name": "adaptive-kp-inverse"},
@@ -205,10 +198,9 @@ def app():
 @pytest.fixture
 def rig(app):
     """A running scope between a Publisher and a FakeDaemon, subscribed and answered."""
-    cmd_port, pub_port = free_port(), free_port()
-    pub, fake = Publisher(pub_port), FakeDaemon(cmd_port)
+    pub, fake = Publisher(), FakeDaemon()
     fake.start()
-    sc = scope.Scope(f"tcp://127.0.0.1:{cmd_port}", f"tcp://127.0.0.1:{pub_port}", seconds_shown=1.0,
+    sc = scope.Scope(fake.addr, pub.addr, seconds_shown=1.0,
                      status_period_s=0.1)
     sc.start()
     # The slow joiner: batches sent before the subscription reaches the PUB socket are lost.
@@ -367,21 +359,20 @@ def test_the_status_line_shows_the_daemons_state(rig):
 
 
 def test_no_daemon_is_said_so(app):
-    command = f"tcp://127.0.0.1:{free_port()}"  # nothing there
-    sc = scope.Scope(command, f"tcp://127.0.0.1:{free_port()}", seconds_shown=1.0, client_timeout_s=0.2)
-    sc.start()
-    try:
-        wait_for(lambda: sc.daemon_answers is False, app, "the status request to time out")
-        assert sc.status_label.text() == scope.NO_DAEMON_HINT.format(addr=command)
-        assert "is it running? (make run / stagehil run --config ...)" in sc.status_label.text()
-        assert sc.ring is None and "waiting for telemetry" in sc.data_label.text()
-    finally:
-        sc.close()
+    with silent_endpoint() as command, silent_endpoint() as telemetry:  # nothing answers there
+        sc = scope.Scope(command, telemetry, seconds_shown=1.0, client_timeout_s=0.2)
+        sc.start()
+        try:
+            wait_for(lambda: sc.daemon_answers is False, app, "the status request to time out")
+            assert sc.status_label.text() == scope.NO_DAEMON_HINT.format(addr=command)
+            assert "is it running? (make run / stagehil run --config ...)" in sc.status_label.text()
+            assert sc.ring is None and "waiting for telemetry" in sc.data_label.text()
+        finally:
+            sc.close()
 
 
 def test_the_screenshot_is_the_window_after_that_much_data(app, tmp_path):
-    cmd_port, pub_port = free_port(), free_port()
-    pub, fake = Publisher(pub_port), FakeDaemon(cmd_port)
+    pub, fake = Publisher(), FakeDaemon()
     fake.start()
     stop = threading.Event()
 
@@ -393,7 +384,7 @@ def test_the_screenshot_is_the_window_after_that_much_data(app, tmp_path):
     sender = threading.Thread(target=publish, daemon=True)
     sender.start()
     out = tmp_path / "shots" / "scope.png"
-    args = build_args("scope", "--command", f"tcp://127.0.0.1:{cmd_port}", "--telemetry", f"tcp://127.0.0.1:{pub_port}",
+    args = build_args("scope", "--command", fake.addr, "--telemetry", pub.addr,
                       "--seconds-shown", "2", "--screenshot", str(out), "--after", "0.5")
     try:
         result = args.func(args)

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import run_cli, run_cli_at_once, run_cli_json
+from harness import run_cli, run_cli_at_once, run_cli_json, set_args
 from stagehil.control import controller_class
 from stagehil.runtime.cycle import BASE_FIELDS
 from stagehil.workflows.record import read_recording
@@ -195,7 +195,7 @@ BAD = [
     pytest.param(lambda p: ("pid", "paper-triangle", "-1", "0", None), ["0 < duration"], id="duration-negative"),
     pytest.param(lambda p: ("pid", "paper-triangle", "1", "1", None), ["settle < duration"], id="settle-equals-duration"),
     pytest.param(lambda p: ("pid", "paper-triangle", "1", "1.5", None), ["settle < duration"], id="settle-beyond-duration"),
-    pytest.param(lambda p: ("pid", "paper-triangle", DURATION, SETTLE, "[loop]\nrate_hzz = 10000\n"),
+    pytest.param(lambda p: ("pid", "paper-triangle", DURATION, SETTLE, {"loop.rate_hzz": 10000}),
                  ["loop.rate_hzz", "unknown key"], id="unknown-config-key"),
 ]
 
@@ -208,14 +208,11 @@ def bad_runs(sim_config, tmp_path_factory):
     for param in BAD:
         case = param.values[0]
         directory = tmp_path_factory.mktemp("bad-input")
-        controller, reference, duration, settle, extra_toml = case(directory)
-        config = sim_config
-        if extra_toml is not None:
-            config = directory / "bad.toml"
-            config.write_text(sim_config.read_text().replace("[loop]\n", extra_toml, 1))
+        controller, reference, duration, settle, overrides = case(directory)
         rec = directory / "never.h5"
         cases.append((case, rec))
-        commands.append(simulate_args(config, controller, reference, "--record", str(rec), duration=duration, settle=settle))
+        commands.append(simulate_args(sim_config, controller, reference, *set_args(overrides or {}), "--record", str(rec),
+                                      duration=duration, settle=settle))
     return {case: (proc, rec) for (case, rec), proc in zip(cases, run_cli_at_once(*commands))}
 
 

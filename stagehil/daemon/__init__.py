@@ -34,7 +34,9 @@ failure (the loop process died), which ``Restart=on-failure`` restarts.
 from __future__ import annotations
 
 import signal
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from stagehil import log, systemd
 from stagehil.jit import compile_lock
@@ -43,13 +45,14 @@ from stagehil.config import load_config
 __all__ = ["run_daemon"]
 
 
-def run_daemon(config_path: Path) -> int:
-    """The foreground daemon; returns 0 after SIGTERM/SIGINT, raises a typed error otherwise."""
-    from stagehil.daemon.startup import DeviceLock, check_config, device_of
+def run_daemon(config_path: Path, *, overrides: Mapping[str, Any] | None = None) -> int:
+    """The foreground daemon on ``config_path`` with ``overrides`` (``config.load_config``'s);
+    returns 0 after SIGTERM/SIGINT, raises a typed error otherwise."""
+    from stagehil.daemon.startup import check_config, stage_claim
 
     logger = log.get_logger("daemon")
-    cfg = load_config(config_path)
-    with DeviceLock(device_of(cfg)):  # first: a second daemon on this stage exits before any heavy import
+    cfg = load_config(config_path, overrides=overrides)
+    with stage_claim(cfg):  # first: a second daemon on this stage exits before any heavy import
         with compile_lock():  # builds the controllers once: their kernels compile here on a fresh cache
             checked = check_config(cfg)
         from stagehil.daemon.service import Service
@@ -66,9 +69,13 @@ def run_daemon(config_path: Path) -> int:
             service.bind()
             hello = service.start_loop()
             if hello is not None:
-                logger.info("daemon.ready", command=cfg.command.bind, telemetry=cfg.telemetry.pub, driver=cfg.driver.name,
-                            device=checked.device, controller=cfg.controller.name, realtime=hello["realtime"])
-                systemd.ready(f"loop at {cfg.loop.rate_hz:g} Hz on {cfg.driver.name}, controller {cfg.controller.name}")
+                # The endpoints as bound (a port 0 in the config is the one the system picked): a
+                # supervisor or a test harness learns from this line where to connect.
+                logger.info("daemon.ready", command=service.command_endpoint, telemetry=service.telemetry_endpoint,
+                            driver=cfg.driver.name, device=checked.device, controller=cfg.controller.name,
+                            realtime=hello["realtime"])
+                systemd.ready(f"loop at {cfg.loop.rate_hz:g} Hz on {cfg.driver.name}, controller {cfg.controller.name}; "
+                              f"command {service.command_endpoint}, telemetry {service.telemetry_endpoint}")
                 service.serve()
         finally:
             service.shutdown()

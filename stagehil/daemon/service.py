@@ -7,7 +7,8 @@ whatever a request contains and whatever the loop is doing:
 - each request is decoded and checked here (``stagehil.wire.protocol``) before the loop sees it;
   anything that goes wrong while handling it becomes an error reply with a code, logged once
   (:meth:`Service.handle_request` never raises);
-- a call to the loop carries an id and waits at most :data:`CALL_TIMEOUT_S`, publishing
+- a call to the loop carries an id and waits at most :data:`CALL_TIMEOUT_S` of the loop's
+  running time (a busy machine that holds the loop back does not fail the command), publishing
   telemetry while it waits; a late reply is recognised by its id and dropped (calls and
   replies go through shared-memory mailboxes, events through the pipe: ``messages``);
 - trajectories are written into shared memory here, so the loop is told only their length;
@@ -49,7 +50,9 @@ from stagehil.daemon.runs import Run, RunLog
 from stagehil.daemon.startup import CheckedConfig, keep_off_cpus
 from stagehil.daemon.trajectory import TrajectoryBuffer
 
-CALL_TIMEOUT_S = 2.0  # a healthy loop answers within a millisecond or two
+CALL_TIMEOUT_S = 2.0  # of the loop's own CPU time: a healthy loop answers within a millisecond or two of it
+CALL_LIMIT_S = 30.0  # of wall clock, whatever the loop's CPU time: a loop that is stopped (SIGSTOP, D state)
+CPU_POLL_S = 0.05  # past CALL_TIMEOUT_S, how often the loop's CPU time is read again
 HELLO_TIMEOUT_S = 120.0  # the loop process's start: imports, driver open, warm-up (a cold JIT cache)
 RING_SECONDS = 5.0  # telemetry the ring holds: the publisher must drain it within this
 JOB_POLL_S = 0.1
@@ -117,6 +120,7 @@ class Service:
         self.seq = 0
         self.dropped = 0
         self.last_state = "idle"
+        self.command_endpoint, self.telemetry_endpoint = cfg.command.bind, cfg.telemetry.pub  # until bound
         self._state_k = 0  # the first cycle of last_state, as the loop said (its state_k)
         self.controller_info: dict = {}  # the loop's controller description (by revision)
         self.fault_text: str | None = None  # what latched the fault, from the loop's replies and events
@@ -185,6 +189,10 @@ class Service:
                         "program holds it); stop that one or give this config another address"
                     ) from None
                 raise ConfigError(f"{key} = {address!r}: cannot bind it ({exc})") from None
+        # What was bound, which is what clients reach: port 0 (or *) in the config is the port the
+        # system picked, a wildcard host reads as 0.0.0.0.
+        self.command_endpoint = self.rep.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.telemetry_endpoint = self.pub.getsockopt_string(zmq.LAST_ENDPOINT)
 
     def create_shared(self, *, max_samples: int = protocol.DEFAULT_MAX_SAMPLES) -> dict:
         """The shared memory the loop attaches to: the telemetry ring, the trajectory buffer,
@@ -262,8 +270,17 @@ class Service:
 
     # -- talking to the loop ---------------------------------------------------------------
 
-    def _call(self, cmd: str, args: dict | None = None, *, timeout_s: float = CALL_TIMEOUT_S) -> Reply:
-        """Post one call and wait for *its* reply (publishing meanwhile); others are dropped."""
+    def _call(self, cmd: str, args: dict | None = None, *, timeout_s: float | None = None) -> Reply:
+        """Post one call and wait for *its* reply (publishing meanwhile); others are dropped.
+
+        The wait is bounded by ``timeout_s`` (default :data:`CALL_TIMEOUT_S`) of the loop
+        process's own CPU time, not of the wall clock, and by :data:`CALL_LIMIT_S` of wall clock
+        in any case. A loop that has run that long since the call without answering it is stuck;
+        one that a busy machine has not let run (realtime "off" beside other work, a page fault
+        on a swapping machine) has not had its chance, and its command must not fail for that.
+        Where the loop's CPU time cannot be read (not Linux, no loop process) the wall clock
+        counts."""
+        timeout_s = CALL_TIMEOUT_S if timeout_s is None else timeout_s
         self._next_id += 1
         cid = self._next_id
         # Rows from here on may already be this command's (a start's first, a stop's ramp): the
@@ -271,8 +288,11 @@ class Service:
         self.runs.hold(self.ring.rows_written)
         self._in_call = True
         try:
+            pid = self.proc.pid if self.proc is not None else None
+            cpu0 = process_cpu_s(pid)
             self.calls.post(cid, Call(cid, str(cmd.value if isinstance(cmd, Internal) else cmd), dict(args or {})))
-            deadline = time.monotonic() + timeout_s
+            t0 = time.monotonic()
+            deadline = t0 + timeout_s
             replies = self.replies
             while True:
                 seq = replies.seq
@@ -282,9 +302,16 @@ class Service:
                 if seq not in (0, self._reply_seen):  # the answer to a call that had timed out
                     self._reply_seen = seq
                     self.stale_replies += 1
-                if time.monotonic() > deadline:
-                    raise LoopTimeout(f"the loop did not answer {cmd} within {timeout_s:g} s (status.loop.cycles "
-                                      "shows whether it still cycles); the command may still take effect")
+                now = time.monotonic()
+                if now > deadline:
+                    cpu = process_cpu_s(pid)
+                    ran_s = now - t0 if cpu is None or cpu0 is None else cpu - cpu0
+                    if ran_s >= timeout_s or now - t0 >= CALL_LIMIT_S:
+                        raise LoopTimeout(
+                            f"the loop did not answer {cmd} within {timeout_s:g} s of its own running time "
+                            f"({now - t0:.1f} s here; status.loop.cycles shows whether it still cycles); the command "
+                            "may still take effect")
+                    deadline = now + CPU_POLL_S  # the machine held the loop back: give it its time
                 if self.proc is not None and not self.proc.is_alive():
                     raise LoopProcessError(f"the loop process died (exit code {self.proc.exitcode})")
                 self._publish_if_due()
@@ -476,7 +503,7 @@ class Service:
             "job": job,
             "job_result": job_result,
             "loop": loop,
-            "telemetry": {"pub": t.pub, "fields": list(info["layout"]), "seq": self.seq, "batch_hz": t.batch_hz,
+            "telemetry": {"pub": self.telemetry_endpoint, "fields": list(info["layout"]), "seq": self.seq, "batch_hz": t.batch_hz,
                           "json_hz": t.json_hz, "dropped": self.dropped, "curve": t.curve},
             "auth": {"curve": False} if self.auth is None else self.auth.snapshot(),
             "limits": {"y_min_um": s.y_min_um, "y_max_um": s.y_max_um, "u_min_v": s.u_min_v, "u_max_v": s.u_max_v,
@@ -768,6 +795,19 @@ class Service:
                 except BufferError:
                     pass
                 self._stats_shm.unlink()
+
+
+def process_cpu_s(pid: int | None) -> float | None:
+    """The CPU time (user + system, s) process ``pid`` has used, from Linux's
+    ``/proc/PID/stat`` (fields 14 and 15, in clock ticks); None where it cannot be read."""
+    if pid is None:
+        return None
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()  # after the command name, which may hold spaces
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _origin(frame) -> str | None:

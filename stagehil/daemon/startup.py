@@ -86,12 +86,22 @@ def check_config(cfg: Config) -> CheckedConfig:
                          controller=cfg.controller.name, curve=curve)
 
 
-def device_of(cfg: Config) -> str:
-    """The name of the stage ``cfg`` drives (``daq.device_key``), from its ``[driver]`` section
-    alone: cheap, so a second daemon learns the stage is taken before any heavy import."""
+def stage_claim(cfg: Config) -> "DeviceLock":
+    """The (not yet acquired) claim on the stage ``cfg`` drives: named after ``daq.device_key``,
+    in the scope of simulated stages when the driver says it simulates one
+    (``Capabilities.simulated``). From the ``[driver]`` section alone, no I/O: cheap, so a
+    second daemon learns the stage is taken before any heavy import."""
     from stagehil.runtime.daq import create_driver, device_key
 
-    return device_key(cfg.driver.name, create_driver(cfg.driver.name, cfg.driver.options))
+    driver = create_driver(cfg.driver.name, cfg.driver.options)
+    return DeviceLock(device_key(cfg.driver.name, driver), simulated=driver.capabilities().simulated)
+
+
+SIM_SCOPE_ENV = "STAGEHIL_SIM_SCOPE"
+"""The environment variable naming the scope of the claims on *simulated* stages (unset: one
+scope, machine-wide). A test session sets it for itself and its subprocesses, so that its
+daemons on config/sim.toml's stage do not collide with the one `make run` serves; a claim on
+real hardware ignores it."""
 
 
 class DeviceLock:
@@ -101,14 +111,26 @@ class DeviceLock:
     leave behind or to make writable in a sandbox): only one process can bind a name, and the
     kernel releases it when the process ends, however it ends. A second claimant connects to
     the holder to learn its pid (``SO_PEERCRED``) and reports it.
+
+    Real hardware is claimed machine-wide, whatever the environment says: a card is one card.
+    A simulated stage (``simulated``) exists only inside the daemon that simulates it, so two
+    of them never share anything physical; its claim is made in the scope ``$STAGEHIL_SIM_SCOPE``
+    names (:data:`SIM_SCOPE_ENV`; unset or empty: the machine-wide one), and within one scope
+    a second daemon on the same simulated stage is refused as on real hardware.
     """
 
     PREFIX = "stagehil/device/"
+    SIM_PREFIX = "stagehil/sim-scope/"
 
-    def __init__(self, device: str):
+    def __init__(self, device: str, *, simulated: bool = False, scope: str | None = None):
         self.device = device
-        tail = device if len(device) <= 80 else hashlib.sha256(device.encode()).hexdigest()
-        self._address = "\0" + self.PREFIX + tail
+        self.scope = (os.environ.get(SIM_SCOPE_ENV, "") if scope is None else scope) if simulated else ""
+        name = self.PREFIX + device
+        if self.scope:
+            name = f"{self.SIM_PREFIX}{self.scope}/{device}"
+        if len(name) > 100:  # an abstract socket name has at most 107 bytes
+            name = self.PREFIX + hashlib.sha256(name.encode()).hexdigest()
+        self._address = "\0" + name
         self._sock: socket.socket | None = None
 
     def acquire(self) -> "DeviceLock":
@@ -120,8 +142,9 @@ class DeviceLock:
             sock.close()
             if exc.errno != errno.EADDRINUSE:
                 raise UnavailableError(f"cannot claim stage {self.device!r}: {exc}") from None
+            scope = f" (simulated, in the scope ${SIM_SCOPE_ENV} = {self.scope!r})" if self.scope else ""
             raise UnavailableError(
-                f"stage {self.device!r} is already driven by another stagehil daemon{self._holder()}; "
+                f"stage {self.device!r}{scope} is already driven by another stagehil daemon{self._holder()}; "
                 "one daemon per stage: stop that one first (systemctl stop stagehil, or Ctrl-C), "
                 "or point this config at another stage"
             ) from None

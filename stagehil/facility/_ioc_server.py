@@ -13,7 +13,7 @@ from functools import partial
 import numpy as np
 from caproto import AlarmSeverity, AlarmStatus, ChannelType
 from caproto._data import CannotExceedLimits
-from caproto.asyncio.server import start_server
+from caproto.asyncio.server import Context
 from caproto.server import (PVGroup, PvpropertyChar, PvpropertyDouble, PvpropertyInteger, PvpropertyString,
                             pvproperty)
 from caproto._utils import get_server_address_list
@@ -158,6 +158,7 @@ class StageIOC(PVGroup):
         # until the next accepted put, as a record's alarm stays until it is processed again.
         self.put_alarm: tuple | None = None
         self.val_synced = False  # VAL set from the daemon since the last (re)connection
+        self.on_bound = None  # called once the server's sockets are bound: returns {"ca_port", "tcp_port"}
 
     # -- daemon requests, off the event loop ---------------------------------------------------
     async def in_thread(self, fn):
@@ -246,7 +247,10 @@ class StageIOC(PVGroup):
             await field.write(value)
         await self.settle_time.write(self.settle0)
         self.ring.start()
-        systemd.ready(status=f"serving {self.prefix}pos; connecting to the daemon at {self.command_addr}")
+        ports = self.on_bound() if self.on_bound is not None else {}
+        _log.info("ioc.ready", prefix=self.prefix, command=self.command_addr, **ports)
+        where = f" on CA port {ports['ca_port']}" if ports else ""
+        systemd.ready(status=f"serving {self.prefix}pos{where}; connecting to the daemon at {self.command_addr}")
         asyncio.create_task(self._status_loop())
         asyncio.create_task(self._readback_loop())
         asyncio.create_task(self._waveform_loop())
@@ -572,18 +576,49 @@ async def _write_if(prop, value, **alarm) -> None:
     await prop.write(value, verify_value=False, **alarm)  # not through the putter: no command
 
 
+def _reserve_a_free_port(ctx: Context):
+    """With ``EPICS_CA_SERVER_PORT=0``: a UDP port no one else holds, for the server's searches
+    (and its first TCP try), held by a socket of ours until caproto's own is bound beside it
+    (both with ``SO_REUSEADDR``), so that the port is never free in between; None otherwise.
+
+    Channel Access finds a server by a UDP search to its port, and servers on one host share
+    the port (``SO_REUSEPORT``), each datagram going to one of them: two IOCs on one port, one
+    of them the IOC a user runs, would each miss the other's searches. A port the system picks
+    is no one else's. The port is in the ``ioc.ready`` log line (``ca_port``)."""
+    import socket
+
+    if ctx.ca_server_port != 0:
+        return None
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("0.0.0.0", 0))
+    ctx.ca_server_port = sock.getsockname()[1]
+    return sock
+
+
 def serve(*, prefix: str, command: str, telemetry: str, curve, limits, velocity: float, tolerance: float,
           settle_s: float) -> None:
     """Run the IOC until interrupted (caproto's asyncio server, interfaces from
-    ``EPICS_CAS_INTF_ADDR_LIST``, port from ``EPICS_CA_SERVER_PORT``)."""
+    ``EPICS_CAS_INTF_ADDR_LIST``, port from ``EPICS_CA_SERVER_PORT``; 0: a free one, logged)."""
     ioc = StageIOC(prefix=prefix, command=command, telemetry=telemetry, curve=curve, limits=limits,
                    velocity=velocity, tolerance=tolerance, settle_s=settle_s)
     _log.info("ioc.start", prefix=prefix, command=command, telemetry=telemetry, pvs=len(ioc.pvdb))
+    ctx = Context(ioc.pvdb, get_server_address_list())
+    reservation = _reserve_a_free_port(ctx)
+
+    def bound() -> dict:
+        if reservation is not None:  # caproto's own UDP socket now holds the port
+            reservation.close()
+        return {"ca_port": ctx.ca_server_port, "tcp_port": ctx.port}
+
+    ioc.on_bound = bound
     try:
-        asyncio.run(start_server(ioc.pvdb, interfaces=get_server_address_list()))
+        asyncio.run(ctx.run())
     except KeyboardInterrupt:
         pass
     finally:
+        if reservation is not None:
+            reservation.close()
         ioc.ring.close()
         ioc.pool.shutdown(wait=False, cancel_futures=True)
         ioc.estop_pool.shutdown(wait=False, cancel_futures=True)

@@ -685,6 +685,10 @@ class StagehilStage(StandardReadable, StandardMovable[float], StandardFlyable[Tr
                 async with self._move_lock:
                     end_um, since_k = await self._feed_move(float(target), velocity, settle)
                 await self._settle(end_um, since_k, tolerance_um=tolerance, settle_s=settle)
+                # The readback from the rows that settled, before the status completes: a plan
+                # reads the device right after a set (list_scan's trigger_and_read), sooner
+                # than the next readback poll.
+                self._update_readback(error_rms=False)
         except TimeoutError as exc:
             if isinstance(exc, StagehilError):
                 raise

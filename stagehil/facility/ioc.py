@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stagehil.config import DEFAULT_CONFIG, load_config
+from stagehil.config import DEFAULT_CONFIG, add_override_option, config_of
 from stagehil.errors import ParameterError, UnavailableError
 
 DEFAULT_PREFIX = "STAGEHIL:"
@@ -73,6 +73,7 @@ def add_ioc_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, metavar="PATH",
                    help="the daemon's config: its [command] bind and [telemetry] pub are where the IOC connects, "
                         "its [safety] y_min_um/y_max_um the soft limits")
+    add_override_option(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"the PV name prefix (default {DEFAULT_PREFIX})")
     p.add_argument("--velocity", type=float, default=100.0, metavar="UM_PER_S",
                    help="initial .VELO: the peak velocity of a move, um/s (default 100)")
@@ -95,7 +96,7 @@ def run(args) -> dict:
         raise UnavailableError("stagehil ioc needs caproto: pip install 'stagehil[epics]'") from exc
     from stagehil.wire.auth import CurveKeys
 
-    config = load_config(args.config)
+    config = config_of(args)
     curve = CurveKeys.from_options(args.key, args.server_key)
     margin = float(args.margin)
     lo, hi = config.safety.y_min_um + margin, config.safety.y_max_um - margin

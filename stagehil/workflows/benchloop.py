@@ -524,9 +524,9 @@ def run_bench_loop(
 
 
 def _cmd_bench_loop(args) -> dict:
-    from stagehil.config import load_config
+    from stagehil.config import config_of
 
-    cfg = load_config(args.config)
+    cfg = config_of(args)
     return run_bench_loop(cfg, rate_hz=args.rate, duration_s=args.duration, subscribers=args.subscribers,
                           controller=args.controller)
 
@@ -570,13 +570,14 @@ def _print_bench_loop(r: dict) -> None:
 def add_bench_parser(sub):
     """Register ``bench`` and its ``loop`` sub-command on the CLI's subparsers; returns the
     ``bench`` sub-subparsers so that other benchmarks can be added beside ``loop``."""
-    from stagehil.config import DEFAULT_CONFIG
+    from stagehil.config import DEFAULT_CONFIG, add_override_option
 
     bench = sub.add_parser("bench", help="benchmarks (JSON out with --json; never asserted in tests)")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True)
     lp = bench_sub.add_parser("loop", help="the real-time loop with telemetry streaming, and its timing statistics")
     lp.add_argument("--config", type=Path, default=DEFAULT_CONFIG, metavar="PATH",
                     help=f"the config file (TOML, docs/config.md; default {DEFAULT_CONFIG})")
+    add_override_option(lp)
     lp.add_argument("--rate", type=float, help="loop rate, Hz (default: [loop] rate_hz)")
     lp.add_argument("--duration", type=float, default=10.0, help="seconds, for the baseline and for the loop (default 10)")
     lp.add_argument("--subscribers", type=int, default=1, help="telemetry SUB clients (default 1; 0: no publisher)")
