@@ -4,7 +4,7 @@
 The cable pulled mid-run is the simulator's pty closed behind a stable name (``link``, as
 /dev/serial/by-id/...), the daemon configured with that name; put back, a new pty behind it.
 
-The daemon's helpers are test_daemon's. The controller is ``open-loop``, which needs no
+The daemon's helpers are the harness's. The controller is ``open-loop``, which needs no
 stage model, so this module runs without the session's identification.
 """
 
@@ -18,12 +18,12 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from conftest import SIM_CONFIG, run_cli
-from stagehil.config import load_config
+from harness import daemon_settings, private_config, run_cli, set_args, stop_daemon, wait_state
 from stagehil.runtime.safety import FAULT_CAUSES
-from stagehil.wire import protocol
+from stagehil.wire import errors
 from stagehil_mdt69x import SimulatedMdt69x
-from test_daemon import daemon_config, free_port, start_daemon, stop_daemon, wait_state
+
+pytestmark = pytest.mark.daemon  # every test here starts `stagehil run`
 
 AMP_TIMEOUT_S = 2.0
 CLAMP_V = 90.0  # below [safety] u_max_v = 100 V
@@ -31,19 +31,15 @@ WAIT_S = 60.0  # bounds on "eventually"; a healthy daemon takes a fraction of a 
 
 
 def amplifier_config(directory, sim: SimulatedMdt69x, *, seed: int, on_link_lost: str | None = None, **options):
-    """config/sim.toml (open-loop, realtime off, free ports, stage ``seed``) with ``[amplifier]``
-    on ``sim``'s pty (its ``link`` if it has one). Returns ``(path, cmd_port, pub_port)``."""
-    base = directory / f"base-{seed}.toml"
-    text = SIM_CONFIG.read_text()
-    assert text.count('name = "adaptive-kp-inverse"') == 1
-    base.write_text(text.replace('name = "adaptive-kp-inverse"', 'name = "open-loop"'))
-    cmd_port, pub_port = free_port(), free_port()
-    path = daemon_config(base, directory, cmd_port=cmd_port, pub_port=pub_port, seed=seed)
+    """config/sim.toml (a copy with no stage model beside it; open-loop, realtime off, free
+    ports, stage ``seed``) with ``[amplifier]`` on ``sim``'s pty (its ``link`` if it has one).
+    Returns ``(path, overrides)``."""
+    path, _ = private_config(directory)
     opts = {"port": sim.link or sim.port, "timeout_s": AMP_TIMEOUT_S, "status_hz": 5.0, "clamp_v": CLAMP_V, **options}
-    lines = "".join(f"{key} = {json.dumps(value)}\n" for key, value in opts.items())
-    policy = "" if on_link_lost is None else f"on_link_lost = {json.dumps(on_link_lost)}\n"
-    path.write_text(path.read_text() + f'\n[amplifier]\nname = "mdt69x"\n{policy}\n[amplifier.options]\n{lines}')
-    return path, cmd_port, pub_port
+    policy = {} if on_link_lost is None else {"amplifier.on_link_lost": on_link_lost}
+    settings = daemon_settings(seed=seed, **{"controller.name": "open-loop", "amplifier.name": "mdt69x"}, **policy,
+                               **{f"amplifier.options.{key}": value for key, value in opts.items()})
+    return path, settings
 
 
 def until(predicate, what: str, timeout_s: float = WAIT_S):
@@ -83,12 +79,13 @@ def log_events(d: dict, event: str) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def bench(tmp_path_factory):
+def bench(spawn_daemon, tmp_path_factory):
     """A simulated MDT693B that powered up with 37.5 V restored, echo on and master scan on,
     and a daemon wired to it."""
     sim = SimulatedMdt69x(model="693B", limit_v=100.0, echo=True, offset_v=37.5, master_scan=True).start()
-    config, cmd_port, pub_port = amplifier_config(tmp_path_factory.mktemp("amp-daemon"), sim, seed=41)
-    d = start_daemon(config, cmd_port, pub_port)
+    directory = tmp_path_factory.mktemp("amp-daemon")
+    config, settings = amplifier_config(directory, sim, seed=41)
+    d = spawn_daemon(config, directory, settings)
     yield sim, d
     stop_daemon(d)
     sim.stop()
@@ -237,7 +234,7 @@ def test_the_link_lost_mid_run_latches_fault_amplifier_until_a_reset_once_it_is_
         assert np.all(settled[:, fields.index("ao_v")] == 0.0)
 
         # reset_fault while the link is down: refused, the fault stays
-        with pytest.raises(protocol.CommandError, match="the amplifier's link is still lost") as info:
+        with pytest.raises(errors.CommandError, match="the amplifier's link is still lost") as info:
             c.reset_fault()
         assert info.value.code == "bad_state"
         assert c.status()["state"] == "fault"
@@ -297,8 +294,8 @@ def test_an_amplifier_that_cannot_be_made_ready_is_a_clean_start_error(tmp_path,
     with SimulatedMdt69x(**device) as sim:
         if fault:
             sim.set_fault(fault)
-        config, _, _ = amplifier_config(tmp_path, sim, seed=42, timeout_s=0.5)
-        proc = run_cli("run", "--config", str(config), timeout=240)
+        config, settings = amplifier_config(tmp_path, sim, seed=42, timeout_s=0.5)
+        proc = run_cli("run", "--config", str(config), *set_args(settings), timeout=240)
         assert proc.returncode == code, proc.stderr
         lines = [line for line in proc.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
@@ -307,8 +304,8 @@ def test_an_amplifier_that_cannot_be_made_ready_is_a_clean_start_error(tmp_path,
 
 def test_config_check_names_a_bad_amplifier_option(tmp_path):
     with SimulatedMdt69x() as sim:
-        config, _, _ = amplifier_config(tmp_path, sim, seed=43, clamp_v=120.0)
-        proc = run_cli("config", "check", str(config), timeout=120)
+        config, settings = amplifier_config(tmp_path, sim, seed=43, clamp_v=120.0)
+        proc = run_cli("config", "check", str(config), *set_args(settings), timeout=120)
         assert proc.returncode == 2
         assert "amplifier.options.clamp_v = 120 V is above safety.u_max_v = 100 V" in proc.stderr
         assert sim.received == []  # checked without a byte sent

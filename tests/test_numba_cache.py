@@ -7,11 +7,15 @@ another module's kernels or constants would otherwise run stale code after that 
 
 from __future__ import annotations
 
+import pytest
+
 import json
 import os
 import re
 import subprocess
 import sys
+
+pytestmark = pytest.mark.slow  # every kernel compiled from an empty cache, in subprocesses
 
 SHOW = (
     "import json, os, numpy as np\n"

@@ -7,13 +7,17 @@ environment and runs the daemon from it. Here the wheel's file list is compared 
 
 from __future__ import annotations
 
+import pytest
+
 import subprocess
 import sys
 import tarfile
 import zipfile
 from pathlib import Path
 
-from conftest import ROOT
+from harness import ROOT
+
+pytestmark = pytest.mark.slow  # builds the wheel
 
 SOURCE_TOPS = ("stagehil/", "drivers/stagehil_")
 

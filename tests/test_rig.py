@@ -16,7 +16,7 @@ import pytest
 
 from stagehil.config import parse_config
 from stagehil.control import controller_class
-from stagehil.daemon.startup import device_of
+from stagehil.daemon.startup import stage_claim
 from stagehil.errors import ConfigError, DriverStateError, ParameterError
 from stagehil.numerics.reference import parse_reference
 from stagehil.runtime.cycle import BASE_FIELDS, SLOT
@@ -53,7 +53,7 @@ def test_the_rig_of_a_config_is_its_controller_on_its_stage_model(tmp_path):
     assert rig.controller.name == "pid"
     assert rig.controller.params.model_dump() == rig.stage.tuned("pid").params  # the tuned ones
     assert rig.cycle.fields == BASE_FIELDS + controller_class("pid").fields
-    assert rig.caps.simulated and rig.device == device_of(cfg)
+    assert rig.caps.simulated and stage_claim(cfg).device == rig.device
     # another controller, its parameters over the tuned ones; no model at all
     rig = Rig.build(cfg, "pid", {"kp": 0.0}, stage=None)
     assert rig.stage is None and rig.controller.params.kp == 0.0

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import zmq
 
-from conftest import ROOT
+from harness import ROOT
 from stagehil.facility.session import Session, SessionClosed, StateTimeout, StatusCache
 from stagehil.wire import commands, replies, telemetry
 from stagehil.wire.client import DaemonTimeout

@@ -52,8 +52,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import nnls
-from scipy.signal import lfilter
 
 from stagehil.numerics import _kpjit
 from stagehil.errors import ModelFileError, ParameterError
@@ -463,6 +461,10 @@ class CreepModel:
         out = np.empty((u.size, taus.size))
         if u.size == 0:
             return out
+        # scipy.signal and scipy.optimize take about 1.3 s to import: only fitting needs them, so
+        # the daemon, config check and every command that only loads a model start without.
+        from scipy.signal import lfilter
+
         for k, tau in enumerate(taus):
             a = np.exp(-dt_s / tau)
             z, _ = lfilter([1.0 - a], [1.0, -a], u, zi=[a * u[0]])
@@ -671,6 +673,8 @@ def _solve_ridged(chol: np.ndarray, b: np.ndarray, *, nonnegative: bool) -> np.n
     (Lawson-Hanson NNLS) or unconstrained (two triangular solves)."""
     z = np.linalg.solve(chol, b)
     if nonnegative:
+        from scipy.optimize import nnls  # imported here: see regressors
+
         return nnls(chol.T, z, maxiter=50 * chol.shape[0])[0]
     return np.linalg.solve(chol.T, z)
 
