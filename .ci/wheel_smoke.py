@@ -45,9 +45,12 @@ def ok(what: str) -> None:
 def main(checkout: Path, work: Path) -> None:
     import stagehil
 
+    import sysconfig
+
     here = Path(stagehil.__file__).resolve()
-    if checkout.resolve() in here.parents:
-        fail(f"stagehil was imported from the checkout ({here}), not from the installed wheel")
+    site = Path(sysconfig.get_paths()["purelib"]).resolve()
+    if site not in here.parents:
+        fail(f"stagehil was imported from {here}, not from the installed wheel in {site}")
     ok(f"stagehil {stagehil.__version__} imported from {here.parent}")
 
     proc = stagehil("--version", work=work)
