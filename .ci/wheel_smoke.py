@@ -32,7 +32,7 @@ def fail(what: str, detail: str = "") -> None:
     sys.exit(1)
 
 
-def stagehil(*args: str, work: Path, timeout_s: float = 600.0) -> subprocess.CompletedProcess:
+def run_stagehil(*args: str, work: Path, timeout_s: float = 600.0) -> subprocess.CompletedProcess:
     """The installed console script, run in ``work`` (outside the checkout)."""
     exe = Path(sys.executable).with_name("stagehil")
     return subprocess.run([str(exe), *args], cwd=work, capture_output=True, text=True, timeout=timeout_s)
@@ -53,7 +53,7 @@ def main(checkout: Path, work: Path) -> None:
         fail(f"stagehil was imported from {here}, not from the installed wheel in {site}")
     ok(f"stagehil {stagehil.__version__} imported from {here.parent}")
 
-    proc = stagehil("--version", work=work)
+    proc = run_stagehil("--version", work=work)
     if proc.returncode != 0 or proc.stdout.strip() != f"stagehil {stagehil.__version__}":
         fail("stagehil --version", proc.stdout + proc.stderr)
     ok(proc.stdout.strip())
@@ -63,7 +63,7 @@ def main(checkout: Path, work: Path) -> None:
     model = work / "kp.json"
     short = ["--set", "identify.levels=8", "--set", "identify.reversals=10", "--set", "identify.validation_s=0.5",
              "--set", "identify.dynamics_levels=1", "--set", "identify.dynamics_periods=2"]
-    proc = stagehil("identify", "--config", str(config), *short, "--out", str(model), "--json", work=work)
+    proc = run_stagehil("identify", "--config", str(config), *short, "--out", str(model), "--json", work=work)
     if proc.returncode != 0:
         fail("stagehil identify", proc.stderr)
     result = json.loads(proc.stdout)
@@ -71,14 +71,14 @@ def main(checkout: Path, work: Path) -> None:
 
     at = ["--set", f"model.path={json.dumps(str(model))}", "--set", 'command.bind="tcp://127.0.0.1:0"',
           "--set", 'telemetry.pub="tcp://127.0.0.1:0"', "--set", 'loop.realtime="off"']
-    proc = stagehil("config", "check", str(config), *at, "--json", work=work)
+    proc = run_stagehil("config", "check", str(config), *at, "--json", work=work)
     if proc.returncode != 0:
         fail("stagehil config check", proc.stderr)
     ok(f"config check: {json.loads(proc.stdout)['controller']}")
 
     run_daemon(config, at, work)
 
-    proc = stagehil("ioc", "--help", work=work)
+    proc = run_stagehil("ioc", "--help", work=work)
     if proc.returncode != 0 or "--prefix" not in proc.stdout:
         fail("stagehil ioc --help", proc.stdout + proc.stderr)
     import caproto  # noqa: F401  (the epics extra)
