@@ -52,8 +52,10 @@ from stagehil.control import controller_names
 from stagehil.errors import StagehilError
 from stagehil.numerics.reference import parse_reference
 from stagehil.runtime.rig import Rig
+from stagehil.runtime.cycle import SLOT
 from stagehil.runtime.safety import SafetyFault, SafetyLimits
 from stagehil.runtime.stagefile import load_stage_model_if_any
+from stagehil.wire.telemetry import Rows
 from stagehil.workflows.simulate import after_fault, run_simulation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,7 +107,8 @@ def destabilise(cfg: Config, kp_factor: float) -> dict:
         piezo_after = driver.piezo_v
     if trip is not None and k < n_change:  # the loop it starts from is not stable on this stage
         return {"ki_per_s": ki, "kp_raised": kp_bad, "tripped": False, "tripped_before_change": str(trip)}
-    eb = np.abs(band(rows[:, cycle.fields.index("e_um")], cfg))
+    rows = Rows(cycle.fields, rows)
+    eb = np.abs(band(rows["e_um"], cfg))
     end = k if trip is not None else n
     normal = float(np.max(eb[n_change - int(0.5 / dt) : n_change]))
     above = np.flatnonzero(eb[n_change:end] > normal)
@@ -120,7 +123,7 @@ def destabilise(cfg: Config, kp_factor: float) -> dict:
                    latency_from_onset_ms=None if k_onset is None else (k - k_onset) * dt * 1e3,
                    latency_from_limit_ms=None if not at_limit.size else (k - n_change - int(at_limit[0])) * dt * 1e3,
                    safe_after_change_ms=(k - n_change + cycle.safety.fault_ramp_n) * dt * 1e3,
-                   piezo_v_after=piezo_after, last_row_u_v=float(rows[-1, cycle.fields.index("u_v")]))
+                   piezo_v_after=piezo_after, last_row_u_v=float(rows["u_v"][-1]))
     return out
 
 
@@ -206,7 +209,7 @@ def supervisor_ns(cfg: Config) -> float:
         code = kernel(s, 30.0, 30.0, 40.0)
         if code:
             raise AssertionError
-        row[7] = 0.0
+        row[SLOT["fault_code"]] = 0.0  # what the cycle writes of the kernel's verdict
 
     one()
     n = 200_000

@@ -91,6 +91,7 @@ def run_stage(name: str, scratch: str) -> dict:
     from stagehil.control import ControllerRefused, controller_names
     from stagehil.runtime.rig import Rig
     from stagehil.runtime.stagefile import load_stage_model_if_any
+    from stagehil.wire.telemetry import Rows
     from stagehil.workflows.identify import run_identification
     from stagehil.workflows.simulate import run_simulation
     from stagehil.workflows.tune import tune_all
@@ -121,7 +122,7 @@ def run_stage(name: str, scratch: str) -> dict:
                                                     "reference_range_um", "floor_rms_um", "fault")}
             # how near the run came to the oscillation detector's limits (1 trips it)
             runs[ctl][ref]["oscillation_peak_ratio"] = limits.oscillation_peak_ratio(
-                *(rows[:, fields.index(f)] for f in ("y_um", "yd_um", "u_v")))
+                *(Rows(fields, rows)[f] for f in ("y_um", "yd_um", "u_v")))
     d = ident["dynamics"]
     return {
         "stage": name,

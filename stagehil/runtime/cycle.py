@@ -114,11 +114,15 @@ class Cycle:
         ao = self._ao
         v = ao[0] = u * self._inv_gain
         self._write(ao)
+        self._fill(row, k, yd, y, y - yd, u, v)
+
+    def _fill(self, row: np.ndarray, k: int, yd: float, y: float, e: float, u: float, v: float) -> None:
+        """The row of a cycle that ran: its base columns by slot, then the controller's values."""
         row[_T] = k * self.dt_s
         row[_K] = k
         row[_YD] = yd
         row[_Y] = y
-        row[_E] = y - yd
+        row[_E] = e
         row[_U] = u
         row[_AO] = v
         row[_FAULT] = self.fault_code
@@ -135,15 +139,7 @@ class Cycle:
         ao = self._ao
         v = ao[0] = u * self._inv_gain
         self._write(ao)
-        row[_T] = k * self.dt_s
-        row[_K] = k
-        row[_YD] = y
-        row[_Y] = y
-        row[_E] = 0.0
-        row[_U] = u
-        row[_AO] = v
-        row[_FAULT] = self.fault_code
-        row[self._n_base :] = self._tel
+        self._fill(row, k, y, y, 0.0, u, v)
         return y
 
     def failed_row(self, k: int, row: np.ndarray) -> None:

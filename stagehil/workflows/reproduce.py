@@ -33,6 +33,7 @@ from stagehil.numerics.excitation import paper_complex_voltage, triangle
 from stagehil.numerics.hysteresis import KPOperator, identify_lms
 from stagehil.runtime.rig import Rig
 from stagehil.runtime.stagefile import load_stage_model
+from stagehil.wire.telemetry import Rows
 from stagehil.workflows.identify import drive_open_loop, run_identification
 from stagehil.workflows.progress import Progress, report_to
 from stagehil.workflows.report import make_report
@@ -94,12 +95,13 @@ def _comparison_figure(runs: dict[str, tuple[np.ndarray, tuple[str, ...]]], path
     FigureCanvasAgg(fig)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     first = next(iter(runs.values()))
-    rows, fields = first
-    t = rows[:, fields.index("t")]
-    ax1.plot(t, rows[:, fields.index("yd_um")], "k--", lw=1.0, label="desired")
-    for name, (rows, fields) in runs.items():
-        ax1.plot(t, rows[:, fields.index("y_um")], lw=0.8, label=name)
-        ax2.plot(t, rows[:, fields.index("e_um")], lw=0.6, label=name)
+    desired = Rows(first[1], first[0])
+    t = desired["t"]
+    ax1.plot(t, desired["yd_um"], "k--", lw=1.0, label="desired")
+    for name, (array, fields) in runs.items():
+        rows = Rows(fields, array)
+        ax1.plot(t, rows["y_um"], lw=0.8, label=name)
+        ax2.plot(t, rows["e_um"], lw=0.6, label=name)
     ax1.set_ylabel("position (um)")
     ax2.set_ylabel("tracking error (um)")
     ax2.set_xlabel("time (s)")

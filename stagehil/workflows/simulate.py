@@ -25,6 +25,7 @@ from stagehil.numerics.reference import parse_reference
 from stagehil.runtime.cycle import Cycle
 from stagehil.runtime.rig import FROM_CONFIG, Rig
 from stagehil.runtime.safety import FAULT_CAUSES, SafetyFault
+from stagehil.wire.telemetry import Rows
 
 if TYPE_CHECKING:
     from stagehil.runtime.rig import StageGiven
@@ -99,9 +100,9 @@ def run_simulation(
             rows = after_fault(cycle, rows, k, trip, u_safe=cfg.safety.u_min_v)
 
     first = int(round(settle_s / dt))
-    fields = cycle.fields
     end = n if trip is None else k  # the metrics: samples before the tripping cycle
-    e, ydm = rows[first:end, fields.index("e_um")], rows[first:end, fields.index("yd_um")]
+    tracked = Rows(cycle.fields, rows[first:end])
+    e, ydm = tracked["e_um"], tracked["yd_um"]
     lsb = (caps.ai_range_v[1] - caps.ai_range_v[0]) / 2**caps.ai_bits
     if e.size:
         metrics = tracking_metrics(e, ydm)
