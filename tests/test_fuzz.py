@@ -102,11 +102,11 @@ def fuzz_daemon(kp_config, spawn_daemon, tmp_path_factory):
     stop_daemon(d)
 
 
-def view(status: dict) -> tuple:
+def view(status) -> tuple:
     """What no refused request may change."""
-    c = status["controller"]
-    return (status["state"], json.dumps(status["reference"], sort_keys=True), c["name"],
-            json.dumps(c.get("params"), sort_keys=True), status["fault"], status["job"])
+    reference = None if status.reference is None else status.reference.to_json()
+    return (status.state, reference, status.controller.name, json.dumps(status.controller.params, sort_keys=True),
+            status.fault, status.job)
 
 
 def test_ten_thousand_bad_requests_end_nothing_and_change_nothing(fuzz_daemon):

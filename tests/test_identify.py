@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import stagehil
 from harness import ROOT, SIM_CONFIG, run_cli, run_cli_json, set_args
 from stagehil.runtime.stagefile import load_stage_model
 
@@ -41,7 +43,9 @@ def test_the_model_file_reproduces_the_stage(nnls_result):
     assert made["fitted_on"]["driver"] == "sim" and made["method"] == "nnls" and made["levels"] == 60
     assert made["validation"]["max_error_pct"] == pytest.approx(result["validation"]["max_error_pct"])
     assert made["config"]["driver"] == {"name": "sim", "options": made["fitted_on"]["driver_options"]}
-    assert made["config_path"] == str(SIM_CONFIG) and made["stagehil_version"] == stagehil.__version__
+    # the session's identify ran on a verbatim copy of config/sim.toml (harness.private_config)
+    assert Path(made["config_path"]).read_text() == SIM_CONFIG.read_text()
+    assert made["stagehil_version"] == stagehil.__version__
     assert made["created_utc"] and made["migrated_from"] is None
     assert (model.weights >= 0).all()
     # A full stroke of the settled model spans about gain x 100 V = 75 um.

@@ -30,11 +30,12 @@ from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import pydantic
-from stagehil.jit import kernel
 
+from stagehil.control._surface import surface_polynomial
 from stagehil.errors import ParameterError, format_validation_error
+from stagehil.jit import kernel
 from stagehil.numerics.hysteresis import KPModel
-from stagehil.numerics.plant import DiscreteSecondOrder
+from stagehil.numerics.plant import DiscreteSecondOrder, discretize_resonance
 from stagehil.numerics.stagemodel import StageModel, TunedController
 
 
@@ -70,8 +71,6 @@ class ControllerContext:
         the actuator range of ``[safety]``, the nominal plant (``[plant]`` if the config has
         one, else the stage model's identified dynamics), the stage model, and (from the
         driver's ``Capabilities``) the output's resolution in piezo volts."""
-        from stagehil.numerics.plant import discretize_resonance
-
         dt = cfg.period_s
         u_step = 0.0
         if caps is not None and caps.ao_bits:
@@ -121,8 +120,6 @@ class ControllerContext:
 
     def surface(self, bandwidth_hz: float) -> tuple[float, float]:
         """``(c1, c2)`` of the error surface, or an error naming the parameter."""
-        from stagehil.control._surface import surface_polynomial
-
         try:
             return surface_polynomial(bandwidth_hz, self.dt_s)
         except ParameterError as exc:

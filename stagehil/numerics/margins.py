@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from stagehil.errors import ParameterError
+from stagehil.numerics.plant import discretize_resonance
 
 MIN_GAIN_MARGIN_DB = 6.0
 MIN_PHASE_MARGIN_DEG = 40.0
@@ -144,8 +145,6 @@ def loop_response(controller, dynamics, *, y0_um: float, dt_s: float, h_per_v: f
 
     Raises ``ParameterError`` when the closed loop runs away (to the actuator's limits, or
     growing from period to period): it is unstable on the identified stage."""
-    from stagehil.numerics.plant import discretize_resonance
-
     probe = probe_sequence()
     n = probe.size
     fields = tuple(controller.fields)

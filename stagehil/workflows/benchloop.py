@@ -39,8 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from stagehil.wire import errors, telemetry
-from stagehil.wire.telemetry import TelemetryHeader
+from stagehil.config import DEFAULT_CONFIG, add_override_option, config_of
 from stagehil.errors import ParameterError, StagehilError
 from stagehil.runtime.loop import (
     DEFAULT_OVERRUN_FAULT_AFTER,
@@ -52,6 +51,8 @@ from stagehil.runtime.loop import (
     realtime_restore,
     realtime_setup,
 )
+from stagehil.wire import errors, telemetry
+from stagehil.wire.telemetry import TelemetryHeader
 
 REFERENCE = "paper-triangle"
 WARMUP_CYCLES = 2000  # unpaced cycles holding the start position: JIT code loaded, caches warm
@@ -515,8 +516,6 @@ def run_bench_loop(
 
 
 def _cmd_bench_loop(args) -> dict:
-    from stagehil.config import config_of
-
     cfg = config_of(args)
     return run_bench_loop(cfg, rate_hz=args.rate, duration_s=args.duration, subscribers=args.subscribers,
                           controller=args.controller)
@@ -561,8 +560,6 @@ def _print_bench_loop(r: dict) -> None:
 def add_bench_parser(sub):
     """Register ``bench`` and its ``loop`` sub-command on the CLI's subparsers; returns the
     ``bench`` sub-subparsers so that other benchmarks can be added beside ``loop``."""
-    from stagehil.config import DEFAULT_CONFIG, add_override_option
-
     bench = sub.add_parser("bench", help="benchmarks (JSON out with --json; never asserted in tests)")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True)
     lp = bench_sub.add_parser("loop", help="the real-time loop with telemetry streaming, and its timing statistics")

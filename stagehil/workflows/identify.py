@@ -22,6 +22,7 @@ import numpy as np
 
 import stagehil
 from stagehil.config import Config, IoConfig
+from stagehil.control._linear import major_loop, major_loop_line
 from stagehil.errors import ParameterError
 from stagehil.numerics import excitation
 from stagehil.numerics.dynamics import DynamicsPlan, dynamics_excitation, estimate_response, identify_dynamics
@@ -31,6 +32,7 @@ from stagehil.runtime.daq import DaqDriver
 from stagehil.runtime.rig import Rig
 from stagehil.runtime.stagefile import save_stage_model
 from stagehil.workflows.progress import Progress, report_to
+from stagehil.workflows.tune import evaluate_defaults, tuned_controllers
 
 FIT_ROWS = 60_000  # rows the NNLS fit keeps after thinning (KP is rate independent)
 LMS_ROWS = 2_000  # rows per LMS epoch: many short epochs converge faster than a few long ones
@@ -196,8 +198,6 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
         stagehil_version=stagehil.__version__,
         created_utc=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     ))
-    from stagehil.workflows.tune import evaluate_defaults, tuned_controllers
-
     say(2, len(FIT_STEPS), f"identify: {FIT_STEPS[2]}")
     defaults = evaluate_defaults(cfg, stage)
     stage = stage.with_controllers(tuned_controllers(defaults, source="identify", rate_hz=rate))
@@ -229,8 +229,6 @@ def fit_identification(cfg: Config, signal: IdentificationSignal, y: np.ndarray,
 def hysteresis_width_pct(model) -> float:
     """The widest gap between the KP model's ascending and descending major-loop branches, %
     of its output range (the simulator's ``hysteresis_pct``)."""
-    from stagehil.control._linear import major_loop
-
     _, up, down = major_loop(model, 201)
     return float(100.0 * np.max(np.abs(up - down)) / max(up.max() - up.min(), 1e-12))
 
@@ -242,8 +240,6 @@ def fit_dynamics(signal: IdentificationSignal, y: np.ndarray, model, rate_hz: fl
     flat; the DC gain reported is the large-signal one, the slope of the KP model's major
     loop, and the small-signal ones stay under ``operating_points``."""
     from dataclasses import replace
-
-    from stagehil.control._linear import major_loop_line
 
     frf = estimate_response(y[signal.dynamics_from :], signal.dynamics)
     dyn = identify_dynamics(frf, rate_hz)

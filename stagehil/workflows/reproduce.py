@@ -27,7 +27,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from stagehil.config import Config, parse_config
+from stagehil.config import Config, ModelConfig, parse_config
 from stagehil.control import controller_names
 from stagehil.numerics.excitation import paper_complex_voltage, triangle
 from stagehil.numerics.hysteresis import KPOperator, identify_lms
@@ -38,6 +38,7 @@ from stagehil.workflows.identify import drive_open_loop, run_identification
 from stagehil.workflows.progress import Progress, report_to
 from stagehil.workflows.report import make_report
 from stagehil.workflows.simulate import run_simulation
+from stagehil.workflows.tune import tune_all
 
 DURATION_S, SETTLE_S = 5.0, 1.0
 REFERENCES = ("paper-triangle", "paper-complex")
@@ -123,9 +124,6 @@ def reproduce(cfg: Config, out: Path, *, progress: Progress | None = None) -> di
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     ident = run_identification(cfg, out_path=out / "sim-kp.json", progress=progress)
-    from stagehil.config import ModelConfig
-    from stagehil.workflows.tune import tune_all
-
     tune_all(cfg.model_copy(update={"model": ModelConfig(path=(out / "sim-kp.json").resolve())}), progress=progress)
     model = load_stage_model(out / "sim-kp.json")
     paper_ident = paper_identification(cfg, progress=progress)

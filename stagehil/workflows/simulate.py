@@ -126,12 +126,12 @@ def run_simulation(
     if record is not None:
         from stagehil.workflows.record import Recorder
 
-        with Recorder(record, fields, overwrite=overwrite, meta={"kind": "simulate", **{k: v for k, v in result.items()}}) as rec:
+        with Recorder(record, cycle.fields, overwrite=overwrite, meta={"kind": "simulate", **{k: v for k, v in result.items()}}) as rec:
             rec.append(rows)
     if trip is not None and on_fault == "raise":
         trip.result = result
         raise trip
-    return result, rows, fields
+    return result, rows, cycle.fields
 
 
 def after_fault(cycle: Cycle, rows: np.ndarray, k: int, trip: SafetyFault, *, u_safe: float) -> np.ndarray:

@@ -47,6 +47,7 @@ from stagehil.numerics.stagemodel import SavedMargins, StageModel, TunedControll
 from stagehil.runtime.rig import Rig
 from stagehil.runtime.stagefile import load_stage_model_if_any, save_stage_model
 from stagehil.workflows.progress import Progress, report_to
+from stagehil.workflows.simulate import run_simulation
 
 TUNING_REFERENCE = "multisine"
 TUNING_DURATION_S = 3.0
@@ -141,8 +142,6 @@ class Stage:
 
     def tracking(self, name: str, params: dict[str, Any], *, reference: str = TUNING_REFERENCE) -> float:
         """RMS tracking error (um) on the model stage; inf if the run faults or fails."""
-        from stagehil.workflows.simulate import run_simulation
-
         try:
             result, _, _ = run_simulation(
                 self.model_cfg, controller=name, reference=reference, duration_s=TUNING_DURATION_S,
