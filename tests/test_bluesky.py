@@ -316,8 +316,8 @@ def test_a_move_outside_the_limits_or_in_fault_raises_and_changes_nothing(rig):
     # The readback once the move has settled, as a plan reads it right after (not a poll later);
     # and where the daemon has the stage.
     assert abs(call_in_bluesky_event_loop(stage.y_um.get_value()) - 5.0) <= TOLERANCE_UM
-    fields, rows = newest_rows(client, 200)
-    assert np.all(np.abs(rows[:, fields.index("y_um")] - 5.0) <= TOLERANCE_UM)
+    rows = newest_rows(client, 200)
+    assert np.all(np.abs(rows["y_um"] - 5.0) <= TOLERANCE_UM)
 
 
 def same_reference(a, b) -> bool:

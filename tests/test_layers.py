@@ -92,9 +92,6 @@ WHY: dict[str, str] = {
                "file, the errors and the kernels' decorator (never the daemon, the cli or a workflow)",
 }
 
-# Back edges not yet removed (module, target): none is left; a new one needs a reason here.
-TRANSITIONAL: frozenset[tuple[str, str]] = frozenset()
-
 
 # ---------------------------------------------------------------------------------------------
 # The check
@@ -171,7 +168,7 @@ def allowed(module: str, target: str) -> bool:
         return target == API_TARGETS.get(module)
     if target_layer == "api":
         return False
-    if target_layer == layer or (module, target) in TRANSITIONAL:
+    if target_layer == layer:
         return True
     return bool(_names(target) & ALLOWED[layer])
 
@@ -264,10 +261,6 @@ def test_the_whitelists_name_layers_and_modules_that_exist():
         for name in names:
             assert name in LAYERS or any(_covers(name, m) for m in KNOWN), f"ALLOWED[{layer!r}] names {name}, which is nothing"
     assert set(API_TARGETS) == set(LAYERS["api"]) and set(API_TARGETS.values()) <= KNOWN
-
-
-def test_no_transitional_back_edge_is_left():
-    assert not TRANSITIONAL, f"back edges still allowed by TRANSITIONAL: {sorted(TRANSITIONAL)}"
 
 
 def _a_module_of(layer: str) -> str:

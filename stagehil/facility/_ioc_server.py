@@ -609,17 +609,23 @@ def serve(*, prefix: str, command: str, telemetry: str, curve, limits, velocity:
     ioc = StageIOC(prefix=prefix, command=command, telemetry=telemetry, curve=curve, limits=limits,
                    velocity=velocity, tolerance=tolerance, settle_s=settle_s)
     _log.info("ioc.start", prefix=prefix, command=command, telemetry=telemetry, pvs=len(ioc.pvdb))
-    ctx = Context(ioc.pvdb, get_server_address_list())
-    reservation = _reserve_a_free_port(ctx)
+    reservation = None
 
-    def bound() -> dict:
-        if reservation is not None:  # caproto's own UDP socket now holds the port
-            reservation.close()
-        return {"ca_port": ctx.ca_server_port, "tcp_port": ctx.port}
+    async def main() -> None:
+        nonlocal reservation
+        ctx = Context(ioc.pvdb, get_server_address_list())  # in the loop it runs in (caproto's queues)
+        reservation = _reserve_a_free_port(ctx)
 
-    ioc.on_bound = bound
+        def bound() -> dict:
+            if reservation is not None:  # caproto's own UDP socket now holds the port
+                reservation.close()
+            return {"ca_port": ctx.ca_server_port, "tcp_port": ctx.port}
+
+        ioc.on_bound = bound
+        await ctx.run()
+
     try:
-        asyncio.run(ctx.run())
+        asyncio.run(main())
     except KeyboardInterrupt:
         pass
     finally:
