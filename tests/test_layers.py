@@ -68,11 +68,13 @@ ALLOWED: dict[str, frozenset[str]] = {
                           "stagehil", "stagehil.errors", "stagehil.jit", "drivers"}),
 }
 
-API_TARGETS: dict[str, str] = {
-    "stagehil.hysteresis": "stagehil.numerics.hysteresis",
-    "stagehil.daq": "stagehil.runtime.daq",
-    "stagehil.client": "stagehil.wire.client",
-    "stagehil.bluesky": "stagehil.facility.bluesky",
+API_TARGETS: dict[str, tuple[str, ...]] = {
+    # the design contract's KPModel.save / KPModel.load: the file through the stage-model file's
+    # module, so that the numeric core itself does no I/O
+    "stagehil.hysteresis": ("stagehil.numerics.hysteresis", "stagehil.numerics.stagemodel", "stagehil.runtime.stagefile"),
+    "stagehil.daq": ("stagehil.runtime.daq",),
+    "stagehil.client": ("stagehil.wire.client",),
+    "stagehil.bluesky": ("stagehil.facility.bluesky",),
 }
 """Each public alias and the one module it re-exports."""
 
@@ -87,7 +89,7 @@ WHY: dict[str, str] = {
     "facility": "a facility client imports only the wire, config, errors, log, systemd and the tracking "
                 "metrics: it talks to the daemon, never to the loop",
     "cli": "the cli imports any layer but the public aliases",
-    "api": "a public alias re-exports its own module only",
+    "api": "a public alias re-exports its own modules only (API_TARGETS)",
     "drivers": "a driver imports only the numeric core, the driver and amplifier protocols, the stage-model "
                "file, the errors and the kernels' decorator (never the daemon, the cli or a workflow)",
 }
@@ -165,7 +167,7 @@ def allowed(module: str, target: str) -> bool:
     public alias imports its own module only, and nothing of stagehil imports an alias."""
     layer, target_layer = layer_of(module), layer_of(target)
     if layer == "api":
-        return target == API_TARGETS.get(module)
+        return target in API_TARGETS.get(module, ())
     if target_layer == "api":
         return False
     if target_layer == layer:
@@ -260,7 +262,7 @@ def test_the_whitelists_name_layers_and_modules_that_exist():
     for layer, names in ALLOWED.items():
         for name in names:
             assert name in LAYERS or any(_covers(name, m) for m in KNOWN), f"ALLOWED[{layer!r}] names {name}, which is nothing"
-    assert set(API_TARGETS) == set(LAYERS["api"]) and set(API_TARGETS.values()) <= KNOWN
+    assert set(API_TARGETS) == set(LAYERS["api"]) and {t for ts in API_TARGETS.values() for t in ts} <= KNOWN
 
 
 def _a_module_of(layer: str) -> str:

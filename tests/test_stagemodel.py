@@ -219,3 +219,25 @@ def test_the_stage_model_reproduce_left_in_the_docs_loads(cfg):
     assert {n: c.model_dump(exclude_unset=True) for n, c in model.controllers.items()} == doc["controllers"]
     assert model.provenance.fitted_on.model_dump(exclude_unset=True) == doc["fitted_on"]
     assert model.provenance.training.model_dump() == doc["fit"]["training"]
+
+
+def test_the_public_hysteresis_path_keeps_the_contracts_save_and_load(tmp_path):
+    """design.md's ``stagehil.hysteresis``: ``identify_nnls(...)`` gives a model with ``save(path)``,
+    ``KPModel.load(path)`` reads it back (or the KP part of any stage-model file, migrated), and
+    what was saved is a stage-model file stagehil loads (the numeric core itself writes nothing)."""
+    import numpy as np
+
+    from stagehil.hysteresis import KPModel, KPOperator, identify_nnls
+    from stagehil.runtime.stagefile import load_stage_model
+
+    u = np.concatenate([np.linspace(0.0, 100.0, 400), np.linspace(100.0, 20.0, 300), np.linspace(20.0, 70.0, 200)])
+    model = identify_nnls(KPOperator(0.0, 100.0, 10), u, 0.75 * u + 0.002 * u**1.5)
+    path = model.save(tmp_path / "kp.json")
+    again = KPModel.load(path)
+    assert isinstance(again, KPModel)
+    np.testing.assert_array_equal(again.weights, model.weights)
+    stage = load_stage_model(path)
+    assert stage.dynamics is None and not stage.controllers
+    np.testing.assert_array_equal(stage.kp.weights, model.weights)
+    older = KPModel.load(FIXTURES / "kp-model-v2.json")  # a file of an earlier format, migrated
+    assert older.weights.size == older.operator.size
