@@ -485,7 +485,7 @@ class Service:
                 # Refused rather than let through and latched again at the next turn: the state
                 # stays fault throughout (no idle in between for a client to act on or a run to
                 # start in), and the reply says what to do.
-                raise protocol.ProtocolError(
+                raise ProtocolError(
                     "bad_state", f"the amplifier's link is still lost ({down}): reset_fault is accepted once it "
                     "reconnects (status.amplifier.state ok; the daemon retries at every status poll); or set "
                     "[amplifier] on_link_lost = \"warn\" to run without it supervised")
