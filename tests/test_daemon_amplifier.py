@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from harness import daemon_settings, private_config, run_cli, set_args, stop_daemon, wait_state
+from stagehil.config import load_config
 from stagehil.runtime.safety import FAULT_CAUSES
 from stagehil.wire import errors
 from stagehil_mdt69x import SimulatedMdt69x
@@ -150,8 +151,8 @@ def test_a_silent_amplifier_shows_in_status_and_never_stalls_a_reply(bench):
         assert lost.errors >= 1
         assert len(log_events(d, "amplifier.lost")) == 1
         # Lost with the loop idle, holding its output: the fault latches too (on_link_lost = "fault")
-        faulted = until(lambda: (s := c.status())["state"] == "fault" and s, "the fault latched")
-        assert faulted["fault_cause"] == "amplifier"
+        faulted = until(lambda: (s := c.status()).state == "fault" and s, "the fault latched")
+        assert faulted.fault_cause == "amplifier"
         # An estop with the amplifier dead: the loop faults at once, the amplifier's safe state
         # is attempted (and recorded as failed), the reply never waits for it.
         unsafe(sim)
@@ -183,71 +184,70 @@ def test_sigterm_leaves_the_amplifier_safe(bench):
 
 
 @contextmanager
-def unpluggable(directory, *, seed: int, on_link_lost: str | None = None):
+def unpluggable(spawn_daemon, directory, *, seed: int, on_link_lost: str | None = None):
     """A simulated MDT693B behind a stable name (as /dev/serial/by-id/...), a daemon configured
     with that name, and the loop running paper-triangle. ``sim.stop()`` pulls the cable (the
     pty closes: the daemon's reads fail and the node goes away), ``sim.start()`` puts it back
     on a new pty behind the same name."""
     sim = SimulatedMdt69x(model="693B", limit_v=100.0, link=directory / "usb-Thorlabs_MDT693B-if00").start()
-    config, cmd_port, pub_port = amplifier_config(directory, sim, seed=seed, on_link_lost=on_link_lost)
-    d = start_daemon(config, cmd_port, pub_port)
+    config, settings = amplifier_config(directory, sim, seed=seed, on_link_lost=on_link_lost)
+    d = spawn_daemon(config, directory, settings)
     try:
         c = d["client"]
         c.load_builtin("paper-triangle", duration_s=60.0)
         c.start()
         wait_state(c, "running")
-        yield sim, d, load_config(config)
+        yield sim, d, load_config(config, overrides=settings)
     finally:
         stop_daemon(d)
         sim.stop()
 
 
-def rows_after(c, status: dict, n: int):
-    """``(fields, rows)`` of telemetry, from a subscription made now until ``n`` rows past the
+def rows_after(c, status, n: int):
+    """The telemetry rows (by name), from a subscription made now until ``n`` rows past the
     cycle ``status`` was built at."""
-    fields, rows, _ = c.telemetry(seconds=WAIT_S, until_k=status["loop"]["cycles"] + n)
-    return fields, rows
+    rows, _ = c.telemetry(seconds=WAIT_S, until_k=status.loop.cycles + n)
+    return rows
 
 
-def test_the_link_lost_mid_run_latches_fault_amplifier_until_a_reset_once_it_is_back(tmp_path):
-    with unpluggable(tmp_path, seed=44) as (sim, d, cfg):
+def test_the_link_lost_mid_run_latches_fault_amplifier_until_a_reset_once_it_is_back(spawn_daemon, tmp_path):
+    with unpluggable(spawn_daemon, tmp_path, seed=44) as (sim, d, cfg):
         c = d["client"]
-        assert c.status()["amplifier"]["on_link_lost"] == "fault"  # the default
+        assert c.status().amplifier.on_link_lost == "fault"  # the default
         sim.stop()
-        s = until(lambda: (s := c.status())["state"] == "fault" and s, "the fault latched after the cable was pulled")
-        assert s["fault_cause"] == "amplifier" and "the link to mdt69x" in s["fault"] and "reset_fault" in s["fault"]
-        assert s["amplifier"]["state"] == "lost" and s["amplifier"]["error"]
-        last = until(lambda: c.status()["last_run"], "the run ended by the fault")
-        assert last["end_state"] == "fault" and last["fault_cause"] == "amplifier"
+        s = until(lambda: (s := c.status()).state == "fault" and s, "the fault latched after the cable was pulled")
+        assert s.fault_cause == "amplifier" and "the link to mdt69x" in s.fault and "reset_fault" in s.fault
+        assert s.amplifier.state == "lost" and s.amplifier.error
+        last = until(lambda: c.status().last_run, "the run ended by the fault")
+        assert last.end_state == "fault" and last.fault_cause == "amplifier"
 
         # The telemetry: the fault's code from its first row on, and past the ramp
         # ([safety] fault_ramp_s) the output at the safe value
-        fields, rows = rows_after(c, s, 3000)
-        code = rows[:, fields.index("fault_code")]
+        rows = rows_after(c, s, 3000)
+        code = rows["fault_code"]
         assert code.any(), "no row of the fault"
         first = int(np.argmax(code != 0))
         assert np.all(code[first:] == FAULT_CAUSES["amplifier"])
         ramp_rows = int(round(cfg.safety.fault_ramp_s / cfg.period_s))
-        settled = rows[first + ramp_rows :]
-        assert settled.shape[0] > 1000
-        assert np.all(settled[:, fields.index("u_v")] == cfg.safety.u_min_v)
-        assert np.all(settled[:, fields.index("ao_v")] == 0.0)
+        assert len(rows) - (first + ramp_rows) > 1000
+        assert np.all(rows["u_v"][first + ramp_rows :] == cfg.safety.u_min_v)
+        assert np.all(rows["ao_v"][first + ramp_rows :] == 0.0)
 
         # reset_fault while the link is down: refused, the fault stays
         with pytest.raises(errors.CommandError, match="the amplifier's link is still lost") as info:
             c.reset_fault()
         assert info.value.code == "bad_state"
-        assert c.status()["state"] == "fault"
+        assert c.status().state == "fault"
 
         # The cable back: reconnected (and zeroed), but the fault stays latched until reset_fault
         sim.start()
-        back = until(lambda: (a := c.status()["amplifier"])["state"] == "ok" and a, "reconnected through the same name")
-        assert back["reconnects"] == 1 and back["error"] is None
+        back = until(lambda: (a := c.status().amplifier).state == "ok" and a, "reconnected through the same name")
+        assert back.reconnects == 1 and back.error is None
         s = c.status()
-        assert s["state"] == "fault" and s["fault_cause"] == "amplifier"
+        assert s.state == "fault" and s.fault_cause == "amplifier"
         assert all_zero(sim)
         c.reset_fault()
-        assert c.status()["state"] == "idle"
+        assert c.status().state == "idle"
         c.start()  # and it runs again
         wait_state(c, "running")
 
@@ -257,24 +257,24 @@ def test_the_link_lost_mid_run_latches_fault_amplifier_until_a_reset_once_it_is_
         assert len(log_events(d, "amplifier.reconnected")) == 1
 
 
-def test_with_on_link_lost_warn_the_run_goes_on_and_the_loss_is_logged(tmp_path):
-    with unpluggable(tmp_path, seed=45, on_link_lost="warn") as (sim, d, cfg):
+def test_with_on_link_lost_warn_the_run_goes_on_and_the_loss_is_logged(spawn_daemon, tmp_path):
+    with unpluggable(spawn_daemon, tmp_path, seed=45, on_link_lost="warn") as (sim, d, cfg):
         c = d["client"]
         sim.stop()
-        amp = until(lambda: (a := c.status()["amplifier"])["state"] == "lost" and a, "status.amplifier.state lost")
-        assert amp["on_link_lost"] == "warn" and amp["error"]
+        amp = until(lambda: (a := c.status().amplifier).state == "lost" and a, "status.amplifier.state lost")
+        assert amp.on_link_lost == "warn" and amp.error
         (lost,) = until(lambda: log_events(d, "amplifier.lost"), "amplifier.lost in the log")
         assert lost["on_link_lost"] == "warn" and "nobody supervising the amplifier" in lost["hint"]
-        errors = amp["errors"]
-        until(lambda: c.status()["amplifier"]["errors"] > errors + 2, "reconnects tried, and failing, meanwhile")
+        errors = amp.errors
+        until(lambda: c.status().amplifier.errors > errors + 2, "reconnects tried, and failing, meanwhile")
         s = c.status()
-        assert s["state"] == "running" and s["fault"] is None and s["amplifier"]["state"] == "lost"
-        fields, rows = rows_after(c, s, 3000)
-        assert rows.shape[0] > 1000 and np.all(rows[:, fields.index("fault_code")] == 0)
-        assert np.ptp(rows[:, fields.index("u_v")]) > 1.0  # the controller still drives the stage
+        assert s.state == "running" and s.fault is None and s.amplifier.state == "lost"
+        rows = rows_after(c, s, 3000)
+        assert len(rows) > 1000 and np.all(rows["fault_code"] == 0)
+        assert np.ptp(rows["u_v"]) > 1.0  # the controller still drives the stage
         sim.start()
-        until(lambda: c.status()["amplifier"]["state"] == "ok", "reconnected through the same name")
-        assert c.status()["state"] == "running"
+        until(lambda: c.status().amplifier.state == "ok", "reconnected through the same name")
+        assert c.status().state == "running"
         c.stop()
         wait_state(c, "idle")
         assert log_events(d, "loop.fault") == []
