@@ -7,8 +7,9 @@ mailbox (shared memory: no system call) for a :class:`~stagehil.daemon.messages.
 the service and answers it between two cycles, into another mailbox. The timing histograms live in shared memory too, so the service reads percentiles
 without asking.
 
-:class:`LoopState` is the loop's state and its command handler (:meth:`LoopState.dispatch`),
-a plain object that the tests drive in-process. The loop's states are
+:class:`LoopState` is the loop's state and its command handler (:meth:`LoopState.dispatch`,
+through :data:`HANDLERS`: one handler a command, with its typed arguments), a plain object
+that the tests drive in-process. The loop's states are
 ``stagehil.wire.states.TRANSITIONS``: idle (output held) -> running (the trajectory, blended in from
 where the stage is; at its end the last setpoint is held) -> stopping (a ramp to the safe
 value over ``STOP_RAMP_S``) -> idle; any -> fault on estop, a safety trip, a driver error or
@@ -26,33 +27,49 @@ import gc
 import os
 import signal
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from multiprocessing import shared_memory
 from typing import Any
 
 import numpy as np
+import pydantic
 
 from stagehil.jit import compile_lock
 from stagehil.config import Config
-from stagehil.errors import StagehilError
+from stagehil.control import validate_params
+from stagehil.errors import StagehilError, restart_cannot_fix
 from stagehil.runtime.cycle import SLOT
+from stagehil.runtime.loop import (LoopEngine, LoopOverrunFault, MonotonicClock, TelemetryRing, TimingStats,
+                                   realtime_restore, realtime_setup)
+from stagehil.runtime.rig import Rig
 from stagehil.runtime.safety import FAULT_CAUSES, SafetyFault
-from stagehil.wire.errors import ProtocolError
-from stagehil.wire.states import STATES, State, after_event, next_state
+from stagehil.runtime.stagefile import load_stage_model
+from stagehil.wire.commands import (ARG_MODELS, EstopArgs, ResetFaultArgs, SetControllerArgs, SetParamsArgs,
+                                    StartArgs, StatusArgs, StopArgs)
+from stagehil.wire.errors import ProtocolError, short
+from stagehil.wire.states import COMMANDS, STATES, State, after_event, next_state
 
-from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
+from stagehil.daemon.messages import (INTERNAL_ARGS, Call, Event, EventKind, Internal, JobBeginArgs, LatchFaultArgs,
+                                      LoadArgs, Mailbox, NoArgs, ReloadModelArgs, Reply)
 from stagehil.daemon.startup import die_with_parent
-from stagehil.daemon.trajectory import Playback
+from stagehil.daemon.trajectory import Playback, TrajectoryBuffer
 
 STOP_RAMP_S = 0.2  # from the last output to the safe value, at stop and at shutdown
 COMMAND_POLL_HZ = 1000.0
 MAX_FIELDS = 24  # ring width: the base fields plus any controller's own
 _U, _Y = SLOT["u_v"], SLOT["y_um"]  # what a tracking cycle leaves the loop to hold: its output, its position
 
-# What the loop accepts while it plays an identification excitation.
-_JOB_BUSY_OK = frozenset({"estop", Internal.LATCH_FAULT.value, Internal.PEEK.value, Internal.CONTROLLER.value,
-                          Internal.JOB_END.value, Internal.SHUTDOWN.value})
-# Internal commands that stand for a protocol command in the state table.
-_AS_PROTOCOL = {Internal.LOAD.value: "load_reference", Internal.JOB_BEGIN.value: "identify"}
+
+@dataclass(frozen=True, slots=True)
+class Ramp:
+    """The output ramped from ``from_v`` to ``to_v`` over ``n`` cycles from cycle ``k_start``
+    (a stop's ramp-down, a fault's ramp to the safe value)."""
+
+    k_start: int
+    n: int
+    from_v: float
+    to_v: float
 
 
 class LoopJob:
@@ -135,8 +152,6 @@ class LoopState:
     """
 
     def __init__(self, cfg: Config, ring, trajectory: np.ndarray, *, send_event=None):
-        from stagehil.runtime.rig import Rig
-
         self.cfg = cfg
         self.dt = cfg.period_s
         self.ring = ring
@@ -149,9 +164,9 @@ class LoopState:
         self.state_k = 0  # the first cycle of the state: results and events carry it (``state_k``)
         self.fault: str | None = None
         self.fault_cause: str | None = None  # FAULT_CAUSES' key of the latched fault
-        self.fault_ramp: tuple[int, int, float] | None = None  # (k_start, n, u_from) while a fault ramps out
+        self.fault_ramp: Ramp | None = None  # while a fault ramps the output out
         self.hold_u = self.u_safe
-        self.ramp: tuple[int, int, float] | None = None  # (k_start, n, u_from) while stopping
+        self.ramp: Ramp | None = None  # while stopping
         self.k_now = -1  # the cycle index, continuous over the daemon's life
         self.fields_from_k = 0  # first cycle whose row has the current controller's fields
         self.job: LoopJob | None = None
@@ -242,27 +257,27 @@ class LoopState:
             if i + 1 == job.n:
                 job.done = True
                 self.hold_u = job.buf[0, i]
-                self.send_event(Event("job_done", state=self.state, k=self.state_k))
+                self.send_event(Event(EventKind.JOB_DONE, state=self.state, k=self.state_k))
             return
         u = self.hold_u
-        if self.fault_ramp is not None:  # a fault's ramp to the safe value, the controller out
-            k0, n, u_from = self.fault_ramp
-            x = (k - k0 + 1) / n
+        ramp = self.fault_ramp
+        if ramp is not None:  # a fault's ramp to the safe value, the controller out
+            x = (k - ramp.k_start + 1) / ramp.n
             if x >= 1.0:
                 self.fault_ramp = None
                 self.cycle.hold(k, self.u_safe, row)
                 self.driver.safe_state()
                 return
-            u = u_from + (self.u_safe - u_from) * x
+            u = ramp.from_v + (ramp.to_v - ramp.from_v) * x
         elif self.state == "stopping":
-            k0, n, u_from = self.ramp
-            x = (k - k0) / n
+            ramp = self.ramp
+            x = (k - ramp.k_start) / ramp.n
             if x >= 1.0:
-                self.state, self.state_k = after_event("stopping", "done"), k
+                self.state, self.state_k = after_event("stopping", EventKind.DONE), k
                 u = self.hold_u = self.u_safe
-                self.send_event(Event("done", state=self.state, k=k))
+                self.send_event(Event(EventKind.DONE, state=self.state, k=k))
             else:
-                u = u_from + (self.u_safe - u_from) * x
+                u = ramp.from_v + (ramp.to_v - ramp.from_v) * x
         self.y_last = self.cycle.hold(k, u, row)
 
     def enter_fault(self, why: str, *, cause: str = "error", ramp_from_v: float | None = None,
@@ -279,7 +294,7 @@ class LoopState:
             self.state_k = self.k_now + 1 if at_k is None else at_k
         ramp = ramp_from_v is not None and self.state != "fault"
         if ramp:
-            self.fault_ramp = (self.k_now + 1, max(1, self.cycle.safety.fault_ramp_n), ramp_from_v)
+            self.fault_ramp = Ramp(self.k_now + 1, max(1, self.cycle.safety.fault_ramp_n), ramp_from_v, self.u_safe)
         else:
             self.fault_ramp = None
             try:
@@ -289,11 +304,11 @@ class LoopState:
         self.hold_u = self.u_safe
         if self.job is not None and not self.job.done:
             self.job.done = self.job.aborted = True
-            self.send_event(Event("job_done", message="aborted", state="fault", k=self.state_k))
+            self.send_event(Event(EventKind.JOB_DONE, message="aborted", state="fault", k=self.state_k))
         if self.state != "fault":
-            self.state, self.fault, self.fault_cause = after_event(self.state, "fault"), why, cause
+            self.state, self.fault, self.fault_cause = after_event(self.state, EventKind.FAULT), why, cause
             self.cycle.fault_code = float(FAULT_CAUSES.get(cause, FAULT_CAUSES["error"]))
-            self.send_event(Event("fault", message=why, state="fault", cause=cause, k=self.state_k))
+            self.send_event(Event(EventKind.FAULT, message=why, state="fault", cause=cause, k=self.state_k))
 
     def _latch_from_service(self, why: str, cause: str) -> None:
         """A fault the service saw outside the loop (the amplifier's link lost): latched as a
@@ -321,84 +336,121 @@ class LoopState:
             return Reply(call.id, False, code="internal", message=f"{call.cmd}: {type(exc).__name__}: {exc}")
 
     def handle(self, cmd: str, args: dict) -> Any:
-        """Carry out one command; returns its result, raises ``ProtocolError`` to refuse it."""
-        if cmd == Internal.PEEK:
-            return {"state": self.state, "state_k": self.state_k, "samples": self.playback.n,
-                    "job": None if self.job is None else self.job.info()}
-        if cmd == Internal.CONTROLLER:
-            return self._controller_info
-        if cmd == Internal.SHUTDOWN:
-            return None
-        if cmd == Internal.JOB_END:
-            self._close_job()
-            return {"state": self.state, "state_k": self.state_k}
-        if cmd == Internal.LATCH_FAULT:  # in any state, as estop; a fault already latched keeps its first cause
-            self._latch_from_service(args["message"], args["cause"])
-            return {"state": self.state, "state_k": self.state_k, "fault": self.fault, "fault_cause": self.fault_cause}
-        if self.job is not None and not self.job.done and cmd not in _JOB_BUSY_OK:
+        """Carry out one command; returns its result, raises ``ProtocolError`` to refuse it.
+
+        ``cmd`` is looked up in :data:`HANDLERS`, ``args`` made its handler's typed arguments;
+        a handler that follows the state table has its command checked against it first
+        (``next_state``), and its result carries the state after it."""
+        handler = HANDLERS.get(cmd)
+        if handler is None:
+            raise ProtocolError("unknown_command", f"the loop takes no command {short(cmd)}; it takes: "
+                                f"{', '.join(HANDLERS)}")
+        typed = handler.args.model_validate(args) if issubclass(handler.args, pydantic.BaseModel) \
+            else handler.args(**args)
+        if self.job is not None and not self.job.done and not handler.while_job:
             raise ProtocolError(
                 "bad_state", f"identification in progress ({100 * self.job.i / self.job.n:.0f} %): "
                 f"command {cmd} must wait until it is done (status.job_result.state)")
-        if cmd == Internal.RELOAD_MODEL:
-            return self._reload_model(args["path"])
-        append = bool(args.get("append"))
-        after = next_state(self.state, _AS_PROTOCOL.get(cmd, cmd), append=append,
-                                    keys=list(args.get("params", {})), safe_keys=frozenset(self.controller.safe_keys))
-        result: dict[str, Any] = {}
-        if cmd == Internal.LOAD:
-            self._load(args, append)
-            result = {"appended": int(args["samples"])}
-        elif cmd == "start":
-            if self.playback.n == 0:
-                raise ProtocolError("bad_state", "no reference loaded: send load_reference first")
-            self.playback.start(self.y_last)
-            self.controller.reset()
-            self.cycle.safety.reset(self.hold_u)
-            result = {"k_start": self.k_now + 1}
-        elif cmd == "stop":
-            if self.state == "running":  # a second stop waits for the same ramp
-                self.ramp = (self.k_now + 1, max(1, int(STOP_RAMP_S / self.dt)), self.hold_u)
-            result = {"k_stop": self.ramp[0]}
-        elif cmd == "estop":
-            self.enter_fault("estop: outputs in the safe state; send reset_fault to clear", cause="estop")
-        elif cmd == "reset_fault":
-            if self.fault_ramp is not None:  # cleared before the ramp ended: the rest of it at once
-                self.fault_ramp = None
-                self.driver.safe_state()
-            self.fault = self.fault_cause = None
-            self.cycle.fault_code = 0.0
-        elif cmd == "set_params" and self.state == "running":  # next_state let through safe keys only
-            self._set_live_params(args["params"])
-            result = {"controller": self._controller_info}
-        elif cmd in ("set_controller", "set_params"):
-            name = args["name"] if cmd == "set_controller" else self.controller_name
-            params = dict(args.get("params", {})) if cmd == "set_controller" else {**self.controller_params, **args["params"]}
-            self._switch_controller(name, params)
-            result = {"fields": list(self.fields), "fields_from_k": self.fields_from_k, "controller": self._controller_info}
-        elif cmd == Internal.JOB_BEGIN:
-            if self.job is not None:
-                raise ProtocolError("bad_state", "an identification job is already running")
-            self.job = LoopJob(args["shm"], int(args["samples"]))
+        if handler.transition is None:
+            return handler.run(self, typed)
+        # the state table's conditions: a load's append, the keys set_params changes
+        after = next_state(self.state, handler.transition, append=getattr(typed, "append", False),
+                           keys=list(getattr(typed, "params", ())), safe_keys=frozenset(self.controller.safe_keys))
+        result = handler.run(self, typed)
         if after != self.state:
             self.state, self.state_k = after, self.k_now + 1
         return {"state": self.state, "state_k": self.state_k, "fault": self.fault, "fault_cause": self.fault_cause,
                 "reference": self.playback.info(playing=self.state == "running"), **result}
 
-    def _load(self, args: dict, append: bool) -> None:
-        if append:
+    # The handlers of HANDLERS, one a command. Those that follow the state table return what
+    # their command adds to the state (handle adds it); the others return their whole result.
+
+    def _peek(self, args: NoArgs) -> dict:
+        return {"state": self.state, "state_k": self.state_k, "samples": self.playback.n,
+                "job": None if self.job is None else self.job.info()}
+
+    def _controller(self, args: NoArgs) -> dict:
+        return self._controller_info
+
+    def _shutdown(self, args: NoArgs) -> None:
+        return None  # loop_main stops after the reply
+
+    def _job_end(self, args: NoArgs) -> dict:
+        self._close_job()
+        return {"state": self.state, "state_k": self.state_k}
+
+    def _latch_fault(self, args: LatchFaultArgs) -> dict:
+        """In any state, as estop; a fault already latched keeps its first cause."""
+        self._latch_from_service(args.message, args.cause)
+        return {"state": self.state, "state_k": self.state_k, "fault": self.fault, "fault_cause": self.fault_cause}
+
+    def _reload_model(self, args: ReloadModelArgs) -> dict:
+        """After an identify job: the new model, and the controller rebuilt on it (idle or fault only)."""
+        if self.state not in ("idle", "fault"):
+            raise ProtocolError("bad_state", f"in state {self.state}: the new model is used from the next idle")
+        self._build_controller(load_stage_model(args.path))  # the model stays the old one if either fails
+        return {"state": self.state, "state_k": self.state_k, "fields": list(self.fields),
+                "fields_from_k": self.fields_from_k, "controller": self._controller_info}
+
+    def _status(self, args: StatusArgs) -> dict:
+        return {}
+
+    def _load(self, args: LoadArgs) -> dict:
+        if args.append:
             if self.playback.n == 0:
                 raise ProtocolError("bad_state", "append with nothing loaded: load the first chunk without append")
-            if args["at"] != self.playback.n:  # the service wrote the chunk where it believed the end was
+            if args.at != self.playback.n:  # the service wrote the chunk where it believed the end was
                 raise ProtocolError(
                     "bad_state", f"the trajectory changed while this chunk was on its way ({self.playback.n} samples "
                     "loaded now); send the chunk again")
-            self.playback.extend(args["samples"])
+            self.playback.extend(args.samples)
         else:
-            self.playback.load(args["samples"], args["name"])
+            self.playback.load(args.samples, args.name)
+        return {"appended": int(args.samples)}
+
+    def _start(self, args: StartArgs) -> dict:
+        if self.playback.n == 0:
+            raise ProtocolError("bad_state", "no reference loaded: send load_reference first")
+        self.playback.start(self.y_last)
+        self.controller.reset()
+        self.cycle.safety.reset(self.hold_u)
+        return {"k_start": self.k_now + 1}
+
+    def _stop(self, args: StopArgs) -> dict:
+        if self.state == "running":  # a second stop waits for the same ramp
+            self.ramp = Ramp(self.k_now + 1, max(1, int(STOP_RAMP_S / self.dt)), self.hold_u, self.u_safe)
+        return {"k_stop": self.ramp.k_start}
+
+    def _estop(self, args: EstopArgs) -> dict:
+        self.enter_fault("estop: outputs in the safe state; send reset_fault to clear", cause="estop")
+        return {}
+
+    def _reset_fault(self, args: ResetFaultArgs) -> dict:
+        if self.fault_ramp is not None:  # cleared before the ramp ended: the rest of it at once
+            self.fault_ramp = None
+            self.driver.safe_state()
+        self.fault = self.fault_cause = None
+        self.cycle.fault_code = 0.0
+        return {}
+
+    def _set_controller(self, args: SetControllerArgs) -> dict:
+        self._switch_controller(args.name, dict(args.params))
+        return {"fields": list(self.fields), "fields_from_k": self.fields_from_k, "controller": self._controller_info}
+
+    def _set_params(self, args: SetParamsArgs) -> dict:
+        if self.state == "running":  # next_state let through safe keys only: changed live
+            self._set_live_params(args.params)
+            return {"controller": self._controller_info}
+        self._switch_controller(self.controller_name, {**self.controller_params, **args.params})
+        return {"fields": list(self.fields), "fields_from_k": self.fields_from_k, "controller": self._controller_info}
+
+    def _job_begin(self, args: JobBeginArgs) -> dict:
+        if self.job is not None:
+            raise ProtocolError("bad_state", "an identification job is already running")
+        self.job = LoopJob(args.shm, int(args.samples))
+        return {}
 
     def _set_live_params(self, new: dict) -> None:
-        from stagehil.control import validate_params
-
         params = {**self.controller_params, **new}
         try:
             self.controller.apply_live(validate_params(self.controller_name, params, where="args.params"))
@@ -415,16 +467,6 @@ class LoopState:
         except StagehilError as exc:
             self.controller_name, self.controller_params = old
             raise ProtocolError("bad_value", str(exc)) from None
-
-    def _reload_model(self, path: str) -> dict:
-        """After an identify job: the new model, and the controller rebuilt on it (idle or fault only)."""
-        from stagehil.runtime.stagefile import load_stage_model
-
-        if self.state not in ("idle", "fault"):
-            raise ProtocolError("bad_state", f"in state {self.state}: the new model is used from the next idle")
-        self._build_controller(load_stage_model(path))  # the model stays the old one if either fails
-        return {"state": self.state, "state_k": self.state_k, "fields": list(self.fields),
-                "fields_from_k": self.fields_from_k, "controller": self._controller_info}
 
     def _close_job(self) -> None:
         if self.job is not None:
@@ -455,6 +497,57 @@ class LoopState:
                 self._close_job()
 
 
+@dataclass(frozen=True, slots=True)
+class Handler:
+    """How the loop carries out one command (:data:`HANDLERS`)."""
+
+    args: type
+    """Its typed arguments: the protocol's model (``stagehil.wire.commands.ARG_MODELS``) or the
+    internal command's dataclass (``messages.INTERNAL_ARGS``), built from the call's dict."""
+    run: Callable[[LoopState, Any], Any]
+    """``run(state, args)``: does it; raises ``ProtocolError`` to refuse it, changing nothing."""
+    transition: str | None = None
+    """The protocol command whose row of the state table it follows (``next_state`` before it
+    runs, the state after it in its result); None: it changes no state by the table."""
+    while_job: bool = False
+    """Accepted while an identification excitation plays."""
+
+
+def _protocol(cmd: str, run, *, while_job: bool = False) -> Handler:
+    return Handler(ARG_MODELS[cmd], run, transition=cmd, while_job=while_job)
+
+
+def _internal(cmd: Internal, run, *, transition: str | None = None, while_job: bool = False) -> Handler:
+    return Handler(INTERNAL_ARGS[cmd], run, transition=transition, while_job=while_job)
+
+
+HANDLERS: dict[str, Handler] = {
+    Internal.PEEK: _internal(Internal.PEEK, LoopState._peek, while_job=True),
+    Internal.CONTROLLER: _internal(Internal.CONTROLLER, LoopState._controller, while_job=True),
+    Internal.SHUTDOWN: _internal(Internal.SHUTDOWN, LoopState._shutdown, while_job=True),
+    Internal.JOB_END: _internal(Internal.JOB_END, LoopState._job_end, while_job=True),
+    Internal.LATCH_FAULT: _internal(Internal.LATCH_FAULT, LoopState._latch_fault, while_job=True),
+    Internal.RELOAD_MODEL: _internal(Internal.RELOAD_MODEL, LoopState._reload_model),
+    # the internal commands that stand for a protocol command in the state table
+    Internal.LOAD: _internal(Internal.LOAD, LoopState._load, transition="load_reference"),
+    Internal.JOB_BEGIN: _internal(Internal.JOB_BEGIN, LoopState._job_begin, transition="identify"),
+    # the protocol's commands that reach the loop (load_reference and identify reach it as load
+    # and job_begin: the service writes the shared memory first)
+    "status": _protocol("status", LoopState._status),
+    "start": _protocol("start", LoopState._start),
+    "stop": _protocol("stop", LoopState._stop),
+    "set_controller": _protocol("set_controller", LoopState._set_controller),
+    "set_params": _protocol("set_params", LoopState._set_params),
+    "estop": _protocol("estop", LoopState._estop, while_job=True),
+    "reset_fault": _protocol("reset_fault", LoopState._reset_fault),
+}
+"""Command -> its handler: every command the loop takes."""
+
+if not set(HANDLERS) <= set(COMMANDS) | set(Internal):
+    raise AssertionError(f"HANDLERS names commands that are neither the protocol's nor internal: "
+                         f"{sorted(set(HANDLERS) - set(COMMANDS) - set(Internal))}")
+
+
 def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     """Entry point of the loop process (spawned by the service).
 
@@ -464,11 +557,6 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     one hello over ``conn`` (``{"ready": True, ...}`` or the reason it cannot run), then
     serves calls between cycles until told to stop; ``conn`` then carries only events.
     """
-    from stagehil.daemon.trajectory import TrajectoryBuffer
-    from stagehil.runtime.loop import (
-        LoopEngine, LoopOverrunFault, MonotonicClock, TelemetryRing, TimingStats, realtime_restore, realtime_setup,
-    )
-
     stop = [False]
 
     def on_term(signum, frame):
@@ -498,8 +586,6 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
         st.stats = stats
         rt = realtime_setup(cfg.loop.realtime, cfg.loop.cpu, cfg.loop.priority)
     except Exception as exc:  # reported to the service, which exits with the code it calls for
-        from stagehil.errors import restart_cannot_fix
-
         conn.send({"ready": False, "error": f"{type(exc).__name__}: {exc}", "restart_cannot_fix": restart_cannot_fix(exc)})
         if st is not None:
             st.close()

@@ -19,14 +19,15 @@ Internal commands (:class:`Internal`) are the service's own; a client cannot sen
 from __future__ import annotations
 
 import pickle
-from enum import Enum
+from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any, NamedTuple
 
 from stagehil.errors import StagehilError
 
 
-class Internal(str, Enum):
-    """Commands only the service sends to the loop."""
+class Internal(StrEnum):
+    """Commands only the service sends to the loop (a ``str`` enum: ``Internal.PEEK == "peek"``)."""
 
     PEEK = "peek"  # state, trajectory length, job: what the service checks before writing shared memory
     CONTROLLER = "controller"  # the controller's description (name, params, fields, safe keys)
@@ -36,6 +37,65 @@ class Internal(str, Enum):
     RELOAD_MODEL = "reload_model"  # the identify job wrote a model: rebuild the controller on it
     LATCH_FAULT = "latch_fault"  # a fault the service saw (the amplifier's link lost): args cause, message
     SHUTDOWN = "shutdown"  # ramp the outputs to the safe value and end
+
+
+# The internal commands' arguments, typed: the service builds them and sends them as a dict
+# (``dataclasses.asdict``: a call pickles through C code only), the loop builds them again from
+# it before its handler runs (``loopproc``). The commands not named here take none (:class:`NoArgs`).
+
+@dataclass(frozen=True, slots=True)
+class NoArgs:
+    """No arguments."""
+
+
+@dataclass(frozen=True, slots=True)
+class LoadArgs:
+    """``load``: ``samples`` new samples are in the shared buffer from index ``at`` (where the
+    service believed the end was, for an append), named ``name``."""
+
+    samples: int
+    name: str
+    append: bool
+    at: int
+
+
+@dataclass(frozen=True, slots=True)
+class JobBeginArgs:
+    """``job_begin``: the excitation, ``samples`` long, is in shared-memory block ``shm``."""
+
+    shm: str
+    samples: int
+
+
+@dataclass(frozen=True, slots=True)
+class ReloadModelArgs:
+    """``reload_model``: the stage model file the job wrote."""
+
+    path: str
+
+
+@dataclass(frozen=True, slots=True)
+class LatchFaultArgs:
+    """``latch_fault``: a fault the service saw, with its cause (``FAULT_CAUSES``' key) and text."""
+
+    cause: str
+    message: str
+
+
+INTERNAL_ARGS: dict[Internal, type] = {
+    Internal.PEEK: NoArgs, Internal.CONTROLLER: NoArgs, Internal.LOAD: LoadArgs, Internal.JOB_BEGIN: JobBeginArgs,
+    Internal.JOB_END: NoArgs, Internal.RELOAD_MODEL: ReloadModelArgs, Internal.LATCH_FAULT: LatchFaultArgs,
+    Internal.SHUTDOWN: NoArgs,
+}
+"""Each internal command's argument type."""
+
+
+class EventKind(StrEnum):
+    """What the loop reports by itself (:class:`Event`); its value is what is logged and compared."""
+
+    FAULT = "fault"  # it latched a fault (with its cause)
+    DONE = "done"  # a stop's ramp ended: idle
+    JOB_DONE = "job_done"  # an identification excitation ended (message "aborted" when a fault cut it)
 
 
 class Call(NamedTuple):
@@ -60,9 +120,10 @@ class Reply(NamedTuple):
 
 
 class Event(NamedTuple):
-    """Something the loop did by itself: ``kind`` is ``fault`` (with its ``cause``), ``done`` or ``job_done``."""
+    """Something the loop did by itself: ``kind`` is an :class:`EventKind` (``fault`` with its
+    ``cause``, ``done`` or ``job_done``)."""
 
-    kind: str
+    kind: EventKind
     message: str = ""
     state: str = ""
     cause: str = ""  # a fault's cause (``stagehil.runtime.safety.FAULT_CAUSES``)
