@@ -15,7 +15,7 @@ import pytest
 
 from stagehil.wire import commands, errors
 from stagehil.config import load_config
-from stagehil.daemon import service as service_mod
+from stagehil.daemon import link as link_mod
 from stagehil.daemon.loopproc import MAX_FIELDS, LoopState
 from stagehil.daemon.messages import Call, Internal
 from stagehil.daemon.service import Service
@@ -259,13 +259,14 @@ class LoopThread:
 def svc(cfg):
     service = Service(check_config(cfg))
     service.create_shared(max_samples=20_000)
-    st = LoopState(cfg, service.ring, service.trajectory.array)
-    service.fields = list(st.fields)
+    link = service.link
+    st = LoopState(cfg, link.ring, link.trajectory.array)
+    service.publisher.fields = list(st.fields)
     service.loop = st
-    service.controller_info = st._controller_info
-    service.conn = service.link = LoopThread(st, service.calls, service.replies, service.snapshot)
+    link.view.controller = st._controller_info
+    link.conn = service.loop_thread = LoopThread(st, link.calls, link.replies, link.snapshot)
     yield service
-    service.link.stop()
+    service.loop_thread.stop()
     st.close()
     service.shutdown()
 
@@ -313,13 +314,13 @@ def test_loading_writes_shared_memory_and_appending_while_running_is_refused_pas
     assert request(svc, "start")["result"]["state"] == "running"
     r = request(svc, "load_reference", {"dt": 1e-4, "append": True}, np.full(10_000, 15.0))
     assert r["ok"] and r["result"]["reference"]["samples"] == 18_000
-    np.testing.assert_array_equal(svc.trajectory.array[8000:18_000], 15.0)
+    np.testing.assert_array_equal(svc.link.trajectory.array[8000:18_000], 15.0)
     r = request(svc, "load_reference", {"dt": 1e-4, "append": True}, np.full(5000, 15.0))  # 23 000 > 20 000
     assert r["error"]["code"] == "too_large"
     assert request(svc, "status")["result"]["reference"]["samples"] == 18_000
     r = request(svc, "load_reference", {"builtin": "paper-triangle", "duration": 1.0})  # a replacing load while running
     assert r["error"]["code"] == "bad_state"
-    assert svc.trajectory.array[0] == 5.0  # nothing was written
+    assert svc.link.trajectory.array[0] == 5.0  # nothing was written
 
 
 def test_an_exception_while_handling_is_an_internal_reply_and_the_service_goes_on(svc, monkeypatch):
@@ -333,22 +334,22 @@ def test_an_exception_while_handling_is_an_internal_reply_and_the_service_goes_o
 
 
 def test_a_late_reply_is_dropped_by_its_id_and_never_answers_the_next_call(svc, monkeypatch):
-    monkeypatch.setattr(service_mod, "CALL_TIMEOUT_S", 0.05)
-    with svc.link._lock:
-        svc.link.hold = True
+    monkeypatch.setattr(link_mod, "CALL_TIMEOUT_S", 0.05)
+    with svc.loop_thread._lock:
+        svc.loop_thread.hold = True
     r = request(svc, "set_controller", {"name": "pid"})
     assert r["error"]["code"] == "internal" and "did not answer" in r["error"]["message"]
-    late = svc.calls.seq
-    svc.link.hold = False
+    late = svc.link.calls.seq
+    svc.loop_thread.hold = False
     for _ in range(10_000):  # the loop comes back and answers the call that timed out
-        if svc.replies.seq == late:
+        if svc.link.replies.seq == late:
             break
         time.sleep(0.001)
-    assert svc.replies.seq == late
-    monkeypatch.setattr(service_mod, "CALL_TIMEOUT_S", 20.0)
+    assert svc.link.replies.seq == late
+    monkeypatch.setattr(link_mod, "CALL_TIMEOUT_S", 20.0)
     status = request(svc, "status")["result"]
     assert "loop" in status and "cycles" in status["loop"]  # the status reply, not the late one
-    assert svc.stale_replies == 1
+    assert svc.link.stale_replies == 1
     assert status["controller"]["name"] == "pid"  # the late command did take effect, as the message warned
 
 
@@ -368,12 +369,12 @@ def test_a_refused_identify_leaves_no_job_and_no_shared_memory(svc):
 def test_status_takes_the_percentiles_from_the_shared_histograms(svc):
     from stagehil.runtime.loop import TimingStats
 
-    stats = TimingStats(svc.dt, buffer=svc._stats_shm.buf)  # the loop's side of the same block
+    stats = TimingStats(svc.link.dt, buffer=svc.link.stats_shm.buf)  # the loop's side of the same block
     for i in range(1000):
         stats.record(1000 + i, 5000, False)
-    with svc.link._lock:
+    with svc.loop_thread._lock:
         svc.loop.stats = stats
-        svc.snapshot.write(svc.loop)  # as the loop does after a command and every 100 cycles
+        svc.link.snapshot.write(svc.loop)  # as the loop does after a command and every 100 cycles
     loop = request(svc, "status")["result"]["loop"]
     assert loop["cycles"] == 1000
     assert loop["jitter_us"]["max"] == pytest.approx(1.999) and 1.0 <= loop["jitter_us"]["p50"] <= 1.6
@@ -391,14 +392,14 @@ class FakeLoopProcess:
 
 
 def test_a_loop_the_machine_holds_back_is_waited_for_and_one_that_runs_without_answering_is_not(svc, monkeypatch):
-    """A call's budget is the loop process's own CPU time (``service.process_cpu_s``): on a busy
+    """A call's budget is the loop process's own CPU time (``link.process_cpu_s``): on a busy
     machine (realtime off beside other work) a loop that was not let run has not had its chance,
     and its command must not fail for that; a loop that has run its budget without answering
     is stuck, and the call is an ``internal`` error, as before."""
     import threading
 
-    monkeypatch.setattr(service_mod, "CALL_TIMEOUT_S", 0.05)
-    monkeypatch.setattr(svc, "proc", FakeLoopProcess())
+    monkeypatch.setattr(link_mod, "CALL_TIMEOUT_S", 0.05)
+    monkeypatch.setattr(svc.link, "proc", FakeLoopProcess())
     cpu = {"s": 100.0, "reads": 0}
 
     def loop_cpu(pid):
@@ -406,10 +407,10 @@ def test_a_loop_the_machine_holds_back_is_waited_for_and_one_that_runs_without_a
         cpu["reads"] += 1
         return cpu["s"]
 
-    monkeypatch.setattr(service_mod, "process_cpu_s", loop_cpu)
+    monkeypatch.setattr(link_mod, "process_cpu_s", loop_cpu)
     # Held back: the loop's CPU time does not move while the call waits past its wall deadline.
-    with svc.link._lock:
-        svc.link.hold = True
+    with svc.loop_thread._lock:
+        svc.loop_thread.hold = True
     replies = []
     caller = threading.Thread(target=lambda: replies.append(request(svc, "set_controller", {"name": "pid"})))
     caller.start()
@@ -417,26 +418,26 @@ def test_a_loop_the_machine_holds_back_is_waited_for_and_one_that_runs_without_a
     while cpu["reads"] < 4:  # the read at the post, then past the deadline, again and again
         assert time.monotonic() < deadline and caller.is_alive(), replies
         time.sleep(0.001)
-    svc.link.hold = False  # the machine lets the loop run: it answers
+    svc.loop_thread.hold = False  # the machine lets the loop run: it answers
     caller.join(60.0)
     assert replies[0]["ok"] and replies[0]["result"]["controller"]["name"] == "pid", replies
     # Running (its CPU time moves on) and not answering: a stuck loop, an internal error.
-    with svc.link._lock:
-        svc.link.hold = True
+    with svc.loop_thread._lock:
+        svc.loop_thread.hold = True
 
     def running(pid):
         cpu["s"] += 0.02
         return cpu["s"]
 
-    monkeypatch.setattr(service_mod, "process_cpu_s", running)
+    monkeypatch.setattr(link_mod, "process_cpu_s", running)
     r = request(svc, "set_controller", {"name": "smc"})
     assert r["error"]["code"] == "internal" and "did not answer set_controller within 0.05 s of its own running time" \
         in r["error"]["message"]
-    svc.link.hold = False
+    svc.loop_thread.hold = False
 
 
 def test_process_cpu_s_reads_a_process_cpu_time():
-    from stagehil.daemon.service import process_cpu_s
+    from stagehil.daemon.link import process_cpu_s
 
     first = process_cpu_s(os.getpid())
     assert isinstance(first, float) and first >= 0.0 and process_cpu_s(os.getpid()) >= first
