@@ -6,11 +6,16 @@ module             owns
 ``startup``        the checks before anything touches a stage (``check_config``, shared with
                    ``stagehil config check``), the one-daemon-per-stage ``DeviceLock``, and
                    ``die_with_parent`` for the child processes
-``service``        the service process: command socket (REP), telemetry publisher (PUB),
-                   request handling, systemd notification; talks to the loop with ids
+``service``        the service process: command socket (REP), request handling, the
+                   composition of the parts below, systemd notification
+``link``           the service's link to the loop process: spawning it, the shared memory,
+                   calls with ids (late replies dropped), its events
+``publisher``      the telemetry publisher (PUB): the ring drained into batches, the runs fed
+``status``         the ``status`` reply, built from shared memory without a call to the loop
 ``loopproc``       the loop process: driver, controller and the fixed-rate cycle
-                   (``LoopState``: the loop's state and command handler; ``loop_main``)
-``messages``       the calls, replies and events between the two processes
+                   (``LoopState``: the loop's state and its table of command handlers; ``loop_main``)
+``messages``       the calls, replies and events between the two processes, the internal
+                   commands' arguments
 ``trajectory``     the loaded trajectory in shared memory (``TrajectoryBuffer``) and the
                    loop's position in it (``Playback``: the ramp-in kept apart from the source)
 ``jobs``           the identification job (``IdentifyJob``) and its fit worker process
