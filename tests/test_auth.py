@@ -455,6 +455,7 @@ def curve_daemon(kp_config, spawn_daemon, tmp_path_factory):
     keys["wrong_server"] = CurveKeys(keys["lab"].public_key, keys["lab"].secret_key, server_key=keys["intruder"].public_key)
     d = spawn_daemon(kp_config[1], base, settings, curve=keys["lab"])
     d["keys"] = keys
+    d["base"] = base  # the key pairs' directories (the daemon's config is the session's stage model's)
     yield d
     stop_daemon(d)
 
@@ -497,8 +498,8 @@ def test_an_allowed_client_commands_and_streams(curve_daemon):
     wait_state(c, "idle")
     # the command line, with the key files
     common = ["client", "--command", curve_daemon["cmd"], "--telemetry", curve_daemon["pub"],
-              "--key", str(Path(curve_daemon["config"]).parent / "lab-pc" / "lab.key_secret"),
-              "--server-key", str(Path(curve_daemon["config"]).parent / "keys" / "daemon.key")]
+              "--key", str(curve_daemon["base"] / "lab-pc" / "lab.key_secret"),
+              "--server-key", str(curve_daemon["base"] / "keys" / "daemon.key")]
     status, stream, half = run_cli_at_once(  # three clients at once
         (*common, "--json", "status"), (*common, "--json", "stream", "--seconds", "1"),
         ("client", "--command", curve_daemon["cmd"], "--key", common[common.index("--key") + 1], "status"))
@@ -602,7 +603,7 @@ def test_the_pyzmq_client_of_the_protocol_doc_works_against_a_curve_daemon(curve
 
     doc = (ROOT / "docs" / "protocol.md").read_text()
     code = re.search(r"## Authentication\n.*?```python\n(.*?)```", doc, re.S).group(1)
-    base = Path(curve_daemon["config"]).parent
+    base = curve_daemon["base"]
     for old, new in (('"lab-pc.key_secret"', repr(str(base / "lab-pc" / "lab.key_secret"))),
                      ('"daemon.key"', repr(str(base / "keys" / "daemon.key"))),
                      ("tcp://stage-pc:5556", curve_daemon["cmd"]), ("tcp://stage-pc:5555", curve_daemon["pub"])):

@@ -61,7 +61,7 @@ def closed_recording(client, runs_before: int) -> tuple[np.ndarray, dict]:
 
 def test_a_run_is_recorded_whole_with_what_ran(rec_daemon):
     c = rec_daemon["client"]
-    assert rec_daemon["initial"]["recorder"]["runs"] == 0  # its first status
+    assert rec_daemon["initial"].recorder.runs == 0  # its first status
     status = c.status()
     assert status.recorder.alive
     runs = status.recorder.runs

@@ -102,11 +102,13 @@ def fuzz_daemon(kp_config, spawn_daemon, tmp_path_factory):
     stop_daemon(d)
 
 
-def view(status: dict) -> tuple:
-    """What no refused request may change."""
-    c = status["controller"]
-    return (status["state"], json.dumps(status["reference"], sort_keys=True), c["name"],
-            json.dumps(c.get("params"), sort_keys=True), status["fault"], status["job"])
+def view(status) -> tuple:
+    """What no refused request may change (of a typed ``Status``)."""
+    c = status.controller
+    reference = None if status.reference is None else status.reference.model_dump()
+    job = None if status.job is None else status.job.model_dump()
+    return (status.state, json.dumps(reference, sort_keys=True), c.name, json.dumps(c.params, sort_keys=True),
+            status.fault, json.dumps(job, sort_keys=True))
 
 
 def test_ten_thousand_bad_requests_end_nothing_and_change_nothing(fuzz_daemon):
