@@ -101,8 +101,7 @@ def run_simulation(
 
     first = int(round(settle_s / dt))
     end = n if trip is None else k  # the metrics: samples before the tripping cycle
-    fields = cycle.fields
-    tracked = Rows(fields, rows[first:end])
+    tracked = Rows(cycle.fields, rows[first:end])
     e, ydm = tracked["e_um"], tracked["yd_um"]
     lsb = (caps.ai_range_v[1] - caps.ai_range_v[0]) / 2**caps.ai_bits
     if e.size:
