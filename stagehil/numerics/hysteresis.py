@@ -630,33 +630,14 @@ def identify_nnls(
         Only these samples enter the fit (the operator still runs over all of them): e.g. not
         those the position sensor read at its rails.
     """
-    u, y = _check_pair(u, y)
-    usable = _check_usable(usable, u.size)
     if not ridge >= 0.0:
         raise ParameterError(f"ridge must be >= 0, got {ridge}")
-    _check_rows(u, fit_from, stride)
-    taus = tuple(creep_time_constants_s)
-    creep_cols = _creep_columns(u, operator, taus, dt_s)
-    m = operator.size + creep_cols.shape[1]
-    gram = np.zeros((m, m))
-    x_sum = np.zeros(m)
-    xy = np.zeros(m)
-    y_sum = 0.0
-    rows = 0
-    for index, x in _design_blocks(operator, u, creep_cols, fit_from, stride, usable):
-        yb = y[index]
-        gram += x.T @ x
-        x_sum += x.sum(axis=0)
-        xy += x.T @ yb
-        y_sum += float(yb.sum())
-        rows += yb.size
-    if rows < 2:
-        raise ParameterError("fewer than two usable samples to fit (all at the sensor's rails?)")
-    x_mean, y_mean = x_sum / rows, y_sum / rows
-    chol = _ridged_cholesky(gram - rows * np.outer(x_mean, x_mean), ridge)
-    weights = _solve_ridged(chol, xy - rows * x_mean * y_mean, nonnegative=True)
-    offset = y_mean - float(x_mean @ weights)
-    return _assemble(operator, weights, offset, taus, dt_s)
+    eq = _normal_equations(operator, u, y, max_lag=0, fit_from=fit_from, stride=stride,
+                           creep_time_constants_s=creep_time_constants_s, dt_s=dt_s, usable=usable)
+    chol = _ridged_cholesky(eq.gram_c, ridge)
+    weights = _solve_ridged(chol, eq.b(0), nonnegative=True)
+    offset = eq.y_mean[0] - float(eq.x_mean @ weights)
+    return _assemble(operator, weights, offset, eq.taus, dt_s)
 
 
 def _ridged_cholesky(gram: np.ndarray, ridge: float) -> np.ndarray:
@@ -685,13 +666,9 @@ def nnls_lag_residuals(
     y,
     *,
     max_lag: int,
-    fit_from: int = 0,
-    stride: int = 1,
-    ridge: float = 1e-6,
-    creep_time_constants_s=(),
-    dt_s: float | None = None,
-    usable=None,
     nonnegative: bool = True,
+    ridge: float = 1e-6,
+    **rows,
 ) -> np.ndarray:
     r"""Mean squared residual of the ``identify_nnls`` fit of ``y[k + lag]`` on the regressors
     of ``u[k]``, for every lag 0..``max_lag``, over the same rows (``k`` up to
@@ -703,8 +680,45 @@ def nnls_lag_residuals(
     the ridge), so nothing is predicted again. ``usable`` as in ``identify_nnls``, for the
     targets: a row enters only if ``y[k + lag]`` is usable for every lag. ``nonnegative``
     False: the ridge fit without the sign constraint, two triangular solves per lag instead
-    of an NNLS (a few hundred ms each for 861 kernels).
+    of an NNLS (a few hundred ms each for 861 kernels). ``rows``: which samples enter, the
+    keywords of ``identify_nnls`` (``fit_from``, ``stride``, ``creep_time_constants_s``,
+    ``dt_s``, ``usable``).
     """
+    eq = _normal_equations(operator, u, y, max_lag=max_lag, **rows)
+    chol = _ridged_cholesky(eq.gram_c, ridge)
+    out = np.empty(max_lag + 1)
+    for lag in range(max_lag + 1):
+        b = eq.b(lag)
+        w = _solve_ridged(chol, b, nonnegative=nonnegative)
+        sse = float(w @ eq.gram_c @ w - 2.0 * w @ b + (eq.yy[lag] - eq.rows * eq.y_mean[lag] ** 2))
+        out[lag] = max(sse, 0.0) / eq.rows
+    return out
+
+
+@dataclass(frozen=True)
+class _NormalEquations:
+    """The centred normal equations of the fits of ``y[k + lag]`` on the regressors of ``u[k]``,
+    lag 0..max_lag, over the same rows: ``gram_c`` = X_c^T X_c, ``xy[lag]`` = X^T y_lag,
+    and the sums that centre them."""
+
+    gram_c: np.ndarray
+    x_mean: np.ndarray
+    xy: np.ndarray  # (lags, m)
+    y_mean: np.ndarray  # (lags,)
+    yy: np.ndarray  # (lags,): sum of y_lag^2
+    rows: int
+    taus: tuple[float, ...]
+
+    def b(self, lag: int) -> np.ndarray:
+        """X_c^T y_c of lag ``lag``."""
+        return self.xy[lag] - self.rows * self.x_mean * self.y_mean[lag]
+
+
+def _normal_equations(operator: KPOperator, u, y, *, max_lag: int, fit_from: int = 0, stride: int = 1,
+                      creep_time_constants_s=(), dt_s: float | None = None, usable=None) -> _NormalEquations:
+    """Run the operator once over ``u`` and accumulate, block by block (the design matrix is never
+    held whole), what ``identify_nnls`` (lag 0) and ``nnls_lag_residuals`` solve. A row enters
+    if ``y[k + lag]`` is usable for every lag."""
     u, y = _check_pair(u, y)
     usable = _check_usable(usable, u.size)
     if not 0 <= max_lag < u.size - 2:
@@ -731,16 +745,8 @@ def nnls_lag_residuals(
     if rows < 2:
         raise ParameterError("fewer than two usable samples to fit (all at the sensor's rails?)")
     x_mean = x_sum / rows
-    gram_c = gram - rows * np.outer(x_mean, x_mean)
-    chol = _ridged_cholesky(gram_c, ridge)
-    out = np.empty(max_lag + 1)
-    for lag in range(max_lag + 1):
-        y_mean = y_sum[lag] / rows
-        b = xy[lag] - rows * x_mean * y_mean
-        w = _solve_ridged(chol, b, nonnegative=nonnegative)
-        sse = float(w @ gram_c @ w - 2.0 * w @ b + (yy[lag] - rows * y_mean * y_mean))
-        out[lag] = max(sse, 0.0) / rows
-    return out
+    return _NormalEquations(gram_c=gram - rows * np.outer(x_mean, x_mean), x_mean=x_mean, xy=xy, y_mean=y_sum / rows,
+                            yy=yy, rows=rows, taus=taus)
 
 
 # The LMS step when none is given, as a fraction of its stability bound: what the fixed 0.002
