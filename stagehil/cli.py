@@ -4,11 +4,14 @@ Exit codes: 0 success; 2 when running the same command again cannot help (bad in
 arguments, model file; a stage or address held by another process); 1 a runtime failure (driver
 or hardware, a process that died), which systemd's ``Restart=on-failure`` retries.
 
-Each verb imports its workflow when it runs, the one place in stagehil where modules of stagehil
-are imported inside functions (elsewhere only heavy third-party packages are, and the rig's
-parts, so that claiming a stage stays cheap): the workflows bring matplotlib, h5py, scipy and
-the compiled kernels, 1.3 s of imports, which `stagehil --version`, `stagehil client status` or
-`stagehil config check` do not need (0.8 s to start, not 2.1 s).
+Each verb imports its workflow when it runs: the workflows bring matplotlib, h5py, scipy and
+the compiled kernels, 1.3 s of imports that `stagehil --version`, `stagehil client status` or
+`stagehil config check` do not need (0.8 s to start, not 2.1 s). Elsewhere a module of stagehil
+is imported inside a function only to keep something cheap that must be: the stage claimed
+before any heavy import (``daemon``, ``daemon.startup``, ``runtime.rig``), a spawned child's
+start (``workflows.benchloop``, ``daemon.jobs``), an optional extra's stack (``facility.ioc``,
+``facility.scope``), h5py and matplotlib for the runs that write a file or a figure
+(``workflows.simulate``, ``workflows.identify``).
 """
 
 from __future__ import annotations
