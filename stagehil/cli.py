@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import signal
 import sys
 from pathlib import Path
 
@@ -32,6 +33,31 @@ from stagehil.wire.telemetry import Batch
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 EXIT_FAULT = 3  # the command ran and reports a safety fault (its output says which)
+
+
+class _CtrlC:
+    """Ctrl-C as a request to stop at the next safe point, not an exception wherever it lands:
+    while it is held, SIGINT sets ``pressed`` and the loop that follows a daemon checks it
+    between batches or polls, so that no write into a recording, no request on a socket and no
+    progress bar is cut in half. A second Ctrl-C interrupts at once (KeyboardInterrupt)."""
+
+    def __init__(self):
+        self.pressed = False
+        self._previous = None
+
+    def _on_sigint(self, signum, frame) -> None:
+        if self.pressed:
+            raise KeyboardInterrupt
+        self.pressed = True
+
+    def __enter__(self) -> "_CtrlC":
+        self._previous = signal.getsignal(signal.SIGINT)
+        if self._previous is not signal.SIG_IGN:  # started with SIGINT ignored (`cmd &` in a script): left so
+            signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        signal.signal(signal.SIGINT, self._previous)
 
 
 class _ProgressBar:
@@ -561,9 +587,15 @@ def _client_identify(c, args) -> dict:
     """``client identify``: start the daemon's job and follow it with a progress bar (on stderr)
     until the fit is done; Ctrl-C stops following, and the job goes on."""
     c.identify(method=args.method, out=args.out)
-    with _ProgressBar() as progress:
+
+    def on_status(status: Status) -> None:
+        if ctrl_c.pressed:  # between two polls: no request is cut in half
+            raise KeyboardInterrupt
+        _job_progress(progress, status)
+
+    with _ProgressBar() as progress, _CtrlC() as ctrl_c:
         try:
-            return c.wait_identify(on_status=lambda status: _job_progress(progress, status))
+            return c.wait_identify(on_status=on_status)
         except KeyboardInterrupt:
             progress.close()
             print("stopped watching; the identification goes on in the daemon: `stagehil client status` shows it, "
@@ -632,31 +664,35 @@ def _client_stream(c, args) -> dict:
     fields: list[str] = []
     t_subscribed = t_first = time.monotonic()
     next_ask, started, ended = t_subscribed + STREAM_STATUS_S, False, STREAM_FOR_SECONDS
-    try:
-        for batch, gap in c.batches():
-            now = time.monotonic()
-            if ask_state and now >= next_ask:
-                next_ask, new = now + STREAM_STATUS_S, _state_phrase(c.status())
-                if new != state:
-                    say(f"# {new}")
-                    state = new
-            if batch is not None:
-                if not started:
-                    started, t_first = True, now
-                if gap:
-                    say(f"# {gap} rows missed")
-                fields, rows_n, missed = list(batch.fields), rows_n + len(batch), missed + gap
-                tally.add(batch["e_um"], batch["yd_um"], fault_code=batch["fault_code"])
-                for line in _stream_rows(batch):
-                    say(line)
-            elif not started and now - t_subscribed > args.wait:
-                raise DaemonTimeout("no telemetry", endpoint=c.telemetry_addr, timeout_s=args.wait)
-            if started and args.seconds is not None and now - t_first >= args.seconds:
-                break
-    except KeyboardInterrupt:
-        ended = "Ctrl-C"
-    except ProtocolError as exc:  # k0 went back: the daemon restarted
-        ended = f"the telemetry stream restarted ({exc.message})"
+    with _CtrlC() as ctrl_c:
+        try:
+            for batch, gap in c.batches():
+                if ctrl_c.pressed:
+                    ended = "Ctrl-C"
+                    break
+                now = time.monotonic()
+                if ask_state and now >= next_ask:
+                    next_ask, new = now + STREAM_STATUS_S, _state_phrase(c.status())
+                    if new != state:
+                        say(f"# {new}")
+                        state = new
+                if batch is not None:
+                    if not started:
+                        started, t_first = True, now
+                    if gap:
+                        say(f"# {gap} rows missed")
+                    fields, rows_n, missed = list(batch.fields), rows_n + len(batch), missed + gap
+                    tally.add(batch["e_um"], batch["yd_um"], fault_code=batch["fault_code"])
+                    for line in _stream_rows(batch):
+                        say(line)
+                elif not started and now - t_subscribed > args.wait:
+                    raise DaemonTimeout("no telemetry", endpoint=c.telemetry_addr, timeout_s=args.wait)
+                if started and args.seconds is not None and now - t_first >= args.seconds:
+                    break
+        except KeyboardInterrupt:
+            ended = "Ctrl-C"
+        except ProtocolError as exc:  # k0 went back: the daemon restarted
+            ended = f"the telemetry stream restarted ({exc.message})"
     m = tally.metrics()  # NaN figures with no tracked row: null
     rms, peak = (m[key] if m["samples"] else None for key in ("rms_error_um", "max_abs_error_um"))
     return {"rows": rows_n, "missed_rows": missed, "fields": fields, "rms_error_um": rms, "max_abs_error_um": peak,
@@ -713,32 +749,35 @@ def _record(c, args) -> dict:
     t_first = time.monotonic()
     bar = tqdm(total=args.seconds, unit="s", desc=f"recording {args.file.name}", leave=False,
                bar_format="{desc}: {n:.1f}/{total_fmt} s {postfix}" if args.seconds else "{desc}: {n:.1f} s {postfix}")
-    try:
-        for batch, gap in c.batches(seconds=None if args.seconds is None else args.seconds + args.wait):
-            now = time.monotonic()
-            if batch is None:
-                if not stream.started and now - t_first > args.wait:
-                    raise ParameterError(f"no telemetry from {c.telemetry_addr} within {args.wait:g} s: is the daemon "
-                                         "running, and is that its [telemetry] pub address? (no file written)")
-                stream.tick()
-                continue
-            if not stream.started:
-                t_first = now
-            if not stream.add(batch, gap):
-                ended = "the daemon's telemetry fields changed (set-controller): record again for the new ones"
-                break
-            bar.update(now - t_first - bar.n)
-            bar.set_postfix_str(f"{stream.rows_received} rows, "
-                                f"{stream.missed_rows} missed", refresh=False)
-            if args.seconds is not None and now - t_first >= args.seconds:
-                break
-    except KeyboardInterrupt:
-        ended = "Ctrl-C"
-    except ProtocolError as exc:  # k0 went back: the daemon restarted; what came before is kept
-        ended = f"the telemetry stream restarted ({exc.message})"
-    finally:
-        bar.close()
-        summary = stream.close(ended_by=ended) if stream.started else None
+    with _CtrlC() as ctrl_c:  # the file is written batch by batch: Ctrl-C ends it between two batches
+        try:
+            for batch, gap in c.batches(seconds=None if args.seconds is None else args.seconds + args.wait):
+                if ctrl_c.pressed:
+                    ended = "Ctrl-C"
+                    break
+                now = time.monotonic()
+                if batch is None:
+                    if not stream.started and now - t_first > args.wait:
+                        raise ParameterError(f"no telemetry from {c.telemetry_addr} within {args.wait:g} s: is the "
+                                             "daemon running, and is that its [telemetry] pub address? (no file written)")
+                    stream.tick()
+                    continue
+                if not stream.started:
+                    t_first = now
+                if not stream.add(batch, gap):
+                    ended = "the daemon's telemetry fields changed (set-controller): record again for the new ones"
+                    break
+                bar.update(now - t_first - bar.n)
+                bar.set_postfix_str(f"{stream.rows_received} rows, {stream.missed_rows} missed", refresh=False)
+                if args.seconds is not None and now - t_first >= args.seconds:
+                    break
+        except KeyboardInterrupt:  # a second Ctrl-C: what was flushed is kept
+            ended = "Ctrl-C"
+        except ProtocolError as exc:  # k0 went back: the daemon restarted; what came before is kept
+            ended = f"the telemetry stream restarted ({exc.message})"
+        finally:
+            bar.close()
+            summary = stream.close(ended_by=ended) if stream.started else None
     return {"file": str(args.file), "rows": summary["rows"], "missed_rows": summary["missed_rows"], "ended_by": ended}
 
 

@@ -49,6 +49,12 @@ def pytest_configure(config):
     # (`make run`) holds the machine-wide claim on that stage, and the suite's daemons on it
     # must not be refused for that, nor refuse it. Real hardware ignores the scope.
     os.environ[SIM_SCOPE_ENV] = f"pytest-{os.getpid()}"
+    # A suite started in the background of a script (`make test &`) inherits SIGINT ignored, and
+    # so would the CLI processes that the Ctrl-C tests interrupt: they would run on. A handler
+    # set here is the default again in a child (exec resets handlers and keeps ignores), so the
+    # children take Ctrl-C as they do from a user's shell.
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture

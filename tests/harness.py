@@ -23,6 +23,7 @@ import contextlib
 import json
 import math
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -76,6 +77,25 @@ def run_cli_at_once(*commands: tuple[str, ...], timeout: float = 300.0) -> list[
             if proc.poll() is None:
                 proc.kill()
                 proc.communicate()
+
+
+CTRL_C_EXIT_BOUND_S = 120.0
+"""How long a CLI process may take to end after Ctrl-C: a bound against a hang, generous for a
+machine whose cores are busy (a fresh clone under two busy loops and a SCHED_FIFO `make run`
+took more than 30 s here), not a timing claim."""
+
+
+def ctrl_c(proc: subprocess.Popen) -> tuple[str, str]:
+    """Press Ctrl-C on ``proc`` (SIGINT, as a terminal sends it) and wait for it to end; returns
+    its (stdout, stderr). One that has not ended within ``CTRL_C_EXIT_BOUND_S`` is killed (a test
+    that fails leaves no process behind) and fails the test with what it wrote."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.communicate(timeout=CTRL_C_EXIT_BOUND_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"still running {CTRL_C_EXIT_BOUND_S:g} s after Ctrl-C (killed); stderr:\n{err}") from None
 
 
 def run_cli_json(*args: str) -> dict:

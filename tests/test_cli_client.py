@@ -7,7 +7,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import signal
 import subprocess
 import sys
 import threading
@@ -17,16 +16,12 @@ import numpy as np
 import pytest
 import zmq
 
-from harness import ROOT, run_cli
+from harness import ROOT, ctrl_c, run_cli
 from stagehil import __version__
 from stagehil.wire import commands, replies, states
 from stagehil.cli import CLIENT_VERB_OF_COMMAND, _cli_words, build_parser
 from harness import bind_any, daemon_settings, reset_daemon, silent_endpoint, stop_daemon, wait_state
 
-# How long a CLI process may take to end after Ctrl-C: a bound against a hang, generous for a
-# machine whose cores are busy (a fresh clone under two busy loops and a SCHED_FIFO `make run`
-# took more than 30 s here), not a timing claim.
-EXIT_BOUND_S = 120.0
 
 NO_DAEMON_HINT = "is it running? start it with `make run` or `stagehil run --config FILE`"
 
@@ -267,8 +262,7 @@ def test_ctrl_c_stops_watching_and_leaves_the_job_running(scripted):
     while d.commands.count("status") < 3:
         assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() else "no polls"
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=EXIT_BOUND_S)
+    out, err = ctrl_c(proc)
     assert proc.returncode == 130 and out == "" and "Traceback" not in err
     assert "the identification goes on in the daemon" in err and "`stagehil client estop` aborts it" in err
     assert "estop" not in d.commands

@@ -15,14 +15,10 @@ import numpy as np
 import pytest
 import zmq
 
-from harness import ROOT, bind_any, run_cli, silent_endpoint
+from harness import ROOT, bind_any, ctrl_c, run_cli, silent_endpoint
 from stagehil.wire import telemetry
 from stagehil.workflows.record import read_recording
 
-# How long a CLI process may take to end after Ctrl-C: a bound against a hang, generous for a
-# machine whose cores are busy (a fresh clone under two busy loops and a SCHED_FIFO `make run`
-# took more than 30 s here), not a timing claim.
-EXIT_BOUND_S = 120.0
 
 FIELDS = ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code"]
 N = 100  # rows per batch, as the daemon's 100 Hz batches at 10 kHz
@@ -111,8 +107,7 @@ def test_ctrl_c_leaves_a_complete_file_and_says_so(publisher, tmp_path):
     path = tmp_path / "ctrlc.h5"
     proc = recorder(addr, path, "--forever")
     wait_rows(path, 1000, proc)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=EXIT_BOUND_S)
+    out, err = ctrl_c(proc)
     assert proc.returncode == 0 and "Traceback" not in err
     result = __import__("json").loads(out)
     data, _ = read_recording(path)
@@ -130,8 +125,7 @@ def test_a_gap_in_the_stream_is_written_as_a_gap(publisher, tmp_path):
     wait_rows(path, 1000, proc)
     pub.skip = 730
     wait_rows(path, rows_in(path) + 1000, proc)
-    proc.send_signal(signal.SIGINT)
-    out, _ = proc.communicate(timeout=EXIT_BOUND_S)
+    out, _ = ctrl_c(proc)
     data, meta = read_recording(path)
     assert meta["gaps"] == [[pub.skipped_at, 730]]
     assert __import__("json").loads(out)["missed_rows"] == 730
