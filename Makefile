@@ -51,8 +51,10 @@ wheel-smoke:
 # The fast tier (under two minutes on two cores): every test that needs neither a daemon nor
 # the session's freshly identified stage model (tests/conftest.py marks them by their fixtures).
 # Four workers on two cores: much of the tier waits (serial timeouts, subprocesses starting).
+# A module's tests go to one worker (loadscope), so its module fixtures are made once, not per
+# worker: 204 s of CPU instead of 240.
 check: $(STAMP)
-	$(BIN)/python -m pytest -n 4 -m "not model and not daemon and not slow"
+	$(BIN)/python -m pytest -n 4 --dist loadscope -m "not model and not daemon and not slow"
 
 bench: $(STAMP)
 	$(BIN)/python bench/core.py --out bench/results/core.json

@@ -525,3 +525,22 @@ def test_a_hysteresis_refuses_inputs_outside_the_unit_interval(model, x):
     with pytest.raises(ParameterError):
         h.step(x)
     assert h.step(0.5) == model().step(0.5)  # and nothing changed
+
+
+@pytest.mark.parametrize("damping_ratio", [0.0, 0.02, 0.1, 0.7, 1.0, 1.0 - 1e-12, 3.0])
+@pytest.mark.parametrize("resonance_hz", [50.0, 800.0, 4000.0])
+def test_the_resonance_state_space_is_the_exact_zoh_of_the_matrix_exponential(resonance_hz, damping_ratio):
+    from scipy.linalg import expm
+
+    from stagehil.numerics.plant import resonance_state_space
+
+    dt = 1e-4
+    wn = 2 * np.pi * resonance_hz
+    augmented = np.zeros((3, 3))  # expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, 1]]
+    augmented[:2, :2] = [[0.0, 1.0], [-wn * wn, -2.0 * damping_ratio * wn]]
+    augmented[:2, 2] = [0.0, wn * wn]
+    exact = expm(augmented * dt)
+    ad, bd, c = resonance_state_space(resonance_hz, damping_ratio, dt)
+    assert_allclose(ad, exact[:2, :2], rtol=1e-9, atol=1e-12 * np.abs(exact[:2, :2]).max())
+    assert_allclose(bd, exact[:2, 2], rtol=1e-9, atol=1e-12 * np.abs(exact[:2, 2]).max())
+    assert_array_equal(c, [1.0, 0.0])

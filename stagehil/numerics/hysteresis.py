@@ -48,7 +48,7 @@ bisection (``_kpjit.inverse``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -489,11 +489,11 @@ class FitStats:
 
     signal: str
     samples: int
+    max_error_pct: float = field(init=False)  # before the absolute figures: the order of the JSON
+    rms_error_pct: float = field(init=False)
     max_error: float
     rms_error: float
     output_range: float
-    max_error_pct: float = field(init=False)
-    rms_error_pct: float = field(init=False)
 
     def __post_init__(self):
         span = self.output_range if self.output_range > 0 else float("nan")
@@ -501,15 +501,7 @@ class FitStats:
         object.__setattr__(self, "rms_error_pct", 100.0 * self.rms_error / span)
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "signal": self.signal,
-            "samples": self.samples,
-            "max_error_pct": self.max_error_pct,
-            "rms_error_pct": self.rms_error_pct,
-            "max_error": self.max_error,
-            "rms_error": self.rms_error,
-            "output_range": self.output_range,
-        }
+        return asdict(self)
 
 
 def fit_stats(signal: str, y, y_model) -> FitStats:

@@ -32,7 +32,7 @@ interpolated the way this module documents.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -76,14 +76,7 @@ class Margins:
         return ", ".join(out)
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "gain_margin_db": self.gain_margin_db,
-            "phase_margin_deg": self.phase_margin_deg,
-            "sensitivity_peak_db": self.sensitivity_peak_db,
-            "crossover_hz": self.crossover_hz,
-            "phase_crossover_hz": self.phase_crossover_hz,
-            "encirclements": self.encirclements,
-        }
+        return asdict(self)
 
 
 def loop_margins(f_hz: np.ndarray, loop: np.ndarray) -> Margins:

@@ -58,9 +58,17 @@ class DiscreteSecondOrder:
 
 
 def resonance_state_space(resonance_hz: float, damping_ratio: float, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact ZOH discretisation ``x(k+1) = Ad x(k) + Bd h(k)``, ``y = C x`` of the unit-gain resonance.
+    r"""Exact ZOH discretisation ``x(k+1) = Ad x(k) + Bd h(k)``, ``y = C x`` of the unit-gain resonance.
 
     State ``x = [y, dy/dt]`` (um, um/s). Returns ``(Ad (2x2), Bd (2,), C (2,))``.
+
+    In closed form (Cayley-Hamilton for the 2x2 ``A`` with eigenvalues
+    :math:`-\sigma \pm j\omega_d`): :math:`A_d = e^{AT} = e^{-\sigma T}(\cos\omega_d T\,I +
+    \frac{\sin\omega_d T}{\omega_d}(A + \sigma I))`, and :math:`B_d = \int_0^T e^{A\tau}d\tau\,B
+    = A^{-1}(A_d - I)B` (``A`` is invertible for :math:`\omega_n > 0`); past critical damping
+    :math:`\omega_d` is imaginary and cos and sin become cosh and sinh, at it
+    :math:`\sin(\omega_d T)/\omega_d \to T`. The same as a matrix exponential, without
+    scipy.signal's 0.5 s import in every simulated stage's start.
     """
     fn = finite_scalar("resonance_hz", resonance_hz)
     zeta = finite_scalar("damping_ratio", damping_ratio)
@@ -72,13 +80,14 @@ def resonance_state_space(resonance_hz: float, damping_ratio: float, dt_s: float
     if fn >= 0.5 / dt:
         raise ParameterError(f"resonance_hz={fn} is at or above the Nyquist frequency {0.5 / dt} Hz of the loop")
     wn = 2.0 * np.pi * fn
+    sigma = zeta * wn
+    wd = wn * np.sqrt(complex(1.0 - zeta * zeta))
     a = np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
-    b = np.array([[0.0], [wn * wn]])
-    c = np.array([[1.0, 0.0]])
-    from scipy.signal import cont2discrete  # here, not at import: scipy.signal costs ~0.5 s to import
-
-    ad, bd, _, _, _ = cont2discrete((a, b, c, np.zeros((1, 1))), dt, method="zoh")
-    return ad, bd[:, 0].copy(), c[0].copy()
+    b = np.array([0.0, wn * wn])
+    sin_over_wd = dt if abs(wd) * dt < 1e-9 else (np.sin(wd * dt) / wd).real
+    ad = np.exp(-sigma * dt) * (np.cos(wd * dt).real * np.eye(2) + sin_over_wd * (a + sigma * np.eye(2)))
+    bd = np.linalg.solve(a, (ad - np.eye(2)) @ b)
+    return ad, bd, np.array([1.0, 0.0])
 
 
 def discretize_resonance(resonance_hz: float, damping_ratio: float, dt_s: float) -> DiscreteSecondOrder:
