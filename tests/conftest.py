@@ -21,6 +21,7 @@ clients against scripted sockets. ``make test`` runs everything.
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import json
 import os
 import shlex
@@ -34,7 +35,8 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
-from harness import FIXTURES, ROOT, private_config, start_daemon, stop_daemon
+from harness import FIXTURES, ROOT, SIM_CONFIG, private_config, start_daemon, stop_daemon
+from stagehil.config import load_config
 from stagehil.daemon.startup import SIM_SCOPE_ENV
 
 # Hypothesis: no per-example deadline and no "input generation is slow" health check, both
@@ -116,17 +118,38 @@ class StageModel:
     """
 
     def __init__(self, base: Path, *, tune: bool = True):
-        """``tune``: tune in the background too (else only when ``tuned()`` is first called)."""
+        """``tune``: tune in the background too (else only when ``tuned()`` is first called).
+
+        With several workers (``pytest -n``) ``base`` is the directory they share, and the
+        first worker here starts the shell; the others find its files (``started``) and wait
+        for the same steps: one stage model per session, however many workers.
+        """
         self.identified_dir, self.tuned_dir = base / "stagehil-kp-identified", base / "stagehil-kp-model"
-        # Copies of config/sim.toml whose [model] path is a file of their own directory: identify
-        # writes there, tune works on a copy of what it wrote (models/sim-kp.json is untouched).
-        self.identified_config, self.identified_model = private_config(self.identified_dir)
-        self.tuned_config, self.tuned_model = private_config(self.tuned_dir)
-        self.tune = tune
-        script = self._step("identify", self.identified_dir, "--config", self.identified_config)
-        if tune:
-            script += " && " + self._tune_script()
-        self._proc = subprocess.Popen(["sh", "-c", script], cwd=ROOT, start_new_session=True)
+        self.tune, self._proc = tune, None
+        base.mkdir(parents=True, exist_ok=True)
+        with open(base / "stagehil-kp.lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            started = base / "stagehil-kp.started"
+            if started.exists():  # another worker of this session started it
+                self.tune = started.read_text() == "tune"
+                self.identified_config, self.identified_model = self._paths(self.identified_dir)
+                self.tuned_config, self.tuned_model = self._paths(self.tuned_dir)
+                return
+            # Copies of config/sim.toml whose [model] path is a file of their own directory: identify
+            # writes there, tune works on a copy of what it wrote (models/sim-kp.json is untouched).
+            self.identified_config, self.identified_model = private_config(self.identified_dir)
+            self.tuned_config, self.tuned_model = private_config(self.tuned_dir)
+            script = self._step("identify", self.identified_dir, "--config", self.identified_config)
+            if tune:
+                script += " && " + self._tune_script()
+            self._proc = subprocess.Popen(["sh", "-c", script], cwd=ROOT, start_new_session=True)
+            started.write_text("tune" if tune else "identify")
+
+    @staticmethod
+    def _paths(directory: Path) -> tuple[Path, Path]:
+        """Where ``private_config(directory)`` put the config and its model: read, not made again."""
+        config = directory / SIM_CONFIG.relative_to(ROOT)
+        return config, load_config(config).model_path
 
     @staticmethod
     def _step(name: str, directory: Path, *args) -> str:
@@ -145,7 +168,7 @@ class StageModel:
     def _wait(self, name: str, directory: Path, timeout_s: float = 1200.0) -> dict:
         exit_file, deadline = directory / f"{name}.exit", time.monotonic() + timeout_s  # a bound against a hang
         while not (exit_file.exists() and exit_file.read_text().strip()):
-            if self._proc.poll() is not None and not exit_file.exists():
+            if self._proc is not None and self._proc.poll() is not None and not exit_file.exists():
                 raise RuntimeError(f"the stage model's background shell ended (exit {self._proc.returncode}) "
                                    f"before `stagehil {name}` did")
             assert time.monotonic() < deadline, f"`stagehil {name}` for the session's stage model: no end in {timeout_s:g} s"
@@ -160,15 +183,18 @@ class StageModel:
 
     def tuned(self) -> tuple[Path, Path]:
         self.identified()  # its failure, if it failed, rather than that tune never ran
-        if not self.tune:  # not tuned in the background: now, then (once)
+        if not self.tune:  # not tuned in the background: now, then (once; only a worker that needs it asks)
             self.tune = True
             self._proc = subprocess.Popen(["sh", "-c", self._tune_script()], cwd=ROOT, start_new_session=True)
         self._wait("tune", self.tuned_dir)
         return self.tuned_model, self.tuned_config
 
-    def stop(self) -> None:
-        """End the shell and its command if still running (a session that ended early)."""
-        if self._proc.poll() is None:
+    def stop(self, *, interrupted: bool) -> None:
+        """The shell this worker started: ended at once if the session was interrupted, else
+        waited for (another worker may still be waiting for its steps)."""
+        if self._proc is None:
+            return
+        if interrupted and self._proc.poll() is None:
             os.killpg(self._proc.pid, signal.SIGKILL)
         self._proc.wait()
 
@@ -177,9 +203,19 @@ class StageModel:
 def _stage_model(request, tmp_path_factory):
     # tuned in the background if a test of the session needs it (tests/test_identify.py alone: not)
     needed = max((stage_needed(item) for item in request.session.items), default=2)
-    model = StageModel(tmp_path_factory.getbasetemp(), tune=needed >= 2)
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # each worker's basetemp is below the session's
+        base = base.parent / "shared"
+    model = StageModel(base, tune=needed >= 2)
     yield model
-    model.stop()
+    model.stop(interrupted=bool(request.session.shouldstop or request.session.shouldfail or _INTERRUPTED))
+
+
+_INTERRUPTED: list[bool] = []
+
+
+def pytest_keyboard_interrupt(excinfo):
+    _INTERRUPTED.append(True)  # Ctrl-C: the stage model's shell is ended, not waited for
 
 
 @pytest.fixture(scope="session", autouse=True)
