@@ -166,7 +166,9 @@ def _print_simulate(r: dict) -> None:
         f"{r['controller']} on {r['reference']}: rms {r['rms_error_um'] * 1e3:.1f} nm, mean |e| "
         f"{r['mean_abs_error_um'] * 1e3:.1f} nm, max {r['max_abs_error_um'] * 1e3:.1f} nm "
         f"({r['rms_error_pct']:.3f} % of {r['reference_range_um']:.1f} um); floor {r['floor_rms_um'] * 1e3:.1f} nm; "
-        f"{r['realtime_factor']:.1f}x real time"
+        + ("" if r.get("true_rms_error_um") is None else
+           f"true rms {r['true_rms_error_um'] * 1e3:.1f} nm, max {r['true_max_abs_error_um'] * 1e3:.1f} nm; ")
+        + f"{r['realtime_factor']:.1f}x real time"
     )
 
 

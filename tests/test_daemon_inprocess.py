@@ -130,7 +130,7 @@ def test_set_controller_switches_fields_from_the_next_cycle(loop):
     run(loop, 3)
     result = call(loop, "set_controller", {"name": "pid", "params": {"ki_per_s": 900.0}})
     assert result["controller"]["name"] == "pid" and result["controller"]["params"]["ki_per_s"] == 900.0
-    assert result["fields"][8:] == ["p_i_v"] and result["fields_from_k"] == loop.k_now + 1
+    assert result["fields"][8:] == ["p_i_v", "y_true_um"] and result["fields_from_k"] == loop.k_now + 1
     result = call(loop, "set_params", {"params": {"ki_per_s": 1100.0}})  # idle: any key, rebuilt
     assert result["controller"]["params"]["ki_per_s"] == 1100.0
     run(loop, 3)
@@ -293,6 +293,12 @@ def shm_blocks() -> set[str]:
         (commands.encode_request("load_reference", {"dt": 1e-4, "append": True}, np.full(10, 10.0)), "bad_state"),
         (commands.encode_request("load_reference", {"builtin": "triangle:low=1,high=500", "duration": 1.0}), "outside_limits"),
         (commands.encode_request("load_reference", {"builtin": "paper-triangle", "duration": 10.0}), "too_large"),
+        # 40 um peak-to-peak at 1 kHz, above the model's 800 Hz resonance: refused by the model, as a
+        # built-in and as setpoints
+        (commands.encode_request("load_reference", {"builtin": "sine:center=25,amplitude=20,freq=1000",
+                                                    "duration": 1.0}), "cannot_follow"),
+        (commands.encode_request("load_reference", {"dt": 1e-4},
+                                 25.0 + 20.0 * np.sin(2 * np.pi * 1000.0 * np.arange(10_000) * 1e-4)), "cannot_follow"),
         (commands.encode_request("set_controller", {"name": "pid", "params": {"ki": 1}}), "bad_request"),
         (commands.encode_request("reset_fault"), "bad_state"),
     ],
@@ -306,6 +312,19 @@ def test_bad_requests_get_their_code_and_change_nothing(svc, frames, code):
         if key == "controller":
             after[key].pop("values"), before["result"][key].pop("values")
         assert after[key] == before["result"][key]
+
+
+def test_a_trajectory_the_stage_cannot_follow_is_refused_with_the_reason_and_a_loaded_one_stays(svc):
+    assert request(svc, "load_reference", {"builtin": "sine:center=25,amplitude=20,freq=100", "duration": 1.0})["ok"]
+    before = svc.link.trajectory.array[:10_000].copy()
+    r = request(svc, "load_reference", {"builtin": "sine:center=25,amplitude=20,freq=1000", "duration": 1.0})
+    message = r["error"]["message"]
+    assert r["error"]["code"] == "cannot_follow"
+    assert "1000 Hz" in message and "first resonance, 800 Hz" in message and "800 Hz or less" in message
+    status = request(svc, "status")["result"]
+    assert status["reference"]["name"] == "sine:center=25,amplitude=20,freq=100"
+    np.testing.assert_array_equal(svc.link.trajectory.array[:10_000], before)  # nothing written
+    assert "reach" not in status["controller"]  # the service's own, not the status's
 
 
 def test_loading_writes_shared_memory_and_appending_while_running_is_refused_past_the_limit(svc):

@@ -166,6 +166,52 @@ def test_step_defaults():
     assert at(r, 0.05) == 3.0 and at(r, 0.2) == 1.0
 
 
+@pytest.mark.parametrize("turn", [0.02, 0.1, 0.3, 0.8])
+def test_raster_stays_in_range_turns_at_rest_and_scans_the_rest_of_the_line_at_one_speed(turn):
+    low, high, freq = 5.0, 45.0, 100.0
+    r = ref(f"raster:low={low},high={high},freq={freq},turn={turn}", duration_s=0.05, dt_s=1e-6)
+    y, dt = r.yd_um, r.dt_s
+    assert r.period_s == pytest.approx(1.0 / freq)
+    assert y[0] == low and y.min() >= low and y.max() <= high + 1e-12
+    assert y.max() == pytest.approx(high, abs=1e-6)  # it reaches both ends
+    v = np.diff(y) / dt
+    speed = 2 * (high - low) * freq / (1 - turn / 2)  # the module's derivation: v = 2 span / (T (1 - turn / 2))
+    accel = 2 * speed / (turn / (2 * freq))
+    # No step in velocity anywhere: consecutive slopes differ by at most the turnaround's
+    # acceleration times a sample (plus round-off), where a triangle's would jump by 2 v.
+    assert np.max(np.abs(np.diff(v))) <= accel * dt * 1.01 + 1e-6
+    at_speed = np.isclose(np.abs(v), speed, rtol=1e-6)
+    assert at_speed.mean() == pytest.approx(1 - turn, abs=0.002)
+    # Every line alike: it repeats with its period.
+    n_period = round(r.period_s / dt)
+    np.testing.assert_allclose(y[n_period:], y[:-n_period], atol=1e-9)
+
+
+def test_raster_without_turnarounds_is_the_triangle_and_a_bad_turn_is_refused():
+    np.testing.assert_allclose(ref("raster:turn=0,freq=3").yd_um, ref("triangle:freq=3").yd_um, atol=1e-9)
+    for bad in ("1", "-0.1", "1.5"):
+        with pytest.raises(ParameterError, match=r"raster: turn .* must be in \[0, 1\)"):
+            ref(f"raster:turn={bad}")
+
+
+@pytest.mark.parametrize("spec, period_s", [("sine:freq=100", 0.01), ("triangle:freq=20", 0.05), ("raster", 0.1),
+                                            ("paper-triangle", 1.0), ("paper-complex", 1.0), ("chirp", None),
+                                            ("multisine", None), ("step", None)])
+def test_a_builtin_knows_its_period_and_a_ramp_in_keeps_it(spec, period_s):
+    r = ref(spec)
+    assert r.period_s == (None if period_s is None else pytest.approx(period_s))
+    assert with_ramp_in(r, 0.0, ramp_s=0.1).period_s == r.period_s
+    if period_s is not None:  # it does repeat with it
+        n = round(period_s / DT)
+        np.testing.assert_allclose(r.yd_um[n:], r.yd_um[:-n], atol=1e-9)
+
+
+def test_a_csv_file_declares_no_period(tmp_path):
+    path = tmp_path / "ref.csv"
+    path.write_text("t,yd\n0,1\n0.01,2\n")
+    assert ref(str(path)).period_s is None
+
+
 @pytest.mark.parametrize("name", sorted(BUILTINS))
 def test_every_builtin_documents_its_defaults_and_giving_them_changes_nothing(name):
     b = BUILTINS[name]

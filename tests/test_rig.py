@@ -52,7 +52,7 @@ def test_the_rig_of_a_config_is_its_controller_on_its_stage_model(tmp_path):
     assert rig.stage is not None and rig.stage.kp.operator.levels == 4  # the [model] file's
     assert rig.controller.name == "pid"
     assert rig.controller.params.model_dump() == rig.stage.tuned("pid").params  # the tuned ones
-    assert rig.cycle.fields == BASE_FIELDS + controller_class("pid").fields
+    assert rig.cycle.fields == BASE_FIELDS + controller_class("pid").fields + ("y_true_um",)  # a simulated stage
     assert rig.caps.simulated and stage_claim(cfg).device == rig.device
     # another controller, its parameters over the tuned ones; no model at all
     rig = Rig.build(cfg, "pid", {"kp": 0.0}, stage=None)
@@ -148,3 +148,23 @@ def test_the_loop_process_builds_its_controller_before_it_opens_the_driver(tmp_p
         LoopState(loop_config("adaptive-kp-inverse"), ring, trajectory)
     with pytest.raises(UnavailableError, match="no PCI-1710"):  # a controller that can be built: then it opens
         LoopState(loop_config("open-loop"), ring, trajectory)
+
+
+@pytest.mark.parametrize("delay", [0, 3])
+def test_a_simulated_stage_records_where_it_is_beside_what_its_sensor_says(tmp_path, delay):
+    """The truth column (``y_true_um``, the driver's ``true_position_um``): without noise the
+    sensor reads it through its delay and its ADC only."""
+    cfg = config(tmp_path, driver={"options": {"seed": 0, "noise_nm_rms": 0.0, "delay_samples": delay}})
+    lsb_um = 10.0 / 2**12 * cfg.io.sensor_um_per_v  # the default 12-bit ADC over 0..10 V
+    with Rig.build(cfg) as rig:
+        ref = parse_reference("sine:center=25,amplitude=15,freq=40", dt_s=cfg.period_s, duration_s=0.4)
+        yd = rig.ramp_in(ref, ref.n)
+        rows = np.empty((ref.n, len(rig.cycle.fields)))
+        for k in range(ref.n):
+            rig.cycle.step(k, yd[k : k + 3], rows[k])
+    fields = rig.cycle.fields
+    assert fields[-1] == "y_true_um" and fields[: len(BASE_FIELDS)] == BASE_FIELDS
+    y, y_true = rows[:, SLOT["y_um"]], rows[:, -1]
+    assert np.ptp(y_true) > 20.0  # it moved
+    seen = y_true[: ref.n - delay]  # what the sensor read `delay` cycles later, quantised
+    assert np.max(np.abs(y[delay:] - seen)) <= 0.5 * lsb_um + 1e-9

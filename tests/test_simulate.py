@@ -13,7 +13,7 @@ import pytest
 
 from harness import run_cli, run_cli_at_once, run_cli_json, set_args
 from stagehil.control import controller_class
-from stagehil.runtime.cycle import BASE_FIELDS
+from stagehil.runtime.cycle import BASE_FIELDS, TRUTH_SIGNALS
 from stagehil.workflows.record import read_recording
 
 DURATION, SETTLE = "2", "0.5"
@@ -21,6 +21,7 @@ RATE_HZ = 10_000.0
 RESULT_KEYS = {
     "controller", "reference", "rate_hz", "duration_s", "settle_s", "samples", "mean_abs_error_um",
     "rms_error_um", "max_abs_error_um", "reference_range_um", "rms_error_pct", "floor_rms_um", "realtime_factor",
+    "true_rms_error_um", "true_max_abs_error_um",
 }
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -112,8 +113,9 @@ def test_the_same_command_twice_gives_the_same_result(sim_config):
 def test_the_recording_holds_every_cycle_and_reproduces_the_result(runs, controller):
     result, rec = runs[controller]
     data, meta = read_recording(rec)
-    expected = list(BASE_FIELDS) + list(controller_class(controller).fields)
+    expected = list(BASE_FIELDS) + list(controller_class(controller).fields) + ["y_true_um"]
     assert list(BASE_FIELDS) == ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code"]
+    assert [s.name for s in TRUTH_SIGNALS] == ["y_true_um"]
     assert list(data.dtype.names) == expected
     assert meta["fields"] == expected
     assert meta["controller"] == controller
@@ -132,6 +134,10 @@ def test_the_recording_holds_every_cycle_and_reproduces_the_result(runs, control
     # in another order, ~log2(15000) eps = 3e-15 relative at most. The maximum is exact.
     assert float(np.sqrt(np.mean(after**2))) == pytest.approx(result["rms_error_um"], rel=1e-12)
     assert float(np.max(np.abs(after))) == result["max_abs_error_um"]
+    # The true error, from the stage's true position in the same rows.
+    true_after = (data["y_true_um"] - data["yd_um"])[round(0.5 * RATE_HZ) :]
+    assert float(np.sqrt(np.mean(true_after**2))) == pytest.approx(result["true_rms_error_um"], rel=1e-12)
+    assert float(np.max(np.abs(true_after))) == result["true_max_abs_error_um"]
 
 
 @pytest.mark.parametrize(

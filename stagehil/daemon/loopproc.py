@@ -216,7 +216,13 @@ class LoopState:
         self._controller_info = {"name": self.controller_name, "params": ctl.params.model_dump(),
                                  "fields": list(ctl.fields), "safe_keys": sorted(ctl.safe_keys),
                                  "rev": self.controller_rev, "layout": list(self.fields), "from_k": self.fields_from_k,
-                                 "columns": [s._asdict() for s in self.cycle.signals]}
+                                 "columns": [s._asdict() for s in self.cycle.signals], "reach": self._reach()}
+
+    def _reach(self) -> dict | None:
+        """What the stage model says the stage can follow, for the service to check each loaded
+        trajectory with (``stagehil.numerics.reach``); None without a model to judge by."""
+        reach = self.rig.reach_limits()
+        return None if reach is None else reach.as_dict()
 
     def warm_up(self) -> None:
         """Step every controller this loop could be switched to, on copies, before the loop is

@@ -44,6 +44,7 @@ import zmq
 
 from stagehil import log, systemd
 from stagehil.errors import ConfigError, ParameterError, StagehilError, UnavailableError
+from stagehil.numerics.reach import ReachLimits, ReferenceUnreachable, check_reach
 from stagehil.numerics.reference import parse_reference
 from stagehil.wire import auth
 from stagehil.wire.auth import AuthServer
@@ -407,10 +408,16 @@ class Service:
             except ParameterError as exc:
                 raise ProtocolError("bad_value", f"args.builtin: {exc}") from None
             yd = check_trajectory(np.asarray(ref.yd_um), dt, **limits)
-            name = args["builtin"]
+            name, period = args["builtin"], ref.period_s
         else:
             yd = check_trajectory(req.setpoints, args["dt"], **limits)
-            name = "binary"
+            name, period = "binary", None
+        reach = view.controller.get("reach")
+        if reach is not None:  # what the stage cannot follow, judged from its model (an appended chunk alone)
+            try:
+                check_reach(yd, ReachLimits.from_dict(reach), name=f"the trajectory {name!r}", period_s=period)
+            except ReferenceUnreachable as exc:
+                raise ProtocolError("cannot_follow", str(exc)) from None
         if append and view.n_src is not None:
             # Past the last sample the loop holds, which it never reads (trajectory module doc);
             # the loop checks `at` and refuses a chunk that would not follow its last sample.

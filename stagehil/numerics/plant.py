@@ -96,7 +96,7 @@ def discretize_resonance(resonance_hz: float, damping_ratio: float, dt_s: float)
     In closed form, from the step response :math:`s(t)` (a ZOH turns the input into steps):
     the pulse response is :math:`s(jT) - s((j-1)T)`, so :math:`b_0 = s(T)`,
     :math:`b_1 = s(2T) - s(T) + a_1 s(T)`, with
-    :math:`s(t) = 1 - e^{-\sigma t}(\cos\omega_d t + 	frac{\sigma}{\omega_d}\sin\omega_d t)`,
+    :math:`s(t) = 1 - e^{-\sigma t}(\cos\omega_d t + \tfrac{\sigma}{\omega_d}\sin\omega_d t)`,
     :math:`\sigma = \zeta\omega_n`, :math:`\omega_d = \omega_n\sqrt{1-\zeta^2}` (imaginary past
     critical damping, where cos and sin become cosh and sinh; the limit at :math:`\zeta = 1`).
     The identification evaluates this thousands of times, hence no matrix exponential.

@@ -59,6 +59,10 @@ class Reference:
         read-only copy.
     params : dict
         Resolved parameters, defaults included (JSON-serialisable, for results).
+    period_s : float or None
+        The time after which the trajectory repeats itself (s), when it does: a built-in knows
+        it (a sine's ``1 / freq``); None for one that does not repeat (a step, a chirp) or
+        whose period nobody declared (a CSV file). Learning control learns per period.
 
     Notes
     -----
@@ -70,11 +74,17 @@ class Reference:
     dt_s: float
     yd_um: np.ndarray
     params: dict = field(default_factory=dict)
+    period_s: float | None = None
 
     def __post_init__(self) -> None:
         dt = finite_scalar("dt_s", self.dt_s)
         if dt <= 0:
             raise ParameterError(f"dt_s must be > 0 (the loop period in seconds), got {dt!r}")
+        if self.period_s is not None:
+            period = finite_scalar("period_s", self.period_s)
+            if period < 2 * dt:
+                raise ParameterError(f"period_s must be at least two loop periods ({2 * dt:g} s), got {period!r}")
+            object.__setattr__(self, "period_s", period)
         yd = finite_array("yd_um", self.yd_um).copy()
         if yd.size < 1:
             raise ParameterError("yd_um must hold at least one setpoint")
@@ -132,6 +142,9 @@ class Builtin:
         Parameters that are frequencies (Hz); each must be below the grid's Nyquist frequency.
     int_keys : tuple of str
         Parameters that must be integers.
+    period : callable, optional
+        ``period(p) -> seconds``: the time after which the trajectory repeats, for the resolved
+        parameters ``p``; None for one that does not repeat.
     """
 
     generate: Callable[[np.ndarray, float, dict], np.ndarray]
@@ -140,6 +153,7 @@ class Builtin:
     doc: str
     freq_keys: tuple = ()
     int_keys: tuple = ()
+    period: Callable[[dict], float] | None = None
 
     def __call__(self, t_s, *, duration_s: float, **params) -> np.ndarray:
         """The trajectory at times ``t_s`` (s) with ``params`` overriding the defaults."""
@@ -236,6 +250,51 @@ def _gen_multisine(t: np.ndarray, duration_s: float, p: dict) -> np.ndarray:
     return p["center"] + p["amplitude"] * (2.0 * (s - lo) / (hi - lo) - 1.0)
 
 
+def _gen_raster(t: np.ndarray, duration_s: float, p: dict) -> np.ndarray:
+    r"""A fast-axis raster line: a triangle ``low -> high -> low`` at ``freq`` lines per second
+    (a line is the trace and the retrace), its turnarounds rounded into parabolas.
+
+    A share ``turn`` of each half-line (trace or retrace) is spent turning, at constant
+    acceleration, so the velocity reverses without a step and the position never leaves
+    ``low..high``. With :math:`T = 1/f`, :math:`\tau = \mathrm{turn}\,T/2` the time of one
+    turnaround and :math:`v` the scan speed, a half-line covers half a turn at each end
+    (:math:`v\tau/4` each: decelerating from :math:`v` to rest at :math:`a = 2v/\tau`) and the
+    straight part between, so
+
+    .. math::  \mathrm{high} - \mathrm{low} = v\,(T/2 - \tau) + v\tau/2
+               \quad\Rightarrow\quad v = \frac{2(\mathrm{high} - \mathrm{low})}{T\,(1 - \mathrm{turn}/2)}
+
+    and with :math:`s` the time since the last apex at ``low`` (:math:`0 \le s \le T/2`)
+
+    .. math::  y = \begin{cases} \mathrm{low} + a s^2/2 & s < \tau/2 \\
+               \mathrm{low} + v\tau/4 + v(s - \tau/2) & \tau/2 \le s < T/2 - \tau/2 \\
+               \mathrm{high} - a (T/2 - s)^2/2 & \text{after} \end{cases}
+
+    the retrace the mirror image, :math:`y(T - s) = y(s)`. ``turn = 0`` is the triangle, whose
+    straight part is the whole line. The share of the line scanned at the constant speed ``v``
+    is ``1 - turn``. Starts at ``low``, at rest.
+    """
+    _check_triangle(p, "raster")
+    turn = p["turn"]
+    _require(0.0 <= turn < 1.0, f"raster: turn (the share of a line spent turning) must be in [0, 1), got {turn}")
+    period = 1.0 / p["freq"]
+    half = 0.5 * period
+    tau = turn * half
+    v = (p["high"] - p["low"]) / (half - 0.5 * tau)
+    s = np.mod(t, period)
+    s = np.where(s > half, period - s, s)  # the retrace mirrors the trace
+    if tau == 0.0:
+        return p["low"] + v * s
+    a = 2.0 * v / tau
+    straight = p["low"] + v * tau / 4.0 + v * (s - 0.5 * tau)
+    y = np.where(s < 0.5 * tau, p["low"] + 0.5 * a * s * s, straight)
+    return np.where(s >= half - 0.5 * tau, p["high"] - 0.5 * a * (half - s) ** 2, y)
+
+
+def _one_over_freq(p: dict) -> float:
+    return 1.0 / p["freq"]
+
+
 def _gen_step(t: np.ndarray, duration_s: float, p: dict) -> np.ndarray:
     """``low`` for t < ``at``, ``high`` from ``at`` on (either may be the larger)."""
     _require(p["at"] >= 0, f"step: at must be >= 0 s, got {p['at']}")
@@ -249,6 +308,7 @@ BUILTINS: dict[str, Builtin] = {
         units={"low": "um", "high": "um", "freq": "Hz"},
         doc="the paper's 1 Hz triangle, 2..50 um (about 0-70 V on the default stage), starting at low and rising",
         freq_keys=("freq",),
+        period=_one_over_freq,
     ),
     "paper-complex": Builtin(
         _gen_paper_complex,
@@ -256,6 +316,7 @@ BUILTINS: dict[str, Builtin] = {
         units={"gain": "um/V", "offset": "um"},
         doc="offset + gain * (22.5 sin(10 pi t - pi/2) + 15 sin(2 pi t - pi/2) + 37.5): the paper's "
         "0..75 V wave through the stage's nominal gain; 2..58.25 um by default",
+        period=lambda p: 1.0,  # its 5 Hz and 1 Hz sines repeat together every second
     ),
     "sine": Builtin(
         _gen_sine,
@@ -263,6 +324,7 @@ BUILTINS: dict[str, Builtin] = {
         units={"center": "um", "amplitude": "um", "freq": "Hz", "phase": "deg"},
         doc="center + amplitude sin(2 pi freq t + phase); phase -90 deg starts at the minimum",
         freq_keys=("freq",),
+        period=_one_over_freq,
     ),
     "triangle": Builtin(
         _gen_triangle,
@@ -270,6 +332,16 @@ BUILTINS: dict[str, Builtin] = {
         units={"low": "um", "high": "um", "freq": "Hz"},
         doc="symmetric triangle low..high, starting at low and rising",
         freq_keys=("freq",),
+        period=_one_over_freq,
+    ),
+    "raster": Builtin(
+        _gen_raster,
+        defaults={"low": 5.0, "high": 45.0, "freq": 10.0, "turn": 0.1},
+        units={"low": "um", "high": "um", "freq": "Hz", "turn": ""},
+        doc="a fast-axis raster line low..high..low at freq lines/s, a share turn of each half-line spent in "
+        "rounded (constant-acceleration) turnarounds",
+        freq_keys=("freq",),
+        period=_one_over_freq,
     ),
     "chirp": Builtin(
         _gen_chirp,
@@ -405,7 +477,8 @@ def parse_reference(spec: str, *, dt_s: float, duration_s: float, base_dir: Path
             )
     t = np.arange(_grid_count(duration, dt), dtype=np.float64) * dt
     yd = builtin.generate(t, duration, params)
-    return Reference(name=spec, dt_s=dt, yd_um=yd, params=params)
+    period = None if builtin.period is None else builtin.period(params)
+    return Reference(name=spec, dt_s=dt, yd_um=yd, params=params, period_s=period)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -565,7 +638,7 @@ def with_ramp_in(ref: Reference, y0_um: float, *, ramp_s: float = 0.2) -> Refere
     blend = ramp_in_blend(y0 - yd[0], dt_s=ref.dt_s, ramp_s=ramp, n_max=ref.n)
     yd[: blend.size] += blend
     params = {**ref.params, "ramp_in_s": ramp, "ramp_from_um": y0}
-    return Reference(name=ref.name, dt_s=ref.dt_s, yd_um=yd, params=params)
+    return Reference(name=ref.name, dt_s=ref.dt_s, yd_um=yd, params=params, period_s=ref.period_s)
 
 
 def ramp_in_blend(delta_um: float, *, dt_s: float, ramp_s: float, n_max: int) -> np.ndarray:

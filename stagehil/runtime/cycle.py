@@ -17,7 +17,7 @@ import numpy as np
 
 from stagehil.config import IoConfig
 from stagehil.control import ControllerBase, Signal
-from stagehil.runtime.daq import DaqDriver
+from stagehil.runtime.daq import DaqDriver, TruePosition
 from stagehil.runtime.safety import PositionFault, SafetyLimits
 
 BASE_SIGNALS = (
@@ -42,9 +42,18 @@ _T, _K, _YD, _Y, _E, _U, _AO, _FAULT = (SLOT[name] for name in
                                         ("t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v", "fault_code"))
 
 
+TRUTH_SIGNALS = (
+    Signal("y_true_um", "um", "where the stage is (a simulated stage knows it): before the sensor's delay, noise "
+           "and ADC; y_true_um - yd_um is the true tracking error"),
+)
+"""The columns a row ends with when the driver knows where the stage is
+(``stagehil.runtime.daq.TruePosition``, a simulated stage), after the controller's."""
+
+
 def row_signals(controller: type[ControllerBase]) -> dict[str, Signal]:
-    """Every column of a telemetry row of ``controller`` (a class) by name: unit and meaning."""
-    return {s.name: s for s in (*BASE_SIGNALS, *controller.signals)}
+    """Every column a telemetry row of ``controller`` (a class) may have, by name: unit and
+    meaning (the truth's only on a simulated stage)."""
+    return {s.name: s for s in (*BASE_SIGNALS, *controller.signals, *TRUTH_SIGNALS)}
 
 
 class Cycle:
@@ -55,13 +64,17 @@ class Cycle:
         self.controller = controller
         self.safety = safety
         self.dt_s = dt_s
-        self.signals = BASE_SIGNALS + tuple(controller.signals)  # every column of a row: name, unit, meaning
+        truth = isinstance(driver, TruePosition)
+        # Every column of a row (name, unit, meaning): the base, the controller's, the truth's.
+        self.signals = BASE_SIGNALS + tuple(controller.signals) + (TRUTH_SIGNALS if truth else ())
         self.fields = tuple(s.name for s in self.signals)
         self._ai = safety.ai_buffer  # the supervisor reads the raw input from there
         self._ao = np.zeros(1)
         self._scale, self._offset = io.sensor_um_per_v, io.sensor_offset_um
         self._inv_gain = 1.0 / io.amplifier_gain
         self._n_base = len(BASE_FIELDS)
+        self._n_ctl_end = self._n_base + len(controller.signals)
+        self._truth = truth
         # Bound methods and limits looked up once: at 10 kHz every attribute lookup shows.
         self._read, self._write = driver.read, driver.write
         self._control, self._limit, self._tel = controller.step, safety.limit, controller.tel
@@ -126,7 +139,9 @@ class Cycle:
         row[_U] = u
         row[_AO] = v
         row[_FAULT] = self.fault_code
-        row[self._n_base :] = self._tel
+        row[self._n_base : self._n_ctl_end] = self._tel
+        if self._truth:
+            row[self._n_ctl_end] = self.driver.true_position_um
 
     def hold(self, k: int, u_v: float, row: np.ndarray) -> float:
         """A cycle without the controller (idle, stopping): hold ``u_v``; returns the position.

@@ -170,6 +170,17 @@ def create_driver(name: str, options: dict[str, Any] | None = None) -> DaqDriver
 
 
 @runtime_checkable
+class TruePosition(Protocol):
+    """Optional, for a simulated stage, which knows where it is: ``true_position_um`` is the
+    stage's position (um) after the last ``read``, before the sensor's delay, noise and
+    converter. The loop records it beside the measured one (``y_true_um``), so that a run's
+    true error is known, not only the sensor's view of it."""
+
+    @property
+    def true_position_um(self) -> float: ...
+
+
+@runtime_checkable
 class RegisterTracing(Protocol):
     """Optional, for register-level drivers: what ``stagehil daq trace`` needs.
 

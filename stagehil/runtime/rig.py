@@ -127,6 +127,18 @@ class Rig:
             ctx = dataclasses.replace(ctx, u_step_v=0.0)
         return create_controller(name, self.params_for(name) if params is None else params, ctx)
 
+    def reach_limits(self) -> "ReachLimits | None":
+        """What the rig's stage can follow within its safety limits
+        (``stagehil.numerics.reach.ReachLimits``), or None without an identified stage model
+        (no KP model or no dynamics: nothing to judge a reference by)."""
+        if self.stage is None or self.stage.dynamics is None:
+            return None
+        from stagehil.numerics.reach import ReachLimits
+
+        s = self.cfg.safety
+        return ReachLimits.of(self.stage, dt_s=self.cfg.period_s, u_min_v=s.u_min_v, u_max_v=s.u_max_v,
+                              slew_v_per_s=s.slew_v_per_s)
+
     def safety_limits(self, stage: "StageOrRigs" = _RIGS) -> "SafetyLimits":
         """The loop's safety supervisor on this rig (``SafetyLimits.from_config``), on the rig's
         stage model or ``stage``."""

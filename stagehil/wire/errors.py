@@ -23,6 +23,9 @@ ERROR_CODES: dict[str, str] = {
     "names the first offending sample",
     "too_large": "the request is over the size limit (checked before parsing), or a trajectory "
     "over the sample limit",
+    "cannot_follow": "the stage cannot follow the trajectory, judged from its identified model: "
+    "content above its first resonance, or a drive or voltage rate beyond the safety limits; the "
+    "message names the harmonic or the rate and what it would take",
     "bad_state": "the command is not allowed in the current state; the message names the state "
     "and the command and says what to do first",
     "fault": "a fault is latched (estop, safety trip, driver error): only status, estop and "

@@ -21,6 +21,7 @@ import numpy as np
 from stagehil.config import Config
 from stagehil.errors import ConfigError, ParameterError
 from stagehil.numerics.metrics import measurement_floor_um, tracking_metrics
+from stagehil.numerics.reach import check_reach
 from stagehil.numerics.reference import parse_reference
 from stagehil.runtime.cycle import Cycle
 from stagehil.runtime.rig import FROM_CONFIG, Rig
@@ -81,6 +82,9 @@ def run_simulation(
     caps, ctl, cycle = rig.caps, rig.controller, rig.cycle
     if not caps.simulated:
         raise ConfigError(f"simulate needs a simulated driver; [driver] name = {cfg.driver.name!r} is real hardware")
+    reach = rig.reach_limits()
+    if reach is not None:  # what the stage cannot follow is refused before it runs, as the daemon refuses it
+        check_reach(ref.yd_um, reach, name=f"reference {reference!r}", period_s=ref.period_s)
 
     n = int(round(duration_s / dt))
     with rig:
@@ -109,6 +113,10 @@ def run_simulation(
     else:
         metrics = dict.fromkeys(("mean_abs_error_um", "rms_error_um", "max_abs_error_um", "reference_range_um",
                                  "rms_error_pct"), None)
+    # The true error beside the measured one: where the stage was against where it was sent
+    # (the measured error also holds the sensor's noise and delay).
+    true = tracking_metrics(tracked["y_true_um"] - ydm, ydm) if e.size and "y_true_um" in tracked.fields else {}
+    metrics |= {f"true_{key}": true.get(key) for key in ("rms_error_um", "max_abs_error_um", "rms_error_pct")}
     result = {
         "controller": controller,
         "reference": reference,
