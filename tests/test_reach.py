@@ -102,3 +102,21 @@ def test_simulate_refuses_what_the_stage_cannot_follow_before_it_runs(tiny_model
     assert proc.returncode == 2 and proc.stdout == "", proc.stderr
     assert "cannot be followed" in proc.stderr and "1000 Hz" in proc.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize("damping", [0.02, 0.1, 0.7])
+@pytest.mark.parametrize("resonance_hz", [150.0, 800.0, 3900.0])
+def test_on_any_stage_the_fast_scan_bars_are_admitted_and_a_sine_above_the_resonance_is_not(stage, resonance_hz,
+                                                                                           damping):
+    import dataclasses
+
+    lim = dataclasses.replace(limits(stage), modes=((resonance_hz, damping, 1.0),))
+    for spec in (f"sine:center=37,amplitude=20,freq={resonance_hz / 8}",  # 40 % of the travel at fr/8
+                 f"triangle:low=17,high=57,freq={resonance_hz / 10}",  # and at fr/10
+                 f"raster:low=17,high=57,freq={resonance_hz / 8}"):
+        ref = parse_reference(spec, dt_s=DT, duration_s=1.0)
+        check_reach(ref.yd_um, lim, name=spec, period_s=ref.period_s)
+    ref = parse_reference(f"sine:center=37,amplitude=20,freq={min(1.25 * resonance_hz, 4900.0)}", dt_s=DT,
+                          duration_s=1.0)
+    with pytest.raises(ReferenceUnreachable, match="above the stage's first resonance"):
+        check_reach(ref.yd_um, lim)

@@ -178,12 +178,12 @@ def check_reach(yd_um: np.ndarray, limits: ReachLimits, *, name: str = "the refe
                 period_s: float | None = None) -> Demand:
     """Raise :class:`ReferenceUnreachable` when the stage cannot follow ``yd_um`` (module
     docstring), else return what it asks (:class:`Demand`). ``period_s``, when known, lets the
-    reason say at what rate the same shape would be followed."""
+    reason say at what rate the same shape would pass."""
     d = demand(yd_um, limits)
     fr = limits.resonance_hz
     if d.share_above_resonance > MAX_SHARE_ABOVE_RESONANCE:
         slower = "" if period_s is None or d.strongest_above_hz is None else (
-            f"; the same shape at {1.0 / period_s * fr / d.strongest_above_hz:.3g} Hz or less would be")
+            f"; the same shape at {1.0 / period_s * fr / d.strongest_above_hz:.3g} Hz or less would pass this test")
         raise ReferenceUnreachable(
             f"{name} cannot be followed: {100 * d.share_above_resonance:.1f} % of its range (RMS) is above the "
             f"stage's first resonance, {fr:.0f} Hz (the most, {d.strongest_above_um:.3g} um at "
