@@ -34,7 +34,8 @@ through its end points taken out first (so the segment's wrap-around adds no ste
 
 Numeric core: plain numpy, no I/O. The daemon's loop process computes :class:`ReachLimits`
 from its stage model and hands the service the plain dict (``as_dict``), which checks each
-loaded trajectory with it in well under a millisecond per second of trajectory.
+loaded trajectory with it: three FFTs of the trajectory, 0.3 s for 10^6 samples (100 s at
+10 kHz) on a loaded two-core machine, during which the service answers nothing else.
 """
 
 from __future__ import annotations
@@ -127,13 +128,25 @@ def follow_taper(f_hz: np.ndarray, resonance_hz: float) -> np.ndarray:
     return np.cos(0.5 * np.pi * x) ** 2
 
 
+def _filters(n: int, limits: ReachLimits) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For a segment of ``n`` samples: its bins' frequencies, which of them lie above ``f_r``,
+    the filter of the drive (the setpoint, corrected for the dynamics where the loop follows:
+    :math:`1 - W + W/G_n`) and that of what the loop follows (:math:`W/G_n`)."""
+    f = np.fft.rfftfreq(n, limits.dt_s)
+    w = follow_taper(f, limits.resonance_hz)
+    inv = np.zeros(f.size, dtype=complex)
+    inside = w > 0
+    modes = [Mode(*m) for m in limits.modes]
+    inv[inside] = w[inside] / model_response(f[inside], limits.dt_s, modes, 0, 1.0)  # unit DC gain, no delay
+    return f, f > limits.resonance_hz, 1.0 - w + inv, inv
+
+
 def demand(yd_um: np.ndarray, limits: ReachLimits) -> Demand:
     """What ``yd_um`` (on the grid of ``limits.dt_s``) asks of the stage: its content above
     the resonance, the KP output it needs (:math:`H = Y_d / G_n` per harmonic) and that
     output's rate in volts per second."""
     yd = np.asarray(yd_um, dtype=np.float64)
     dt, fr = limits.dt_s, limits.resonance_hz
-    modes = [Mode(*m) for m in limits.modes]
     span = float(yd.max() - yd.min()) if yd.size else 0.0
     above_sq = 0.0
     strongest_hz, strongest_um = None, 0.0
@@ -141,6 +154,7 @@ def demand(yd_um: np.ndarray, limits: ReachLimits) -> Demand:
     slew, slew_at = 0.0, 0.0
     outside = 0
     h_lo, h_hi = limits.h_range_um
+    filters: dict[int, tuple] = {}  # by segment length: every segment but the last has the same
     for start in range(0, max(yd.size, 1), SEGMENT):
         seg = yd[start : start + SEGMENT]
         n = seg.size
@@ -148,22 +162,18 @@ def demand(yd_um: np.ndarray, limits: ReachLimits) -> Demand:
             h_min, h_max = min(h_min, float(seg.min())), max(h_max, float(seg.max()))
             outside += int(np.count_nonzero((seg < h_lo) | (seg > h_hi)))
             continue
+        if n not in filters:
+            filters[n] = _filters(n, limits)
+        f, above, drive, inv = filters[n]
         line = np.linspace(seg[0], seg[-1], n)
         spec = np.fft.rfft(seg - line)
-        f = np.fft.rfftfreq(n, dt)
         amp = 2.0 * np.abs(spec) / n  # one-sided amplitude per bin
-        above = f > fr
         above_sq += float(np.sum(amp[above] ** 2) / 2.0) * n  # sum of squares, weighted by length
         if np.any(above):
             j = int(np.argmax(np.where(above, amp, 0.0)))
             if amp[j] > strongest_um:
                 strongest_hz, strongest_um = float(f[j]), float(amp[j])
-        # The drive: the setpoint, corrected for the dynamics where the loop follows (taper W).
-        w = follow_taper(f, fr)
-        inv = np.zeros_like(spec)
-        inside = w > 0
-        inv[inside] = w[inside] / model_response(f[inside], dt, modes, 0, 1.0)  # unit DC gain, no delay
-        h = np.fft.irfft(spec * (1.0 - w + inv), n) + line
+        h = np.fft.irfft(spec * drive, n) + line
         h_min, h_max = min(h_min, float(h.min())), max(h_max, float(h.max()))
         outside += int(np.count_nonzero((h < h_lo) | (h > h_hi)))
         followed = np.fft.irfft(spec * inv, n) + line  # what the loop makes the stage do, and its rate
