@@ -18,7 +18,7 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from harness import daemon_settings, private_config, run_cli, set_args, stop_daemon, wait_state
+from harness import daemon_settings, private_config, reset_daemon, run_cli, set_args, stop_daemon, wait_state
 from stagehil.config import load_config
 from stagehil.runtime.safety import FAULT_CAUSES
 from stagehil.wire import errors
@@ -79,8 +79,14 @@ def log_events(d: dict, event: str) -> list[dict]:
     return out
 
 
+def logged(d: dict, event: str) -> list[dict]:
+    """The daemon's log lines of ``event``, once there is one: the daemon logs what status
+    already shows a moment later (and later still on a loaded machine)."""
+    return until(lambda: log_events(d, event), f"{event} in the daemon's log")
+
+
 @pytest.fixture(scope="module")
-def bench(spawn_daemon, tmp_path_factory):
+def amp_bench(spawn_daemon, tmp_path_factory):
     """A simulated MDT693B that powered up with 37.5 V restored, echo on and master scan on,
     and a daemon wired to it."""
     sim = SimulatedMdt69x(model="693B", limit_v=100.0, echo=True, offset_v=37.5, master_scan=True).start()
@@ -90,6 +96,14 @@ def bench(spawn_daemon, tmp_path_factory):
     yield sim, d
     stop_daemon(d)
     sim.stop()
+
+
+@pytest.fixture
+def bench(amp_bench):
+    """The module's bench, its daemon put back as it started before each test
+    (``harness.reset_daemon``): a test that failed half-way leaves no fault for the next."""
+    reset_daemon(amp_bench[1])
+    return amp_bench
 
 
 def test_at_start_the_offset_is_0_v_the_clamp_set_and_status_shows_it(bench):
@@ -117,7 +131,7 @@ def test_an_estop_puts_the_amplifier_safe(bench):
     until(lambda: all_zero(sim), "setpoints at 0 V and master scan off after the estop")
     safe = until(lambda: c.status().amplifier.safe_state, "status.amplifier.safe_state")
     assert safe["reason"] == "estop" and safe["ok"] is True
-    assert [e["reason"] for e in log_events(d, "amplifier.safe_state")] == ["estop"]  # once
+    assert [e["reason"] for e in logged(d, "amplifier.safe_state")] == ["estop"]  # once
     c.reset_fault()
     assert c.status().state == "idle"
 
@@ -149,7 +163,7 @@ def test_a_silent_amplifier_shows_in_status_and_never_stalls_a_reply(bench):
         lost = until(lambda: (a := c.status().amplifier).state == "lost" and a, "status.amplifier.state lost")
         assert "AmplifierTimeout" in lost.error and "no reply to" in lost.error
         assert lost.errors >= 1
-        assert len(log_events(d, "amplifier.lost")) == 1
+        assert len(logged(d, "amplifier.lost")) == 1
         # Lost with the loop idle, holding its output: the fault latches too (on_link_lost = "fault")
         faulted = until(lambda: (s := c.status()).state == "fault" and s, "the fault latched")
         assert faulted.fault_cause == "amplifier"
@@ -160,12 +174,12 @@ def test_a_silent_amplifier_shows_in_status_and_never_stalls_a_reply(bench):
         failed = until(lambda: (f := c.status().amplifier.safe_state)["reason"] == "estop" and not f["ok"] and f,
                        "the failed safe state recorded")
         assert "AmplifierTimeout" in failed["error"]
-        assert log_events(d, "amplifier.safe_state_failed")[-1]["reason"] == "estop"
+        assert logged(d, "amplifier.safe_state_failed")[-1]["reason"] == "estop"
     finally:
         sim.set_fault(None)
     back = until(lambda: (a := c.status().amplifier).state == "ok" and a, "reconnected once the unit answers")
     assert back.reconnects >= 1 and back.error is None and back.status["clamp_v"] == CLAMP_V
-    assert len(log_events(d, "amplifier.reconnected")) == 1
+    assert len(logged(d, "amplifier.reconnected")) == 1
     assert all_zero(sim)  # a reconnect is a safe state too: what the dead link could not do is done
     c.reset_fault()
 
@@ -252,10 +266,10 @@ def test_the_link_lost_mid_run_latches_fault_amplifier_until_a_reset_once_it_is_
         c.start()  # and it runs again
         wait_state(c, "running")
 
-        (lost,) = log_events(d, "amplifier.lost")
+        (lost,) = logged(d, "amplifier.lost")
         assert lost["on_link_lost"] == "fault" and "reset_fault" in lost["hint"]
-        assert [f["cause"] for f in log_events(d, "loop.fault")] == ["amplifier"]
-        assert len(log_events(d, "amplifier.reconnected")) == 1
+        assert [f["cause"] for f in logged(d, "loop.fault")] == ["amplifier"]
+        assert len(logged(d, "amplifier.reconnected")) == 1
 
 
 def test_with_on_link_lost_warn_the_run_goes_on_and_the_loss_is_logged(spawn_daemon, tmp_path):
