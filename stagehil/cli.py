@@ -151,6 +151,8 @@ def _cmd_simulate(args) -> dict:
         overwrite=args.force,
         base_dir=Path.cwd(),
         on_fault="report",
+        learn=args.learn,
+        learn_saved=not args.fresh,
     )
     return result
 
@@ -170,6 +172,15 @@ def _print_simulate(r: dict) -> None:
            f"true rms {r['true_rms_error_um'] * 1e3:.1f} nm, max {r['true_max_abs_error_um'] * 1e3:.1f} nm; ")
         + f"{r['realtime_factor']:.1f}x real time"
     )
+    learning = r.get("learning")
+    if learning:
+        print(f"  learning ({learning['periods_per_iteration']} periods an iteration, from {learning['started_from']} "
+              f"table){': ' + learning['restarted'] if learning['restarted'] else ''}:")
+        for it in learning["iterations"]:
+            true = it.get("true_rms_error_um")
+            print(f"    {it['iteration']:>3}  rms {it['rms_error_um'] * 1e3:8.1f} nm ({it['rms_error_pct']:.4f} %)"
+                  + ("" if true is None else f", true {true * 1e3:8.1f} nm")
+                  + (" (undone)" if it["undone"] else ""))
 
 
 def _cmd_report(args) -> dict:
@@ -887,6 +898,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="write the run's signals and metadata to this HDF5 recording (`stagehil report` plots it); "
                           "an existing FILE is refused without --force")
     sim.add_argument("--force", action="store_true", help="with --record: replace FILE if it exists")
+    sim.add_argument("--learn", action="store_true",
+                     help="learning control on the reference's period: a correction per harmonic learned from the "
+                          "error, starting from the table saved beside the stage model for this reference, rate and "
+                          "controller, and saved there (docs/fast-scans.md)")
+    sim.add_argument("--fresh", action="store_true", help="with --learn: start from no table (the best one is still saved)")
     _add_json_option(sim)
     sim.set_defaults(func=_cmd_simulate, show=_print_simulate, exit_on_fault=True)
 

@@ -202,3 +202,23 @@ def test_the_model_driver_runs_the_identified_stage_in_closed_loop(kp_config):
     with pytest.raises(ControllerRefused, match="refused on this stage: test"):
         create_controller("pid", None, ctx)
     assert math.isfinite(stage.h_per_v) and stage.h_per_v > 0
+
+
+@pytest.mark.parametrize("fr_hz, zeta, delay", [(800.0, 0.1, 1), (150.0, 0.02, 0), (3900.0, 0.7, 2)])
+def test_the_preview_inverse_follows_the_model_over_its_band(fr_hz, zeta, delay):
+    """Three taps on yd(k..k+2): unit DC gain, and over the band (a quarter of the resonance)
+    the model through them within 2 % of 1 (5 % where the delay is longer than the preview
+    can advance), where the preview alone is far off."""
+    from stagehil.numerics.dynamics import Mode, StageDynamics
+    from stagehil.numerics.plant import preview_inverse
+
+    dt = 1e-4
+    dyn = StageDynamics(dc_gain_um_per_v=1.0, modes=(Mode(fr_hz, zeta, 1.0),), delay_samples=delay)
+    band = min(fr_hz / 4, 1000.0)
+    c = preview_inverse(lambda f: dyn.response(f, dt, gain=1.0), dt, band)
+    assert c.sum() == pytest.approx(1.0)
+    f = np.linspace(band / 20, band / 2, 10)
+    through = dyn.response(f, dt, gain=1.0) * (c[0] + c[1] * np.exp(2j * np.pi * f * dt) + c[2] * np.exp(4j * np.pi * f * dt))
+    lead = dyn.response(f, dt, gain=1.0) * np.exp(2j * np.pi * f * dt * min(delay + 1, 2))
+    assert np.max(np.abs(through - 1)) < (0.02 if delay <= 1 else 0.05)
+    assert np.max(np.abs(through - 1)) < 0.5 * np.max(np.abs(lead - 1))

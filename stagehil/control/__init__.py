@@ -35,7 +35,7 @@ from stagehil.control._surface import surface_polynomial
 from stagehil.errors import ParameterError, format_validation_error
 from stagehil.jit import kernel
 from stagehil.numerics.hysteresis import KPModel
-from stagehil.numerics.plant import DiscreteSecondOrder, discretize_resonance
+from stagehil.numerics.plant import DiscreteSecondOrder, discretize_resonance, preview_inverse
 from stagehil.numerics.stagemodel import StageModel, TunedController
 
 
@@ -59,6 +59,8 @@ class ControllerContext:
     delay_samples: int = 2
     stage: StageModel | None = None
     u_step_v: float = 0.0  # the output's resolution in piezo volts (DAC step x amplifier gain), 0: none
+    resonance_hz: float = math.nan  # the nominal plant's resonance (NaN without one)
+    plant_from_stage: bool = False  # the nominal plant is the stage model's dynamics (not [plant])
 
     @property
     def model(self) -> KPModel | None:
@@ -85,6 +87,8 @@ class ControllerContext:
                 raise ParameterError(f"{where}: {exc}") from None
             delay = nominal.delay_samples
         return cls(
+            resonance_hz=math.nan if nominal is None else float(nominal.resonance_hz),
+            plant_from_stage=cfg.plant is None and nominal is not None,
             dt_s=dt,
             u_min_v=cfg.safety.u_min_v,
             u_max_v=cfg.safety.u_max_v,
@@ -102,6 +106,34 @@ class ControllerContext:
                 "`stagehil identify` (it measures them into the [model] path), or give [plant] in the config"
             )
         return self.plant
+
+    def nominal_response(self, f_hz: np.ndarray) -> np.ndarray | None:
+        """The loop's response from the output to the measured position at unit DC gain, at
+        ``f_hz``: the identified dynamics (every mode, the delay), or ``[plant]``'s resonance
+        and delay where the config gives one; None when neither is known."""
+        f = np.asarray(f_hz, dtype=np.float64)
+        if self.plant is None:
+            return None
+        dynamics = None if self.stage is None else self.stage.dynamics
+        if dynamics is not None and self.plant_from_stage:
+            return dynamics.response(f, self.dt_s, gain=1.0)
+        z = np.exp(2j * np.pi * f * self.dt_s)
+        p = self.plant
+        return (p.b0 * z + p.b1) / (z * z + p.a1 * z + p.a2) * z ** (-(self.delay_samples - 1))
+
+    def preview_inverse(self) -> tuple[float, float, float] | None:
+        """The three taps on ``yd(k .. k+2)`` that invert the nominal response over the band to a
+        quarter of the resonance (``stagehil.numerics.plant.preview_inverse``), or None when the
+        dynamics are unknown."""
+        if self.plant is None:
+            return None
+        fr = self.resonance_hz
+        if not fr > 0:  # a context built by hand: the resonance of the plant's poles
+            p = self.plant
+            fr = float(np.abs(np.log(np.roots([1.0, p.a1, p.a2]).astype(complex))).max() / (2 * np.pi * self.dt_s))
+        band = min(0.25 * fr, 0.1 / self.dt_s)
+        c = preview_inverse(self.nominal_response, self.dt_s, band)
+        return float(c[0]), float(c[1]), float(c[2])
 
     def require_model(self, controller: str, *, invertible: bool = False) -> KPModel:
         """A private copy of the KP model (a controller's memory is its own); ``invertible``:

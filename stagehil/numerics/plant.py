@@ -121,3 +121,41 @@ def discretize_resonance(resonance_hz: float, damping_ratio: float, dt_s: float)
     a2 = float(np.exp(-2.0 * sigma * dt))
     s1, s2 = step(dt), step(2.0 * dt)
     return DiscreteSecondOrder(a1, a2, s1, s2 - s1 + a1 * s1)
+
+
+def preview_inverse(response, dt_s: float, band_hz: float, *, taps: int = 3, points: int = 64) -> np.ndarray:
+    r"""The FIR on the setpoint preview that inverts a loop's response over a band.
+
+    Finds real ``c`` (``taps`` of them) with
+
+    .. math::  u(k) = \sum_i c_i\, y_d(k + i), \qquad
+               \min_c \sum_f \big| G(f)\,\textstyle\sum_i c_i e^{j 2\pi f i\,dt} - 1 \big|^2
+               \quad\text{subject to}\quad \sum_i c_i = 1 / G(0)
+
+    over ``points`` frequencies evenly in ``(0, band_hz]``: the preview the loop has
+    (``yd(k .. k+2)``, three taps) used to advance the setpoint by the delay and to lift it
+    by the resonance's roll-off, so that ``G u`` follows ``y_d``. This is the zero-phase-error
+    idea (Tomizuka) in its least-squares form: the sampling zero of a discretised resonance
+    (near -1) is not inverted, the band is matched instead; at low frequency the match is
+    exact to second order in :math:`\omega\,dt` (three taps match gain, delay and curvature).
+
+    ``response(f_hz) -> complex array``: the loop's response from the input to the measured
+    output, DC gain included (e.g. ``StageDynamics.response`` at gain 1).
+    """
+    band = float(band_hz)
+    if not 0 < band < 0.5 / dt_s:
+        raise ParameterError(f"the inverse's band must be in (0, {0.5 / dt_s:g}) Hz, got {band!r}")
+    f = np.linspace(band / points, band, points)
+    g = np.asarray(response(f), dtype=complex)
+    g0 = complex(np.asarray(response(np.zeros(1)), dtype=complex)[0])
+    if not (np.isfinite(g).all() and abs(g0) > 0):
+        raise ParameterError("the loop's response must be finite with a non-zero DC gain")
+    basis = g[:, None] * np.exp(2j * np.pi * f[:, None] * dt_s * np.arange(taps)[None, :])
+    a = np.concatenate((basis.real, basis.imag))
+    b = np.concatenate((np.ones(points), np.zeros(points)))
+    # eliminate the DC constraint: c_last = 1/G(0) - sum(others)
+    dc = 1.0 / g0.real
+    a_red = a[:, :-1] - a[:, -1:]
+    b_red = b - a[:, -1] * dc
+    c_head, *_ = np.linalg.lstsq(a_red, b_red, rcond=None)
+    return np.append(c_head, dc - c_head.sum())

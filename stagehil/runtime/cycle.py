@@ -116,11 +116,15 @@ class Cycle:
             self.driver.safe_state()
         raise safety.fault(code, k=k, ai_v=self._ai.item(0), y_um=y, yd_um=yd, ramp_from_v=ramp)
 
-    def step(self, k: int, window: np.ndarray, row: np.ndarray) -> None:
-        """Cycle k with setpoints ``window = (yd(k), yd(k+1), yd(k+2))`` (float64); fills ``row``."""
+    def step(self, k: int, window: np.ndarray, row: np.ndarray, yd_um: float | None = None) -> None:
+        """Cycle k with setpoints ``window = (yd(k), yd(k+1), yd(k+2))`` (float64); fills ``row``.
+
+        ``yd_um``: where the stage should be when that is not ``window[0]`` (learning control
+        plays the reference plus a learned correction): the row's ``yd_um`` and ``e_um``, and
+        the supervisor's following error, are then against it."""
         y = self._read_checked(k)
         u = self._limit(self._control(y, window))
-        yd = window.item(0)
+        yd = window.item(0) if yd_um is None else yd_um
         code = self._supervise(self._sv, y, yd, u)
         if code:
             self._trip(code, k, y, yd)

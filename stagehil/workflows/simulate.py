@@ -45,6 +45,8 @@ def run_simulation(
     overwrite: bool = True,
     base_dir: Path | None = None,
     on_fault: Literal["raise", "report"] = "raise",
+    learn: bool = False,
+    learn_saved: bool = True,
 ) -> tuple[dict[str, Any], np.ndarray, tuple[str, ...]]:
     """Run one closed-loop case; returns (the `simulate --json` result, telemetry rows, fields).
 
@@ -61,6 +63,12 @@ def run_simulation(
     run completed) and the metrics of the samples before the tripping cycle (null when there
     were none after ``settle_s``); the rows end with the tripping cycle (NaN but ``t``, ``k``
     and ``fault_code``) and the ramp to the safe value.
+
+    ``learn``: learning control on the reference's period (``stagehil.runtime.learnplay``):
+    the result's ``learning`` gives every iteration's error, measured and true, and the rows
+    end with ``learn_um`` and ``learn_iter``. It starts from the table saved beside the stage
+    model for this reference, rate and controller (unless ``learn_saved`` is False or the
+    table is stale) and saves the best table it reached there.
     """
     if on_fault not in ("raise", "report"):
         raise ParameterError(f"on_fault must be 'raise' or 'report', got {on_fault!r}")
@@ -87,25 +95,31 @@ def run_simulation(
         check_reach(ref.yd_um, reach, name=f"reference {reference!r}", period_s=ref.period_s)
 
     n = int(round(duration_s / dt))
+    learning = _LearningSetup(cfg, rig, ref, learn_saved) if learn else None
+    fields = cycle.fields if learning is None else cycle.fields + learning.fields
     with rig:
         yd = rig.ramp_in(ref, n)
-        rows = np.zeros((n, len(cycle.fields)))
+        rows = np.zeros((n, len(fields)))
         step = cycle.step
         k = 0
         trip: SafetyFault | None = None
         t0 = time.perf_counter()
-        try:
-            for k in range(n):
-                step(k, yd[k : k + 3], rows[k])
-        except SafetyFault as exc:
-            trip = exc
+        if learning is not None:
+            run = learning.play(cycle, yd, rows, n=n, truth_col=fields.index("y_true_um") if "y_true_um" in fields else None)
+            k, trip = run.cycles, run.trip
+        else:
+            try:
+                for k in range(n):
+                    step(k, yd[k : k + 3], rows[k])
+            except SafetyFault as exc:
+                trip = exc
         wall = time.perf_counter() - t0
         if trip is not None:
             rows = after_fault(cycle, rows, k, trip, u_safe=cfg.safety.u_min_v)
 
     first = int(round(settle_s / dt))
     end = n if trip is None else k  # the metrics: samples before the tripping cycle
-    tracked = Rows(cycle.fields, rows[first:end])
+    tracked = Rows(fields, rows[first:end])
     e, ydm = tracked["e_um"], tracked["yd_um"]
     lsb = (caps.ai_range_v[1] - caps.ai_range_v[0]) / 2**caps.ai_bits
     if e.size:
@@ -131,15 +145,17 @@ def run_simulation(
         "final": ctl.telemetry(),
         "fault": None if trip is None else {"cause": trip.cause, "message": str(trip), "t_s": k * dt, "k": k},
     }
+    if learning is not None:
+        result["learning"] = learning.finish(run, save=trip is None)
     if record is not None:
         from stagehil.workflows.record import Recorder
 
-        with Recorder(record, cycle.fields, overwrite=overwrite, meta={"kind": "simulate", **{k: v for k, v in result.items()}}) as rec:
+        with Recorder(record, fields, overwrite=overwrite, meta={"kind": "simulate", **{k: v for k, v in result.items()}}) as rec:
             rec.append(rows)
     if trip is not None and on_fault == "raise":
         trip.result = result
         raise trip
-    return result, rows, cycle.fields
+    return result, rows, fields
 
 
 def after_fault(cycle: Cycle, rows: np.ndarray, k: int, trip: SafetyFault, *, u_safe: float) -> np.ndarray:
@@ -160,3 +176,72 @@ def after_fault(cycle: Cycle, rows: np.ndarray, k: int, trip: SafetyFault, *, u_
     except SafetyFault:  # e.g. the position left its range meanwhile: the driver is already safe
         pass
     return np.concatenate((rows[: k + 1], ramp[:done]))
+
+
+class _LearningSetup:
+    """Learning control for one simulated run: the learner on the reference's frame (from the
+    table saved for it, where there is a current one), and the table saved at the end."""
+
+    def __init__(self, cfg: Config, rig: Rig, ref, learn_saved: bool):
+        from stagehil.numerics.learning import Learner, LearnSettings, frame_of, reference_key
+        from stagehil.numerics.reference import ramp_in_blend
+        from stagehil.runtime.learnfile import load_table, stage_fingerprint, table_path
+        from stagehil.runtime.learnplay import LEARN_SIGNALS
+
+        if ref.period_s is None:
+            raise ParameterError(f"--learn needs a reference that repeats; {ref.name!r} has no period "
+                                 "(a built-in sine, triangle, raster or paper-complex has one)")
+        m, n_frame = frame_of(ref.period_s, cfg.period_s)
+        self.n_ramp = ramp_in_blend(1.0, dt_s=cfg.period_s, ramp_s=0.2, n_max=ref.n).size
+        settings = LearnSettings()
+        frames = -(-self.n_ramp // n_frame) + settings.frames_per_iteration + 1
+        if ref.n < frames * n_frame:
+            raise ParameterError(
+                f"--learn needs the reference to run for at least {frames * n_frame * cfg.period_s:g} s (the ramp-in, "
+                f"one iteration of {settings.measure_frames} measured frames of {m} period(s), the last frame); "
+                f"{ref.name!r} runs for {ref.duration_s:g} s")
+        stage = rig.stage
+        fr = stage.dynamics.resonance_hz if stage is not None and stage.dynamics is not None else None
+        max_hz = cfg.loop.rate_hz / 4 if fr is None else min(cfg.loop.rate_hz / 4, 3.0 * fr)
+        ctl = rig.controller
+        self.key = reference_key(ref.yd_um[:n_frame], rate_hz=cfg.loop.rate_hz, controller=ctl.name,
+                                 params=ctl.params.model_dump())
+        self.path = table_path(cfg.model_path, self.key)
+        self.fingerprint = stage_fingerprint(stage)
+        table, self.started_from = load_table(self.path, fingerprint=self.fingerprint) if learn_saved else (None, "none")
+        self.meta = {"key": self.key, "reference": ref.name, "rate_hz": cfg.loop.rate_hz, "controller": ctl.name}
+
+        dyn = stage.dynamics if stage is not None else None
+        prior = None if dyn is None else (lambda f_hz: dyn.response(f_hz, cfg.period_s, gain=1.0))
+
+        def fresh(table=None) -> Learner:
+            return Learner(ref.yd_um[:n_frame], frame_periods=m, dt_s=cfg.period_s, max_hz=max_hz,
+                           settings=settings, table=table, prior=prior)
+
+        self._fresh = fresh
+        self.learner = fresh(table)
+        self.ref_n = ref.n
+        self.fields = tuple(s.name for s in LEARN_SIGNALS)
+        self.frame = {"frame_periods": m, "frame_samples": n_frame,
+                      "periods_per_iteration": m * settings.frames_per_iteration,
+                      "measured_periods_per_iteration": m * settings.measure_frames, "max_hz": max_hz}
+
+    def play(self, cycle: Cycle, yd: np.ndarray, rows: np.ndarray, *, n: int, truth_col: int | None):
+        from stagehil.runtime.learnplay import play_learning
+
+        return play_learning(cycle, self.learner, yd, rows, n=n, n_ramp=self.n_ramp, ref_n=self.ref_n,
+                             truth_col=truth_col, fresh_learner=self._fresh)
+
+    def finish(self, run, *, save: bool) -> dict[str, Any]:
+        """The result's ``learning``; the best table saved (not after a fault)."""
+        from stagehil.runtime.learnfile import save_table
+
+        table = run.learner.learned_table()
+        saved = None
+        if save and run.iterations:
+            saved = str(save_table(self.path, table, fingerprint=self.fingerprint, meta=self.meta))
+        its = run.iterations
+        return {**self.frame, "key": self.key, "started_from": self.started_from, "restarted": run.restarted,
+                "iterations": its, "unlearned_rms_error_um": table.unlearned_rms_um,
+                "best_rms_error_um": table.best_rms_um, "last_rms_error_um": its[-1]["rms_error_um"] if its else None,
+                "last_true_rms_error_um": its[-1].get("true_rms_error_um") if its else None, "table": saved}
