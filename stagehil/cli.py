@@ -415,6 +415,10 @@ def _add_client_parser(sub) -> None:
     load.add_argument("--duration", type=float, metavar="S", help="length of a built-in, s (default 10)")
     load.add_argument("--dt", type=float, metavar="S",
                       help="the period a CSV file is resampled to, s (default: the daemon's loop period, from status)")
+    load.add_argument("--learn", action="store_true",
+                      help="learning control on the reference's period: a correction learned from the error, from "
+                           "the table saved for it if there is one (status shows the iterations; docs/fast-scans.md)")
+    load.add_argument("--period", type=float, metavar="S", help="with --learn and a CSV file: the time it repeats after, s")
     verb("start", lambda c, a: c.start(), _describe_start, "run the loaded trajectory from its first sample (idle)")
     verb("stop", lambda c, a: c.stop(), _describe_stop, "end the run: the output ramps to its safe value, then idle")
     verb("estop", lambda c, a: c.estop(), _describe_estop,
@@ -556,18 +560,28 @@ def _status_lines(s: Status) -> list[str]:
 
 def _client_load(c, args) -> dict:
     if not args.ref.endswith(".csv"):
-        return c.load_builtin(args.ref, duration_s=args.duration)
+        if args.period is not None:
+            raise ParameterError("--period declares a CSV file's period; a built-in knows its own")
+        return c.load_builtin(args.ref, duration_s=args.duration, learn=args.learn)
     from stagehil.numerics.reference import parse_reference
 
+    if args.learn and args.period is None:
+        raise ParameterError("--learn with a CSV file needs --period S: the time after which it repeats")
     dt = args.dt or c.status().loop.dt
     ref = parse_reference(args.ref, dt_s=dt, duration_s=1.0, base_dir=Path.cwd())
-    return c.load_setpoints(ref.yd_um, dt)
+    return c.load_setpoints(ref.yd_um, dt, learn_period_s=args.period if args.learn else None)
 
 
 def _describe_load(c, args, r: LoadResult) -> str:
     ref = r.reference
-    return (f"loaded {args.ref}: {ref.samples} samples, {ref.duration_s:.1f} s at {_rate(ref.dt)}; "
+    text = (f"loaded {args.ref}: {ref.samples} samples, {ref.duration_s:.1f} s at {_rate(ref.dt)}; "
             f"{r.state}, `stagehil client start` runs it")
+    if args.learn:
+        learning = c.status().learning
+        if learning is not None:
+            text += (f"; learning on frames of {learning.frame_periods} period(s), {learning.periods_per_iteration} "
+                     f"periods an iteration, from {learning.started_from} table")
+    return text
 
 
 def _describe_start(c, args, r: StartResult) -> str:
@@ -637,6 +651,7 @@ def _describe_identify(c, args, r: JobResult) -> str:
 STREAM_ROW_S = 0.1  # client stream prints a row per this much loop time
 STREAM_STATUS_S = 0.5  # and asks for the daemon's state this often (wall clock)
 STREAM_COLUMNS = ("t", "yd_um", "y_um", "e_um", "u_v")
+STREAM_LEARN_COLUMNS = ("learn_iter", "period_rms_um")  # and these, in nm, while a reference is learned
 STREAM_FOR_SECONDS = "the time given (--seconds)"  # the ``ended_by`` of a stream that ran its course
 
 
@@ -646,9 +661,13 @@ def _stream_rows(batch: Batch) -> list[str]:
     import numpy as np
 
     every = max(1, round(STREAM_ROW_S / batch.header.dt))
-    picked = batch.where(batch["k"] % every == 0).select(STREAM_COLUMNS)
-    cols = picked.array * np.array([1, 1, 1, 1e3, 1])
-    return [f"{t:12.4f} {yd:9.3f} {y:9.3f} {e:8.1f} {u:7.2f}" for t, yd, y, e, u in cols]
+    picked = batch.where(batch["k"] % every == 0)
+    cols = picked.select(STREAM_COLUMNS).array * np.array([1, 1, 1, 1e3, 1])
+    lines = [f"{t:12.4f} {yd:9.3f} {y:9.3f} {e:8.1f} {u:7.2f}" for t, yd, y, e, u in cols]
+    if "learn_iter" in batch.fields:  # learning: the table played and the error of the last whole period
+        learn = picked.select(STREAM_LEARN_COLUMNS).array
+        lines = [f"{line} {int(it):6d} {rms * 1e3:8.1f}" for line, (it, rms) in zip(lines, learn)]
+    return lines
 
 
 def _client_stream(c, args) -> dict:
@@ -694,6 +713,9 @@ def _client_stream(c, args) -> dict:
                         started, t_first = True, now
                     if gap:
                         say(f"# {gap} rows missed")
+                    learning = "learn_iter" in batch.fields
+                    if learning and "learn_iter" not in fields:
+                        say("# learning: then the table played and the RMS error of the last whole period, nm")
                     fields, rows_n, missed = list(batch.fields), rows_n + len(batch), missed + gap
                     tally.add(batch["e_um"], batch["yd_um"], fault_code=batch["fault_code"])
                     for line in _stream_rows(batch):

@@ -32,7 +32,7 @@ from stagehil.runtime.loop import TelemetryRing, TimingStats
 
 from stagehil.daemon.loopproc import MAX_FIELDS, LoopSnapshot, loop_main
 from stagehil.daemon.messages import Call, Event, Internal, Mailbox, Reply
-from stagehil.daemon.trajectory import TrajectoryBuffer
+from stagehil.daemon.trajectory import LearnTables, TrajectoryBuffer
 
 CALL_TIMEOUT_S = 2.0  # of the loop's own CPU time: a healthy loop answers within a millisecond or two of it
 CALL_LIMIT_S = 30.0  # of wall clock, whatever the loop's CPU time: a loop that is stopped (SIGSTOP, D state)
@@ -75,6 +75,7 @@ class LoopLink:
         self.conn = None
         self.ring: TelemetryRing | None = None
         self.trajectory: TrajectoryBuffer | None = None
+        self.learn_tables: LearnTables | None = None
         self.stats: TimingStats | None = None  # a reader of the loop's histograms
         self.stats_shm: shared_memory.SharedMemory | None = None
         self.calls = self.replies = self.snapshot = None
@@ -95,6 +96,7 @@ class LoopLink:
         ring_capacity = int(RING_SECONDS * self.cfg.loop.rate_hz)
         self.ring = TelemetryRing.create(capacity=ring_capacity, n_fields=MAX_FIELDS)
         self.trajectory = TrajectoryBuffer.create(max_samples)
+        self.learn_tables = LearnTables.create()
         self.stats_shm = shared_memory.SharedMemory(create=True, size=TimingStats(self.dt).nbytes)
         self.stats = TimingStats(self.dt, buffer=self.stats_shm.buf)
         self._box_shm = [shared_memory.SharedMemory(create=True, size=size)
@@ -102,7 +104,8 @@ class LoopLink:
         self.calls, self.replies = (Mailbox(b.buf) for b in self._box_shm[:2])
         self.snapshot = LoopSnapshot(self._box_shm[2].buf)
         return {"ring": self.ring.name, "ring_capacity": ring_capacity, "trajectory": self.trajectory.name,
-                "trajectory_capacity": self.trajectory.capacity, "stats": self.stats_shm.name,
+                "trajectory_capacity": self.trajectory.capacity, "learn_tables": self.learn_tables.name,
+                "stats": self.stats_shm.name,
                 "calls": self._box_shm[0].name, "replies": self._box_shm[1].name, "snapshot": self._box_shm[2].name}
 
     def spawn(self, names: dict, stop_requested: Callable[[], bool]) -> dict | None:
@@ -232,7 +235,7 @@ class LoopLink:
         for block in self._box_shm:
             block.close()
             block.unlink()
-        for block in (self.ring, self.trajectory):
+        for block in (self.ring, self.trajectory, self.learn_tables):
             if block is not None:
                 block.close()
                 block.unlink()

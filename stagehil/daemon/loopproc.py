@@ -40,6 +40,7 @@ from stagehil.config import Config
 from stagehil.control import validate_params
 from stagehil.errors import StagehilError, restart_cannot_fix
 from stagehil.runtime.cycle import SLOT
+from stagehil.runtime.learnplay import LEARN_SIGNALS
 from stagehil.runtime.loop import (LoopEngine, LoopOverrunFault, MonotonicClock, TelemetryRing, TimingStats,
                                    realtime_restore, realtime_setup)
 from stagehil.runtime.rig import Rig
@@ -53,12 +54,13 @@ from stagehil.wire.states import COMMANDS, STATES, State, after_event, next_stat
 from stagehil.daemon.messages import (INTERNAL_ARGS, Call, Event, EventKind, Internal, JobBeginArgs, LatchFaultArgs,
                                       LoadArgs, Mailbox, NoArgs, ReloadModelArgs, Reply)
 from stagehil.daemon.startup import die_with_parent
-from stagehil.daemon.trajectory import Playback, TrajectoryBuffer
+from stagehil.daemon.trajectory import LearnTables, Playback, TrajectoryBuffer
 
 STOP_RAMP_S = 0.2  # from the last output to the safe value, at stop and at shutdown
 COMMAND_POLL_HZ = 1000.0
 MAX_FIELDS = 24  # ring width: the base fields plus any controller's own
 _U, _Y = SLOT["u_v"], SLOT["y_um"]  # what a tracking cycle leaves the loop to hold: its output, its position
+_E = SLOT["e_um"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,9 +151,12 @@ class LoopState:
         The shared trajectory buffer (``TrajectoryBuffer.array``), written by the service.
     send_event : callable, optional
         ``send_event(Event)`` for what the loop does by itself (the pipe in the daemon).
+    learn_tables : LearnTables, optional
+        Learning control's tables, written by the service (none: no learning).
     """
 
-    def __init__(self, cfg: Config, ring, trajectory: np.ndarray, *, send_event=None):
+    def __init__(self, cfg: Config, ring, trajectory: np.ndarray, *, send_event=None,
+                 learn_tables: LearnTables | None = None):
         self.cfg = cfg
         self.dt = cfg.period_s
         self.ring = ring
@@ -159,7 +164,8 @@ class LoopState:
         self.send_event = send_event or (lambda event: None)
         self.controller_name = cfg.controller.name
         self.controller_params = dict(cfg.controller.params)
-        self.playback = Playback(trajectory, self.dt)
+        self.playback = Playback(trajectory, self.dt, learn_tables)
+        self._period_acc = self._period_rms = 0.0  # the measured error's square sum over the frame, its last RMS
         self.state = "idle"
         self.state_k = 0  # the first cycle of the state: results and events carry it (``state_k``)
         self.fault: str | None = None
@@ -201,10 +207,22 @@ class LoopState:
         self._took_controller()
 
     def _took_controller(self) -> None:
-        """The rig's new controller and cycle in the loop, from the next cycle on."""
+        """The rig's new controller and cycle in the loop, from the next cycle on. A table
+        learned with the old one does not apply: learning stops (load the reference again
+        with ``learn`` to learn for this one)."""
         self.controller, self.cycle = self.rig.controller, self.rig.cycle
-        self.fields = self.cycle.fields
+        if getattr(self, "playback", None) is not None:
+            self.playback.stop_learning()
+        self._new_layout()
+
+    def _new_layout(self) -> None:
+        """The row's columns from the next cycle on: the cycle's, then learning's while it is on."""
+        learning = getattr(self, "playback", None) is not None and self.playback.learning
+        self.signals = tuple(self.cycle.signals) + (LEARN_SIGNALS if learning else ())
+        self.fields = tuple(s.name for s in self.signals)
         self.n_fields = len(self.fields)
+        self._n_cycle_fields = len(self.cycle.fields)
+        self._learn_cols = learning
         self.fields_from_k = self.k_now + 1
         self._describe_controller()
 
@@ -216,7 +234,7 @@ class LoopState:
         self._controller_info = {"name": self.controller_name, "params": ctl.params.model_dump(),
                                  "fields": list(ctl.fields), "safe_keys": sorted(ctl.safe_keys),
                                  "rev": self.controller_rev, "layout": list(self.fields), "from_k": self.fields_from_k,
-                                 "columns": [s._asdict() for s in self.cycle.signals], "reach": self._reach()}
+                                 "columns": [s._asdict() for s in self.signals], "reach": self._reach()}
 
     def _reach(self) -> dict | None:
         """What the stage model says the stage can follow, for the service to check each loaded
@@ -241,6 +259,8 @@ class LoopState:
         row = self.ring.row(k)[: self.n_fields]
         try:
             self._cycle(k, row)
+            if self._learn_cols:
+                self._learn_row(row)
         except SafetyFault as exc:  # a trip: outputs safe (at once, or ramped with the controller out)
             self.enter_fault(str(exc), cause=exc.cause, ramp_from_v=exc.ramp_from_v, at_k=k)
             self.cycle.failed_row(k, row)
@@ -249,9 +269,31 @@ class LoopState:
             self.cycle.failed_row(k, row)
         self.ring.commit(k)
 
+    def _learn_row(self, row: np.ndarray) -> None:
+        """Learning's columns (``LEARN_SIGNALS``): the correction played, the table, and the RMS
+        of the measured error over the last whole frame."""
+        pb, n = self.playback, self._n_cycle_fields
+        track = pb.track
+        if self.state == "running" and track is not None:
+            e = row[_E]
+            self._period_acc += e * e
+            if pb.j % pb.learn_frame == 0 and pb.j > 0:
+                self._period_rms, self._period_acc = (self._period_acc / pb.learn_frame) ** 0.5, 0.0
+            row[n] = pb.correction_now
+            row[n + 1] = track.table_id
+        else:
+            row[n] = 0.0
+            row[n + 1] = -1.0 if track is None else track.table_id
+        row[n + 2] = self._period_rms
+
     def _cycle(self, k: int, row: np.ndarray) -> None:
         if self.state == "running":
-            self.cycle.step(k, self.playback.window(), row)
+            pb = self.playback
+            w = pb.window()
+            if pb.track is None:
+                self.cycle.step(k, w, row)
+            else:
+                self.cycle.step(k, w, row[: self._n_cycle_fields], pb.yd_now)
             self.hold_u = row[_U]
             self.y_last = row[_Y]
             return
@@ -411,13 +453,19 @@ class LoopState:
                     "loaded now); send the chunk again")
             self.playback.extend(args.samples)
         else:
-            self.playback.load(args.samples, args.name)
+            was = self.playback.learning
+            self.playback.load(args.samples, args.name, learn_frame=args.learn_frame, learn_settle=args.learn_settle)
+            if was or self.playback.learning:
+                self._new_layout()
+                return {"appended": int(args.samples), "fields": list(self.fields), "fields_from_k": self.fields_from_k,
+                        "controller": self._controller_info}
         return {"appended": int(args.samples)}
 
     def _start(self, args: StartArgs) -> dict:
         if self.playback.n == 0:
             raise ProtocolError("bad_state", "no reference loaded: send load_reference first")
         self.playback.start(self.y_last)
+        self._period_acc = self._period_rms = 0.0
         self.controller.reset()
         self.cycle.safety.reset(self.hold_u)
         return {"k_start": self.k_now + 1}
@@ -574,6 +622,7 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
         return
     ring = TelemetryRing.attach(names["ring"], capacity=names["ring_capacity"], n_fields=MAX_FIELDS)
     traj = TrajectoryBuffer.attach(names["trajectory"], names["trajectory_capacity"])
+    tables = LearnTables.attach(names["learn_tables"])
     stats_shm = shared_memory.SharedMemory(name=names["stats"])
     box_shm = [shared_memory.SharedMemory(name=names[key]) for key in ("calls", "replies", "snapshot")]
     calls, replies = (Mailbox(b.buf) for b in box_shm[:2])
@@ -581,7 +630,7 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
     st = None
     try:
         with compile_lock():  # another daemon compiling into the same cache waits, or we do
-            st = LoopState(cfg, ring, traj.array, send_event=conn.send)
+            st = LoopState(cfg, ring, traj.array, send_event=conn.send, learn_tables=tables)
             st.warm_up()
         # Compiling leaves a large heap behind; collect it now and move what survives out of
         # the collector's reach, so no collection inside the loop walks it (realtime "auto"
@@ -597,7 +646,7 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
             st.close()
         for box in (calls, replies, snapshot):
             box.release()
-        for block in (ring, traj, *box_shm):
+        for block in (ring, traj, tables, *box_shm):
             block.close()
         stats_shm.close()
         return
@@ -646,7 +695,7 @@ def loop_main(cfg: Config, conn, names: dict, parent_pid: int) -> None:
             stats.jitter_hist = stats.compute_hist = stats._jmv = stats._cmv = None
             for box in (calls, replies, snapshot):
                 box.release()
-            for block in (ring, traj, *box_shm):
+            for block in (ring, traj, tables, *box_shm):
                 block.close()
             try:
                 stats_shm.close()

@@ -57,6 +57,8 @@ class LoadArgs:
     name: str
     append: bool
     at: int
+    learn_frame: int = 0  # learning control on frames of this many samples (0: none; table 0 is posted)
+    learn_settle: int = 0  # frames a new table is blended in over
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,7 +1,7 @@
 """The telemetry publisher: drains the loop's telemetry ring into ``tel`` and ``tel.json``
 batches on the PUB socket (``stagehil.wire.telemetry``), counts them (``seq``) and the rows
 the ring overwrote before they were read (``dropped``), feeds the same rows to the runs
-(``runs.RunLog``) and the daemon's recorder, and turns a run whose rows are all drained into
+(``runs.RunLog``), the daemon's recorder and learning control (``learning``), and turns a run whose rows are all drained into
 ``status.last_run``."""
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ class Publisher:
         self.endpoint = cfg.telemetry.pub  # until bound
         self.ring: TelemetryRing | None = None
         self.recorder = None  # the daemon's own recorder (stagehil.daemon.recorder), if any
+        self.learning = None  # learning control on the loaded reference (stagehil.daemon.learning), if any
         self.read_count = 0
         self.seq = 0
         self.dropped = 0
@@ -123,6 +124,8 @@ class Publisher:
             cut = rows.shape[0] if not self._layouts else min(rows.shape[0], self._layouts[0][0] - k0)
             part = rows[:cut, : len(self.fields)]
             runs.feed(k0, part, self.fields)
+            if self.learning is not None:
+                self.learning.feed(k0, part, self.fields)
             for msg in encode_batch(self.seq, k0, self.dt, self.fields, part, json_decimate=self._json_every):
                 self.sock.send_multipart(msg, copy=False)
                 if rec is not None and msg[0] == TOPIC_TEL:
@@ -136,6 +139,8 @@ class Publisher:
     def _run_completed(self, run: Run) -> None:
         """A run ended and its rows are all drained: ``last_run``, the recorder's end, a log line."""
         self.last_run = run.report()
+        if self.learning is not None:
+            self.learning.run_ended()
         if self.recorder is not None and self._recording_run is run:
             self._recording_run = None
             self.recorder.run_ended(run.end_state, run.k_end, run.fault, run.fault_cause)

@@ -57,6 +57,7 @@ from stagehil.workflows.identify import identification_signal  # imported before
 
 from stagehil.daemon.amplifier import AmplifierSupervisor
 from stagehil.daemon.jobs import IdentifyJob
+from stagehil.daemon.learning import LearningSession
 from stagehil.daemon.link import LoopLink, LoopProcessError, LoopTimeout
 from stagehil.daemon.messages import Event, EventKind, Internal, JobBeginArgs, LatchFaultArgs, LoadArgs, Reply, \
     ReloadModelArgs
@@ -101,6 +102,7 @@ class Service:
         self._amp_losses_latched = 0  # the supervisor's link losses the loop has latched a fault for
         self.recorder: RecorderLink | None = None  # the daemon's own recorder, made in start_loop
         self.auth = None if checked.curve is None else AuthServer(self.zctx, checked.curve, logger=self.log)
+        self.model_path = Path(cfg.model_path)  # learned tables live beside the stage model
         self.status_builder = StatusBuilder(cfg, self.link, self.publisher, model_path=checked.model_path,
                                             auth=self.auth, amplifier=self.amplifier)
         self.job: IdentifyJob | None = None
@@ -221,6 +223,8 @@ class Service:
         stale = state_k is not None and 0 <= state_k < view.state_k
         if "controller" in result:
             view.controller = result["controller"]
+            if self.publisher.learning is not None and "learn_iter" not in view.controller.get("layout", ()):
+                self.publisher.learning = None  # the loop stopped learning (another controller)
         if "reference" in result:
             view.n_src = (result["reference"] or {}).get("samples", 0)
             view.reference_name = (result["reference"] or {}).get("name")
@@ -241,6 +245,8 @@ class Service:
             run = Run(k_start=int(result["k_start"]), reference=view.reference_name,
                       controller=view.controller.get("name"))
             runs.begin(run)
+            if self.publisher.learning is not None:
+                self.publisher.learning.run_started(run.k_start)
             if stale and view.state in ("idle", "fault"):  # a fault event came in before this reply
                 run.end(view.state, view.state_k, view.fault, view.fault_cause)
         if "k_stop" in result and runs.runs:  # the latest run's, even if a fault ended it meanwhile
@@ -388,7 +394,8 @@ class Service:
             self.link.view.controller = self._forward(Internal.CONTROLLER)
         if not self.publisher.publishing and any(run.k_end is not None for run in self.publisher.runs.runs):
             self.publisher.publish()
-        return self.status_builder.build(snap, job=self.job, job_result=self.job_result, recorder=self.recorder)
+        return self.status_builder.build(snap, job=self.job, job_result=self.job_result, recorder=self.recorder,
+                                         learning=self.publisher.learning)
 
     def _load_reference(self, req: Request, args: dict) -> dict:
         """Check the trajectory, check the loop can take it, write it to shared memory, tell
@@ -411,7 +418,7 @@ class Service:
             name, period = args["builtin"], ref.period_s
         else:
             yd = check_trajectory(req.setpoints, args["dt"], **limits)
-            name, period = "binary", None
+            name, period = "binary", args.get("period")
         reach = view.controller.get("reach")
         if reach is not None:  # what the stage cannot follow, judged from its model (an appended chunk alone)
             try:
@@ -435,12 +442,25 @@ class Service:
         if at + yd.size > trajectory.capacity:
             raise ProtocolError(
                 "too_large", f"{at} samples loaded + {yd.size} is over the limit of {trajectory.capacity}")
+        learning = None
+        if args.get("learn"):  # refused here, before anything is written, if it cannot be learned
+            learning = LearningSession(yd_um=yd, period_s=period, dt_s=dt, rate_hz=self.cfg.loop.rate_hz,
+                                       controller=view.controller, model_path=self.model_path,
+                                       tables=self.link.learn_tables, name=name)
         trajectory.write(at, yd)
+        load = LoadArgs(samples=int(yd.size), name=name, append=append, at=at)
+        if learning is not None:
+            learning.post_first()
+            load = LoadArgs(samples=int(yd.size), name=name, append=append, at=at, learn_frame=learning.n_frame,
+                            learn_settle=learning.settings.settle_frames)
         try:
-            return self._forward(Internal.LOAD, asdict(LoadArgs(samples=int(yd.size), name=name, append=append, at=at)))
+            result = self._forward(Internal.LOAD, asdict(load))
         except LoopTimeout:
             view.n_src = None  # it may still take effect: ask before the next append
             raise
+        if not append:
+            self.publisher.learning = learning
+        return result
 
     # -- the identification job ------------------------------------------------------------
 

@@ -69,7 +69,8 @@ class StatusBuilder:
 
     # -- the reply -------------------------------------------------------------------------
 
-    def build(self, snap: dict, *, job: IdentifyJob | None, job_result: dict | None, recorder=None) -> Status:
+    def build(self, snap: dict, *, job: IdentifyJob | None, job_result: dict | None, recorder=None,
+              learning=None) -> Status:
         """The ``status`` result for the snapshot ``snap`` (``LoopSnapshot.read``)."""
         link, view, pub = self.link, self.link.view, self.publisher
         dt = link.dt
@@ -114,6 +115,7 @@ class StatusBuilder:
             "recorder": None if recorder is None else recorder.snapshot(),
             "last_run": pub.last_run,
             "builtins": _BUILTIN_NAMES,
+            "learning": None if learning is None else learning.status(),
         })
 
     def _controller_values(self, info: dict) -> dict:

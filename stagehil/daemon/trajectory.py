@@ -26,6 +26,7 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from stagehil.numerics.reference import ramp_in_blend
+from stagehil.runtime.learnplay import CHUNK, CorrectionTrack
 
 PAD = 2
 """Copies of the last sample after the end: the two-step look-ahead window ``yd[j:j+3]``
@@ -93,6 +94,65 @@ def write_samples(array: np.ndarray, at: int, samples: np.ndarray) -> None:
     array[at + m : at + m + PAD] = samples[-1]
 
 
+LEARN_MAX_FRAME = 100_000
+"""The longest frame (samples) learning control takes in the daemon: 10 s at 10 kHz."""
+
+
+class LearnTables:
+    """Learning control's tables in shared memory: two slots of a frame each, and a header
+    ``(posted id, posted slot)``. The service writes a new table into the slot the loop is
+    not playing, then the header (:meth:`post`); the loop takes it at its next frame boundary
+    and blends it in. The service posts the next table only after it has measured frames
+    played with this one throughout, so a slot is never written while the loop reads it."""
+
+    HEADER = 2
+
+    def __init__(self, shm: shared_memory.SharedMemory, *, owner: bool):
+        self._shm, self._owner = shm, owner
+        self.header = np.ndarray((self.HEADER,), dtype=np.int64, buffer=shm.buf)
+        self.slots = np.ndarray((2, LEARN_MAX_FRAME), dtype=np.float64, buffer=shm.buf, offset=8 * self.HEADER)
+
+    @classmethod
+    def create(cls) -> "LearnTables":
+        shm = shared_memory.SharedMemory(create=True, size=8 * (cls.HEADER + 2 * LEARN_MAX_FRAME))
+        tables = cls(shm, owner=True)
+        tables.header[:] = (-1, 0)
+        return tables
+
+    @classmethod
+    def attach(cls, name: str) -> "LearnTables":
+        return cls(shared_memory.SharedMemory(name=name), owner=False)
+
+    @property
+    def name(self) -> str:
+        return self._shm.name
+
+    def post(self, table: np.ndarray, table_id: int) -> None:
+        """``table`` (one frame) as table ``table_id``: into the slot not posted last, then the header."""
+        slot = 1 - int(self.header[1]) if self.header[0] >= 0 else 0
+        self.slots[slot, : table.size] = table
+        self.header[1] = slot
+        self.header[0] = table_id  # last: the loop reads the id, then the slot it names
+
+    def posted(self) -> tuple[int, int]:
+        """``(id, slot)`` of the table posted last (id -1: none)."""
+        return int(self.header[0]), int(self.header[1])
+
+    def close(self) -> None:
+        self.header = self.slots = None
+        try:
+            self._shm.close()
+        except BufferError:
+            pass
+
+    def unlink(self) -> None:
+        if self._owner:
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
 class Playback:
     """The loop's position in the source trajectory (``src``, a view of the shared buffer).
 
@@ -100,9 +160,14 @@ class Playback:
     the same quintic as ``with_ramp_in``) into :attr:`ramp`, a private array; :meth:`window`
     then returns ``(yd(j), yd(j+1), yd(j+2))`` from the ramp while ``j`` is inside it and
     from the source after, and holds the last setpoint at the end.
+
+    With learning control (:meth:`learn`), :meth:`window` returns the command: those setpoints
+    plus the learned correction (``stagehil.runtime.learnplay.CorrectionTrack``, written a
+    chunk ahead, a new table taken at a frame boundary), and :attr:`yd_now` is the setpoint
+    itself, what the cycle's row and error are against.
     """
 
-    def __init__(self, src: np.ndarray, dt_s: float):
+    def __init__(self, src: np.ndarray, dt_s: float, tables: LearnTables | None = None):
         self.src = src
         self.dt_s = float(dt_s)
         self.n = 0  # source samples loaded (appended chunks included)
@@ -110,10 +175,29 @@ class Playback:
         self.ramp = np.empty(math.ceil(RAMP_IN_S / self.dt_s) + 1 + PAD)
         self.n_ramp = 0
         self.j = 0
+        self.tables = tables
+        self.learn_frame = 0  # frame samples while learning, 0 when not
+        self.learn_settle = 0
+        self.track: CorrectionTrack | None = None
+        self._cmd = np.empty(CHUNK + PAD + 1)
+        self._seg = np.empty(CHUNK + PAD + 1)
+        self._seg_j0 = self._seg_end = 0
+        self.yd_now = math.nan
+        self.correction_now = 0.0
 
-    def load(self, n: int, name: str) -> None:
-        """A new source of ``n`` samples is in the buffer (replaces the old one)."""
+    def load(self, n: int, name: str, *, learn_frame: int = 0, learn_settle: int = 0) -> None:
+        """A new source of ``n`` samples is in the buffer (replaces the old one); learning
+        control on frames of ``learn_frame`` samples (0: none)."""
         self.n, self.name, self.j, self.n_ramp = int(n), name, 0, 0
+        self.learn_frame, self.learn_settle, self.track = int(learn_frame), int(learn_settle), None
+
+    @property
+    def learning(self) -> bool:
+        return self.learn_frame > 0
+
+    def stop_learning(self) -> None:
+        """The correction off (the controller it was learned with changed)."""
+        self.learn_frame, self.track = 0, None
 
     def extend(self, m: int) -> None:
         """``m`` more samples follow the last one (an append)."""
@@ -127,14 +211,55 @@ class Playback:
         np.add(self.src[:k], blend, out=self.ramp[:k])
         self.ramp[k : k + PAD] = self.src[k : k + PAD]
         self.n_ramp, self.j = k, 0
+        if self.learning:
+            n_frame = self.learn_frame
+            self.track = track = CorrectionTrack(n_frame, blend_n=self.learn_settle * n_frame, n_ramp=k,
+                                                 end_at=(self.n // n_frame) * n_frame)
+            table_id, slot = self.tables.posted()
+            track.use(self.tables.slots[slot, :n_frame], max(table_id, 0))
+            self._seg_j0 = self._seg_end = 0
 
     def window(self) -> np.ndarray:
-        """This cycle's setpoints ``yd[j : j + 3]``, then advance (held at the last sample)."""
+        """This cycle's setpoints ``yd[j : j + 3]``, then advance (held at the last sample);
+        while learning, the command (the class doc)."""
         j = self.j
         w = self.ramp[j : j + 3] if j < self.n_ramp else self.src[j : j + 3]
         if j < self.n - 1:
             self.j = j + 1
-        return w
+        if self.track is None:
+            return w
+        self.yd_now = w.item(0)
+        if j >= self._seg_end:
+            self._next_segment(j)
+        i = j - self._seg_j0
+        out = self._cmd[i : i + 3]
+        self.correction_now = out.item(0) - self.yd_now
+        return out
+
+    def _next_segment(self, j: int) -> None:
+        """The command from sample ``j`` to the next frame boundary (at most ``CHUNK``), and the
+        table: at a boundary a blend that ran its course ends and a newly posted one begins.
+        Past the source's end (the last setpoint held) the window repeats the held value."""
+        track, n_frame = self.track, self.learn_frame
+        if j % n_frame == 0:
+            track.settle(j)
+            table_id, slot = self.tables.posted()
+            if table_id > track.table_id and track.blend_from < 0:
+                track.begin_blend(self.tables.slots[slot, :n_frame], table_id, j)
+        end = min(j + CHUNK, (j // n_frame + 1) * n_frame)
+        m = end - j + PAD
+        seg = self._seg[:m]
+        # the setpoints the loop plays at j .. end + 1: the ramp, the source, the last one held
+        a = min(m, max(0, self.n_ramp - j))
+        if a:
+            seg[:a] = self.ramp[j : j + a]
+        b = min(m, max(a, self.n + PAD - j))
+        if b > a:
+            seg[a:b] = self.src[j + a : j + b]
+        if b < m:
+            seg[b:] = self.src[self.n - 1]
+        track.fill(j, seg, self._cmd[:m])
+        self._seg_j0, self._seg_end = j, end
 
     def info(self, *, playing: bool) -> dict | None:
         """The ``reference`` object of ``status`` (None when nothing is loaded)."""

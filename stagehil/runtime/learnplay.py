@@ -1,15 +1,16 @@
 """Learning control in the loop: the correction played a frame ahead, the learner fed per frame.
 
-    frame f: command[f N .. f N + N + 1] = setpoint + weight * correction (blended while a new
-             table comes in) -> N cycles, each against the setpoint (row's yd_um, e_um)
-          -> a frame played with one table throughout, after the ramp-in and before the end:
-             its error to the learner; M of them make an iteration -> the next table, blended
-             in over the settle frames
+    command[j] = setpoint[j] + weight[j] * correction[j mod N]   (blended while a new table
+                 comes in) -> a cycle against the setpoint (the row's yd_um, e_um)
+    a frame played with one table throughout, after the ramp-in and before the end: its error
+    to the learner; M of them make an iteration -> the next table, blended in over the
+    settle frames from the next frame boundary
 
-The learner itself is ``stagehil.numerics.learning``. Writing the command a frame at a time
-costs one vector operation per frame, nothing per cycle. The correction's weight rises with
-the ramp-in (the same quintic) and falls to zero over the trajectory's last whole frame, so
-the setpoint held after the end is the reference's own.
+The learner itself is ``stagehil.numerics.learning``. :class:`CorrectionTrack` writes the
+command a chunk at a time (a few vector operations per chunk, nothing per cycle, nothing
+allocated); :class:`FrameCollector` says which frames measure which table. The daemon uses
+both, split: the loop process plays the track, the service collects and learns (its
+``learning`` module); :func:`play_learning` is the two in one, for `simulate --learn`.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stagehil.control import Signal
-from stagehil.numerics.learning import Iteration, Learner, blend_weights
+from stagehil.numerics.learning import Iteration, Learner
 from stagehil.numerics.metrics import tracking_metrics
 from stagehil.runtime.cycle import SLOT
 from stagehil.runtime.safety import SafetyFault
@@ -28,23 +29,174 @@ from stagehil.runtime.safety import SafetyFault
 LEARN_SIGNALS = (
     Signal("learn_um", "um", "the learned correction added to the setpoint this cycle (learning control)"),
     Signal("learn_iter", "1", "the learned table in force: 0 the one learning started from, then one per iteration"),
+    Signal("period_rms_um", "um", "RMS of the measured error over the last whole frame (the reference's period, or "
+           "the fewest whole periods on the loop's grid) of a learning run"),
 )
 """The columns a row of a learning run ends with."""
 
+CHUNK = 128  # samples of command written at a time (at most; a frame boundary ends a chunk)
 
-def correction_weight(n: int, *, n_ramp: int, end_frame_at: int, n_frame: int) -> np.ndarray:
-    """Weight of the correction at samples ``0..n-1``: the ramp-in's quintic up to ``n_ramp``,
-    1, then a raised cosine down to 0 over the frame before ``end_frame_at`` and 0 after."""
-    w = np.ones(n)
-    if n_ramp > 0:
-        x = np.arange(n_ramp) / n_ramp
-        w[:n_ramp] = x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
-    a = max(0, end_frame_at - n_frame)
-    if a < n:
-        fall = 1.0 - blend_weights(max(1, min(n_frame, n - a)))
-        w[a : a + fall.size] *= fall
-        w[a + fall.size :] = 0.0
-    return w
+
+class CorrectionTrack:
+    """The correction the loop adds to the setpoint: the table in force (one frame, ``n_frame``
+    samples, periodic), blended into a new one over ``blend_n`` samples from a frame boundary,
+    times the weight that rises with the ramp-in (the quintic of ``with_ramp_in`` over
+    ``n_ramp`` samples) and falls to zero over the last whole frame before ``end_at`` (so the
+    setpoint held after the end is the reference's own).
+
+    :meth:`fill` writes the command for a run of samples; it allocates nothing (every
+    intermediate has its buffer), so the loop process calls it between cycles.
+    """
+
+    def __init__(self, n_frame: int, *, blend_n: int, n_ramp: int, end_at: int, chunk: int = CHUNK):
+        self.n = int(n_frame)
+        self.blend_n = max(1, int(blend_n))
+        self.n_ramp, self.end_at = int(n_ramp), int(end_at)
+        self.cur: np.ndarray = np.zeros(self.n)
+        self.cur_id = 0
+        self.new: np.ndarray | None = None
+        self.new_id = 0
+        self.blend_from = -1  # the sample a blend began at, -1 when none
+        m = int(chunk) + 2
+        self._j = np.empty(m)
+        self._idx = np.empty(m, dtype=np.int64)
+        self._c, self._x, self._y = np.empty(m), np.empty(m), np.empty(m)
+        self._base = np.arange(m, dtype=np.float64)
+
+    @property
+    def table_id(self) -> int:
+        """The table coming in (during a blend) or in force."""
+        return self.new_id if self.blend_from >= 0 else self.cur_id
+
+    def use(self, table: np.ndarray, table_id: int) -> None:
+        """``table`` in force from now on, no blend (a run's start)."""
+        self.cur, self.cur_id, self.new, self.blend_from = table, int(table_id), None, -1
+
+    def begin_blend(self, table: np.ndarray, table_id: int, at_j: int) -> None:
+        """Blend from the table in force into ``table`` over ``blend_n`` samples from ``at_j``."""
+        self.new, self.new_id, self.blend_from = table, int(table_id), int(at_j)
+
+    def settle(self, j: int) -> bool:
+        """At sample ``j``: a blend that has run its course ends (the new table in force).
+        True when it did."""
+        if self.blend_from >= 0 and j >= self.blend_from + self.blend_n:
+            self.cur, self.cur_id, self.new, self.blend_from = self.new, self.new_id, None, -1
+            return True
+        return False
+
+    def fill(self, j0: int, src: np.ndarray, out: np.ndarray) -> None:
+        """``out = src + weight * correction`` for samples ``j0 .. j0 + len(src) - 1``."""
+        m = src.size
+        j, idx, c, x, y = self._j[:m], self._idx[:m], self._c[:m], self._x[:m], self._y[:m]
+        np.add(self._base[:m], j0, out=j)
+        np.remainder(j, self.n, out=x)
+        idx[:] = x
+        np.take(self.cur, idx, out=c)
+        if self.blend_from >= 0:  # c += (new - c) * (1 - cos(pi b)) / 2, b rising over the blend
+            np.take(self.new, idx, out=y)
+            np.subtract(y, c, out=y)
+            np.subtract(j, self.blend_from - 1, out=x)
+            np.multiply(x, 1.0 / self.blend_n, out=x)
+            _raised_cosine(x)
+            np.multiply(y, x, out=y)
+            np.add(c, y, out=c)
+        if j0 < self.n_ramp:  # the ramp-in's quintic
+            np.multiply(j, 1.0 / self.n_ramp, out=x)
+            np.clip(x, 0.0, 1.0, out=x)
+            np.multiply(x, 6.0, out=y)
+            np.add(y, -15.0, out=y)
+            np.multiply(y, x, out=y)
+            np.add(y, 10.0, out=y)
+            np.multiply(y, x, out=y)
+            np.multiply(y, x, out=y)
+            np.multiply(y, x, out=y)
+            np.multiply(c, y, out=c)
+        if j0 + m > self.end_at - self.n:  # the fall over the last whole frame
+            np.subtract(j, self.end_at - self.n - 1, out=x)
+            np.multiply(x, 1.0 / self.n, out=x)
+            _raised_cosine(x)
+            np.subtract(1.0, x, out=x)
+            np.multiply(c, x, out=c)
+        np.add(src, c, out=out)
+
+
+def _raised_cosine(x: np.ndarray) -> None:
+    """In place: ``x`` clipped to [0, 1], then (1 - cos(pi x)) / 2."""
+    np.clip(x, 0.0, 1.0, out=x)
+    np.multiply(x, np.pi, out=x)
+    np.cos(x, out=x)
+    np.subtract(1.0, x, out=x)
+    np.multiply(x, 0.5, out=x)
+
+
+class FrameCollector:
+    """Which frames of a learning run measure a table, and their error, from the rows.
+
+    Frame ``f`` holds samples ``f N .. f N + N - 1`` of the run (sample 0 is the run's first
+    cycle). A frame counts when it is whole, played with one table throughout (``learn_iter``)
+    and fully in force: the first table of a run from its first frame, a later one after the
+    ``settle_frames`` of its blend; and after the ramp-in (frames before ``ceil(n_ramp / N)``)
+    and before the last whole frame (where the correction falls to zero). ``measure_frames``
+    of one table make an iteration. The same rule offline (`simulate --learn`) and in the
+    daemon, where the service sees the loop's rows.
+    """
+
+    def __init__(self, n_frame: int, *, settle_frames: int, measure_frames: int, n_ramp: int, end_at: int):
+        self.n, self.settle, self.m = int(n_frame), int(settle_frames), int(measure_frames)
+        self.first_frame = math.ceil(n_ramp / self.n)
+        self.last_frame = end_at // self.n - 1  # exclusive: the falling frame does not count
+        self.window = np.empty(self.m * self.n)
+        self._frame = np.empty(self.n)
+        self.reset()
+
+    def reset(self) -> None:
+        """A new run: nothing collected."""
+        self._f, self._fill, self._table, self._whole = -1, 0, -1, True
+        self._run_first_table: int | None = None
+        self._seen: dict[int, int] = {}
+        self._done = -1  # the table an iteration was taken of (its later frames do not count)
+        self._got, self.window_j0 = 0, 0
+
+    def feed(self, j0: int, e_um: np.ndarray, table: np.ndarray) -> list[int]:
+        """Rows of samples ``j0 ..`` of the run: their ``e_um`` and ``learn_iter``. Returns the
+        first sample of each iteration completed by them (its error is then :attr:`window`;
+        the caller takes it before feeding more)."""
+        done: list[int] = []
+        n = self.n
+        i, size = 0, e_um.size
+        while i < size:
+            j = j0 + i
+            f, at = divmod(j, n)
+            if f != self._f:  # a new frame begins (rows missed in between: the old one is not whole)
+                self._f, self._fill, self._table, self._whole = f, 0, int(table[i]), at == 0
+            take = min(n - at, size - i)
+            seg_t = table[i : i + take]
+            if at != self._fill or (seg_t != self._table).any():
+                self._whole = False
+            self._frame[at : at + take] = e_um[i : i + take]
+            self._fill = at + take
+            i += take
+            if self._fill == n and self._whole and self._count(f):
+                done.append(self.window_j0)
+        return done
+
+    def _count(self, f: int) -> bool:
+        """A whole frame of one table: True when it completes an iteration."""
+        t = self._table
+        if self._run_first_table is None:
+            self._run_first_table = t
+        seen = self._seen[t] = self._seen.get(t, 0) + 1
+        settle = 0 if t == self._run_first_table else self.settle
+        if t == self._done or seen <= settle or not self.first_frame <= f < self.last_frame:
+            return False
+        if self._got == 0:
+            self.window_j0 = f * self.n
+        self.window[self._got * self.n : (self._got + 1) * self.n] = self._frame
+        self._got += 1
+        if self._got < self.m:
+            return False
+        self._got, self._done = 0, t
+        return True
 
 
 @dataclass
@@ -59,17 +211,29 @@ class LearningRun:
     trip: SafetyFault | None = None
 
 
-def play_learning(cycle, learner: Learner, yd: np.ndarray, rows: np.ndarray, *, n: int, n_ramp: int, ref_n: int,
-                  truth_col: int | None, restart_if_worse: float = 3.0,
-                  fresh_learner=None) -> LearningRun:
-    """Run ``n`` cycles of ``cycle`` on the setpoints ``yd`` (ramped in, padded: ``n + 2``) with
-    learning. ``rows`` is ``(n, len(cycle.fields) + 2)``: the cycle's columns then
-    :data:`LEARN_SIGNALS`. ``ref_n`` is the reference's length (frames past it are not
-    learned). ``truth_col``: the rows' ``y_true_um`` column, for the true error per iteration.
+def restart_reason(learner: Learner, it: Iteration, *, worse: float = 3.0) -> str | None:
+    """Why a learner that started from a saved table must start afresh, or None: its first
+    iteration is over ``worse`` times the error the table had reached (the stage changed)."""
+    if it.index != 0 or not learner.from_table or not learner.table.best_rms_um > 0:
+        return None
+    ratio = it.rms_error_um / learner.table.best_rms_um
+    if ratio <= worse:
+        return None
+    return (f"the saved table's first iteration was {it.rms_error_um * 1e3:.1f} nm RMS, {ratio:.1f}x what it had "
+            "reached: the stage changed; learning afresh")
 
-    A learner that started from a saved table whose first iteration is over
-    ``restart_if_worse`` times the error the table had reached has met a changed stage:
-    ``fresh_learner()`` replaces it, and the correction is blended back to zero.
+
+def play_learning(cycle, learner: Learner, yd: np.ndarray, rows: np.ndarray, *, n: int, n_ramp: int, ref_n: int,
+                  truth_col: int | None, fresh_learner=None) -> LearningRun:
+    """Run ``n`` cycles of ``cycle`` on the setpoints ``yd`` (ramped in, padded: ``n + 2``) with
+    learning, flat out (`simulate --learn`). ``rows`` is ``(n, len(cycle.fields) + 3)``: the
+    cycle's columns then :data:`LEARN_SIGNALS`. ``ref_n`` is the reference's length (the
+    correction falls to zero over its last whole frame). ``truth_col``: the rows' ``y_true_um``
+    column, for the true error per iteration.
+
+    A learner that started from a saved table and finds the stage changed
+    (:func:`restart_reason`) is replaced by ``fresh_learner()``, and the correction blended
+    back to zero.
 
     A ``SafetyFault`` ends the run: the record says at which cycle (``cycles``, the tripping
     one) and which (``trip``); the caller ramps the output out.
@@ -77,69 +241,48 @@ def play_learning(cycle, learner: Learner, yd: np.ndarray, rows: np.ndarray, *, 
     s = learner.settings
     N = learner.n
     n_fields = len(cycle.fields)
-    c_learn, c_iter = n_fields, n_fields + 1
-    end_frame_at = (ref_n // N) * N
-    weight = correction_weight(n + 2, n_ramp=n_ramp, end_frame_at=end_frame_at, n_frame=N)
-    first_frame = math.ceil(n_ramp / N)
-    last_frame = end_frame_at // N - 1  # the falling frame is not learned
-    cmd = np.array(yd[: n + 2], dtype=np.float64)
-    blend = blend_weights(s.settle_frames * N)
-    c_cur = learner.correction()
-    c_old = c_new = c_cur
-    blend_frame = -1  # frames into the current blend, -1 when none
-    table = 0
-    e_buf = np.empty(s.measure_frames * N)
-    got, frame_k0 = 0, 0
+    c_learn, c_iter, c_rms = n_fields, n_fields + 1, n_fields + 2
+    end_at = (ref_n // N) * N
+    track = CorrectionTrack(N, blend_n=s.settle_frames * N, n_ramp=n_ramp, end_at=end_at, chunk=N)
+    collector = FrameCollector(N, settle_frames=s.settle_frames, measure_frames=s.measure_frames, n_ramp=n_ramp,
+                               end_at=end_at)
+    track.use(learner.correction(), 0)
+    cmd = np.empty(N + 2)
     run = LearningRun(learner)
     step = cycle.step
-    n_frames = math.ceil(n / N)
-    for f in range(n_frames):
-        k0, k1 = f * N, min(f * N + N, n)
-        idx = np.arange(k0, k1 + 2) % N
-        if blend_frame >= 0:
-            b = blend[blend_frame * N : blend_frame * N + (k1 + 2 - k0)]
-            if b.size < k1 + 2 - k0:
-                b = np.concatenate((b, np.ones(k1 + 2 - k0 - b.size)))
-            c = c_old[idx] + (c_new[idx] - c_old[idx]) * b
-        else:
-            c = c_cur[idx]
-        np.add(yd[k0 : k1 + 2], weight[k0 : k1 + 2] * c, out=cmd[k0 : k1 + 2])
+    period_rms = 0.0
+    pending: np.ndarray | None = None
+    for k0 in range(0, n, N):
+        k1 = min(k0 + N, n)
+        track.settle(k0)
+        if pending is not None:
+            track.begin_blend(pending, track.cur_id + 1, k0)
+            pending = None
+        track.fill(k0, yd[k0 : k1 + 2], cmd[: k1 + 2 - k0])
+        table = track.table_id
         k = k0
         try:
             for k in range(k0, k1):
                 row = rows[k]
-                step(k, cmd[k : k + 3], row[:n_fields], yd[k])
-                row[c_learn] = cmd[k] - yd[k]
+                w = cmd[k - k0 : k - k0 + 3]
+                step(k, w, row[:n_fields], yd[k])
+                row[c_learn] = w[0] - yd[k]
                 row[c_iter] = table
+                row[c_rms] = period_rms
         except SafetyFault as exc:
             run.cycles, run.trip = k, exc
             return run
-        if k1 < k0 + N:
-            break
-        if blend_frame >= 0:
-            blend_frame += 1
-            if blend_frame == s.settle_frames:
-                c_cur, blend_frame = c_new, -1
-            continue
-        if not first_frame <= f < last_frame:
-            continue
-        if got == 0:
-            frame_k0 = k0
-        e_buf[got * N : (got + 1) * N] = rows[k0:k1, SLOT["e_um"]]
-        got += 1
-        if got < s.measure_frames:
-            continue
-        got = 0
-        it = learner.update(e_buf)
-        run.iterations.append(_record(it, rows, frame_k0, k1, truth_col))
-        if (it.index == 0 and learner.from_table and fresh_learner is not None
-                and it.rms_error_um > restart_if_worse * learner.table.best_rms_um):
-            run.restarted = (f"the saved table's first iteration was {it.rms_error_um * 1e3:.1f} nm RMS, "
-                             f"{it.rms_error_um / learner.table.best_rms_um:.1f}x what it had reached: the stage "
-                             "changed; learning afresh")
-            learner = run.learner = fresh_learner()
-        c_old, c_new, blend_frame = c_cur, learner.correction(), 0
-        table += 1
+        e = rows[k0:k1, SLOT["e_um"]]
+        if k1 == k0 + N:
+            period_rms = float(np.sqrt(np.mean(e * e)))
+        for j_start in collector.feed(k0, e, rows[k0:k1, c_iter]):
+            it = learner.update(collector.window)
+            run.iterations.append(_record(it, rows, j_start, k1, truth_col))
+            why = restart_reason(learner, it) if fresh_learner is not None else None
+            if why is not None:
+                run.restarted = why
+                learner = run.learner = fresh_learner()
+            pending = learner.correction()
     run.cycles = n
     return run
 

@@ -155,15 +155,21 @@ class Client:
         """The loop's state, controller, reference, fault, timing and telemetry schema."""
         return self.call("status")
 
-    def load_builtin(self, ref: str, *, duration_s: float | None = None) -> LoadResult:
-        """Load a built-in REF (``"paper-triangle"``, ``"triangle:low=5,high=20"``), ``duration_s`` long."""
-        args = {"builtin": ref} | ({"duration": duration_s} if duration_s else {})
+    def load_builtin(self, ref: str, *, duration_s: float | None = None, learn: bool = False) -> LoadResult:
+        """Load a built-in REF (``"paper-triangle"``, ``"triangle:low=5,high=20"``), ``duration_s`` long;
+        ``learn``: with learning control on its period (``status.learning``)."""
+        args = {"builtin": ref} | ({"duration": duration_s} if duration_s else {}) | ({"learn": True} if learn else {})
         return self.call("load_reference", args)
 
-    def load_setpoints(self, setpoints_um, dt_s: float, *, append: bool = False) -> LoadResult:
+    def load_setpoints(self, setpoints_um, dt_s: float, *, append: bool = False, learn_period_s: float | None = None
+                       ) -> LoadResult:
         """Load setpoints (um) sampled every ``dt_s`` (the loop period); ``append``: add them to
-        the end of the loaded trajectory (also while running) instead of replacing it."""
-        return self.call("load_reference", {"dt": dt_s, "append": append}, setpoints_um)
+        the end of the loaded trajectory (also while running) instead of replacing it;
+        ``learn_period_s``: they repeat with this period, and are learned (``status.learning``)."""
+        args = {"dt": dt_s, "append": append}
+        if learn_period_s is not None:
+            args |= {"learn": True, "period": learn_period_s}
+        return self.call("load_reference", args, setpoints_um)
 
     def start(self) -> StartResult:
         """Run the loaded reference from its first sample (``k_start``: the run's first cycle)."""

@@ -71,12 +71,17 @@ class LoadReferenceArgs(_Args):
         Sample period of the binary-frame setpoints (s); must be the loop period.
         ``append: true`` adds the samples to the end of the loaded trajectory (chunked
         streaming, also while running) instead of replacing it.
+    ``learn``
+        Learning control on the reference's period (docs/fast-scans.md): a built-in knows its
+        period; binary setpoints declare it in ``period`` (s). Not with ``append``.
     """
 
     builtin: str | None = Field(None, min_length=1)
     duration: float | None = Field(None, gt=0)
     dt: float | None = Field(None, gt=0)
     append: bool = False
+    learn: bool = False
+    period: float | None = Field(None, gt=0)
 
     @model_validator(mode="after")
     def _one_source(self):
@@ -89,6 +94,14 @@ class LoadReferenceArgs(_Args):
         if self.builtin is not None and self.append:
             raise PydanticCustomError(
                 "bad_request", '"append" streams binary chunks: use it with "dt", not with "builtin"'
+            )
+        if self.learn and self.append:
+            raise PydanticCustomError(
+                "bad_request", '"learn" learns a whole periodic reference: load it in one request, without "append"'
+            )
+        if self.period is not None and self.dt is None:
+            raise PydanticCustomError(
+                "bad_request", '"period" declares the period of binary setpoints ("dt"); a built-in knows its own'
             )
         if self.dt is not None and self.duration is not None:
             raise PydanticCustomError(

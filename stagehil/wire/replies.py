@@ -397,6 +397,39 @@ class LastRun(Reply):
     """when the daemon completed the run (ISO 8601, UTC, ms)"""
 
 
+class LearningStatus(Reply):
+    """Learning control on the loaded reference (``status.learning``): what it has learned."""
+
+    key: str
+    """the learned table's key: the reference's content, the loop rate, the controller and its parameters"""
+    frame_periods: int
+    """periods of the reference in a frame (the fewest whole periods that are whole loop periods)"""
+    frame_samples: int
+    """samples in a frame"""
+    periods_per_iteration: int
+    """periods an iteration takes: the new table blended in, then measured"""
+    iteration: int
+    """iterations measured so far (over every run of this reference since it was loaded)"""
+    table: int
+    """the table the loop plays: 0 the one learning started from, one more per iteration"""
+    started_from: str
+    """`saved` (the table saved for this reference, rate and controller), `none`, or `stale: ...` (why a saved
+    one was not used)"""
+    restarted: str | None
+    """null, or why learning started afresh (the saved table's error far over what it had reached: the stage
+    changed)"""
+    rms_error_um: float | None
+    """the last iteration's RMS measured error over its measured frames; null before the first"""
+    best_rms_error_um: float | None
+    """the lowest so far"""
+    unlearned_rms_error_um: float | None
+    """the first iteration's, without a learned table (null when it started from a saved one)"""
+    errors_um: list[float]
+    """every iteration's RMS error, in order (the last 200)"""
+    saved: str | None
+    """the file the best table was last written to (beside the stage model), or null"""
+
+
 class Status(Reply):
     """The ``status`` result: everything a client needs to know of the daemon, built without
     waiting for the loop."""
@@ -437,6 +470,8 @@ class Status(Reply):
     completed: `last_run` keeps the one before)"""
     builtins: list[str]
     """the built-in REF names `load_reference` generates (`builtin`)"""
+    learning: LearningStatus | None = None
+    """null, or learning control on the loaded reference (`load_reference` with `learn`)"""
 
     def run_meta(self) -> dict[str, Any]:
         """The metadata of a daemon run: what a reader of a recording needs to know what was

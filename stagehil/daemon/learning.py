@@ -1,0 +1,150 @@
+"""Learning control in the daemon, the service's half: the learner, fed from the telemetry.
+
+    load_reference {"learn": true}: the learner for the reference's frame (from the table
+      saved beside the stage model for this reference, rate and controller, if current);
+      table 0 posted to the loop (``trajectory.LearnTables``)
+    each drained block of a run's rows -> ``runtime.learnplay.FrameCollector`` -> an iteration's error
+      -> ``Learner.update`` -> the next table posted; the loop blends it in at its next frame
+    a run's rows all drained -> the best table saved
+
+The loop process only plays the tables (``trajectory.Playback``); everything that takes
+longer than a cycle (a DFT of a few frames, the file) happens here, between requests: an
+update of a 100-sample frame costs about a millisecond.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from stagehil.errors import ParameterError
+from stagehil.numerics.learning import Learner, LearnSettings, frame_of, reference_key
+from stagehil.numerics.reference import ramp_in_blend
+from stagehil.runtime.learnfile import load_table, save_table, stage_fingerprint, table_path
+from stagehil.runtime.learnplay import FrameCollector, restart_reason
+from stagehil.runtime.stagefile import load_stage_model_if_any
+from stagehil.wire.errors import ProtocolError
+
+from stagehil.daemon.trajectory import LEARN_MAX_FRAME, RAMP_IN_S, LearnTables
+
+ERRORS_KEPT = 200  # iterations' errors status keeps
+
+
+class LearningSession:
+    """Learning control on one loaded reference (module docstring). Built before the loop is
+    told of the load, so a reference that cannot be learned is refused with nothing changed;
+    :meth:`post_first` then hands the loop its first table."""
+
+    def __init__(self, *, yd_um: np.ndarray, period_s: float | None, dt_s: float, rate_hz: float, controller: dict,
+                 model_path: Path, tables: LearnTables, name: str):
+        if period_s is None:
+            raise ProtocolError("bad_value", f"args.learn: {name!r} does not repeat (it has no period); learning "
+                                "needs a sine, triangle, raster or paper-complex, or binary setpoints with args.period")
+        try:
+            m, n_frame = frame_of(period_s, dt_s)
+        except ParameterError as exc:
+            raise ProtocolError("bad_value", f"args.learn: {exc}") from None
+        if n_frame > LEARN_MAX_FRAME:
+            raise ProtocolError("bad_value", f"args.learn: a frame of {n_frame} samples is over the daemon's "
+                                f"{LEARN_MAX_FRAME}; learn a faster reference")
+        self.settings = settings = LearnSettings()
+        n = int(yd_um.size)
+        self.n_ramp = ramp_in_blend(1.0, dt_s=dt_s, ramp_s=min(RAMP_IN_S, 0.5 * n * dt_s), n_max=n).size
+        frames = math.ceil(self.n_ramp / n_frame) + settings.frames_per_iteration + 1
+        if n < frames * n_frame:
+            raise ProtocolError("bad_value", f"args.learn: the reference must run for at least {frames * n_frame * dt_s:g} s "
+                                f"(the ramp-in, one iteration, the last frame); it runs for {n * dt_s:g} s")
+        try:
+            stage = load_stage_model_if_any(model_path)
+        except ParameterError as exc:
+            raise ProtocolError("bad_value", f"args.learn: {exc}") from None
+        dyn = None if stage is None else stage.dynamics
+        fr = None if dyn is None else dyn.resonance_hz
+        max_hz = rate_hz / 4 if fr is None else min(rate_hz / 4, 3.0 * fr)
+        prior = None if dyn is None else (lambda f_hz: dyn.response(f_hz, dt_s, gain=1.0))
+        frame = np.array(yd_um[:n_frame])
+        self.key = reference_key(frame, rate_hz=rate_hz, controller=controller.get("name", ""),
+                                 params=controller.get("params", {}))
+        self.path = table_path(model_path, self.key)
+        self.fingerprint = stage_fingerprint(stage)
+        table, self.started_from = load_table(self.path, fingerprint=self.fingerprint)
+        self.meta = {"key": self.key, "reference": name, "rate_hz": rate_hz, "controller": controller.get("name")}
+
+        def fresh(table=None) -> Learner:
+            return Learner(frame, frame_periods=m, dt_s=dt_s, max_hz=max_hz, settings=settings, table=table,
+                           prior=prior)
+
+        try:
+            self.learner = fresh(table)
+        except ParameterError as exc:
+            raise ProtocolError("bad_value", f"args.learn: {exc}") from None
+        self._fresh = fresh
+        self.tables = tables
+        self.m, self.n_frame = m, n_frame
+        self.collector = FrameCollector(n_frame, settle_frames=settings.settle_frames,
+                                        measure_frames=settings.measure_frames, n_ramp=self.n_ramp,
+                                        end_at=(n // n_frame) * n_frame)
+        self.k_start: int | None = None
+        self.table_id = -1
+        self.errors_um: list[float] = []
+        self.restarted: str | None = None
+        self.saved: str | None = None
+
+    def post_first(self) -> None:
+        """The table learning starts from (zero, or the saved one) as the loop's next."""
+        self.table_id += 1
+        self.tables.post(self.learner.correction(), self.table_id)
+
+    # -- the runs --------------------------------------------------------------------------
+
+    def run_started(self, k_start: int) -> None:
+        self.k_start = int(k_start)
+        self.collector.reset()
+
+    def feed(self, k0: int, rows: np.ndarray, fields) -> None:
+        """A drained block of rows (cycles ``k0 ..``, columns ``fields``) of whatever runs."""
+        if self.k_start is None or "learn_iter" not in fields:
+            return
+        skip = max(0, self.k_start - k0)
+        if skip >= rows.shape[0]:
+            return
+        cols = list(fields)
+        e = rows[skip:, cols.index("e_um")]
+        table = rows[skip:, cols.index("learn_iter")]
+        for _ in self.collector.feed(k0 + skip - self.k_start, e, table):
+            it = self.learner.update(self.collector.window)
+            self.errors_um = (self.errors_um + [it.rms_error_um])[-ERRORS_KEPT:]
+            why = restart_reason(self.learner, it)
+            if why is not None:
+                self.restarted = why
+                self.learner = self._fresh()
+            self.table_id += 1
+            self.tables.post(self.learner.correction(), self.table_id)
+
+    def run_ended(self) -> None:
+        """The run's rows are all in: the best table saved (atomic; a failure is in ``saved``)."""
+        self.k_start = None
+        if not self.learner.iterations:
+            return
+        try:
+            self.saved = str(save_table(self.path, self.learner.learned_table(), fingerprint=self.fingerprint,
+                                        meta=self.meta))
+        except OSError as exc:
+            self.saved = f"not saved: {exc}"
+
+    def status(self) -> dict:
+        """``status.learning``."""
+        t = self.learner.learned_table()
+        its = self.learner.iterations
+
+        def finite(x):
+            return None if x is None or not math.isfinite(x) else float(x)
+
+        return {"key": self.key, "frame_periods": self.m, "frame_samples": self.n_frame,
+                "periods_per_iteration": self.m * self.settings.frames_per_iteration, "iteration": len(its),
+                "table": max(self.table_id, 0), "started_from": self.started_from, "restarted": self.restarted,
+                "rms_error_um": finite(its[-1].rms_error_um) if its else None,
+                "best_rms_error_um": finite(t.best_rms_um), "unlearned_rms_error_um": finite(t.unlearned_rms_um),
+                "errors_um": list(self.errors_um), "saved": self.saved}
