@@ -37,16 +37,46 @@ RAMP_IN_S = 0.2
 the trajectory."""
 
 
-class TrajectoryBuffer:
+class _SharedBlock:
+    """A shared-memory block the service creates (the owner, who unlinks it) and the loop
+    process attaches to; ``close`` drops this process's views and mapping."""
+
+    _views: tuple[str, ...] = ()
+
+    def __init__(self, shm: shared_memory.SharedMemory, *, owner: bool):
+        self._shm, self._owner = shm, owner
+
+    @property
+    def name(self) -> str:
+        return self._shm.name
+
+    def close(self) -> None:
+        for view in self._views:
+            setattr(self, view, None)
+        try:
+            self._shm.close()
+        except BufferError:  # a view is still alive somewhere; the mapping goes with the process
+            pass
+
+    def unlink(self) -> None:
+        if self._owner:
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
+class TrajectoryBuffer(_SharedBlock):
     """``capacity`` setpoints (um, float64) plus :data:`PAD`, in a shared-memory block.
 
     The service creates it (:meth:`create`, the owner unlinks it) and writes; the loop
     process attaches (:meth:`attach`) and reads :attr:`array`.
     """
 
+    _views = ("array",)
+
     def __init__(self, shm: shared_memory.SharedMemory, capacity: int, *, owner: bool):
-        self._shm = shm
-        self._owner = owner
+        super().__init__(shm, owner=owner)
         self.capacity = int(capacity)
         self.array = np.ndarray((self.capacity + PAD,), dtype=np.float64, buffer=shm.buf)
 
@@ -59,27 +89,9 @@ class TrajectoryBuffer:
     def attach(cls, name: str, capacity: int) -> "TrajectoryBuffer":
         return cls(shared_memory.SharedMemory(name=name), capacity, owner=False)
 
-    @property
-    def name(self) -> str:
-        return self._shm.name
-
     def write(self, at: int, samples: np.ndarray) -> None:
         """Samples ``at .. at + len - 1`` of the source (:func:`write_samples`)."""
         write_samples(self.array, at, samples)
-
-    def close(self) -> None:
-        self.array = None
-        try:
-            self._shm.close()
-        except BufferError:  # a view is still alive somewhere; the mapping goes with the process
-            pass
-
-    def unlink(self) -> None:
-        if self._owner:
-            try:
-                self._shm.unlink()
-            except FileNotFoundError:
-                pass
 
 
 def write_samples(array: np.ndarray, at: int, samples: np.ndarray) -> None:
@@ -98,7 +110,7 @@ LEARN_MAX_FRAME = 100_000
 """The longest frame (samples) learning control takes in the daemon: 10 s at 10 kHz."""
 
 
-class LearnTables:
+class LearnTables(_SharedBlock):
     """Learning control's tables in shared memory: two slots of a frame each, and a header
     ``(posted id, posted slot)``. The service writes a new table into the slot the loop is
     not playing, then the header (:meth:`post`); the loop takes it at its next frame boundary
@@ -106,9 +118,10 @@ class LearnTables:
     played with this one throughout, so a slot is never written while the loop reads it."""
 
     HEADER = 2
+    _views = ("header", "slots")
 
     def __init__(self, shm: shared_memory.SharedMemory, *, owner: bool):
-        self._shm, self._owner = shm, owner
+        super().__init__(shm, owner=owner)
         self.header = np.ndarray((self.HEADER,), dtype=np.int64, buffer=shm.buf)
         self.slots = np.ndarray((2, LEARN_MAX_FRAME), dtype=np.float64, buffer=shm.buf, offset=8 * self.HEADER)
 
@@ -123,10 +136,6 @@ class LearnTables:
     def attach(cls, name: str) -> "LearnTables":
         return cls(shared_memory.SharedMemory(name=name), owner=False)
 
-    @property
-    def name(self) -> str:
-        return self._shm.name
-
     def post(self, table: np.ndarray, table_id: int) -> None:
         """``table`` (one frame) as table ``table_id``: into the slot not posted last, then the header."""
         slot = 1 - int(self.header[1]) if self.header[0] >= 0 else 0
@@ -137,20 +146,6 @@ class LearnTables:
     def posted(self) -> tuple[int, int]:
         """``(id, slot)`` of the table posted last (id -1: none)."""
         return int(self.header[0]), int(self.header[1])
-
-    def close(self) -> None:
-        self.header = self.slots = None
-        try:
-            self._shm.close()
-        except BufferError:
-            pass
-
-    def unlink(self) -> None:
-        if self._owner:
-            try:
-                self._shm.unlink()
-            except FileNotFoundError:
-                pass
 
 
 class Playback:
