@@ -13,6 +13,7 @@ import json
 import pytest
 
 from stagehil.config import load_config
+from stagehil.errors import ParameterError
 from stagehil.workflows.simulate import run_simulation
 from stagehil.wire.telemetry import Rows
 
@@ -89,10 +90,17 @@ def test_a_stale_table_is_not_used(cfg, first, tmp_path):
     ("sine:freq=3.14159,center=50,amplitude=5", "not a whole number of loop periods"),
     ("sine:freq=1,center=50,amplitude=5", "needs the reference to run for at least"),
 ])
-def test_what_cannot_be_learned_is_refused_before_it_runs(tiny_model, tmp_path, reference, message):
+def test_what_cannot_be_learned_is_refused_before_it_runs(cfg, tmp_path, reference, message):
     record = tmp_path / "run.h5"
-    proc = run_cli("simulate", "--config", str(tiny_model[1]), "--controller", CONTROLLER, "--reference", reference,
-                   "--duration", "0.5", "--learn", "--record", str(record))
-    assert proc.returncode == 2, proc.stderr
-    assert message in proc.stderr
+    with pytest.raises(ParameterError, match=message):
+        run_simulation(cfg, controller=CONTROLLER, reference=reference, duration_s=0.5, learn=True, record=record)
     assert not record.exists()
+
+
+def test_the_command_line_learns_and_says_so(tiny_model):
+    proc = run_cli("simulate", "--config", str(tiny_model[1]), "--controller", CONTROLLER, "--reference", SINE,
+                   "--duration", "0.4", "--settle", "0.3", "--learn", "--fresh")
+    assert proc.returncode == 0, proc.stderr
+    assert "learning (3 periods an iteration, from none table)" in proc.stdout
+    rows = [line.split() for line in proc.stdout.splitlines() if line.strip()[:1].isdigit()]
+    assert len(rows) >= 3 and all(cols[1] == "rms" and "true" in cols for cols in rows)
