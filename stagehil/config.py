@@ -62,6 +62,11 @@ class IoConfig(_Section):
     sensor_offset_um: float = Field(0.0, description="position at 0 V on the sensor input, um")
     # Not in the first contract list: the loop needs it to turn piezo volts into DAQ volts.
     amplifier_gain: float = Field(10.0, gt=0, description="piezo volts per DAQ volt (the amplifier)")
+    sensor_delay_samples: int = Field(
+        0, ge=0, le=16,
+        description="the position sensor's own delay in loop periods (its filter and conversion), where it is known: "
+                    "learning control then learns where the stage is, y(k) against yd(k - delay), not where the "
+                    "sensor says it is (docs/fast-scans.md); 0: the error as measured")
 
 
 class ModelConfig(_Section):

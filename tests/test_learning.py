@@ -187,3 +187,27 @@ def test_bad_input_is_refused():
         LearnSettings(gain=1.5)
     with pytest.raises(ParameterError, match="fundamental"):
         Learner(yd, frame_periods=1, dt_s=DT, max_hz=50.0)
+
+
+def test_with_the_sensors_delay_known_the_stage_not_the_sensor_is_where_it_was_commanded():
+    """The sensor reads the stage one sample late. Learning the measured error puts the stage
+    one sample ahead of the setpoint; learning it aligned by the delay puts it on the setpoint."""
+    n = 100
+    yd = 50 + 20 * np.sin(2 * np.pi * np.arange(n) / n)
+    truth = PeriodicLoop(n, response=lambda f: loop_response(f, bw_hz=800.0, delay_samples=1.0), noise_um=0.0)
+    truth.d[:] = 0.0
+    sensor = np.exp(-2j * np.pi * truth.f * DT)  # one sample late
+
+    def true_error(learner: Learner, iterations: int) -> float:
+        for _ in range(iterations):
+            r = yd + learner.correction()
+            y_true = np.fft.irfft(truth.G * np.fft.rfft(r), n=n)
+            y_meas = np.fft.irfft(sensor * np.fft.rfft(y_true), n=n) + np.random.default_rng(0).normal(0, 0.005, n)
+            learner.update(np.tile(y_meas - yd, 2))
+        return float(np.sqrt(np.mean((y_true - yd) ** 2)))
+
+    lag = float(np.sqrt(np.mean((np.roll(yd, -1) - yd) ** 2)))  # the stage one sample ahead
+    plain = true_error(Learner(yd, frame_periods=1, dt_s=DT, max_hz=2500.0), 15)
+    aligned = true_error(Learner(yd, frame_periods=1, dt_s=DT, max_hz=2500.0, align_samples=1), 15)
+    assert plain == pytest.approx(lag, rel=0.2)
+    assert aligned < 0.05 * lag

@@ -38,7 +38,7 @@ class LearningSession:
     :meth:`post_first` then hands the loop its first table."""
 
     def __init__(self, *, yd_um: np.ndarray, period_s: float | None, dt_s: float, rate_hz: float, controller: dict,
-                 model_path: Path, tables: LearnTables, name: str):
+                 model_path: Path, tables: LearnTables, name: str, align_samples: int = 0):
         if period_s is None:
             raise ProtocolError("bad_value", f"args.learn: {name!r} does not repeat (it has no period); learning "
                                 "needs a sine, triangle, raster or paper-complex, or binary setpoints with args.period")
@@ -65,8 +65,8 @@ class LearningSession:
         max_hz = rate_hz / 4 if fr is None else min(rate_hz / 4, 3.0 * fr)
         prior = None if dyn is None else (lambda f_hz: dyn.response(f_hz, dt_s, gain=1.0))
         frame = np.array(yd_um[:n_frame])
-        self.key = reference_key(frame, rate_hz=rate_hz, controller=controller.get("name", ""),
-                                 params=controller.get("params", {}))
+        params = {**controller.get("params", {}), **({"sensor_delay_samples": align_samples} if align_samples else {})}
+        self.key = reference_key(frame, rate_hz=rate_hz, controller=controller.get("name", ""), params=params)
         self.path = table_path(model_path, self.key)
         self.fingerprint = stage_fingerprint(stage)
         table, self.started_from = load_table(self.path, fingerprint=self.fingerprint)
@@ -74,7 +74,7 @@ class LearningSession:
 
         def fresh(table=None) -> Learner:
             return Learner(frame, frame_periods=m, dt_s=dt_s, max_hz=max_hz, settings=settings, table=table,
-                           prior=prior)
+                           prior=prior, align_samples=align_samples)
 
         try:
             self.learner = fresh(table)

@@ -446,7 +446,8 @@ class Service:
         if args.get("learn"):  # refused here, before anything is written, if it cannot be learned
             learning = LearningSession(yd_um=yd, period_s=period, dt_s=dt, rate_hz=self.cfg.loop.rate_hz,
                                        controller=view.controller, model_path=self.model_path,
-                                       tables=self.link.learn_tables, name=name)
+                                       tables=self.link.learn_tables, name=name,
+                                       align_samples=self.cfg.io.sensor_delay_samples)
         trajectory.write(at, yd)
         load = LoadArgs(samples=int(yd.size), name=name, append=append, at=at)
         if learning is not None:

@@ -64,6 +64,14 @@ Bounds and safeguards (L6)
     - The loop itself is not touched: learning changes only the setpoint, by a bounded
       amount, and a new table is blended in over the settle frames, never stepped.
 
+The sensor's delay (L7)
+    A loop that drives the measured error to zero puts the stage where the setpoint will be
+    ``d`` samples on, ``d`` the sensor's own delay: on a 40 um sine at 100 Hz and one sample
+    at 10 kHz that is 0.89 um RMS of true error under a few nm measured. Where ``d`` is known
+    (``[io] sensor_delay_samples``), the learner learns :math:`y(k) - y_d(k - d)` instead,
+    which is zero when the stage is where it was commanded; its iterations' errors are then
+    that error.
+
 Amplitudes are complex, in um: :math:`a\cos(\omega t + \phi)` is :math:`a e^{j\phi}`; the
 mean is the amplitude of harmonic 0.
 """
@@ -254,6 +262,11 @@ class Learner:
     prior : callable, optional
         ``prior(f_hz) -> complex array``: the loop's response expected at the harmonics
         before any is measured (L3), e.g. the identified dynamics at unit DC gain.
+    align_samples : int
+        The sensor's own delay ``d`` (loop periods), where it is known: the error learned is
+        :math:`y(k) - y_d(k - d)` (the stage where it was commanded, seen ``d`` samples late),
+        the measured error plus the frame's :math:`y_d(k) - y_d(k - d)`, a periodic signal
+        known in advance (L7). 0: the measured error.
     """
 
     yd_frame_um: np.ndarray
@@ -263,6 +276,7 @@ class Learner:
     settings: LearnSettings = field(default_factory=LearnSettings)
     table: LearnedTable | None = None
     prior: Callable[[np.ndarray], np.ndarray] | None = None
+    align_samples: int = 0
 
     def __post_init__(self) -> None:
         yd = finite_array("yd_frame_um", self.yd_frame_um)
@@ -278,6 +292,9 @@ class Learner:
         self._bins = self.harmonics * m
         self.yd_h = amplitudes(yd, self._bins)
         self.range_um = float(yd.max() - yd.min())
+        if not 0 <= int(self.align_samples) < n:
+            raise ParameterError(f"align_samples must be 0 .. {n - 1} (under a frame), got {self.align_samples!r}")
+        self._align = yd - np.roll(yd, int(self.align_samples))  # (L7): yd(k) - yd(k - d) over the frame
         s = self.settings
         self._cap = s.cap_rel * np.abs(self.yd_h) + s.cap_abs * max(self.range_um, 1e-9)
         t = self.table
@@ -342,6 +359,8 @@ class Learner:
         big_m = e.size // self.n
         if big_m < 2 or e.size != big_m * self.n:
             raise ParameterError(f"an iteration needs at least two whole frames of {self.n} samples, got {e.size}")
+        if self.align_samples:
+            e = e + np.tile(self._align, big_m)
         E = amplitudes(e, self._bins * big_m)
         sigma = self.noise(e)
         R = self.yd_h + self.C

@@ -288,10 +288,13 @@ def play_learning(cycle, learner: Learner, yd: np.ndarray, rows: np.ndarray, *, 
 
 
 def _record(it: Iteration, rows: np.ndarray, k0: int, k1: int, truth_col: int | None) -> dict:
-    """An iteration's entry in the result: the measured error, and the true one if known."""
+    """An iteration's entry in the result: the error learned (the measured one, or aligned by
+    the sensor's delay), and the true one if known."""
     yd = rows[k0:k1, SLOT["yd_um"]]
+    span = float(yd.max() - yd.min())
+    # the error the learner learned (measured, or aligned by the sensor's delay) as a share of the range
     out = {**it.as_dict(), "k_start": k0, "k_end": k1,
-           "rms_error_pct": tracking_metrics(rows[k0:k1, SLOT["e_um"]], yd)["rms_error_pct"]}
+           "rms_error_pct": 100.0 * it.rms_error_um / span if span > 0 else math.nan}
     if truth_col is not None:
         true = tracking_metrics(rows[k0:k1, truth_col] - yd, yd)
         out["true_rms_error_um"] = true["rms_error_um"]

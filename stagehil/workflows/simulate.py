@@ -204,8 +204,9 @@ class _LearningSetup:
         fr = stage.dynamics.resonance_hz if stage is not None and stage.dynamics is not None else None
         max_hz = cfg.loop.rate_hz / 4 if fr is None else min(cfg.loop.rate_hz / 4, 3.0 * fr)
         ctl = rig.controller
+        delay = cfg.io.sensor_delay_samples  # a table learned against the aligned error is another table
         self.key = reference_key(ref.yd_um[:n_frame], rate_hz=cfg.loop.rate_hz, controller=ctl.name,
-                                 params=ctl.params.model_dump())
+                                 params={**ctl.params.model_dump(), **({"sensor_delay_samples": delay} if delay else {})})
         self.path = table_path(cfg.model_path, self.key)
         self.fingerprint = stage_fingerprint(stage)
         table, self.started_from = load_table(self.path, fingerprint=self.fingerprint) if learn_saved else (None, "none")
@@ -216,7 +217,7 @@ class _LearningSetup:
 
         def fresh(table=None) -> Learner:
             return Learner(ref.yd_um[:n_frame], frame_periods=m, dt_s=cfg.period_s, max_hz=max_hz,
-                           settings=settings, table=table, prior=prior)
+                           settings=settings, table=table, prior=prior, align_samples=cfg.io.sensor_delay_samples)
 
         self._fresh = fresh
         self.learner = fresh(table)
@@ -224,7 +225,8 @@ class _LearningSetup:
         self.fields = tuple(s.name for s in LEARN_SIGNALS)
         self.frame = {"frame_periods": m, "frame_samples": n_frame,
                       "periods_per_iteration": m * settings.frames_per_iteration,
-                      "measured_periods_per_iteration": m * settings.measure_frames, "max_hz": max_hz}
+                      "measured_periods_per_iteration": m * settings.measure_frames, "max_hz": max_hz,
+                      "aligned_samples": cfg.io.sensor_delay_samples}
 
     def play(self, cycle: Cycle, yd: np.ndarray, rows: np.ndarray, *, n: int, truth_col: int | None):
         from stagehil.runtime.learnplay import play_learning
