@@ -60,16 +60,18 @@ def on_grid(f_hz: float, rate_hz: float) -> float:
     return rate_hz / max(4, round(rate_hz / f_hz))
 
 
+# The frequencies keep 12 digits: fr/8 moved onto the grid (rate / a whole number) must come
+# back as that whole number of loop periods, or learning refuses its period.
 def sine(f_hz: float) -> str:
-    return f"sine:freq={f_hz:.6g},center={CENTER_UM:g},amplitude={AMPLITUDE_UM:g}"
+    return f"sine:freq={f_hz:.12g},center={CENTER_UM:g},amplitude={AMPLITUDE_UM:g}"
 
 
 def triangle(f_hz: float) -> str:
-    return f"triangle:freq={f_hz:.6g},low={CENTER_UM - AMPLITUDE_UM:g},high={CENTER_UM + AMPLITUDE_UM:g}"
+    return f"triangle:freq={f_hz:.12g},low={CENTER_UM - AMPLITUDE_UM:g},high={CENTER_UM + AMPLITUDE_UM:g}"
 
 
 def raster(f_hz: float) -> str:
-    return f"raster:freq={f_hz:.6g},low={CENTER_UM - AMPLITUDE_UM:g},high={CENTER_UM + AMPLITUDE_UM:g}"
+    return f"raster:freq={f_hz:.12g},low={CENTER_UM - AMPLITUDE_UM:g},high={CENTER_UM + AMPLITUDE_UM:g}"
 
 
 def one_run(cfg, controller: str, reference: str, *, learn: bool = False, duration_s: float = 1.0,

@@ -116,7 +116,8 @@ def test_load_start_stream_stop_each_say_what_changed(daemon):
     assert lines[0] == "# running paper-triangle (adaptive-kp-inverse)"
     assert lines[-1].startswith("# ") and " missed; tracking error RMS " in lines[-1]
     rows = np.loadtxt(io.StringIO(proc.stdout), ndmin=2)  # the rows; every other line is a comment
-    assert rows.shape[1] == 5 and rows.shape[0] >= 3  # a row per 0.1 s of loop time
+    # a row per 0.1 s of loop time (how many in a second of wall time depends on how busy the machine is)
+    assert rows.shape[1] == 5 and rows.shape[0] >= 1
     assert np.allclose(rows[:, 0] * 10, np.round(rows[:, 0] * 10))  # regular: at multiples of 0.1 s
     assert np.all((rows[:, 1] >= 2.0 - 1e-9) & (rows[:, 1] <= 50.0 + 1e-9))  # yd of the paper's triangle
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stagehil.errors import ParameterError
+from stagehil.errors import ParameterError, StagehilError
 from stagehil.numerics.learning import Learner, LearnSettings, frame_of, reference_key
 from stagehil.numerics.reference import ramp_in_blend
 from stagehil.runtime.learnfile import load_table, save_table, stage_fingerprint, table_path
@@ -58,7 +58,7 @@ class LearningSession:
                                 f"(the ramp-in, one iteration, the last frame); it runs for {n * dt_s:g} s")
         try:
             stage = load_stage_model_if_any(model_path)
-        except ParameterError as exc:
+        except StagehilError as exc:  # a defective file (ModelFileError): learning has no model to go by
             raise ProtocolError("bad_value", f"args.learn: {exc}") from None
         dyn = None if stage is None else stage.dynamics
         fr = None if dyn is None else dyn.resonance_hz
