@@ -232,7 +232,7 @@ def table(results: list[dict]) -> str:
         out += ["", "| stage | fr (identified) | sine fr/8: " + " | sine fr/8: ".join(CONTROLLERS)
                 + " | triangle fr/10: " + " | triangle fr/10: ".join(CONTROLLERS)
                 + " | learned sine fr/8 (best of 10) | floor | worst after the first / unlearned |",
-                "|---" * (3 + 2 * len(CONTROLLERS) + 3) + "|"]
+                "|---" * (2 + 2 * len(CONTROLLERS) + 3) + "|"]
         for r in grid:
             L = r["learned"]
             lcell = (f"refused ({L['refused']})" if L.get("refused") else
@@ -263,7 +263,14 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--only", nargs="*", help="grid stages (default: a representative eight); 'none' for none")
     ap.add_argument("--no-default", action="store_true", help="leave out the default stage's cases")
+    ap.add_argument("--from", dest="from_json", type=Path, metavar="JSON",
+                    help="run nothing: write --table from this earlier run's JSON")
     args = ap.parse_args(argv)
+    if args.from_json is not None:
+        if args.table is None:
+            ap.error("--from writes a table: give --table")
+        _write_table(args.table, table(json.loads(args.from_json.read_text())["stages"]))
+        return 0
     names = list(DEFAULT_GRID) if args.only is None else [n for n in args.only if n != "none"]
     unknown = sorted(set(names) - set(STAGES))
     if unknown:
