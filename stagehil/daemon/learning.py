@@ -19,11 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from stagehil.errors import ParameterError, StagehilError
-from stagehil.numerics.learning import Learner, LearnSettings, frame_of, reference_key
+from stagehil.errors import StagehilError
 from stagehil.numerics.reference import ramp_in_blend
-from stagehil.runtime.learnfile import load_table, save_table, stage_fingerprint, table_path
-from stagehil.runtime.learnplay import FrameCollector, restart_reason
+from stagehil.runtime.learnplay import LearningPlan, restart_reason
 from stagehil.runtime.stagefile import load_stage_model_if_any
 from stagehil.wire.errors import ProtocolError
 
@@ -39,53 +37,21 @@ class LearningSession:
 
     def __init__(self, *, yd_um: np.ndarray, period_s: float | None, dt_s: float, rate_hz: float, controller: dict,
                  model_path: Path, tables: LearnTables, name: str, align_samples: int = 0):
-        if period_s is None:
-            raise ProtocolError("bad_value", f"args.learn: {name!r} does not repeat (it has no period); learning "
-                                "needs a sine, triangle, raster or paper-complex, or binary setpoints with args.period")
-        try:
-            m, n_frame = frame_of(period_s, dt_s)
-        except ParameterError as exc:
-            raise ProtocolError("bad_value", f"args.learn: {exc}") from None
-        if n_frame > LEARN_MAX_FRAME:
-            raise ProtocolError("bad_value", f"args.learn: a frame of {n_frame} samples is over the daemon's "
-                                f"{LEARN_MAX_FRAME}; learn a faster reference")
-        self.settings = settings = LearnSettings()
         n = int(yd_um.size)
-        self.n_ramp = ramp_in_blend(1.0, dt_s=dt_s, ramp_s=min(RAMP_IN_S, 0.5 * n * dt_s), n_max=n).size
-        frames = math.ceil(self.n_ramp / n_frame) + settings.frames_per_iteration + 1
-        if n < frames * n_frame:
-            raise ProtocolError("bad_value", f"args.learn: the reference must run for at least {frames * n_frame * dt_s:g} s "
-                                f"(the ramp-in, one iteration, the last frame); it runs for {n * dt_s:g} s")
+        ramp_n = ramp_in_blend(1.0, dt_s=dt_s, ramp_s=min(RAMP_IN_S, 0.5 * n * dt_s), n_max=n).size  # Playback.start's
         try:
-            stage = load_stage_model_if_any(model_path)
-        except StagehilError as exc:  # a defective file (ModelFileError): learning has no model to go by
+            stage = load_stage_model_if_any(model_path)  # a defective file is a ModelFileError: nothing to go by
+            self.plan = LearningPlan(yd_um, name=name, period_s=period_s, dt_s=dt_s, rate_hz=rate_hz, ramp_n=ramp_n,
+                                     stage=stage, controller=controller.get("name", ""),
+                                     params=controller.get("params", {}), model_path=model_path,
+                                     align_samples=align_samples, max_frame=LEARN_MAX_FRAME)
+        except StagehilError as exc:
             raise ProtocolError("bad_value", f"args.learn: {exc}") from None
-        dyn = None if stage is None else stage.dynamics
-        fr = None if dyn is None else dyn.resonance_hz
-        max_hz = rate_hz / 4 if fr is None else min(rate_hz / 4, 3.0 * fr)
-        prior = None if dyn is None else (lambda f_hz: dyn.response(f_hz, dt_s, gain=1.0))
-        frame = np.array(yd_um[:n_frame])
-        params = {**controller.get("params", {}), **({"sensor_delay_samples": align_samples} if align_samples else {})}
-        self.key = reference_key(frame, rate_hz=rate_hz, controller=controller.get("name", ""), params=params)
-        self.path = table_path(model_path, self.key)
-        self.fingerprint = stage_fingerprint(stage)
-        table, self.started_from = load_table(self.path, fingerprint=self.fingerprint)
-        self.meta = {"key": self.key, "reference": name, "rate_hz": rate_hz, "controller": controller.get("name")}
-
-        def fresh(table=None) -> Learner:
-            return Learner(frame, frame_periods=m, dt_s=dt_s, max_hz=max_hz, settings=settings, table=table,
-                           prior=prior, align_samples=align_samples)
-
-        try:
-            self.learner = fresh(table)
-        except ParameterError as exc:
-            raise ProtocolError("bad_value", f"args.learn: {exc}") from None
-        self._fresh = fresh
+        self.learner = self.plan.first
+        self.settings = self.plan.settings
+        self.m, self.n_frame = self.plan.m, self.plan.n_frame
+        self.collector = self.plan.collector()
         self.tables = tables
-        self.m, self.n_frame = m, n_frame
-        self.collector = FrameCollector(n_frame, settle_frames=settings.settle_frames,
-                                        measure_frames=settings.measure_frames, n_ramp=self.n_ramp,
-                                        end_at=(n // n_frame) * n_frame)
         self.k_start: int | None = None
         self.table_id = -1
         self.errors_um: list[float] = []
@@ -119,7 +85,7 @@ class LearningSession:
             why = restart_reason(self.learner, it)
             if why is not None:
                 self.restarted = why
-                self.learner = self._fresh()
+                self.learner = self.plan.learner(saved=False)
             self.table_id += 1
             self.tables.post(self.learner.correction(), self.table_id)
 
@@ -129,8 +95,7 @@ class LearningSession:
         if not self.learner.iterations:
             return
         try:
-            self.saved = str(save_table(self.path, self.learner.learned_table(), fingerprint=self.fingerprint,
-                                        meta=self.meta))
+            self.saved = self.plan.save(self.learner)
         except OSError as exc:
             self.saved = f"not saved: {exc}"
 
@@ -142,9 +107,10 @@ class LearningSession:
         def finite(x):
             return None if x is None or not math.isfinite(x) else float(x)
 
-        return {"key": self.key, "frame_periods": self.m, "frame_samples": self.n_frame,
-                "periods_per_iteration": self.m * self.settings.frames_per_iteration, "iteration": len(its),
-                "table": max(self.table_id, 0), "started_from": self.started_from, "restarted": self.restarted,
+        plan = self.plan
+        return {"key": plan.key, "frame_periods": plan.m, "frame_samples": plan.n_frame,
+                "periods_per_iteration": plan.m * plan.settings.frames_per_iteration, "iteration": len(its),
+                "table": max(self.table_id, 0), "started_from": plan.started_from, "restarted": self.restarted,
                 "rms_error_um": finite(its[-1].rms_error_um) if its else None,
                 "best_rms_error_um": finite(t.best_rms_um), "unlearned_rms_error_um": finite(t.unlearned_rms_um),
                 "errors_um": list(self.errors_um), "saved": self.saved}

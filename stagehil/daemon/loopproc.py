@@ -211,13 +211,12 @@ class LoopState:
         learned with the old one does not apply: learning stops (load the reference again
         with ``learn`` to learn for this one)."""
         self.controller, self.cycle = self.rig.controller, self.rig.cycle
-        if getattr(self, "playback", None) is not None:
-            self.playback.stop_learning()
+        self.playback.stop_learning()
         self._new_layout()
 
     def _new_layout(self) -> None:
         """The row's columns from the next cycle on: the cycle's, then learning's while it is on."""
-        learning = getattr(self, "playback", None) is not None and self.playback.learning
+        learning = self.playback.learning
         self.signals = tuple(self.cycle.signals) + (LEARN_SIGNALS if learning else ())
         self.fields = tuple(s.name for s in self.signals)
         self.n_fields = len(self.fields)
@@ -275,10 +274,12 @@ class LoopState:
         pb, n = self.playback, self._n_cycle_fields
         track = pb.track
         if self.state == "running" and track is not None:
-            e = row[_E]
-            self._period_acc += e * e
-            if pb.j % pb.learn_frame == 0 and pb.j > 0:
-                self._period_rms, self._period_acc = (self._period_acc / pb.learn_frame) ** 0.5, 0.0
+            j = pb.j_now
+            if j < track.end_at - pb.learn_frame:  # the frames learning measures: not the falling last one, nor the hold
+                e = row[_E]
+                self._period_acc += e * e
+                if (j + 1) % pb.learn_frame == 0:
+                    self._period_rms, self._period_acc = (self._period_acc / pb.learn_frame) ** 0.5, 0.0
             row[n] = pb.correction_now
             row[n + 1] = track.table_id
         else:

@@ -449,11 +449,11 @@ class Service:
                                        tables=self.link.learn_tables, name=name,
                                        align_samples=self.cfg.io.sensor_delay_samples)
         trajectory.write(at, yd)
-        load = LoadArgs(samples=int(yd.size), name=name, append=append, at=at)
         if learning is not None:
             learning.post_first()
-            load = LoadArgs(samples=int(yd.size), name=name, append=append, at=at, learn_frame=learning.n_frame,
-                            learn_settle=learning.settings.settle_frames)
+        load = LoadArgs(samples=int(yd.size), name=name, append=append, at=at,
+                        learn_frame=0 if learning is None else learning.n_frame,
+                        learn_settle=0 if learning is None else learning.settings.settle_frames)
         try:
             result = self._forward(Internal.LOAD, asdict(load))
         except LoopTimeout:

@@ -178,6 +178,7 @@ class Playback:
         self._seg = np.empty(CHUNK + PAD + 1)
         self._seg_j0 = self._seg_end = 0
         self.yd_now = math.nan
+        self.j_now = 0  # the sample the last window was of
         self.correction_now = 0.0
 
     def load(self, n: int, name: str, *, learn_frame: int = 0, learn_settle: int = 0) -> None:
@@ -223,7 +224,7 @@ class Playback:
             self.j = j + 1
         if self.track is None:
             return w
-        self.yd_now = w.item(0)
+        self.yd_now, self.j_now = w.item(0), j
         if j >= self._seg_end:
             self._next_segment(j)
         i = j - self._seg_j0

@@ -30,7 +30,8 @@ LEARN_SIGNALS = (
     Signal("learn_um", "um", "the learned correction added to the setpoint this cycle (learning control)"),
     Signal("learn_iter", "1", "the learned table in force: 0 the one learning started from, then one per iteration"),
     Signal("period_rms_um", "um", "RMS of the measured error over the last whole frame (the reference's period, or "
-           "the fewest whole periods on the loop's grid) of a learning run"),
+           "the fewest whole periods on the loop's grid) of a learning run, of the frames learning measures (not "
+           "the last one, where the correction falls to zero)"),
 )
 """The columns a row of a learning run ends with."""
 
@@ -199,6 +200,82 @@ class FrameCollector:
         return True
 
 
+class LearningPlan:
+    """What learning one reference takes, worked out once for `simulate --learn` and the
+    daemon alike: its frame (``frame_of``), the ramp-in and the end it must fit between, the
+    band (harmonics up to ``min(rate / 4, 3 fr)``), the loop's prior (the identified dynamics
+    at unit DC gain), the table's key, file and what it was learned on, the saved table if it
+    is current, and the learners built on all that. Raises ``ParameterError`` naming what
+    cannot be learned, before anything runs or is written.
+
+    ``yd_um`` is the whole reference from a sample where a period starts; ``ramp_n`` the
+    samples of its ramp-in; ``stage`` the stage model (or None); ``params`` the controller's;
+    ``align_samples`` the sensor's delay (``[io] sensor_delay_samples``: its tables are others).
+    """
+
+    def __init__(self, yd_um: np.ndarray, *, name: str, period_s: float | None, dt_s: float, rate_hz: float,
+                 ramp_n: int, stage, controller: str, params: dict, model_path, align_samples: int = 0,
+                 use_saved: bool = True, max_frame: int | None = None):
+        from stagehil.errors import ParameterError
+        from stagehil.numerics.learning import LearnSettings, frame_of, reference_key
+        from stagehil.runtime.learnfile import load_table, stage_fingerprint, table_path
+
+        if period_s is None:
+            raise ParameterError(f"{name!r} does not repeat (it has no period): learning needs a reference that repeats "
+                                 "(a built-in sine, triangle, raster or paper-complex, or setpoints with a declared "
+                                 "period)")
+        self.m, self.n_frame = m, n_frame = frame_of(period_s, dt_s)
+        if max_frame is not None and n_frame > max_frame:
+            raise ParameterError(f"a frame of {n_frame} samples is over the {max_frame} learning takes here; learn a "
+                                 "faster reference")
+        self.settings = settings = LearnSettings()
+        n = int(yd_um.size)
+        self.n_ramp, self.end_at = int(ramp_n), (n // n_frame) * n_frame
+        frames = math.ceil(self.n_ramp / n_frame) + settings.frames_per_iteration + 1
+        if n < frames * n_frame:
+            raise ParameterError(
+                f"{name!r} runs for {n * dt_s:g} s; learning needs the reference to run for at least "
+                f"{frames * n_frame * dt_s:g} s (it must run for at least the ramp-in, one iteration of "
+                f"{settings.measure_frames} measured frames of {m} period(s) and the last frame)")
+        dyn = None if stage is None else stage.dynamics
+        self.max_hz = rate_hz / 4 if dyn is None else min(rate_hz / 4, 3.0 * dyn.resonance_hz)
+        self._prior = None if dyn is None else (lambda f_hz: dyn.response(f_hz, dt_s, gain=1.0))
+        self._frame = np.array(yd_um[:n_frame])
+        self._dt_s, self.align_samples = dt_s, int(align_samples)
+        key_params = {**params, **({"sensor_delay_samples": self.align_samples} if self.align_samples else {})}
+        self.key = reference_key(self._frame, rate_hz=rate_hz, controller=controller, params=key_params)
+        self.path = table_path(model_path, self.key)
+        self.fingerprint = stage_fingerprint(stage)
+        self.saved_table, self.started_from = (load_table(self.path, fingerprint=self.fingerprint) if use_saved
+                                               else (None, "none"))
+        self.meta = {"key": self.key, "reference": name, "rate_hz": rate_hz, "controller": controller}
+        self.first = self.learner()  # the one learning starts with (an error in the settings shows now)
+
+    def learner(self, *, saved: bool = True) -> Learner:
+        """A learner on the frame: from the saved table (if current and ``saved``), or fresh."""
+        return Learner(self._frame, frame_periods=self.m, dt_s=self._dt_s, max_hz=self.max_hz, settings=self.settings,
+                       table=self.saved_table if saved else None, prior=self._prior,
+                       align_samples=self.align_samples)
+
+    def collector(self) -> "FrameCollector":
+        return FrameCollector(self.n_frame, settle_frames=self.settings.settle_frames,
+                              measure_frames=self.settings.measure_frames, n_ramp=self.n_ramp, end_at=self.end_at)
+
+    def describe(self) -> dict:
+        """What the results and ``status`` say of the frame and the iteration."""
+        s = self.settings
+        return {"frame_periods": self.m, "frame_samples": self.n_frame,
+                "periods_per_iteration": self.m * s.frames_per_iteration,
+                "measured_periods_per_iteration": self.m * s.measure_frames, "max_hz": self.max_hz,
+                "aligned_samples": self.align_samples, "key": self.key, "started_from": self.started_from}
+
+    def save(self, learner: Learner) -> str:
+        """The learner's best table into the plan's file (atomic); returns the path."""
+        from stagehil.runtime.learnfile import save_table
+
+        return str(save_table(self.path, learner.learned_table(), fingerprint=self.fingerprint, meta=self.meta))
+
+
 @dataclass
 class LearningRun:
     """One learning run: the learner at its end, its iterations (with the cycles each
@@ -223,29 +300,27 @@ def restart_reason(learner: Learner, it: Iteration, *, worse: float = 3.0) -> st
             "reached: the stage changed; learning afresh")
 
 
-def play_learning(cycle, learner: Learner, yd: np.ndarray, rows: np.ndarray, *, n: int, n_ramp: int, ref_n: int,
-                  truth_col: int | None, fresh_learner=None) -> LearningRun:
+def play_learning(cycle, plan: LearningPlan, yd: np.ndarray, rows: np.ndarray, *, n: int,
+                  truth_col: int | None) -> LearningRun:
     """Run ``n`` cycles of ``cycle`` on the setpoints ``yd`` (ramped in, padded: ``n + 2``) with
-    learning, flat out (`simulate --learn`). ``rows`` is ``(n, len(cycle.fields) + 3)``: the
-    cycle's columns then :data:`LEARN_SIGNALS`. ``ref_n`` is the reference's length (the
-    correction falls to zero over its last whole frame). ``truth_col``: the rows' ``y_true_um``
+    learning on ``plan``, flat out (`simulate --learn`). ``rows`` is ``(n, len(cycle.fields) + 3)``:
+    the cycle's columns then :data:`LEARN_SIGNALS`. ``truth_col``: the rows' ``y_true_um``
     column, for the true error per iteration.
 
     A learner that started from a saved table and finds the stage changed
-    (:func:`restart_reason`) is replaced by ``fresh_learner()``, and the correction blended
-    back to zero.
+    (:func:`restart_reason`) is replaced by a fresh one, and the correction blended back to
+    zero.
 
     A ``SafetyFault`` ends the run: the record says at which cycle (``cycles``, the tripping
     one) and which (``trip``); the caller ramps the output out.
     """
+    learner = plan.first
     s = learner.settings
     N = learner.n
     n_fields = len(cycle.fields)
     c_learn, c_iter, c_rms = n_fields, n_fields + 1, n_fields + 2
-    end_at = (ref_n // N) * N
-    track = CorrectionTrack(N, blend_n=s.settle_frames * N, n_ramp=n_ramp, end_at=end_at, chunk=N)
-    collector = FrameCollector(N, settle_frames=s.settle_frames, measure_frames=s.measure_frames, n_ramp=n_ramp,
-                               end_at=end_at)
+    track = CorrectionTrack(N, blend_n=s.settle_frames * N, n_ramp=plan.n_ramp, end_at=plan.end_at, chunk=N)
+    collector = plan.collector()
     track.use(learner.correction(), 0)
     cmd = np.empty(N + 2)
     run = LearningRun(learner)
@@ -273,15 +348,15 @@ def play_learning(cycle, learner: Learner, yd: np.ndarray, rows: np.ndarray, *, 
             run.cycles, run.trip = k, exc
             return run
         e = rows[k0:k1, SLOT["e_um"]]
-        if k1 == k0 + N:
+        if k1 == k0 + N and k1 <= plan.end_at - N:  # the frames learning measures, as the daemon's loop counts them
             period_rms = float(np.sqrt(np.mean(e * e)))
         for j_start in collector.feed(k0, e, rows[k0:k1, c_iter]):
             it = learner.update(collector.window)
             run.iterations.append(_record(it, rows, j_start, k1, truth_col))
-            why = restart_reason(learner, it) if fresh_learner is not None else None
+            why = restart_reason(learner, it)
             if why is not None:
                 run.restarted = why
-                learner = run.learner = fresh_learner()
+                learner = run.learner = plan.learner(saved=False)
             pending = learner.correction()
     run.cycles = n
     return run

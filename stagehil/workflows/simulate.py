@@ -179,71 +179,35 @@ def after_fault(cycle: Cycle, rows: np.ndarray, k: int, trip: SafetyFault, *, u_
 
 
 class _LearningSetup:
-    """Learning control for one simulated run: the learner on the reference's frame (from the
-    table saved for it, where there is a current one), and the table saved at the end."""
+    """Learning control for one simulated run (``stagehil.runtime.learnplay.LearningPlan``) and
+    the table saved at the end."""
 
     def __init__(self, cfg: Config, rig: Rig, ref, learn_saved: bool):
-        from stagehil.numerics.learning import Learner, LearnSettings, frame_of, reference_key
         from stagehil.numerics.reference import ramp_in_blend
-        from stagehil.runtime.learnfile import load_table, stage_fingerprint, table_path
-        from stagehil.runtime.learnplay import LEARN_SIGNALS
+        from stagehil.runtime.learnplay import LEARN_SIGNALS, LearningPlan
 
-        if ref.period_s is None:
-            raise ParameterError(f"--learn needs a reference that repeats; {ref.name!r} has no period "
-                                 "(a built-in sine, triangle, raster or paper-complex has one)")
-        m, n_frame = frame_of(ref.period_s, cfg.period_s)
-        self.n_ramp = ramp_in_blend(1.0, dt_s=cfg.period_s, ramp_s=0.2, n_max=ref.n).size
-        settings = LearnSettings()
-        frames = -(-self.n_ramp // n_frame) + settings.frames_per_iteration + 1
-        if ref.n < frames * n_frame:
-            raise ParameterError(
-                f"--learn needs the reference to run for at least {frames * n_frame * cfg.period_s:g} s (the ramp-in, "
-                f"one iteration of {settings.measure_frames} measured frames of {m} period(s), the last frame); "
-                f"{ref.name!r} runs for {ref.duration_s:g} s")
-        stage = rig.stage
-        fr = stage.dynamics.resonance_hz if stage is not None and stage.dynamics is not None else None
-        max_hz = cfg.loop.rate_hz / 4 if fr is None else min(cfg.loop.rate_hz / 4, 3.0 * fr)
         ctl = rig.controller
-        delay = cfg.io.sensor_delay_samples  # a table learned against the aligned error is another table
-        self.key = reference_key(ref.yd_um[:n_frame], rate_hz=cfg.loop.rate_hz, controller=ctl.name,
-                                 params={**ctl.params.model_dump(), **({"sensor_delay_samples": delay} if delay else {})})
-        self.path = table_path(cfg.model_path, self.key)
-        self.fingerprint = stage_fingerprint(stage)
-        table, self.started_from = load_table(self.path, fingerprint=self.fingerprint) if learn_saved else (None, "none")
-        self.meta = {"key": self.key, "reference": ref.name, "rate_hz": cfg.loop.rate_hz, "controller": ctl.name}
-
-        dyn = stage.dynamics if stage is not None else None
-        prior = None if dyn is None else (lambda f_hz: dyn.response(f_hz, cfg.period_s, gain=1.0))
-
-        def fresh(table=None) -> Learner:
-            return Learner(ref.yd_um[:n_frame], frame_periods=m, dt_s=cfg.period_s, max_hz=max_hz,
-                           settings=settings, table=table, prior=prior, align_samples=cfg.io.sensor_delay_samples)
-
-        self._fresh = fresh
-        self.learner = fresh(table)
-        self.ref_n = ref.n
+        ramp_n = ramp_in_blend(1.0, dt_s=cfg.period_s, ramp_s=0.2, n_max=ref.n).size  # Rig.ramp_in's blend
+        try:
+            self.plan = LearningPlan(ref.yd_um, name=ref.name, period_s=ref.period_s, dt_s=cfg.period_s,
+                                     rate_hz=cfg.loop.rate_hz, ramp_n=ramp_n, stage=rig.stage, controller=ctl.name,
+                                     params=ctl.params.model_dump(), model_path=cfg.model_path,
+                                     align_samples=cfg.io.sensor_delay_samples, use_saved=learn_saved)
+        except ParameterError as exc:
+            raise ParameterError(f"--learn: {exc}") from None
         self.fields = tuple(s.name for s in LEARN_SIGNALS)
-        self.frame = {"frame_periods": m, "frame_samples": n_frame,
-                      "periods_per_iteration": m * settings.frames_per_iteration,
-                      "measured_periods_per_iteration": m * settings.measure_frames, "max_hz": max_hz,
-                      "aligned_samples": cfg.io.sensor_delay_samples}
 
     def play(self, cycle: Cycle, yd: np.ndarray, rows: np.ndarray, *, n: int, truth_col: int | None):
         from stagehil.runtime.learnplay import play_learning
 
-        return play_learning(cycle, self.learner, yd, rows, n=n, n_ramp=self.n_ramp, ref_n=self.ref_n,
-                             truth_col=truth_col, fresh_learner=self._fresh)
+        return play_learning(cycle, self.plan, yd, rows, n=n, truth_col=truth_col)
 
     def finish(self, run, *, save: bool) -> dict[str, Any]:
         """The result's ``learning``; the best table saved (not after a fault)."""
-        from stagehil.runtime.learnfile import save_table
-
         table = run.learner.learned_table()
-        saved = None
-        if save and run.iterations:
-            saved = str(save_table(self.path, table, fingerprint=self.fingerprint, meta=self.meta))
+        saved = self.plan.save(run.learner) if save and run.iterations else None
         its = run.iterations
-        return {**self.frame, "key": self.key, "started_from": self.started_from, "restarted": run.restarted,
+        return {**self.plan.describe(), "restarted": run.restarted,
                 "iterations": its, "unlearned_rms_error_um": table.unlearned_rms_um,
                 "best_rms_error_um": table.best_rms_um, "last_rms_error_um": its[-1]["rms_error_um"] if its else None,
                 "last_true_rms_error_um": its[-1].get("true_rms_error_um") if its else None, "table": saved}
