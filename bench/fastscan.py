@@ -5,8 +5,9 @@
 
 Every stage is made as a lab makes it, from its config alone (``bench/stages.py``'s
 ``stage_config``: config/sim.toml with ``[driver.options]`` changed): `stagehil identify`,
-then `stagehil tune` of the two controllers measured here, ``inverse-feedforward+pid`` (what
-learning rides on) and ``adaptive-kp-inverse`` (the default). Rates are fractions of each
+then `stagehil tune` of the two controllers measured here, ``inverse-feedforward+pid`` (the
+default, with its dynamics and creep feedforward; what learning rides on) and
+``adaptive-kp-inverse`` (the paper's law, the default before). Rates are fractions of each
 stage's *identified* resonance fr, rounded to a whole number of loop periods per period.
 Every run quotes the measured error (what the sensor saw) and the true one (where the
 simulated stage was), and any safety fault (the oscillation detector included: a trip on an
@@ -22,13 +23,15 @@ peak to peak:
 - the stage changed after learning: the table learned on the 100 Hz sine reused on a stage
   whose resonance is 15 % lower (same model file), learning from it.
 
-On the grid stages (``bench/stages.py``'s ``STAGES``; ``--only`` picks some), over 40 % of
+On the grid stages (``bench/stages.py``'s ``STAGES``; ``--only`` picks some, ``--only all`` every
+one of the thirty), over 40 % of
 the travel (center 50 um, 40 um peak to peak): a sine at fr/8 and a triangle at fr/10 for
 each controller without learning, and the sine at fr/8 learned. A stage whose model says the
 reference cannot be followed (``numerics.reach``) records the refusal instead.
 
-Checks (``judge``): no fault and no divergence (largest error under 10 % of the range)
-without learning; learned, the best of the first ten iterations within 3x the stage's floor
+Checks (``judge``): the default controller with no fault and no divergence (largest error
+under 10 % of the range) without learning; the other controller's faults are listed
+(``other_faults``), not judged; learned, the best of the first ten iterations within 3x the stage's floor
 and no iteration after the first over 1.1x the unlearned error.
 """
 
@@ -48,7 +51,7 @@ from _out import emit
 from stages import STAGES, stage_config
 
 CONTROLLERS = ("inverse-feedforward+pid", "adaptive-kp-inverse")
-LEARNER = "inverse-feedforward+pid"
+LEARNER = "inverse-feedforward+pid"  # the default controller: the one judged
 AMPLITUDE_UM, CENTER_UM = 20.0, 50.0  # 40 % of the 100 um travel
 DEFAULT_GRID = ("150Hz-z0.02", "250Hz-z0.1", "500Hz-z0.04", "1000Hz-z0.25", "2000Hz-z0.02", "4000Hz-z0.1", "hyst20",
                 "gain1.3")
@@ -104,6 +107,7 @@ def one_run(cfg, controller: str, reference: str, *, learn: bool = False, durati
             "periods_per_iteration": L["periods_per_iteration"], "started_from": L["started_from"],
             "restarted": L["restarted"], "iterations": len(its), "errors_um": errors,
             "true_errors_um": [it.get("true_rms_error_um") for it in its],
+            "repeating_errors_um": [it.get("repeating_rms_um") for it in its],
             "unlearned_rms_um": errors[0] if errors else None,
             "best_first_10_um": min(errors[:ITERATIONS_JUDGED]) if errors else None,
             "best_first_10_pct": (100 * min(errors[:ITERATIONS_JUDGED]) / r["reference_range_um"]) if errors else None,
@@ -172,17 +176,18 @@ def grid_stage(name: str, scratch: str) -> dict:
 
 def judge(results: list[dict]) -> dict:
     """The checks of the module docstring over every stage: what failed, by name."""
-    failed = []
+    failed, other = [], []
     for res in results:
         plains = res["plain"].values()
         runs = [r for per in plains for r in (per.values() if isinstance(per, dict) and "reference" not in per else [per])]
         for r in runs:
             if r.get("refused"):
                 continue
+            to = failed if r["controller"] == LEARNER else other
             if r["fault"] is not None:
-                failed.append(f"{res['stage']}: {r['controller']} on {r['reference']}: fault {r['fault']}")
+                to.append(f"{res['stage']}: {r['controller']} on {r['reference']}: fault {r['fault']}")
             elif r["max_abs_error_um"] > 0.1 * r["reference_range_um"]:
-                failed.append(f"{res['stage']}: {r['controller']} on {r['reference']}: diverged")
+                to.append(f"{res['stage']}: {r['controller']} on {r['reference']}: diverged")
         learned = res["learned"]
         for r in learned.values() if "reference" not in learned else [learned]:
             if r.get("refused"):
@@ -197,7 +202,7 @@ def judge(results: list[dict]) -> dict:
                     and L["best_first_10_um"] > 3 * r["floor_rms_um"]:
                 failed.append(f"{res['stage']}: learned {r['reference']}: {L['best_first_10_um'] * 1e3:.1f} nm, over 3x "
                               f"the floor {r['floor_rms_um'] * 1e3:.1f} nm")
-    return {"failed": failed, "passed": not failed}
+    return {"failed": failed, "passed": not failed, "other_faults": other}
 
 
 def _nm(x) -> str:
@@ -271,7 +276,8 @@ def main(argv=None) -> int:
             ap.error("--from writes a table: give --table")
         _write_table(args.table, table(json.loads(args.from_json.read_text())["stages"]))
         return 0
-    names = list(DEFAULT_GRID) if args.only is None else [n for n in args.only if n != "none"]
+    names = (list(DEFAULT_GRID) if args.only is None else list(STAGES) if args.only == ["all"]
+             else [n for n in args.only if n != "none"])
     unknown = sorted(set(names) - set(STAGES))
     if unknown:
         ap.error(f"unknown stages {unknown}; known: {sorted(STAGES)}")

@@ -178,7 +178,8 @@ def _print_simulate(r: dict) -> None:
               f"table){': ' + learning['restarted'] if learning['restarted'] else ''}:")
         for it in learning["iterations"]:
             true = it.get("true_rms_error_um")
-            print(f"    {it['iteration']:>3}  rms {it['rms_error_um'] * 1e3:8.1f} nm ({it['rms_error_pct']:.4f} %)"
+            print(f"    {it['iteration']:>3}  rms {it['rms_error_um'] * 1e3:8.1f} nm ({it['rms_error_pct']:.4f} %), "
+                  f"repeating {it['repeating_rms_um'] * 1e3:7.1f} nm"
                   + ("" if true is None else f", true {true * 1e3:8.1f} nm")
                   + (" (undone)" if it["undone"] else ""))
 
@@ -211,8 +212,9 @@ def _print_tune(result) -> None:
         gm = "-" if m["gain_margin_db"] is None else f"{m['gain_margin_db']:.1f} dB"
         pm = "-" if m["phase_margin_deg"] is None else f"{m['phase_margin_deg']:.0f} deg"
         rms = "-" if r.get("rms_error_um") is None else f"{r['rms_error_um'] * 1e3:.1f} nm"
+        follows = "-" if r.get("follows_hz") is None else f"{r['follows_hz']:.4g} Hz"
         print(f"{r['controller']:<24} GM {gm:>8}  PM {pm:>7}  |S| peak {m['sensitivity_peak_db']:.1f} dB  "
-              f"model rms {rms}")
+              f"model rms {rms}  follows up to {follows}")
     print("saved with the stage model; simulate and the daemon use these parameters by default")
 
 

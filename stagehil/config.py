@@ -140,7 +140,7 @@ class AmplifierConfig(_Section):
 class ControllerConfig(_Section):
     """The controller the daemon runs (`stagehil simulate --help` lists them; docs/control.md)."""
 
-    name: str = Field("adaptive-kp-inverse", description="a controller's name")
+    name: str = Field("inverse-feedforward+pid", description="a controller's name")
     params: dict[str, Any] = Field(
         default_factory=dict, description="its parameters over the ones `stagehil tune` saved with the stage model "
         "(docs/control.md lists each controller's, with units)")

@@ -106,14 +106,14 @@ def test_load_start_stream_stop_each_say_what_changed(daemon):
     assert one_line(client(daemon, "load", "paper-triangle", "--duration", "5")).startswith(
         "loaded paper-triangle: 50000 samples, 5.0 s at 10 kHz; idle")
     line = one_line(client(daemon, "start"))
-    assert line.startswith("started at cycle ") and "(adaptive-kp-inverse): running paper-triangle" in line
+    assert line.startswith("started at cycle ") and "(inverse-feedforward+pid): running paper-triangle" in line
     # a key safe while running (status.controller.safe_keys) changes in the run
-    assert one_line(client(daemon, "set-params", "gamma=0.3")) == "adaptive-kp-inverse: gamma=0.3; running"
+    assert one_line(client(daemon, "set-params", "ki_per_s=300")) == "inverse-feedforward+pid: ki_per_s=300; running"
 
     proc = client(daemon, "stream", "--seconds", "1")
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert lines[0] == "# running paper-triangle (adaptive-kp-inverse)"
+    assert lines[0] == "# running paper-triangle (inverse-feedforward+pid)"
     assert lines[-1].startswith("# ") and " missed; tracking error RMS " in lines[-1]
     rows = np.loadtxt(io.StringIO(proc.stdout), ndmin=2)  # the rows; every other line is a comment
     # a row per 0.1 s of loop time (how many in a second of wall time depends on how busy the machine is)
@@ -156,10 +156,10 @@ def test_status_is_a_short_summary_and_json_the_whole_reply(daemon):
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert 3 <= len(lines) <= 8, proc.stdout
-    assert lines[0].startswith("state       idle") and lines[1].startswith("controller  adaptive-kp-inverse: ")
+    assert lines[0].startswith("state       idle") and lines[1].startswith("controller  inverse-feedforward+pid: ")
     assert any(line.startswith("loop        10 kHz, ") and "p99 jitter" in line for line in lines)
     status = one_object(client(daemon, "--json", "status"))
-    assert status["state"] == "idle" and status["controller"]["name"] == "adaptive-kp-inverse" and "loop" in status
+    assert status["state"] == "idle" and status["controller"]["name"] == "inverse-feedforward+pid" and "loop" in status
 
 
 def test_stream_without_telemetry_fails_with_the_hint(daemon):

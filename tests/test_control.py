@@ -513,3 +513,34 @@ def test_the_notch_lets_a_lightly_damped_stage_take_a_surface_it_otherwise_canno
     assert notched.meets()
     assert notched.gain_margin_db > 10.0
     assert notched.phase_margin_deg is None or notched.phase_margin_deg > 60.0  # None: |L| < 1 throughout
+
+
+@pytest.mark.parametrize("feedforward", ["dynamics", "lead"])
+def test_the_feedforward_pids_tracking_response_is_its_closed_loop(make_ctx, feedforward):
+    """``tracking_response`` (learning's prior) against the controller itself, closed around the
+    nominal plant it is built on (its published model output ``h_um`` through the identified
+    modes and delay): the measured y/yd of a small sine at four frequencies, from a twentieth
+    of the resonance to past it (where the inverse's band has ended), within 0.05 of the formula."""
+    from stagehil.control import create_controller
+    from stagehil.numerics.plant import NominalStage
+
+    ctx = make_ctx()
+    ctl = create_controller("inverse-feedforward+pid", {"feedforward": feedforward, "kp": 0.2, "ki_per_s": 500.0}, ctx)
+    dt, fr = ctx.dt_s, ctx.stage.dynamics.resonance_hz
+    for f in (0.05 * fr, 0.2 * fr, 0.6 * fr, 1.5 * fr):
+        n_per = max(4, round(1 / (f * dt)))
+        f = 1 / (n_per * dt)
+        n = n_per * max(20, round(0.06 * f))  # the PID's integrator settled
+        k = np.arange(n + 2)
+        yd = 37.5 + 0.2 * np.sin(2 * np.pi * f * k * dt)  # small: the KP model's local slope holds
+        ctl.reset()
+        stage = NominalStage(ctx.stage.dynamics, dt, 37.5)
+        y_out = np.empty(n)
+        for i in range(n):
+            y_out[i] = stage.read()
+            ctl.step(y_out[i], yd[i : i + 3])
+            stage.hold(ctl.tel[0])
+        last = slice(n - 10 * n_per, n)
+        basis = np.exp(-2j * np.pi * f * k[last] * dt)
+        measured = (y_out[last] * basis).sum() / (yd[last] * basis).sum()
+        assert measured == pytest.approx(complex(ctl.tracking_response(np.array([f]))[0]), abs=0.05), f

@@ -42,7 +42,7 @@ def daemon(module_daemon):
 def test_status_reports_the_contract(daemon):
     s = daemon["client"].status()
     assert s.state == "idle" and s.fault is None
-    assert s.controller.name == "adaptive-kp-inverse"
+    assert s.controller.name == "inverse-feedforward+pid"  # the default
     assert s.loop.dt == pytest.approx(1e-4)
     assert s.telemetry.fields[:7] == ["t", "k", "yd_um", "y_um", "e_um", "u_v", "ao_v"]
     assert s.limits.y_min_um < s.limits.y_max_um and s.limits.u_min_v < s.limits.u_max_v
@@ -69,7 +69,7 @@ def test_tracks_paper_triangle_as_simulate_does(daemon, kp_config):
     e = settled["e_um"]
     rms_daemon = float(np.sqrt(np.mean(e * e)))
     cfg = load_config(kp_config[1])
-    offline, _, _ = run_simulation(cfg, controller="adaptive-kp-inverse", reference="paper-triangle", duration_s=3.0, settle_s=1.0)
+    offline, _, _ = run_simulation(cfg, controller="inverse-feedforward+pid", reference="paper-triangle", duration_s=3.0, settle_s=1.0)
     # The same cycle, controller and stage; the daemon's run starts from a stage that sat idle.
     assert rms_daemon == pytest.approx(offline["rms_error_um"], rel=0.5)
     assert rms_daemon < 0.05

@@ -31,15 +31,29 @@ def cfg(tiny_model):
     return load_config(tiny_model[1], overrides={"loop.realtime": "off"})
 
 
-@pytest.fixture
-def loop(cfg):
-    """A LoopState on the simulated stage with a private ring and trajectory buffer."""
+def _loop_state(cfg):
     ring = TelemetryRing(4096, MAX_FIELDS)
     traj = np.zeros(10_000 + PAD)
     events = []
     st = LoopState(cfg, ring, traj, send_event=events.append)
     st.events = events
     st.traj = traj
+    return st
+
+
+@pytest.fixture
+def loop(cfg):
+    """A LoopState on the simulated stage with a private ring and trajectory buffer."""
+    st = _loop_state(cfg)
+    yield st
+    st.close()
+
+
+@pytest.fixture
+def adaptive_loop(tiny_model):
+    """The same, running the adaptive law (whose estimator gains are safe to change live)."""
+    st = _loop_state(load_config(tiny_model[1], overrides={"loop.realtime": "off",
+                                                             "controller.name": "adaptive-kp-inverse"}))
     yield st
     st.close()
 
@@ -137,7 +151,8 @@ def test_set_controller_switches_fields_from_the_next_cycle(loop):
     assert loop.ring.array[loop.k_now % loop.ring.capacity, 7] == loop.controller.tel[0]
 
 
-def test_set_params_while_running_takes_safe_keys_live_and_refuses_the_others(loop):
+def test_set_params_while_running_takes_safe_keys_live_and_refuses_the_others(adaptive_loop):
+    loop = adaptive_loop
     load(loop, np.full(5000, 15.0))
     call(loop, "start")
     run(loop, 200)

@@ -58,14 +58,15 @@ def test_a_raster_is_learned_and_started_again_begins_at_the_learned_error(daemo
     first = c.status().learning
     errors = first.errors_um
     assert first.iteration == len(errors) >= 30  # 2 s of 10 ms periods, three an iteration, after the ramp-in
-    # from ~1 um (2.8 % of the line) to under 0.1 % of it within ten iterations, never worse than unlearned
-    assert errors[0] > 0.5
-    assert min(errors[:10]) < 0.04, errors
+    # from ~0.17 um (0.4 % of the line: the feedforward inverts the model, the rest is its error)
+    # to under 0.1 % of it within ten iterations, never worse than unlearned
+    assert errors[0] > 0.1
+    assert min(errors[:10]) < min(0.04, 0.3 * errors[0]), errors
     assert max(errors[1:]) <= 1.1 * errors[0]
     # the rows carry it: the table played, and the error of each whole period falls with it
     k = rows["k"]
     period_rms = rows["period_rms_um"][(k - k0) % 100 == 99]
-    assert period_rms[-20:].max() < 0.1 * period_rms[25]  # 0.25 s in (after the ramp-in), and at the end
+    assert period_rms[-20:].max() < 0.3 * period_rms[25]  # 0.25 s in (after the ramp-in), and at the end
     assert rows["learn_iter"].max() == first.table
     saved = Path(first.saved)
     assert saved.is_file() and saved.parent == tiny_model[0].with_name(tiny_model[0].stem + ".learned")

@@ -95,6 +95,31 @@ def test_simulate_runs_with_the_tuned_parameters_by_default(kp_config):
     assert result["params"] == {**tuned["params"], "lead_samples": 0}
 
 
+def test_tune_finds_how_fast_each_controller_follows_and_a_faster_reference_is_refused_for_it(kp_config):
+    """`tune` judges fast references on the model (``follows_hz``): the default controller
+    follows the fast-scan bars (fr/8); the paper's adaptive law less fast on this stage, and a
+    sine past its claim is refused for it (exit 2, the reason named), not run into a fault,
+    while the default controller runs the same sine."""
+    model_path, config_path = kp_config
+    doc = json.loads(model_path.read_text())
+    fr = doc["dynamics"]["resonance_hz"]
+    claims = {name: entry.get("follows_hz") for name, entry in doc["controllers"].items() if not entry["refused"]}
+    assert all(c is not None and c >= 10.0 for c in claims.values()), claims
+    assert claims["inverse-feedforward+pid"] >= 0.99 * fr / 8
+    aki = claims["adaptive-kp-inverse"]
+    sine = f"sine:center=37.5,amplitude=15,freq={2 * aki:g}"
+    proc = run_cli("simulate", "--config", str(config_path), "--controller", "adaptive-kp-inverse", "--reference", sine,
+                   "--duration", "0.3")
+    if 2 * aki <= fr / 2:
+        assert proc.returncode == 2, proc.stderr
+        assert "is faster than controller 'adaptive-kp-inverse' follows" in proc.stderr
+        assert f"following up to {aki:.4g} Hz" in proc.stderr
+    if claims["inverse-feedforward+pid"] >= 2 * aki:
+        result, _, _ = run_simulation(load_config(config_path), controller="inverse-feedforward+pid", reference=sine,
+                                      duration_s=0.3)
+        assert result["fault"] is None
+
+
 def test_a_refused_controller_is_refused_with_its_reason_and_explicit_params_override(kp_config, tmp_path):
     model_path, config_path = kp_config
     doc = json.loads(model_path.read_text())
@@ -206,19 +231,28 @@ def test_the_model_driver_runs_the_identified_stage_in_closed_loop(kp_config):
 
 @pytest.mark.parametrize("fr_hz, zeta, delay", [(800.0, 0.1, 1), (150.0, 0.02, 0), (3900.0, 0.7, 2)])
 def test_the_preview_inverse_follows_the_model_over_its_band(fr_hz, zeta, delay):
-    """Three taps on yd(k..k+2): unit DC gain, and over the band (a quarter of the resonance)
-    the model through them within 2 % of 1 (5 % where the delay is longer than the preview
-    can advance), where the preview alone is far off."""
+    """Taps on yd(k-2..k+2): unit DC gain, and over the band (a quarter of the resonance) the
+    model through them within 2 % of 1 (5 % where the delay is longer than the preview can
+    advance), where the preview alone is far off; with two past taps at least as close over
+    the whole band as the preview's three alone."""
     from stagehil.numerics.dynamics import Mode, StageDynamics
     from stagehil.numerics.plant import preview_inverse
 
     dt = 1e-4
     dyn = StageDynamics(dc_gain_um_per_v=1.0, modes=(Mode(fr_hz, zeta, 1.0),), delay_samples=delay)
     band = min(fr_hz / 4, 1000.0)
-    c = preview_inverse(lambda f: dyn.response(f, dt, gain=1.0), dt, band)
-    assert c.sum() == pytest.approx(1.0)
+
+    def through(c, f):
+        shifts = np.arange(c.size) - (c.size - 3)
+        return dyn.response(f, dt, gain=1.0) * (c[None, :] * np.exp(2j * np.pi * f[:, None] * dt * shifts)).sum(axis=1)
+
     f = np.linspace(band / 20, band / 2, 10)
-    through = dyn.response(f, dt, gain=1.0) * (c[0] + c[1] * np.exp(2j * np.pi * f * dt) + c[2] * np.exp(4j * np.pi * f * dt))
     lead = dyn.response(f, dt, gain=1.0) * np.exp(2j * np.pi * f * dt * min(delay + 1, 2))
-    assert np.max(np.abs(through - 1)) < (0.02 if delay <= 1 else 0.05)
-    assert np.max(np.abs(through - 1)) < 0.5 * np.max(np.abs(lead - 1))
+    three = preview_inverse(lambda f: dyn.response(f, dt, gain=1.0), dt, band)
+    five = preview_inverse(lambda f: dyn.response(f, dt, gain=1.0), dt, band, past=2)
+    for c in (three, five):
+        assert c.sum() == pytest.approx(1.0)
+        assert np.max(np.abs(through(c, f) - 1)) < (0.02 if delay <= 1 else 0.05)
+        assert np.max(np.abs(through(c, f) - 1)) < 0.5 * np.max(np.abs(lead - 1))
+    whole = np.linspace(band / 20, band, 40)
+    assert np.max(np.abs(through(five, whole) - 1)) <= np.max(np.abs(through(three, whole) - 1))

@@ -481,3 +481,34 @@ def test_the_compiled_kp_kernels_give_what_their_python_originals_give(monkeypat
     assert_allclose(python[:, 3], compiled[:, 3], rtol=0, atol=4 * tol)
     target = compiled[:, 0] + offset
     assert_allclose(compiled[reached, 3], target[reached], rtol=0, atol=2 * tol + 1e-11)
+
+
+def test_the_creep_inverse_makes_the_whole_model_follow_its_target():
+    """``CreepInverse``: the input for which the KP model *and* its creep give the target, sample
+    by sample (a 100 Hz sine at 10 kHz, where the creep makes the model about 3 % weaker than the
+    KP part alone). Checked against ``KPModel.predict`` of the inputs it chose."""
+    from stagehil.numerics.hysteresis import CreepInverse, CreepModel, KPModel, KPOperator
+
+    dt = 1e-4
+    op = KPOperator(0.0, 100.0, 20)
+    weights = np.full(op.size, 75.0 / op.size)
+    creep = CreepModel((0.1, 1.0, 10.0), (0.8, 0.8, 0.9), dt_s=dt, span=100.0)
+    model = KPModel(op, weights, creep=creep)
+    t = np.arange(3000) * dt
+    target = 37.5 - 15.0 * np.cos(2 * np.pi * 100.0 * t)
+    inv = CreepInverse(model.copy(), dt)
+    inv.reset(model.copy().inverse(target[0]))  # the creep settled where the run starts, as predict has it
+    u = np.empty_like(target)
+    for k, y in enumerate(target):
+        u[k] = inv.inverse(y)
+        inv.model.step(u[k])
+        inv.applied(u[k])
+    err = (model.copy().predict(u) - target)[100:]
+    # um, against 30 um peak to peak; the most just after each reversal, where the KP branch is
+    # flat and the fixed point (module docstring) contracts least
+    assert np.sqrt(np.mean(err**2)) < 5e-3 and np.max(np.abs(err)) < 0.02
+    plain, kp_only = model.copy(), np.empty_like(target)
+    for k, y in enumerate(target):
+        kp_only[k] = plain.inverse(y)
+        plain.step(kp_only[k])
+    assert np.max(np.abs(model.copy().predict(kp_only) - target)[100:]) > 0.3  # short by the creep

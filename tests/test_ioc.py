@@ -227,7 +227,7 @@ def test_every_pv_reads(ioc):
         get(name)
     assert value("pos.EGU") in (b"um", "um")
     assert value("pos.HLM") == 104.0 and value("pos.LLM") == -4.0  # [safety] -5..105 um, 1 um inside
-    assert value("Controller") == b"adaptive-kp-inverse"
+    assert value("Controller") == b"inverse-feedforward+pid"  # the default
     wait_for(lambda: len(get("Tel:Y_um").data) > 100, "the telemetry waveforms")
     assert len(get("Tel:Y_um").data) <= 1000
     assert value("Loop:Overruns") >= 0

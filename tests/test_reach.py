@@ -120,3 +120,40 @@ def test_on_any_stage_the_fast_scan_bars_are_admitted_and_a_sine_above_the_reson
                           duration_s=1.0)
     with pytest.raises(ReferenceUnreachable, match="above the stage's first resonance"):
         check_reach(ref.yd_um, lim)
+
+
+def claimed(stage, controller: str, follows_hz: float | None) -> ReachLimits:
+    """The limits with ``controller`` running, `tune` having found it following to ``follows_hz``."""
+    entry = stage.tuned(controller)
+    model = stage.with_controllers({controller: entry.model_copy(update={"follows_hz": follows_hz})})
+    return ReachLimits.of(model, dt_s=DT, u_min_v=0.0, u_max_v=100.0, slew_v_per_s=1e6, controller=controller)
+
+
+@pytest.mark.parametrize("spec, rate_hz", [("sine:center=37.5,amplitude=15,freq=50", 50.0),
+                                            ("triangle:low=22.5,high=52.5,freq=50", 50.0),
+                                            ("raster:low=22.5,high=52.5,freq=40", 40.0),
+                                            ("paper-complex", 5.0)])
+def test_a_references_rate_is_where_most_of_its_content_lies(stage, spec, rate_hz):
+    """A triangle's and a raster's harmonics carry under 5 % of their content: their rate is the line rate."""
+    ref = parse_reference(spec, dt_s=DT, duration_s=1.0)
+    assert demand(ref.yd_um, limits(stage)).rate_hz == pytest.approx(rate_hz, rel=0.02)
+
+
+def test_a_reference_faster_than_the_controller_follows_is_refused_for_it_alone(stage):
+    """`tune` found the adaptive law following to 50 Hz here: a 100 Hz sine is refused for it,
+    naming the rate, the claim and what would pass; at 50 Hz, and for a controller that
+    follows faster, it is admitted."""
+    fast = parse_reference("sine:center=37.5,amplitude=15,freq=100", dt_s=DT, duration_s=1.0)
+    with pytest.raises(ReferenceUnreachable) as info:
+        check_reach(fast.yd_um, claimed(stage, "adaptive-kp-inverse", 50.0), name="the sine", period_s=fast.period_s)
+    exc = info.value
+    assert exc.reach == "controller"
+    message = str(exc)
+    assert "controller 'adaptive-kp-inverse'" in message and "following up to 50 Hz" in message
+    assert "below 100" in message and "(the same shape at 50 Hz or less would pass this test)" in message
+    check_reach(fast.yd_um, claimed(stage, "inverse-feedforward+pid", 400.0), period_s=fast.period_s)
+    check_reach(fast.yd_um, claimed(stage, "adaptive-kp-inverse", None), period_s=fast.period_s)  # not judged
+    at_claim = parse_reference("sine:center=37.5,amplitude=15,freq=50", dt_s=DT, duration_s=1.0)
+    check_reach(at_claim.yd_um, claimed(stage, "adaptive-kp-inverse", 50.0), period_s=at_claim.period_s)
+    lim = claimed(stage, "adaptive-kp-inverse", 50.0)
+    assert ReachLimits.from_dict(json.loads(json.dumps(lim.as_dict()))) == lim  # the daemon passes it as JSON

@@ -206,10 +206,11 @@ def test_tuned_parameters_are_used_only_at_the_loop_rate_they_were_tuned_at(v2_f
     assert resolve_params("pid", {"kp": 0.0}, at_rate) == {**model.tuned("pid").params, "kp": 0.0}
 
 
-def test_the_stage_model_reproduce_left_in_the_docs_loads(cfg):
-    """docs/reproduce/sim-kp.json: a full-size model (L = 60, every controller tuned) that the
-    code before the stage model's own format wrote, as a lab has them."""
-    path = Path(__file__).resolve().parents[1] / "docs" / "reproduce" / "sim-kp.json"
+def test_a_full_size_model_of_the_old_format_loads(cfg):
+    """tests/fixtures/sim-kp-v2-full.json: a full-size model (L = 60, every controller tuned)
+    that the code before the stage model's own format wrote (`stagehil reproduce` left it in
+    docs/reproduce/ then), as a lab has them."""
+    path = Path(__file__).resolve().parent / "fixtures" / "sim-kp-v2-full.json"
     doc = json.loads(path.read_text())
     assert (doc["format"], doc["version"]) == ("stagehil.kp-model", 2)
     model = load_stage_model(path)

@@ -39,6 +39,9 @@ from stagehil.numerics.plant import DiscreteSecondOrder, discretize_resonance, p
 from stagehil.numerics.stagemodel import StageModel, TunedController
 
 
+PREVIEW_PAST = 2  # past setpoints in the dynamics inverse (``ControllerContext.preview_inverse``)
+
+
 @dataclass(frozen=True)
 class ControllerContext:
     """What every controller is told about the loop it runs in.
@@ -121,10 +124,10 @@ class ControllerContext:
         p = self.plant
         return (p.b0 * z + p.b1) / (z * z + p.a1 * z + p.a2) * z ** (-(self.delay_samples - 1))
 
-    def preview_inverse(self) -> tuple[float, float, float] | None:
-        """The three taps on ``yd(k .. k+2)`` that invert the nominal response over the band to a
-        quarter of the resonance (``stagehil.numerics.plant.preview_inverse``), or None when the
-        dynamics are unknown."""
+    def preview_inverse(self, past: int = PREVIEW_PAST) -> tuple[float, ...] | None:
+        """The taps on ``yd(k - past .. k + 2)`` that invert the nominal response over the band
+        to a quarter of the resonance (``stagehil.numerics.plant.preview_inverse``), or None
+        when the dynamics are unknown."""
         if self.plant is None:
             return None
         fr = self.resonance_hz
@@ -132,8 +135,7 @@ class ControllerContext:
             p = self.plant
             fr = float(np.abs(np.log(np.roots([1.0, p.a1, p.a2]).astype(complex))).max() / (2 * np.pi * self.dt_s))
         band = min(0.25 * fr, 0.1 / self.dt_s)
-        c = preview_inverse(self.nominal_response, self.dt_s, band)
-        return float(c[0]), float(c[1]), float(c[2])
+        return tuple(float(c) for c in preview_inverse(self.nominal_response, self.dt_s, band, past=past))
 
     def require_model(self, controller: str, *, invertible: bool = False) -> KPModel:
         """A private copy of the KP model (a controller's memory is its own); ``invertible``:
@@ -225,6 +227,13 @@ class ControllerBase:
 
     def _step(self, y: float, yd0: float, yd1: float, yd2: float) -> float:
         raise NotImplementedError
+
+    def tracking_response(self, f_hz) -> np.ndarray | None:
+        """The nominal closed loop from the setpoint to the measured position at ``f_hz``
+        (complex, on the identified dynamics, hysteresis compensated), for learning control's
+        prior; None where the controller cannot say (learning then takes the stage's own
+        response)."""
+        return None
 
     def telemetry(self) -> dict[str, float]:
         return dict(zip(self.fields, self.tel.tolist()))

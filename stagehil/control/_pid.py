@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from pydantic import Field
 
 from stagehil.control import Params
@@ -18,6 +19,21 @@ class PIDGains(Params):
     notch_hz: float = Field(0.0, ge=0.0, le=50_000.0, description="notch on the output at this frequency, Hz (0: none)")
     notch_zero_damping: float = Field(0.05, ge=0.0, le=1.0, description="damping of the notch's zeros (its depth: the stage's)")
     notch_pole_damping: float = Field(0.7, gt=0.0, le=2.0, description="damping of the notch's poles (its width)")
+
+
+class LivePIDGains:
+    """The PID's gains change between two samples without a bump: the integrator holds the
+    sum of ``ki dt e`` (not ``e``), so a new ``ki`` changes only what is added from now on, and
+    a new ``kp`` or ``kd`` moves the output by the present error's share. `set_params` may
+    therefore change them while running (``safe_keys``); the filter, notch, preview and
+    feedforward are built once."""
+
+    safe_keys = frozenset({"kp", "ki_per_s", "kd_s"})
+
+    def apply_live(self, params: PIDGains) -> None:
+        """Take new values of the ``safe_keys`` without resetting anything."""
+        self.params = params
+        self.core.g = params
 
 
 class PIDCore:
@@ -78,6 +94,20 @@ class PIDCore:
         self.n1 = b1 * v - a1 * out + self.n2
         self.n2 = b2 * v - a2 * out
         return out
+
+    def response(self, f_hz) -> np.ndarray:
+        r"""The linear PID's frequency response from the error to the output at ``f_hz`` (no
+        saturation): :math:`K(z) = k_p + k_i\,dt / (1 - z^{-1})
+        + k_d (1 - a)(1 - z^{-1}) / (dt\,(1 - a z^{-1}))`, times the notch."""
+        g = self.g
+        zi = np.exp(-2j * np.pi * np.asarray(f_hz, dtype=np.float64) * self.dt)  # z^-1
+        with np.errstate(divide="ignore", invalid="ignore"):  # the integrator's pole at DC: inf there
+            k = (g.kp + g.ki_per_s * self.dt / (1.0 - zi)
+                 + g.kd_s * (1.0 - self.a) * (1.0 - zi) / (self.dt * (1.0 - self.a * zi)))
+        if self.notch is not None:
+            b0, b1, b2, a1, a2 = self.notch
+            k = k * (b0 + b1 * zi + b2 * zi * zi) / (1.0 + a1 * zi + a2 * zi * zi)
+        return k
 
 
 def notch_coefficients(f_hz: float, zeta_zero: float, zeta_pole: float, dt_s: float):

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from stagehil.control import ControllerBase, ControllerContext, Signal
-from stagehil.control._pid import PIDCore, PIDGains
+from stagehil.control._pid import LivePIDGains, PIDCore, PIDGains
 
 
 class PIDParams(PIDGains):
@@ -15,7 +15,7 @@ class PIDParams(PIDGains):
     kd_s: float = Field(5e-5, ge=0.0, description="derivative gain, V s/um")
 
 
-class PID(ControllerBase):
+class PID(LivePIDGains, ControllerBase):
     name = "pid"
     Params = PIDParams
     signals = (Signal("p_i_v", "V", "the integral term of the PID's output"),)

@@ -21,7 +21,8 @@ import numpy as np
 
 from stagehil.errors import StagehilError
 from stagehil.numerics.reference import ramp_in_blend
-from stagehil.runtime.learnplay import LearningPlan, restart_reason
+from stagehil.control import ControllerContext, create_controller
+from stagehil.runtime.learnplay import LearningPlan, controller_prior, restart_reason
 from stagehil.runtime.stagefile import load_stage_model_if_any
 from stagehil.wire.errors import ProtocolError
 
@@ -35,16 +36,20 @@ class LearningSession:
     told of the load, so a reference that cannot be learned is refused with nothing changed;
     :meth:`post_first` then hands the loop its first table."""
 
-    def __init__(self, *, yd_um: np.ndarray, period_s: float | None, dt_s: float, rate_hz: float, controller: dict,
-                 model_path: Path, tables: LearnTables, name: str, align_samples: int = 0):
+    def __init__(self, *, yd_um: np.ndarray, period_s: float | None, cfg, controller: dict, tables: LearnTables,
+                 name: str):
         n = int(yd_um.size)
+        dt_s = cfg.period_s
         ramp_n = ramp_in_blend(1.0, dt_s=dt_s, ramp_s=min(RAMP_IN_S, 0.5 * n * dt_s), n_max=n).size  # Playback.start's
         try:
-            stage = load_stage_model_if_any(model_path)  # a defective file is a ModelFileError: nothing to go by
-            self.plan = LearningPlan(yd_um, name=name, period_s=period_s, dt_s=dt_s, rate_hz=rate_hz, ramp_n=ramp_n,
-                                     stage=stage, controller=controller.get("name", ""),
-                                     params=controller.get("params", {}), model_path=model_path,
-                                     align_samples=align_samples, max_frame=LEARN_MAX_FRAME)
+            stage = load_stage_model_if_any(cfg.model_path)  # a defective file is a ModelFileError: nothing to go by
+            name_c, params = controller.get("name", ""), controller.get("params", {})
+            # the loop's controller, built here too for its nominal closed loop (learning's prior)
+            twin = create_controller(name_c, params, ControllerContext.from_config(cfg, stage))
+            self.plan = LearningPlan(yd_um, name=name, period_s=period_s, dt_s=dt_s, rate_hz=cfg.loop.rate_hz,
+                                     ramp_n=ramp_n, stage=stage, controller=name_c, params=params,
+                                     model_path=Path(cfg.model_path), align_samples=cfg.io.sensor_delay_samples,
+                                     max_frame=LEARN_MAX_FRAME, prior=controller_prior(twin))
         except StagehilError as exc:
             raise ProtocolError("bad_value", f"args.learn: {exc}") from None
         self.learner = self.plan.first

@@ -102,7 +102,6 @@ class Service:
         self._amp_losses_latched = 0  # the supervisor's link losses the loop has latched a fault for
         self.recorder: RecorderLink | None = None  # the daemon's own recorder, made in start_loop
         self.auth = None if checked.curve is None else AuthServer(self.zctx, checked.curve, logger=self.log)
-        self.model_path = Path(cfg.model_path)  # learned tables live beside the stage model
         self.status_builder = StatusBuilder(cfg, self.link, self.publisher, model_path=checked.model_path,
                                             auth=self.auth, amplifier=self.amplifier)
         self.job: IdentifyJob | None = None
@@ -444,10 +443,8 @@ class Service:
                 "too_large", f"{at} samples loaded + {yd.size} is over the limit of {trajectory.capacity}")
         learning = None
         if args.get("learn"):  # refused here, before anything is written, if it cannot be learned
-            learning = LearningSession(yd_um=yd, period_s=period, dt_s=dt, rate_hz=self.cfg.loop.rate_hz,
-                                       controller=view.controller, model_path=self.model_path,
-                                       tables=self.link.learn_tables, name=name,
-                                       align_samples=self.cfg.io.sensor_delay_samples)
+            learning = LearningSession(yd_um=yd, period_s=period, cfg=self.cfg, controller=view.controller,
+                                       tables=self.link.learn_tables, name=name)
         trajectory.write(at, yd)
         if learning is not None:
             learning.post_first()

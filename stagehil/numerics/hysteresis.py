@@ -48,6 +48,7 @@ bisection (``_kpjit.inverse``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -478,6 +479,95 @@ class CreepModel:
 
     def to_dict(self) -> dict[str, Any]:
         return {"time_constants_s": self.time_constants_s.tolist(), "weights": self.weights.tolist(), "dt_s": self.dt_s}
+
+    def compensator(self, dt_s: float) -> "CreepCompensator":
+        """The per-sample creep term for an inverse feedforward at the loop period ``dt_s``."""
+        return CreepCompensator(self, dt_s)
+
+
+class CreepCompensator:
+    r"""The creep one sample ahead, so that a feedforward inverts the KP model and the creep.
+
+    With the lags :math:`z_k` before this sample, applying ``u`` gives (``CreepModel``)
+
+    .. math::  y_c(u) = \sum_k \frac{c_k}{s}\,(a_k z_k + (1 - a_k) u - u)
+                      = \sum_k \frac{c_k a_k}{s}\,(z_k - u), \qquad s = u_{max} - u_{min}
+
+    and the whole model is :math:`H[u] + y_c(u)`. The inverse of a target ``y`` solves
+    :math:`H[u] = y - y_c(u)`: a fixed point, contracting by
+    :math:`\beta / H'` with :math:`\beta = \sum c_k a_k / s` (a few um per span, against a
+    slope of the stroke per span: about 0.05). ``term`` is :math:`y_c` at a guess of ``u``;
+    the caller inverts at the guess and once more at the result (``CreepInverse``), which
+    leaves :math:`(\beta / H')^2` of the guess's error. Periodic references see the creep as a
+    gain that falls with frequency (3 % from 1 Hz to 100 Hz on the default stage), which the
+    rate-independent KP inverse alone leaves to the feedback. Allocation-free per sample.
+    """
+
+    def __init__(self, creep: CreepModel, dt_s: float):
+        dt = finite_scalar("dt_s", dt_s)
+        self._a = [math.exp(-dt / float(t)) for t in creep.time_constants_s]
+        self._ca = [float(c) * a / creep.span for c, a in zip(creep.weights, self._a)]
+        self._beta = sum(self._ca)
+        self._z = [0.0] * len(self._a)
+
+    def reset(self, u: float) -> None:
+        """The lags settled at ``u`` (the input held there since forever)."""
+        for k in range(len(self._z)):
+            self._z[k] = u
+
+    def term(self, u: float) -> float:
+        """:math:`y_c` if ``u`` were applied now (the lags unchanged)."""
+        return sum(ca * z for ca, z in zip(self._ca, self._z)) - self._beta * u
+
+    def advance(self, u: float) -> None:
+        """``u`` was applied: the lags move one sample towards it."""
+        z = self._z
+        for k, a in enumerate(self._a):
+            z[k] = a * z[k] + (1.0 - a) * u
+
+
+class CreepInverse:
+    """The KP model's exact inverse with the creep added (``CreepCompensator``): the input
+    that makes ``H[u] + y_c(u)`` equal a target, for a controller's feedforward.
+
+    Without creep in the model it is the KP inverse. ``inverse`` leaves the KP memory alone;
+    ``applied(u)`` advances the creep's lags once the output is decided."""
+
+    def __init__(self, model: KPModel, dt_s: float):
+        self.model = model
+        self._creep = None if model.creep is None else model.creep.compensator(dt_s)
+        self._u1 = self._u2 = model.operator.u_min
+        self._settled = False
+
+    def reset(self, u: float | None = None) -> None:
+        """The creep settled at ``u`` (held there since forever); None: at the first output
+        applied (what a stage that sat at its hold voltage has, which the controller does not
+        know before its first sample)."""
+        self._settled = u is not None
+        if u is not None:
+            self._u1 = self._u2 = u
+            if self._creep is not None:
+                self._creep.reset(u)
+
+    def inverse(self, y: float) -> float:
+        cr = self._creep
+        if cr is None or not self._settled:
+            return self.model.inverse(y)
+        guess = 2.0 * self._u1 - self._u2  # the output's trend
+        u = self.model.inverse(y - cr.term(guess))
+        return self.model.inverse(y - cr.term(u))
+
+    def creep(self, u: float) -> float:
+        """The creep's part of the output if ``u`` is applied now (0 without creep)."""
+        return 0.0 if self._creep is None or not self._settled else self._creep.term(u)
+
+    def applied(self, u: float) -> None:
+        if not self._settled:
+            self.reset(u)
+            return
+        self._u2, self._u1 = self._u1, u
+        if self._creep is not None:
+            self._creep.advance(u)
 
 
 # -- identification ---------------------------------------------------------------------

@@ -31,8 +31,14 @@ The step (L1)
 The closed loop, estimated from data (L2-L4)
     - First iteration: :math:`\hat G(h) = Y_0(h) / R_0(h)` where the setpoint has content
       above the noise (L2);
-    - elsewhere the identified stage's own response at unit DC gain, ``prior`` (L3): where
-      feedback has little gain left, the loop is the feedforward through the stage; without
+    - elsewhere ``prior`` (L3): the controller's nominal closed loop on the identified
+      stage, :math:`T = G (F + K S) / (1 + G K)` (``ControllerBase.tracking_response``: ``F``
+      its feedforward, ``K`` its feedback), or the identified stage's own response at unit DC
+      gain where the controller cannot say (where feedback has little gain left, the loop is
+      the feedforward through the stage). The controller's matters where its feedforward
+      inverts the stage: there ``T`` is about 1 up to the inverse's band and nothing like the
+      stage beyond it (the stage's response as prior let the error of the default controller
+      creep up again from 16 to 24 nm on a 100 Hz sine; with its ``T`` it stays at 10 nm). Without
       one, a delay at unit gain with the phase per hertz of the nearest estimated harmonic
       below, :math:`\hat G(h) = e^{j\,\angle\hat G(h_c)\, h / h_c}` (a loop is a delay at
       the frequencies it follows). A harmonic learned on a prior steps at half of ``gain``;
@@ -228,16 +234,19 @@ class LearnedTable:
 class Iteration:
     """One iteration's outcome: its index (0 = the table it started with), the RMS of the
     measured error over its measured frames, how many harmonics the step after it learned,
-    and whether it was undone (its error over ``grow_tol`` times the best)."""
+    whether it was undone (its error over ``grow_tol`` times the best), and the RMS of the
+    error's repeating part within the band (L6: what learning acts on; the RMS less the
+    noise, which repeats not)."""
 
     index: int
     rms_error_um: float
     learned: int
     undone: bool
+    repeating_rms_um: float = math.nan
 
     def as_dict(self) -> dict:
         return {"iteration": self.index, "rms_error_um": self.rms_error_um, "learned": self.learned,
-                "undone": self.undone}
+                "undone": self.undone, "repeating_rms_um": self.repeating_rms_um}
 
 
 @dataclass
@@ -261,7 +270,8 @@ class Learner:
         from it.
     prior : callable, optional
         ``prior(f_hz) -> complex array``: the loop's response expected at the harmonics
-        before any is measured (L3), e.g. the identified dynamics at unit DC gain.
+        before any is measured (L3): the controller's nominal closed loop, or the identified
+        dynamics at unit DC gain.
     align_samples : int
         The sensor's own delay ``d`` (loop periods), where it is known: the error learned is
         :math:`y(k) - y_d(k - d)` (the stage where it was commanded, seen ``d`` samples late),
@@ -411,7 +421,7 @@ class Learner:
             self._updated = learn
             learned = int(learn.sum())
         self._prev = (R, Y, E, R - self.yd_h)
-        it = Iteration(index, rms, learned, undone)
+        it = Iteration(index, rms, learned, undone, repeating)
         self.iterations.append(it)
         return it
 

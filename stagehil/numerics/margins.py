@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from stagehil.errors import ParameterError
-from stagehil.numerics.plant import discretize_resonance
+from stagehil.numerics.plant import NominalStage
 
 MIN_GAIN_MARGIN_DB = 6.0
 MIN_PHASE_MARGIN_DEG = 40.0
@@ -142,12 +142,7 @@ def loop_response(controller, dynamics, *, y0_um: float, dt_s: float, h_per_v: f
     n = probe.size
     fields = tuple(controller.fields)
     h_index = fields.index("h_um") if "h_um" in fields else None
-    modes = [(m.weight, discretize_resonance(m.resonance_hz, m.damping_ratio, dt_s)) for m in dynamics.modes]
-    d = dynamics.delay_samples
-    # the identified stage in h (um) -> y (um), at rest at y0: y_i(k) = -a1 y_i(k-1) - a2 y_i(k-2) + b0 x(k-1) + b1 x(k-2)
-    ys = [[y0_um, y0_um] for _ in modes]
-    x1 = y0_um  # the input held over the previous period
-    delay = [y0_um] * (d + 1)
+    stage = NominalStage(dynamics, dt_s, y0_um)
     window = np.full(3, y0_um)
     controller.reset()
     step, tel = controller.step, controller.tel
@@ -157,20 +152,12 @@ def loop_response(controller, dynamics, *, y0_um: float, dt_s: float, h_per_v: f
     h_a = np.empty(total)
     railed = 0
     for k in range(total):
-        y = delay[k % (d + 1)]  # the oldest entry: d periods old
-        u = step(y, window)
+        u = step(stage.read(), window)
         railed += k >= SETTLE_SAMPLES and (u <= u_lo or u >= u_hi)  # the start may touch them
         hc = tel[h_index] if h_index is not None else u * h_per_v
         ha = hc + (PROBE_UM * probe[(k - SETTLE_SAMPLES) % n] if k >= SETTLE_SAMPLES else 0.0)
         h_c[k], h_a[k] = hc, ha
-        # one period of the stage with ha held: the next reading
-        y_new = 0.0
-        for (w, p), yi in zip(modes, ys):
-            v = -p.a1 * yi[0] - p.a2 * yi[1] + p.b0 * ha + p.b1 * x1
-            yi[1], yi[0] = yi[0], v
-            y_new += w * v
-        x1 = ha
-        delay[k % (d + 1)] = y_new
+        stage.hold(ha)  # one period of the stage with ha held: the next reading
     seg_c = h_c[SETTLE_SAMPLES + n :].reshape(PROBE_PERIODS - 1, n)
     seg_a = h_a[SETTLE_SAMPLES + n :].reshape(PROBE_PERIODS - 1, n)
     if railed or not (np.isfinite(seg_c).all() and np.isfinite(seg_a).all()):

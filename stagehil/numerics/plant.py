@@ -123,21 +123,26 @@ def discretize_resonance(resonance_hz: float, damping_ratio: float, dt_s: float)
     return DiscreteSecondOrder(a1, a2, s1, s2 - s1 + a1 * s1)
 
 
-def preview_inverse(response, dt_s: float, band_hz: float, *, taps: int = 3, points: int = 64) -> np.ndarray:
-    r"""The FIR on the setpoint preview that inverts a loop's response over a band.
+def preview_inverse(response, dt_s: float, band_hz: float, *, past: int = 0, points: int = 64) -> np.ndarray:
+    r"""The FIR on the setpoint, its past and its preview, that inverts a loop's response over a band.
 
-    Finds real ``c`` (``taps`` of them) with
+    Finds real ``c`` (``past + 3`` of them, on :math:`y_d(k - past) .. y_d(k + 2)`) with
 
-    .. math::  u(k) = \sum_i c_i\, y_d(k + i), \qquad
+    .. math::  u(k) = \sum_{i=-p}^{2} c_i\, y_d(k + i), \qquad
                \min_c \sum_f \big| G(f)\,\textstyle\sum_i c_i e^{j 2\pi f i\,dt} - 1 \big|^2
                \quad\text{subject to}\quad \sum_i c_i = 1 / G(0)
 
     over ``points`` frequencies evenly in ``(0, band_hz]``: the preview the loop has
-    (``yd(k .. k+2)``, three taps) used to advance the setpoint by the delay and to lift it
-    by the resonance's roll-off, so that ``G u`` follows ``y_d``. This is the zero-phase-error
-    idea (Tomizuka) in its least-squares form: the sampling zero of a discretised resonance
-    (near -1) is not inverted, the band is matched instead; at low frequency the match is
-    exact to second order in :math:`\omega\,dt` (three taps match gain, delay and curvature).
+    (``yd(k .. k+2)``) advances the setpoint by the delay and lifts it by the resonance's
+    roll-off, so that ``G u`` follows ``y_d``. This is the zero-phase-error idea (Tomizuka) in
+    its least-squares form. Why past taps: the exact inverse of a discretised resonance behind
+    two samples of delay is :math:`A(z) / (b_0 (1 + \zeta z^{-1}))`, ``A`` the poles'
+    polynomial on the preview and :math:`-\zeta` the sampling zero (inside the unit circle,
+    near -1); its causal part :math:`\sum_n (-\zeta)^n z^{-n}` lives on the past, and a few
+    past taps match it over the band far better than the preview alone (a 100 Hz triangle on
+    the 800 Hz stage: 203 nm of model error with three taps, 23 nm with two past ones, most of
+    it from the harmonics near the resonance). The match is not pushed past the band: there
+    the inverse's gain would grow without bound at the sampling zero.
 
     ``response(f_hz) -> complex array``: the loop's response from the input to the measured
     output, DC gain included (e.g. ``StageDynamics.response`` at gain 1).
@@ -150,7 +155,8 @@ def preview_inverse(response, dt_s: float, band_hz: float, *, taps: int = 3, poi
     g0 = complex(np.asarray(response(np.zeros(1)), dtype=complex)[0])
     if not (np.isfinite(g).all() and abs(g0) > 0):
         raise ParameterError("the loop's response must be finite with a non-zero DC gain")
-    basis = g[:, None] * np.exp(2j * np.pi * f[:, None] * dt_s * np.arange(taps)[None, :])
+    shifts = np.arange(-int(past), 3)
+    basis = g[:, None] * np.exp(2j * np.pi * f[:, None] * dt_s * shifts[None, :])
     a = np.concatenate((basis.real, basis.imag))
     b = np.concatenate((np.ones(points), np.zeros(points)))
     # eliminate the DC constraint: c_last = 1/G(0) - sum(others)
@@ -159,3 +165,36 @@ def preview_inverse(response, dt_s: float, band_hz: float, *, taps: int = 3, poi
     b_red = b - a[:, -1] * dc
     c_head, *_ = np.linalg.lstsq(a_red, b_red, rcond=None)
     return np.append(c_head, dc - c_head.sum())
+
+
+class NominalStage:
+    r"""The identified linear stage as a plant to close a loop around, one period at a time:
+    the KP output ``h`` (um) through every mode (exact ZOH) and the transport delay, at rest
+    at ``y0_um``. ``read()`` is the measurement the loop reads at the start of a period (``d``
+    periods old), ``hold(h)`` holds ``h`` over the period. For the margins' measurement and
+    tests that close a controller around its own model.
+
+    Per mode: :math:`y_i(k) = -a_1 y_i(k-1) - a_2 y_i(k-2) + b_0 x(k-1) + b_1 x(k-2)`,
+    :math:`y = \sum_i w_i y_i`.
+    """
+
+    def __init__(self, dynamics, dt_s: float, y0_um: float):
+        self._modes = [(m.weight, discretize_resonance(m.resonance_hz, m.damping_ratio, dt_s)) for m in dynamics.modes]
+        self._d = int(dynamics.delay_samples)
+        self._ys = [[y0_um, y0_um] for _ in self._modes]
+        self._x1 = y0_um  # the input held over the previous period
+        self._delay = [y0_um] * (self._d + 1)
+        self._k = 0
+
+    def read(self) -> float:
+        return self._delay[self._k % (self._d + 1)]  # the oldest entry: d periods old
+
+    def hold(self, h: float) -> None:
+        y_new = 0.0
+        for (w, p), yi in zip(self._modes, self._ys):
+            v = -p.a1 * yi[0] - p.a2 * yi[1] + p.b0 * h + p.b1 * self._x1
+            yi[1], yi[0] = yi[0], v
+            y_new += w * v
+        self._x1 = h
+        self._delay[self._k % (self._d + 1)] = y_new
+        self._k += 1

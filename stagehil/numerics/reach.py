@@ -22,6 +22,12 @@ stage model, on what the reference asks of the stage:
   ``[safety] u_min_v`` and ``u_max_v``) for longer than ``MAX_OUTSIDE_RESONANCE_PERIODS``
   periods of :math:`f_r` in all: a step's transient that asks a little more for a moment
   saturates and is followed a little later; a wave that asks too much every period is not.
+- **controller**: its rate against the running controller's. `stagehil tune` finds how
+  fast each controller follows this stage (``follows_hz``, on the identified model; the
+  adaptive laws' estimators go unstable on fast references that their linear margins do not
+  see). A reference's rate is the frequency below which ``RATE_SHARE`` of its content lies
+  (in its fastest part); above the controller's ``follows_hz`` it is refused for that
+  controller, naming the rate and the claim.
 - **slew**: the voltage rate of what the loop follows, :math:`|\dot h_W| / \bar k` with
   :math:`h_W` the inverse of :math:`W Y_d` and :math:`\bar k` the KP model's mean slope (um/V)
   over that range, against ``[safety] slew_v_per_s`` (a step's own jump is not followed, and
@@ -50,13 +56,15 @@ from stagehil.errors import ParameterError
 from stagehil.numerics.dynamics import Mode, model_response
 
 MAX_SHARE_ABOVE_RESONANCE = 0.01  # RMS content above f_r, as a share of the reference's range
+RATE_SHARE = 0.95  # a reference's rate: the frequency below which this share of its content (power) lies
+RATE_TOLERANCE = 1.02  # a sine exactly at a controller's claim leaks a little above it: still admitted
 MAX_OUTSIDE_RESONANCE_PERIODS = 2.0  # drive beyond the reach for longer than this many 1/f_r in all: refused
 SEGMENT = 1 << 16  # samples per spectrum (6.6 s at 10 kHz)
 
 
 class ReferenceUnreachable(ParameterError):
-    """The stage cannot follow the reference (``reach`` is why: ``"bandwidth"``, ``"range"``
-    or ``"slew"``); the message names the limiting harmonic or rate and what it would take."""
+    """The stage cannot follow the reference (``reach`` is why: ``"bandwidth"``, ``"controller"``,
+    ``"range"`` or ``"slew"``); the message names the limiting harmonic or rate and what it would take."""
 
     def __init__(self, message: str, *, reach: str):
         super().__init__(message)
@@ -78,23 +86,29 @@ class ReachLimits:
     u_range_v: tuple[float, float]
     gain_um_per_v: float
     slew_v_per_s: float
+    controller: str = ""  # the controller the loop runs, and how fast `stagehil tune` found it following
+    follows_hz: float | None = None
 
     @property
     def resonance_hz(self) -> float:
         return self.modes[0][0]
 
     @classmethod
-    def of(cls, stage, *, dt_s: float, u_min_v: float, u_max_v: float, slew_v_per_s: float) -> "ReachLimits":
-        """From a ``StageModel`` (its KP model and dynamics) and the loop's safety limits."""
+    def of(cls, stage, *, dt_s: float, u_min_v: float, u_max_v: float, slew_v_per_s: float,
+           controller: str = "") -> "ReachLimits":
+        """From a ``StageModel`` (its KP model and dynamics, and what tune found ``controller``
+        following) and the loop's safety limits."""
         kp, dyn = stage.kp, stage.dynamics
         u_lo, u_hi = max(u_min_v, kp.operator.u_min), min(u_max_v, kp.operator.u_max)
         rising = kp.copy()
         rising.reset()
         h = rising.run(np.linspace(u_lo, u_hi, 65))  # the rising branch from the bottom
         h_lo, h_hi = float(h[0]), float(h[-1])
+        entry = stage.tuned(controller) if controller else None
         return cls(dt_s=float(dt_s), modes=tuple((m.resonance_hz, m.damping_ratio, m.weight) for m in dyn.modes),
                    h_range_um=(h_lo, h_hi), u_range_v=(float(u_lo), float(u_hi)),
-                   gain_um_per_v=(h_hi - h_lo) / (u_hi - u_lo), slew_v_per_s=float(slew_v_per_s))
+                   gain_um_per_v=(h_hi - h_lo) / (u_hi - u_lo), slew_v_per_s=float(slew_v_per_s),
+                   controller=controller, follows_hz=None if entry is None else entry.follows_hz)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -103,7 +117,9 @@ class ReachLimits:
     def from_dict(cls, doc: dict[str, Any]) -> "ReachLimits":
         return cls(dt_s=float(doc["dt_s"]), modes=tuple(tuple(map(float, m)) for m in doc["modes"]),
                    h_range_um=tuple(map(float, doc["h_range_um"])), u_range_v=tuple(map(float, doc["u_range_v"])),
-                   gain_um_per_v=float(doc["gain_um_per_v"]), slew_v_per_s=float(doc["slew_v_per_s"]))
+                   gain_um_per_v=float(doc["gain_um_per_v"]), slew_v_per_s=float(doc["slew_v_per_s"]),
+                   controller=str(doc.get("controller", "")),
+                   follows_hz=None if doc.get("follows_hz") is None else float(doc["follows_hz"]))
 
 
 @dataclass(frozen=True)
@@ -118,6 +134,7 @@ class Demand:
     outside_s: float  # how long, in all, it is outside what the amplifier's range reaches
     slew_v_per_s: float  # the largest voltage rate needed (estimated through the mean slope)
     slew_at_s: float
+    rate_hz: float = 0.0  # its fastest part: below this lies 95 % of its content (RATE_SHARE)
 
 
 def follow_taper(f_hz: np.ndarray, resonance_hz: float) -> np.ndarray:
@@ -155,6 +172,7 @@ def demand(yd_um: np.ndarray, limits: ReachLimits) -> Demand:
     outside = 0
     h_lo, h_hi = limits.h_range_um
     filters: dict[int, tuple] = {}  # by segment length: every segment but the last has the same
+    rates: list[tuple[float, float]] = []  # (content, rate) of each segment
     for start in range(0, max(yd.size, 1), SEGMENT):
         seg = yd[start : start + SEGMENT]
         n = seg.size
@@ -168,6 +186,14 @@ def demand(yd_um: np.ndarray, limits: ReachLimits) -> Demand:
         line = np.linspace(seg[0], seg[-1], n)
         spec = np.fft.rfft(seg - line)
         amp = 2.0 * np.abs(spec) / n  # one-sided amplitude per bin
+        # the segment's rate: where RATE_SHARE of its content (variance) lies below; the line
+        # taken out is content too, at the segment's lowest frequency (a ramp is slow motion)
+        cum = np.cumsum(amp[1:] ** 2 / 2.0)
+        cum += (seg[-1] - seg[0]) ** 2 / 12.0
+        if cum[-1] > 0:
+            j = int(np.searchsorted(cum, RATE_SHARE * cum[-1]))
+            # in its lowest bin: slower than the segment can tell (a short chunk of a slow wave), 0
+            rates.append((float(cum[-1]) * n, float(f[1 + j]) if j > 0 else 0.0))
         above_sq += float(np.sum(amp[above] ** 2) / 2.0) * n  # sum of squares, weighted by length
         if np.any(above):
             j = int(np.argmax(np.where(above, amp, 0.0)))
@@ -181,7 +207,10 @@ def demand(yd_um: np.ndarray, limits: ReachLimits) -> Demand:
         if rate.size and rate.max() > slew:
             slew, slew_at = float(rate.max()), (start + int(np.argmax(rate))) * dt
     share = math.sqrt(above_sq / max(yd.size, 1)) / span if span > 0 else 0.0
-    return Demand(share, strongest_hz, strongest_um, h_min, h_max, outside * dt, slew, slew_at)
+    # the fastest of the segments that carry a tenth of the most any does (a hold's ripple is not a rate)
+    top = max((c for c, _ in rates), default=0.0)
+    rate = max((r for c, r in rates if c >= 0.1 * top), default=0.0)
+    return Demand(share, strongest_hz, strongest_um, h_min, h_max, outside * dt, slew, slew_at, rate)
 
 
 def check_reach(yd_um: np.ndarray, limits: ReachLimits, *, name: str = "the reference",
@@ -200,6 +229,16 @@ def check_reach(yd_um: np.ndarray, limits: ReachLimits, *, name: str = "the refe
             f"{d.strongest_above_hz:.0f} Hz), where the stage answers less than it is asked and past -180 deg; "
             f"at most {100 * MAX_SHARE_ABOVE_RESONANCE:g} % may be: give it a lower rate or rounded turnarounds "
             f"(raster){slower}", reach="bandwidth")
+    if limits.follows_hz is not None and d.rate_hz > RATE_TOLERANCE * limits.follows_hz:
+        slower = "" if period_s is None else (
+            f" (the same shape at {1.0 / period_s * limits.follows_hz / d.rate_hz:.3g} Hz or less would pass this test)")
+        raise ReferenceUnreachable(
+            f"{name} is faster than controller {limits.controller!r} follows on this stage: "
+            f"{100 * RATE_SHARE:g} % of its content lies below {d.rate_hz:.4g} Hz, and `stagehil tune` found "
+            f"{limits.controller!r} following up to {limits.follows_hz:.4g} Hz (a sine and a triangle over half the "
+            f"range, on the identified model; faster it faulted or lost the reference); give it a lower rate"
+            f"{slower}, or run a controller that follows faster (`stagehil tune` says how fast each one does)",
+            reach="controller")
     h_lo, h_hi = limits.h_range_um
     u_lo, u_hi = limits.u_range_v
     if d.outside_s > MAX_OUTSIDE_RESONANCE_PERIODS / fr:

@@ -68,13 +68,19 @@ class TunedController(_Record):
     """What the stage model says about one controller: the parameters to run it with on this
     stage, at the loop rate ``rate_hz`` only (``stagehil.control.resolve_params`` refuses them
     at another), their margins, and ``refused`` (the reason, when no parameters meet the
-    margins). ``source``: ``"identify"`` (its defaults judged) or ``"tune"`` (designed)."""
+    margins). ``source``: ``"identify"`` (its defaults judged) or ``"tune"`` (designed).
+    ``follows_hz``: the fastest rate `stagehil tune` found it following on the identified
+    model (a sine and a triangle over half the reachable range, no fault, the error under 10 %
+    of the range); a reference faster than that is refused for it at load
+    (``stagehil.numerics.reach``). None: not judged (`identify`'s defaults, or a file from
+    before tune judged it)."""
 
     params: dict[str, Any]
     margins: SavedMargins | None = None
     refused: str | None = None
     source: str | None = None
     rate_hz: float | None = None
+    follows_hz: float | None = None
 
 
 class FitRecord(_Record):

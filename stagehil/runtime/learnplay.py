@@ -200,22 +200,38 @@ class FrameCollector:
         return True
 
 
+def controller_prior(controller):
+    """Learning's prior from a controller: its nominal closed loop
+    (``ControllerBase.tracking_response``), or None where it cannot say."""
+    return controller.tracking_response if controller.tracking_response(np.ones(1)) is not None else None
+
+
+# Harmonics are learned up to this share of the loop rate (and 3 fr): short of the Nyquist
+# frequency, where a frame's bins stop meaning anything. A quarter left the repeating error of a
+# stage resonating near Nyquist unlearned (the hysteresis's harmonics, raised there by the
+# resonance): on the 4 kHz / 0.02 stage the learned 500 Hz sine stopped at 25 nm with a quarter
+# and reaches 17 nm with 0.45; the 800 Hz stage's band (3 fr, 2.4 kHz) is the same either way.
+MAX_HARMONIC_SHARE = 0.45
+
+
 class LearningPlan:
     """What learning one reference takes, worked out once for `simulate --learn` and the
     daemon alike: its frame (``frame_of``), the ramp-in and the end it must fit between, the
-    band (harmonics up to ``min(rate / 4, 3 fr)``), the loop's prior (the identified dynamics
-    at unit DC gain), the table's key, file and what it was learned on, the saved table if it
+    band (harmonics up to ``min(0.45 rate, 3 fr)``, ``MAX_HARMONIC_SHARE``), the loop's prior (the controller's nominal
+    closed loop, or the identified dynamics at unit DC gain), the table's key, file and what it was learned on, the saved table if it
     is current, and the learners built on all that. Raises ``ParameterError`` naming what
     cannot be learned, before anything runs or is written.
 
     ``yd_um`` is the whole reference from a sample where a period starts; ``ramp_n`` the
     samples of its ramp-in; ``stage`` the stage model (or None); ``params`` the controller's;
-    ``align_samples`` the sensor's delay (``[io] sensor_delay_samples``: its tables are others).
+    ``align_samples`` the sensor's delay (``[io] sensor_delay_samples``: its tables are others);
+    ``prior`` the controller's nominal closed loop (``ControllerBase.tracking_response``), or
+    None for the stage's own response.
     """
 
     def __init__(self, yd_um: np.ndarray, *, name: str, period_s: float | None, dt_s: float, rate_hz: float,
                  ramp_n: int, stage, controller: str, params: dict, model_path, align_samples: int = 0,
-                 use_saved: bool = True, max_frame: int | None = None):
+                 use_saved: bool = True, max_frame: int | None = None, prior=None):
         from stagehil.errors import ParameterError
         from stagehil.numerics.learning import LearnSettings, frame_of, reference_key
         from stagehil.runtime.learnfile import load_table, stage_fingerprint, table_path
@@ -238,8 +254,11 @@ class LearningPlan:
                 f"{frames * n_frame * dt_s:g} s (it must run for at least the ramp-in, one iteration of "
                 f"{settings.measure_frames} measured frames of {m} period(s) and the last frame)")
         dyn = None if stage is None else stage.dynamics
-        self.max_hz = rate_hz / 4 if dyn is None else min(rate_hz / 4, 3.0 * dyn.resonance_hz)
-        self._prior = None if dyn is None else (lambda f_hz: dyn.response(f_hz, dt_s, gain=1.0))
+        top = MAX_HARMONIC_SHARE * rate_hz
+        self.max_hz = top if dyn is None else min(top, 3.0 * dyn.resonance_hz)
+        if prior is None and dyn is not None:
+            prior = lambda f_hz: dyn.response(f_hz, dt_s, gain=1.0)  # noqa: E731
+        self._prior = prior
         self._frame = np.array(yd_um[:n_frame])
         self._dt_s, self.align_samples = dt_s, int(align_samples)
         key_params = {**params, **({"sensor_delay_samples": self.align_samples} if self.align_samples else {})}

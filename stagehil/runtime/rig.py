@@ -128,7 +128,7 @@ class Rig:
         return create_controller(name, self.params_for(name) if params is None else params, ctx)
 
     def reach_limits(self) -> "ReachLimits | None":
-        """What the rig's stage can follow within its safety limits
+        """What the rig's stage can follow within its safety limits, with its controller
         (``stagehil.numerics.reach.ReachLimits``), or None without an identified stage model
         (no KP model or no dynamics: nothing to judge a reference by)."""
         if self.stage is None or self.stage.dynamics is None:
@@ -136,8 +136,9 @@ class Rig:
         from stagehil.numerics.reach import ReachLimits
 
         s = self.cfg.safety
+        name = self.controller.name if self.controller is not None else self.cfg.controller.name
         return ReachLimits.of(self.stage, dt_s=self.cfg.period_s, u_min_v=s.u_min_v, u_max_v=s.u_max_v,
-                              slew_v_per_s=s.slew_v_per_s)
+                              slew_v_per_s=s.slew_v_per_s, controller=name)
 
     def safety_limits(self, stage: "StageOrRigs" = _RIGS) -> "SafetyLimits":
         """The loop's safety supervisor on this rig (``SafetyLimits.from_config``), on the rig's

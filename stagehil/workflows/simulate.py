@@ -184,7 +184,7 @@ class _LearningSetup:
 
     def __init__(self, cfg: Config, rig: Rig, ref, learn_saved: bool):
         from stagehil.numerics.reference import ramp_in_blend
-        from stagehil.runtime.learnplay import LEARN_SIGNALS, LearningPlan
+        from stagehil.runtime.learnplay import LEARN_SIGNALS, LearningPlan, controller_prior
 
         ctl = rig.controller
         ramp_n = ramp_in_blend(1.0, dt_s=cfg.period_s, ramp_s=0.2, n_max=ref.n).size  # Rig.ramp_in's blend
@@ -192,7 +192,8 @@ class _LearningSetup:
             self.plan = LearningPlan(ref.yd_um, name=ref.name, period_s=ref.period_s, dt_s=cfg.period_s,
                                      rate_hz=cfg.loop.rate_hz, ramp_n=ramp_n, stage=rig.stage, controller=ctl.name,
                                      params=ctl.params.model_dump(), model_path=cfg.model_path,
-                                     align_samples=cfg.io.sensor_delay_samples, use_saved=learn_saved)
+                                     align_samples=cfg.io.sensor_delay_samples, use_saved=learn_saved,
+                                     prior=controller_prior(ctl))
         except ParameterError as exc:
             raise ParameterError(f"--learn: {exc}") from None
         self.fields = tuple(s.name for s in LEARN_SIGNALS)

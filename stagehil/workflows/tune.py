@@ -13,6 +13,14 @@ dynamics `stagehil identify` measured. Every candidate is judged twice, on that 
    configured converters) over a reference no result quotes (``multisine``: five tones from
    0.5 to 10 Hz over 5..45 um). A run that faults or raises counts as infinitely bad.
 
+The design kept is then judged on fast references (``Stage.follows``): how fast it follows
+the model stage, a sine and a triangle over half the reachable range at fr/2, fr/4, .. fr/64
+(fr the identified resonance), the fastest rung with no fault and the error under 10 % of the
+range. Linear margins do not see an adaptive law's estimator running away on a fast
+reference (the paper's law on the default stage: stable at 50 Hz, oscillating at 100 Hz on
+40 um); this does. It is saved as the controller's ``follows_hz``, and a faster reference is
+refused for that controller at load (``stagehil.numerics.reach``).
+
 The search, the same shape for every controller: the parameter that sets the loop's
 bandwidth (``surface_hz``, with the position observer's gain where the law has one and the
 integral gain of the SMC's surface; or ``ki_per_s`` for the PIDs, with and without a notch at
@@ -50,8 +58,17 @@ from stagehil.workflows.progress import Progress, report_to
 from stagehil.workflows.simulate import run_simulation
 
 TUNING_REFERENCE = "multisine"
+TUNING_TOP_HZ = 10.0  # its fastest tone
 TUNING_DURATION_S = 3.0
 TUNING_SETTLE_S = 1.0
+# How fast a controller follows (``Stage.follows``): rungs at the identified resonance over
+# these, from the fastest down; a sine and a triangle over half the reachable range, each run
+# FOLLOW_DURATION_S on the model, must have no fault and a largest error (after the settle)
+# under FOLLOW_MAX_ERROR of their range (bench/fastscan.py's "no divergence").
+FOLLOW_RUNGS = (2, 4, 8, 16, 32, 64)
+FOLLOW_DURATION_S = 0.5
+FOLLOW_SETTLE_S = 0.25
+FOLLOW_MAX_ERROR = 0.1
 FEEDFORWARD = ("open-loop", "inverse-feedforward")
 OBSERVER_GAINS = (1.0, 0.3, 0.1, 0.04)
 # The gain margin tune designs for, above the minimum every result must meet, because the
@@ -77,6 +94,14 @@ DESIGNED_WITH_MARGIN = ("adaptive-kp-inverse", "adaptive-kp")
 # notch gives 2.7x the floor instead of a refusal.
 NOTCH_DAMPING = 0.5
 SMC_INTEGRAL_PER_S = (0.0, 100.0, 300.0, 600.0, 1500.0)
+# Candidates ranked by their tracking with these parameters changed (the margins and the saved
+# parameters are the candidate's own). A feedforward that inverts the model is exact on the
+# model stage, so there the feedback has nothing to do and the least of it ranks best (on the
+# default stage: ki 32/s, a 9 Hz crossover, which tracks a 100 Hz sine at 117 nm on the
+# simulated stage where ki 501/s tracks 90 nm, and the paper's complex wave at 19 nm against
+# 11). The feedback is there for what the inverse gets wrong; with the inverse's delay alone
+# ("lead") the feedback does the tracking, and the gains are ranked so.
+RANKED_WITH: dict[str, dict[str, Any]] = {"inverse-feedforward+pid": {"feedforward": "lead"}}
 
 # The other parameters, one pass, each value held to the margins. Not the estimators' gains
 # (gamma, leakage, dead zone): they are there for the model's error, which a simulation of the
@@ -139,6 +164,44 @@ class Stage:
         ctl = self.rig.make_controller(name, probe, rounded=False)
         f, loop = loop_response(ctl, self.dynamics, y0_um=self.y0_um, dt_s=self.cfg.period_s, h_per_v=self.h_per_v)
         return loop_margins(f, loop)
+
+    def follows(self, name: str, params: dict[str, Any]) -> float:
+        """How fast ``name`` with ``params`` follows the model stage (``FOLLOW_RUNGS``, module
+        docstring): the first rung, from the fastest down, at which a sine and a triangle over
+        half the reachable range run without a fault and within ``FOLLOW_MAX_ERROR`` of their
+        range; the tuning reference's top if none does (it was chosen there)."""
+        from stagehil.numerics.reach import ReferenceUnreachable
+
+        entry = self.model.tuned(name)
+        model = self.model if entry is None else self.model.with_controllers(
+            {name: entry.model_copy(update={"follows_hz": None})})  # judged afresh, not by an old claim
+        lo, hi = self.model.kp.output_range
+        center, amp = 0.5 * (lo + hi), 0.25 * (hi - lo)
+        fr = self.dynamics.resonance_hz
+        for rung in FOLLOW_RUNGS:
+            f = fr / rung
+            if f < TUNING_TOP_HZ:
+                break
+            refs = (f"sine:center={center:.6g},amplitude={amp:.6g},freq={f:.6g}",
+                    f"triangle:low={center - amp:.6g},high={center + amp:.6g},freq={f:.6g}")
+            ok = True
+            for ref in refs:
+                try:
+                    result, _, _ = run_simulation(self.model_cfg, controller=name, reference=ref,
+                                                  duration_s=FOLLOW_DURATION_S, settle_s=FOLLOW_SETTLE_S,
+                                                  params=params, stage=model, on_fault="report")
+                except ReferenceUnreachable:
+                    continue  # the stage cannot follow it at all: refused at load whatever runs
+                except StagehilError:
+                    ok = False
+                    break
+                worst = result.get("max_abs_error_um")
+                if result.get("fault") or worst is None or not worst <= FOLLOW_MAX_ERROR * 2 * amp:
+                    ok = False
+                    break
+            if ok:
+                return f
+        return TUNING_TOP_HZ
 
     def tracking(self, name: str, params: dict[str, Any], *, reference: str = TUNING_REFERENCE) -> float:
         """RMS tracking error (um) on the model stage; inf if the run faults or fails."""
@@ -234,7 +297,9 @@ def tune(cfg: Config, controller: str, *, stage: Stage | None = None, progress: 
         say(j, len(trials), f"tune {controller}: {key}={value} -> {_verdict(m, r)}")
         if ok and r < rms:
             rms, params, margins = r, trial, m
-    return _result(controller, params, margins, None, rms, evaluations, t0, stage)
+    say(len(trials), len(trials), f"tune {controller}: how fast it follows")
+    follows = stage.follows(controller, params)
+    return {**_result(controller, params, margins, None, rms, evaluations, t0, stage), "follows_hz": follows}
 
 
 class Unstable(Margins):
@@ -260,7 +325,7 @@ def judge(stage: Stage, name: str, params: dict[str, Any]) -> tuple[Margins | No
         return Unstable(str(exc)), math.inf
     if margins is not None and not margins.meets():
         return margins, math.inf
-    return margins, stage.tracking(name, params)
+    return margins, stage.tracking(name, {**params, **RANKED_WITH.get(name, {})})
 
 
 def tune_all(cfg: Config, controllers: list[str] | None = None, *, progress: Progress | None = None,
@@ -310,7 +375,7 @@ def tuned_controllers(results: list[dict[str, Any]], *, source: str, rate_hz: fl
     """What the stage model keeps of `tune`'s results (or of ``evaluate_defaults``'), by
     controller: the parameters, margins and refusal, who wrote them and the loop rate they are for."""
     return {r["controller"]: TunedController(params=r["params"], margins=SavedMargins(**r["margins"]), refused=r["refused"],
-                                             source=source, rate_hz=rate_hz)
+                                             source=source, rate_hz=rate_hz, follows_hz=r.get("follows_hz"))
             for r in results}
 
 
