@@ -154,10 +154,28 @@ def ioc(module_ioc):
     return module_ioc
 
 
+SEARCH_TRIES = 3  # a CA search is one UDP round trip: a lost datagram is a timeout, so it is asked again
+
+
+def _found(call):
+    """``call()``, again when only the channel's search timed out (nothing was read or written
+    then, so asking again changes nothing); any other error as it came. caproto's sync client
+    searches afresh on every call: one lost UDP answer failed a run (CI, 2026-12-25)."""
+    from caproto import CaprotoTimeoutError
+
+    for attempt in range(SEARCH_TRIES):
+        try:
+            return call()
+        except CaprotoTimeoutError as exc:
+            if "from the search for" not in str(exc) or attempt == SEARCH_TRIES - 1:
+                raise
+
+
 def get(name, **kwargs):
     from caproto.sync.client import read
 
-    return read(PREFIX + name, timeout=5.0, repeater=False, **kwargs)  # spawn no CA repeater that outlives the test
+    # spawn no CA repeater that outlives the test
+    return _found(lambda: read(PREFIX + name, timeout=5.0, repeater=False, **kwargs))
 
 
 def value(name):
@@ -168,7 +186,7 @@ def value(name):
 def put(name, v, **kwargs):
     from caproto.sync.client import write
 
-    return write(PREFIX + name, v, notify=True, timeout=5.0, repeater=False, **kwargs)
+    return _found(lambda: write(PREFIX + name, v, notify=True, timeout=5.0, repeater=False, **kwargs))
 
 
 def state():
